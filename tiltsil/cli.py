@@ -1,0 +1,55 @@
+"""The ``tiltsil`` command: one entry point, subcommands registered by each package.
+
+Each package that offers commands has a ``cli`` module with ``register(subparsers)``; it adds
+its sub-parser(s) and sets ``func`` (called with the parsed args, returning an exit code).
+User errors (:class:`~tiltsil.errors.TiltsilError`) print one line, exit code 2; Ctrl-C exits
+130 after the command's own clean-up has run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from .errors import TiltsilError
+
+# Packages whose ``cli`` module registers subcommands, in help order.
+_COMMAND_MODULES = ("allocator.cli", "missions.cli", "bridge.cli", "autopilot.cli")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="tiltsil",
+        description="Tilt-rotor quadrotor toolkit: feasibility envelope, simulator, PX4 bridge, autopilot, missions.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    for name in _COMMAND_MODULES:
+        try:
+            mod = importlib.import_module(name)
+        except ModuleNotFoundError as e:  # a package without commands yet
+            if e.name == name:
+                continue
+            raise
+        mod.register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except TiltsilError as e:
+        print(f"tiltsil: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("tiltsil: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,286 @@
+"""The one vehicle configuration: TOML -> frozen, typed, validated objects.
+
+Every part of tiltsil (allocator, simulator, bridge, autopilot, missions) reads the same
+:class:`VehicleConfig`. Units are SI and in the field names; frames are NED world / FRD body.
+
+Validation happens at load: a missing or unknown key, a wrong type, a non-positive mass,
+length or limit, or a per-rotor thrust that cannot lift the vehicle raises
+:class:`~tiltsil.errors.ConfigError` with one line naming the file, the key and the value.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, get_type_hints
+
+from .errors import ConfigError
+
+_POS = "positive"  # value > 0
+_NONNEG = "nonneg"  # value >= 0
+
+
+def _f(unit: str = "", check: str | None = _POS, default: Any = dataclasses.MISSING, doc: str = ""):
+    """A config field: ``unit`` for messages, ``check`` in {positive, nonneg, None}."""
+    meta = {"unit": unit, "check": check, "doc": doc}
+    if default is dataclasses.MISSING:
+        return field(metadata=meta)
+    if isinstance(default, (list, tuple)):
+        return field(default_factory=lambda d=tuple(default): d, metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+@dataclass(frozen=True)
+class Environment:
+    gravity_m_s2: float = _f("m/s^2", default=9.8, doc="g of Table I")
+    air_density_kg_m3: float = _f("kg/m^3", default=1.225, doc="rho of Table I")
+    home_lat_deg: float = _f("deg", check=None, default=47.397742, doc="home latitude (PX4 SITL default)")
+    home_lon_deg: float = _f("deg", check=None, default=8.545594, doc="home longitude (PX4 SITL default)")
+    home_alt_m: float = _f("m", check=None, default=488.0, doc="home altitude above MSL")
+
+
+@dataclass(frozen=True)
+class Airframe:
+    mass_kg: float = _f("kg", doc="m of Table I")
+    inertia_kg_m2: tuple[float, float, float] = _f("kg m^2", doc="diagonal of J in FRD body axes")
+    arm_length_m: float = _f("m", doc="l: centre of gravity to each rotor hub")
+    reference_area_m2: float = _f("m^2", doc="A of eq. (56): cross-section facing the wind")
+    aero_drag_coefficient: float = _f("", doc="C_d of eq. (56)")
+    linear_drag_kg_s: float = _f("kg/s", check=_NONNEG, doc="D_b of eq. (4)")
+    max_speed_m_s: float = _f("m/s", doc="largest vehicle speed (Table I), used for eq. (13)")
+    max_body_rate_rad_s: float = _f("rad/s", doc="largest body rate (Table I), used for eq. (13)")
+    layout: str = _f(check=None, default="plus", doc="rotor layout; 'plus' = the paper's eq. (10)")
+
+
+@dataclass(frozen=True)
+class Rotor:
+    km_over_kf_m: float = _f("m", doc="k_m/k_f of eq. (1)")
+    max_speed_rad_s: float = _f("rad/s", doc="omega_max")
+    max_thrust_to_weight: float = _f("", doc="per-rotor F_max / (m g), eq. (11)")
+    inertia_kg_m2: float = _f("kg m^2", check=_NONNEG, doc="I_r of eq. (5)")
+    time_constant_s: float = _f("s", default=0.02, doc="first-order motor speed lag")
+
+
+@dataclass(frozen=True)
+class Tilt:
+    range_deg: float = _f("deg", doc="|alpha_i| <= range; >= 180 is unlimited, 90 is upward thrust only")
+    rate_limit_deg_s: float = _f("deg/s", default=600.0, doc="servo slew-rate limit")
+    time_constant_s: float = _f("s", default=0.03, doc="servo first-order lag")
+
+
+@dataclass(frozen=True)
+class Envelope:
+    force_margin_n: float = _f("N", check=_NONNEG, default=1.0, doc="epsilon of eq. (14)")
+    moment_margin_nm: float = _f("N m", check=_NONNEG, default=1.0, doc="gamma of eq. (14)")
+
+
+@dataclass(frozen=True)
+class Controller:
+    """Gains of the paper's two-loop controller (Table II); the rate loop's gains are in
+    N m per rad/s (body torque), the velocity loop's in m/s^2 per m/s (scaled by mass)."""
+
+    rate_kp: tuple[float, float, float] = _f("N m s/rad", default=(0.2, 0.2, 0.4))
+    rate_ki: tuple[float, float, float] = _f("N m/rad", check=_NONNEG, default=(0.2, 0.2, 0.4))
+    rate_kd: tuple[float, float, float] = _f("N m s^2/rad", check=_NONNEG, default=(0.2, 0.2, 0.4))
+    attitude_kp: tuple[float, float, float] = _f("1/s", default=(1.0, 1.0, 1.0))
+    velocity_kp: tuple[float, float, float] = _f("1/s", default=(1.0, 1.0, 1.0))
+    velocity_ki: tuple[float, float, float] = _f("1/s^2", check=_NONNEG, default=(0.4, 0.4, 0.4))
+    velocity_kd: tuple[float, float, float] = _f("", check=_NONNEG, default=(0.1, 0.1, 0.1))
+    position_kp: tuple[float, float, float] = _f("1/s", default=(1.0, 1.0, 1.0))
+    observer_tau_s: float = _f("s", default=1.0, doc="tau_d of the disturbance observers")
+    rate_hz: float = _f("Hz", default=250.0, doc="control loop rate")
+
+
+@dataclass(frozen=True)
+class Sensors:
+    """Sensor models in PX4's HIL units; noise defaults are Gazebo-classic's (see docstrings in
+    vehicle_model.sensors)."""
+
+    imu_rate_hz: float = _f("Hz", default=250.0)
+    gyro_noise_density: float = _f("rad/s/sqrt(Hz)", check=_NONNEG, default=8.7266e-4)
+    gyro_bias_sigma: float = _f("rad/s", check=_NONNEG, default=0.0)
+    gyro_bias_corr_s: float = _f("s", default=1000.0)
+    accel_noise_density: float = _f("m/s^2/sqrt(Hz)", check=_NONNEG, default=6.37e-3)
+    accel_bias_sigma: float = _f("m/s^2", check=_NONNEG, default=0.0)
+    accel_bias_corr_s: float = _f("s", default=300.0)
+    mag_rate_hz: float = _f("Hz", default=100.0)
+    mag_noise_density: float = _f("gauss/sqrt(Hz)", check=_NONNEG, default=4e-4)
+    baro_rate_hz: float = _f("Hz", default=50.0)
+    baro_noise_pa: float = _f("Pa", default=1.0, doc="must be > 0: PX4 rejects a noise-free baro")
+    gps_rate_hz: float = _f("Hz", default=10.0)
+    gps_delay_s: float = _f("s", check=_NONNEG, default=0.1)
+    gps_horizontal_sigma_m: float = _f("m", check=_NONNEG, default=0.3)
+    gps_vertical_sigma_m: float = _f("m", check=_NONNEG, default=0.5)
+    gps_velocity_sigma_m_s: float = _f("m/s", check=_NONNEG, default=0.05)
+
+
+@dataclass(frozen=True)
+class VehicleConfig:
+    name: str
+    source: str  # file it was read from (for messages)
+    environment: Environment
+    airframe: Airframe
+    rotor: Rotor
+    tilt: Tilt
+    envelope: Envelope
+    controller: Controller
+    sensors: Sensors
+    description: str = ""
+
+    # ---- derived quantities (never stored twice) ----
+    @property
+    def weight_n(self) -> float:
+        """m g [N]."""
+        return self.airframe.mass_kg * self.environment.gravity_m_s2
+
+    @property
+    def max_thrust_n(self) -> float:
+        """Per-rotor thrust limit F_max [N], eq. (11)/(16)."""
+        return self.rotor.max_thrust_to_weight * self.weight_n
+
+    @property
+    def kf(self) -> float:
+        """k_f of eq. (1) [N s^2/rad^2], from F_max = k_f omega_max^2."""
+        return self.max_thrust_n / self.rotor.max_speed_rad_s**2
+
+    @property
+    def km(self) -> float:
+        """k_m of eq. (1) [N m s^2/rad^2]."""
+        return self.kf * self.rotor.km_over_kf_m
+
+    @property
+    def tilt_limited(self) -> bool:
+        """True when the servo range restricts the thrust direction (range < 180 deg)."""
+        return self.tilt.range_deg < 180.0
+
+    @property
+    def upward_only(self) -> bool:
+        """True when f_v >= 0 is imposed (|alpha| <= 90 deg), the §V variant."""
+        return self.tilt.range_deg <= 90.0
+
+    def with_thrust_to_weight(self, ratio: float) -> "VehicleConfig":
+        """The same vehicle with another per-rotor thrust-to-weight (k_f kept, omega_max scaled
+        by sqrt(ratio/old) as in §IV-2)."""
+        scale = math.sqrt(ratio / self.rotor.max_thrust_to_weight)
+        rotor = dataclasses.replace(
+            self.rotor, max_thrust_to_weight=ratio, max_speed_rad_s=self.rotor.max_speed_rad_s * scale
+        )
+        return dataclasses.replace(self, rotor=rotor)
+
+    def with_margins(self, force_margin_n: float, moment_margin_nm: float) -> "VehicleConfig":
+        env = Envelope(force_margin_n=force_margin_n, moment_margin_nm=moment_margin_nm)
+        return dataclasses.replace(self, envelope=env)
+
+
+_SECTIONS: dict[str, type] = {
+    "environment": Environment,
+    "airframe": Airframe,
+    "rotor": Rotor,
+    "tilt": Tilt,
+    "envelope": Envelope,
+    "controller": Controller,
+    "sensors": Sensors,
+}
+_REQUIRED_SECTIONS = ("airframe", "rotor", "tilt")
+_LAYOUTS = ("plus",)
+
+
+def _coerce(src: str, key: str, value: Any, typ: Any, meta: dict) -> Any:
+    where = f"{src}: {key}"
+    if typ is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where} = {value!r}: expected a number ({meta['unit'] or 'dimensionless'})")
+        value = float(value)
+        if not math.isfinite(value):
+            raise ConfigError(f"{where} = {value!r}: must be finite")
+        if meta["check"] == _POS and value <= 0:
+            raise ConfigError(f"{where} = {value!r}: must be > 0 ({meta['unit'] or 'dimensionless'})")
+        if meta["check"] == _NONNEG and value < 0:
+            raise ConfigError(f"{where} = {value!r}: must be >= 0 ({meta['unit'] or 'dimensionless'})")
+        return value
+    if typ is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where} = {value!r}: expected a string")
+        return value
+    # tuple[float, float, float]
+    if not isinstance(value, (list, tuple)) or len(value) != 3:
+        raise ConfigError(f"{where} = {value!r}: expected a list of 3 numbers ({meta['unit']})")
+    return tuple(_coerce(src, f"{key}[{i}]", v, float, meta) for i, v in enumerate(value))
+
+
+def _section(src: str, name: str, cls: type, table: Any) -> Any:
+    if not isinstance(table, dict):
+        raise ConfigError(f"{src}: [{name}] = {table!r}: expected a table")
+    hints = get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    for key in table:
+        if key not in fields:
+            raise ConfigError(f"{src}: {name}.{key} = {table[key]!r}: unknown key (known: {', '.join(fields)})")
+    kwargs = {}
+    for fname, f in fields.items():
+        if fname in table:
+            kwargs[fname] = _coerce(src, f"{name}.{fname}", table[fname], hints[fname], f.metadata)
+        elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+            raise ConfigError(f"{src}: {name}.{fname} is missing ({f.metadata.get('doc') or f.metadata['unit']})")
+    return cls(**kwargs)
+
+
+def vehicle_from_dict(data: dict, source: str = "<dict>") -> VehicleConfig:
+    """Build and validate a :class:`VehicleConfig` from a parsed TOML table."""
+    src = source
+    known = set(_SECTIONS) | {"name", "description"}
+    for key in data:
+        if key not in known:
+            raise ConfigError(f"{src}: {key} = {data[key]!r}: unknown key (known: {', '.join(sorted(known))})")
+    for name in _REQUIRED_SECTIONS:
+        if name not in data:
+            raise ConfigError(f"{src}: [{name}] is missing")
+    name = data.get("name", Path(source).stem)
+    if not isinstance(name, str) or not name:
+        raise ConfigError(f"{src}: name = {name!r}: expected a non-empty string")
+    desc = data.get("description", "")
+    if not isinstance(desc, str):
+        raise ConfigError(f"{src}: description = {desc!r}: expected a string")
+    parts = {sec: _section(src, sec, cls, data.get(sec, {})) for sec, cls in _SECTIONS.items()}
+    cfg = VehicleConfig(name=name, source=src, description=desc, **parts)
+    _cross_check(cfg)
+    return cfg
+
+
+def _cross_check(cfg: VehicleConfig) -> None:
+    src = cfg.source
+    if cfg.airframe.layout not in _LAYOUTS:
+        raise ConfigError(f"{src}: airframe.layout = {cfg.airframe.layout!r}: supported: {', '.join(_LAYOUTS)}")
+    if 4 * cfg.rotor.max_thrust_to_weight <= 1.0:
+        raise ConfigError(
+            f"{src}: rotor.max_thrust_to_weight = {cfg.rotor.max_thrust_to_weight!r}: four rotors give "
+            f"{4 * cfg.rotor.max_thrust_to_weight:.3g} x weight, cannot lift the vehicle (need > 0.25)"
+        )
+    r = cfg.tilt.range_deg
+    if not (r <= 90.0 or r >= 180.0):
+        raise ConfigError(
+            f"{src}: tilt.range_deg = {r!r}: ranges in (90, 180) make the thrust set non-convex; "
+            "use <= 90 (upward thrust only) or >= 180 (unlimited)"
+        )
+    for key, val in (("sensors.baro_noise_pa", cfg.sensors.baro_noise_pa),):
+        if val <= 0:
+            raise ConfigError(f"{src}: {key} = {val!r}: must be > 0 (PX4 rejects a noise-free baro)")
+
+
+def load_vehicle(path: str | Path) -> VehicleConfig:
+    """Read and validate a vehicle TOML file (see ``configs/*.toml``)."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"{p}: no such vehicle config file") from None
+    except OSError as e:
+        raise ConfigError(f"{p}: cannot read ({e.strerror})") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{p}: not valid TOML ({e})") from None
+    return vehicle_from_dict(data, source=str(p))
