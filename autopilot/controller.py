@@ -1,0 +1,332 @@
+"""The paper's two-loop full-pose controller (§IV, Table II), shared by in-process flights
+(``tiltsil fly``) and the MAVLink autopilot process.
+
+Structure (the paper's, after its ref. [43]):
+
+* Attitude, outer loop: P on the quaternion error,
+  ``Omega_sp = Kp2 * quat_error_vector(q, q_d)`` (body frame, rad/s), clamped component-wise to
+  ``airframe.max_body_rate_rad_s`` (Table I's "maximum angular velocity", 2 rad/s).
+* Attitude, inner loop: PID on the body-rate error plus a first-order disturbance observer
+  (time constant ``tau_d``), plus compensation of the rigid-body gyroscopic term of eq. (3)::
+
+      M_B = Kp e + Ki int(e) - Kd dOmega/dt - (J Omega) x Omega - d_m_hat,   e = Omega_sp - Omega
+
+* Position, outer loop: P on the position error, ``v_sp = Kp2_pos (p_d - p) + v_ff``, with the
+  norm clamped to ``velocity_limit_m_s`` (default Table I's maximum vehicle speed, 12 m/s).
+* Position, inner loop: PID on the velocity error plus a first-order disturbance observer::
+
+      a_cmd = Kp e_v + Ki int(e_v) - Kd dv/dt - d_f_hat / m,      e_v = v_sp - v
+      F_B  = m R^T (a_cmd - g e_z)        (NED: gravity is +g e_z, so this compensates it)
+
+  and the wrench ``[F_B; M_B]`` goes to ``allocator.runtime.Allocator.allocate``.
+
+Interpretation of Table II (the paper gives bare numbers; these are tiltsil's readings, also in
+``tiltsil.config.Controller``):
+
+* ``rate_kp`` [N m per rad/s], ``rate_ki`` [N m per rad], ``rate_kd`` [N m per rad/s^2]: the
+  rate PID outputs a body torque directly (not normalised to [-1, 1] as PX4's rate gains are, and
+  not multiplied by J).
+* ``attitude_kp`` [1/s]: rad/s of rate setpoint per rad of rotation-vector error.
+* ``position_kp`` [1/s]: m/s of velocity setpoint per m of error.
+* ``velocity_kp`` [1/s], ``velocity_ki`` [1/s^2], ``velocity_kd`` [-]: the velocity PID outputs an
+  acceleration [m/s^2]; the force is then ``m`` times it (so the gains are "scaled by mass").
+* ``observer_tau_s``: tau_d, the time constant of both disturbance observers (Table II: 1 s).
+
+Choices that are not in the paper (documented, not tuned to match any figure):
+
+* The D terms act on the measurement (not on the error), so setpoint steps do not kick. Table
+  II's rate Kd (0.2 N m s^2/rad for J_xx = 0.025 kg m^2, i.e. Kd/J = 8) cannot be realised by
+  differentiating the gyro at 250 Hz: the discrete loop ``Omega_k+1 = Omega_k - (Kd/J)
+  (Omega_k - Omega_k-1)`` is unstable for Kd/J > 1 (it diverges within 0.2 s in hover, also
+  with a 20 Hz derivative filter). The default ``derivative="model"`` therefore uses the
+  model's angular acceleration, ``J dOmega/dt = m_pid`` (the observer cancels the rest), which
+  gives the algebraically exact continuous-time law ``m_pid = J/(J+Kd) (Kp e + Ki int e)``:
+  Kd acts as the added inertia it is in continuous time. Likewise the velocity loop
+  ``a_pid = (Kp e_v + Ki int e_v)/(1 + Kd_v)``. ``derivative="measured"`` differentiates the
+  measurement through a first-order low-pass at ``derivative_cutoff_hz`` (for small Kd).
+* Anti-windup: integrators and both observers freeze their "unexplained" part while the
+  allocator reports saturation (conditional integration); the integrators are also clamped to
+  ``integrator_limit`` (N m for the rate loop, m/s^2 for the velocity loop).
+* The observers are driven by the wrench the allocator actually *achieved* (``achieved_wrench``),
+  not the one requested, so saturation is not mistaken for a disturbance.
+* While ``estimate.on_ground`` is true and the setpoint is below the ground-contact altitude
+  the integrators and observers are held at zero (no windup on the ground before take-off).
+
+The observer (for the rotation; the translation is the same with m, v and the world frame):
+``J dOmega/dt = M + (J Omega) x Omega + d``; with ``z = d_hat - J Omega / tau``,
+``dz/dt = -(M + (J Omega) x Omega + d_hat) / tau`` gives ``d(d_hat)/dt = (d - d_hat) / tau``
+without differentiating the gyro.
+
+``update(time_us, estimate, setpoint)`` is deterministic: the only state is in this object, time
+is integer microseconds, and ``dt`` is taken from successive ``time_us`` (the first call uses
+``1 / controller.rate_hz``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+from numba import njit
+
+from tiltsil.config import VehicleConfig
+from tiltsil.frames import quat_angle, quat_error_vector, quat_to_dcm
+
+__all__ = ["PoseSetpoint", "ControlOutput", "FullPoseController", "ControllerLimits"]
+
+
+@dataclass(frozen=True)
+class PoseSetpoint:
+    """Full-pose setpoint: position [m, NED] and attitude quaternion ``[w, x, y, z]`` (body FRD ->
+    NED), independent of each other. Optional feed-forwards: ``velocity_ned`` [m/s] and
+    ``omega_frd`` [rad/s]."""
+
+    position_ned: np.ndarray
+    quat: np.ndarray
+    velocity_ned: np.ndarray | None = None
+    omega_frd: np.ndarray | None = None
+
+
+@dataclass
+class ControlOutput:
+    time_us: int
+    wrench_frd: np.ndarray  # (6,) requested [F_B; M_B], N and N m
+    allocation: Any  # allocator.runtime.Allocation
+    motor_speed_rad_s: np.ndarray  # (4,)
+    tilt_rad: np.ndarray  # (4,)
+    rate_setpoint_frd: np.ndarray  # (3,) rad/s
+    velocity_setpoint_ned: np.ndarray  # (3,) m/s
+    accel_command_ned: np.ndarray  # (3,) m/s^2 (without gravity)
+    force_disturbance_ned: np.ndarray  # (3,) N, observer estimate
+    moment_disturbance_frd: np.ndarray  # (3,) N m, observer estimate
+    attitude_error_rad: float  # angle between q and q_d
+
+
+@dataclass(frozen=True)
+class ControllerLimits:
+    """Limits that are not in Table II (see module docstring). ``None`` -> vehicle config."""
+
+    velocity_limit_m_s: float | None = None  # default cfg.airframe.max_speed_m_s
+    body_rate_limit_rad_s: float | None = None  # default cfg.airframe.max_body_rate_rad_s
+    derivative: str = "model"  # "model" or "measured" (see module docstring)
+    derivative_cutoff_hz: float = 20.0
+    rate_integrator_limit_nm: float = 1.0
+    velocity_integrator_limit_m_s2: float = 3.0
+
+
+class _AllocatorLike(Protocol):
+    def allocate(self, wrench_frd: np.ndarray) -> Any: ...
+
+
+# ---------------------------------------------------------------------------------------------
+# Compiled kernels (pure functions of arrays; the object below keeps the state)
+# ---------------------------------------------------------------------------------------------
+
+# state vector layout
+_S_RATE_I = slice(0, 3)  # rate integrator (N m)
+_S_VEL_I = slice(3, 6)  # velocity integrator (m/s^2)
+_S_ZM = slice(6, 9)  # rotation observer z (N m)
+_S_ZF = slice(9, 12)  # translation observer z (N)
+_S_DOMEGA = slice(12, 15)  # filtered dOmega/dt
+_S_DV = slice(15, 18)  # filtered dv/dt
+_S_OMEGA_PREV = slice(18, 21)
+_S_V_PREV = slice(21, 24)
+_S_DM = slice(24, 27)  # d_m_hat (N m, body)
+_S_DF = slice(27, 30)  # d_f_hat (N, world)
+_N_STATE = 30
+
+# parameter vector layout
+# 0:3 rate_kp, 3:6 rate_ki, 6:9 rate_kd, 9:12 att_kp, 12:15 vel_kp, 15:18 vel_ki, 18:21 vel_kd,
+# 21:24 pos_kp, 24:27 J, 27 mass, 28 g, 29 tau, 30 vmax, 31 ratemax, 32 lpf_hz, 33 i_rate_lim,
+# 34 i_vel_lim, 35 derivative mode (0 model, 1 measured)
+_N_PARAM = 36
+
+
+@njit(cache=True)
+def _control_law(p, s, dt, pos, vel, q, omega, pos_sp, q_sp, vel_ff, omega_ff, hold_integrators):
+    """One control step. Returns (wrench(6), rate_sp(3), vel_sp(3), a_cmd(3)); updates the
+    derivative filters in ``s`` (integrators/observers are updated in :func:`_post_update`)."""
+    J = p[24:27]
+    m = p[27]
+    g = p[28]
+    # ---- attitude outer loop ----
+    e_att = quat_error_vector(q, q_sp)
+    rate_sp = np.empty(3)
+    rmax = p[31]
+    for i in range(3):
+        r = p[9 + i] * e_att[i] + omega_ff[i]
+        rate_sp[i] = min(rmax, max(-rmax, r))
+    # ---- measured derivatives (first-order low-pass) ----
+    a_lpf = dt / (dt + 1.0 / (2.0 * math.pi * p[32]))
+    for i in range(3):
+        d_om = (omega[i] - s[18 + i]) / dt
+        s[12 + i] += a_lpf * (d_om - s[12 + i])
+        d_v = (vel[i] - s[21 + i]) / dt
+        s[15 + i] += a_lpf * (d_v - s[15 + i])
+        s[18 + i] = omega[i]
+        s[21 + i] = vel[i]
+    # ---- rate inner loop ----
+    Jw = np.array([J[0] * omega[0], J[1] * omega[1], J[2] * omega[2]])
+    gyro = np.array([Jw[1] * omega[2] - Jw[2] * omega[1], Jw[2] * omega[0] - Jw[0] * omega[2], Jw[0] * omega[1] - Jw[1] * omega[0]])
+    moment = np.empty(3)
+    for i in range(3):
+        e = rate_sp[i] - omega[i]
+        if p[35] > 0.5:  # D on the measured (filtered, differentiated) rate
+            m_pid = p[i] * e + s[i] - p[6 + i] * s[12 + i]
+        else:  # D on the model's angular acceleration: J dOmega/dt = m_pid (see docstring)
+            m_pid = (p[i] * e + s[i]) * J[i] / (J[i] + p[6 + i])
+        moment[i] = m_pid - gyro[i] - s[24 + i]
+    # ---- position outer loop ----
+    vel_sp = np.empty(3)
+    for i in range(3):
+        vel_sp[i] = p[21 + i] * (pos_sp[i] - pos[i]) + vel_ff[i]
+    vn = math.sqrt(vel_sp[0] ** 2 + vel_sp[1] ** 2 + vel_sp[2] ** 2)
+    if vn > p[30]:
+        vel_sp *= p[30] / vn
+    # ---- velocity inner loop ----
+    a_cmd = np.empty(3)
+    for i in range(3):
+        e = vel_sp[i] - vel[i]
+        if p[35] > 0.5:
+            a_pid = p[12 + i] * e + s[3 + i] - p[18 + i] * s[15 + i]
+        else:
+            a_pid = (p[12 + i] * e + s[3 + i]) / (1.0 + p[18 + i])
+        a_cmd[i] = a_pid - s[27 + i] / m
+    R = quat_to_dcm(q)
+    f_world = np.array([m * a_cmd[0], m * a_cmd[1], m * (a_cmd[2] - g)])
+    force = R.T @ f_world
+    wrench = np.empty(6)
+    wrench[0:3] = force
+    wrench[3:6] = moment
+    return wrench, rate_sp, vel_sp, a_cmd, e_att
+
+
+@njit(cache=True)
+def _post_update(p, s, dt, vel, q, omega, rate_sp, vel_sp, achieved, saturated, hold):
+    """Integrators and observers, driven by the achieved wrench (see module docstring)."""
+    J = p[24:27]
+    m = p[27]
+    g = p[28]
+    tau = p[29]
+    if hold:
+        for i in range(3):
+            s[i] = 0.0
+            s[3 + i] = 0.0
+            s[24 + i] = 0.0
+            s[27 + i] = 0.0
+            s[6 + i] = -J[i] * omega[i] / tau
+            s[9 + i] = -m * vel[i] / tau
+        return
+    Jw = np.array([J[0] * omega[0], J[1] * omega[1], J[2] * omega[2]])
+    gyro = np.array([Jw[1] * omega[2] - Jw[2] * omega[1], Jw[2] * omega[0] - Jw[0] * omega[2], Jw[0] * omega[1] - Jw[1] * omega[0]])
+    R = quat_to_dcm(q)
+    f_world = R @ achieved[0:3]
+    for i in range(3):
+        # rotation observer: dz = -(M + gyro + d_hat)/tau ; d_hat = z + J omega / tau
+        s[6 + i] += -dt * (achieved[3 + i] + gyro[i] + s[24 + i]) / tau
+        s[24 + i] = s[6 + i] + J[i] * omega[i] / tau
+        # translation observer (world frame): m dv/dt = F_world + m g e_z + d
+        gz = m * g if i == 2 else 0.0
+        s[9 + i] += -dt * (f_world[i] + gz + s[27 + i]) / tau
+        s[27 + i] = s[9 + i] + m * vel[i] / tau
+        if not saturated:
+            li = p[33]
+            s[i] = min(li, max(-li, s[i] + p[3 + i] * (rate_sp[i] - omega[i]) * dt))
+            lv = p[34]
+            s[3 + i] = min(lv, max(-lv, s[3 + i] + p[15 + i] * (vel_sp[i] - vel[i]) * dt))
+
+
+class FullPoseController:
+    """The paper's two-loop controller (see the module docstring for the laws and units).
+
+    ``allocator``: anything with ``allocate(wrench_frd)`` returning the
+    ``allocator.runtime.Allocation`` fields; by default ``allocator.runtime.Allocator(cfg)``.
+    """
+
+    def __init__(self, cfg: VehicleConfig, allocator: _AllocatorLike | None = None, limits: ControllerLimits | None = None):
+        self.cfg = cfg
+        self.limits = limits or ControllerLimits()
+        if allocator is None:
+            from allocator.runtime import Allocator
+
+            allocator = Allocator(cfg)
+        self.allocator = allocator
+        c = cfg.controller
+        lim = self.limits
+        p = np.zeros(_N_PARAM)
+        p[0:3], p[3:6], p[6:9] = c.rate_kp, c.rate_ki, c.rate_kd
+        p[9:12] = c.attitude_kp
+        p[12:15], p[15:18], p[18:21] = c.velocity_kp, c.velocity_ki, c.velocity_kd
+        p[21:24] = c.position_kp
+        p[24:27] = cfg.airframe.inertia_kg_m2
+        p[27] = cfg.airframe.mass_kg
+        p[28] = cfg.environment.gravity_m_s2
+        p[29] = c.observer_tau_s
+        p[30] = lim.velocity_limit_m_s if lim.velocity_limit_m_s is not None else cfg.airframe.max_speed_m_s
+        p[31] = lim.body_rate_limit_rad_s if lim.body_rate_limit_rad_s is not None else cfg.airframe.max_body_rate_rad_s
+        p[32] = lim.derivative_cutoff_hz
+        p[33] = lim.rate_integrator_limit_nm
+        p[34] = lim.velocity_integrator_limit_m_s2
+        if lim.derivative not in ("model", "measured"):
+            raise ValueError(f"derivative = {lim.derivative!r}: expected 'model' or 'measured'")
+        p[35] = 1.0 if lim.derivative == "measured" else 0.0
+        self._p = p
+        self._default_dt = 1.0 / c.rate_hz
+        self.reset()
+
+    def reset(self) -> None:
+        self._s = np.zeros(_N_STATE)
+        self._last_us: int | None = None
+        self._initialised = False
+
+    @property
+    def params(self) -> np.ndarray:
+        return self._p.copy()
+
+    def update(self, time_us: int, estimate: Any, setpoint: PoseSetpoint) -> ControlOutput:
+        """One control step. ``estimate`` has ``position_ned``, ``velocity_ned``, ``quat``,
+        ``omega_frd`` and optionally ``on_ground`` (e.g. a simulator ``VehicleState``)."""
+        if self._last_us is None or time_us <= self._last_us:
+            dt = self._default_dt
+        else:
+            dt = (time_us - self._last_us) * 1e-6
+        self._last_us = time_us
+        pos = np.asarray(estimate.position_ned, dtype=float)
+        vel = np.asarray(estimate.velocity_ned, dtype=float)
+        q = np.asarray(estimate.quat, dtype=float)
+        om = np.asarray(estimate.omega_frd, dtype=float)
+        s = self._s
+        if not self._initialised:  # derivative filters start from the current measurement
+            s[18:21] = om
+            s[21:24] = vel
+            self._initialised = True
+        vff = setpoint.velocity_ned if setpoint.velocity_ned is not None else _ZERO3
+        wff = setpoint.omega_frd if setpoint.omega_frd is not None else _ZERO3
+        pos_sp = np.asarray(setpoint.position_ned, dtype=float)
+        q_sp = np.asarray(setpoint.quat, dtype=float)
+        hold = bool(getattr(estimate, "on_ground", False)) and pos_sp[2] > pos[2] - 0.05
+        wrench, rate_sp, vel_sp, a_cmd, e_att = _control_law(
+            self._p, s, dt, pos, vel, q, om, pos_sp, q_sp, np.asarray(vff, float), np.asarray(wff, float), hold
+        )
+        alloc = self.allocator.allocate(wrench)
+        achieved = np.asarray(getattr(alloc, "achieved_wrench", wrench), dtype=float)
+        _post_update(self._p, s, dt, vel, q, om, rate_sp, vel_sp, achieved, bool(alloc.saturated), hold)
+        ang = float(quat_angle(q, q_sp))
+        return ControlOutput(
+            time_us=time_us,
+            wrench_frd=wrench,
+            allocation=alloc,
+            motor_speed_rad_s=np.asarray(alloc.rotor_speed_rad_s, dtype=float),
+            tilt_rad=np.asarray(alloc.tilt_rad, dtype=float),
+            rate_setpoint_frd=rate_sp,
+            velocity_setpoint_ned=vel_sp,
+            accel_command_ned=a_cmd,
+            force_disturbance_ned=s[27:30].copy(),
+            moment_disturbance_frd=s[24:27].copy(),
+            attitude_error_rad=ang,
+        )
+
+
+_ZERO3 = np.zeros(3)
