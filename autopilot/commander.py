@@ -1,0 +1,333 @@
+"""Commander: arming, PX4 flight modes, take-off / land / hold, offboard setpoints and their
+timeout. Pure logic on sim time (integer µs); no I/O. ``gcs_link`` turns MAVLink into calls
+here, ``runner`` calls :meth:`Commander.step` once per control step and hands the returned
+:class:`~autopilot.controller.PoseSetpoint` to the controller (``None``: motors idle / off).
+
+Modes are PX4's custom modes (``px4_custom_mode.h``): ``custom_mode = main << 16 | sub << 24``.
+Supported: AUTO.LOITER (Hold, the boot mode as in PX4), AUTO.TAKEOFF, AUTO.LAND, OFFBOARD.
+Others are DENIED (PX4 denies a mode it cannot run the same way).
+
+Behaviour, PX4's where PX4 defines it:
+
+* Arm (400): DENIED until the estimate is ready (pre-arm check), or in a mode other than
+  Hold/Offboard/Takeoff. Disarm: DENIED while flying unless forced (param2 = 21196).
+* Take-off (22): armed only. Target altitude = param7 (AMSL) if finite, else home + ``MIS_TAKEOFF_ALT``.
+  The position setpoint climbs from the current altitude at ``MPC_TKO_SPEED`` (with that velocity
+  as feed-forward) above the take-off point; within ``NAV_ACC_RAD`` of the target the mode becomes
+  Hold at the target (PX4 also ends a take-off in Hold).
+* Land (21): the setpoint descends at ``MPC_LAND_SPEED`` above the land point; landed when the
+  estimate's land detector says on ground (or the vehicle stops 0.25 m above a setpoint that keeps
+  sinking) for 0.5 s; motors then idle and the vehicle disarms after ``COM_DISARM_LAND``.
+* Hold: position captured on entry, attitude level at the current yaw.
+* Offboard (DO_SET_MODE 6): needs a setpoint received within ``COM_OF_LOSS_T``. Position comes from
+  the last SET_POSITION_TARGET_LOCAL_NED (velocity-only targets move the position setpoint),
+  attitude from the last SET_ATTITUDE_TARGET; each keeps its last value (the attitude falls back to
+  level at the position target's yaw while no attitude target has been received in this offboard
+  session). No setpoint of either kind for more than ``COM_OF_LOSS_T`` of sim time -> Hold at the
+  current position, level.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from tiltsil.clock import s_to_us, us_to_s
+from tiltsil.frames import euler_to_quat, quat_normalize, quat_to_euler
+
+# PX4 custom main modes / AUTO sub modes
+MAIN_MANUAL, MAIN_ALTCTL, MAIN_POSCTL, MAIN_AUTO, MAIN_ACRO, MAIN_OFFBOARD, MAIN_STABILIZED = 1, 2, 3, 4, 5, 6, 7
+SUB_READY, SUB_TAKEOFF, SUB_LOITER, SUB_MISSION, SUB_RTL, SUB_LAND = 1, 2, 3, 4, 5, 6
+
+# MAV_RESULT
+ACCEPTED, TEMPORARILY_REJECTED, DENIED, UNSUPPORTED, FAILED = 0, 1, 2, 3, 4
+# MAV_LANDED_STATE
+LANDED_ON_GROUND, LANDED_IN_AIR, LANDED_TAKEOFF, LANDED_LANDING = 1, 2, 3, 4
+
+FORCE_MAGIC = 21196
+
+
+def custom_mode(main: int, sub: int = 0) -> int:
+    return (main << 16) | (sub << 24)
+
+
+def mode_name(main: int, sub: int) -> str:
+    if main == MAIN_AUTO:
+        return {SUB_TAKEOFF: "TAKEOFF", SUB_LOITER: "HOLD", SUB_LAND: "LAND", SUB_MISSION: "MISSION",
+                SUB_RTL: "RTL", SUB_READY: "READY"}.get(sub, f"AUTO.{sub}")
+    return {MAIN_OFFBOARD: "OFFBOARD", MAIN_POSCTL: "POSCTL", MAIN_MANUAL: "MANUAL", MAIN_ALTCTL: "ALTCTL",
+            MAIN_ACRO: "ACRO", MAIN_STABILIZED: "STABILIZED"}.get(main, f"MODE.{main}")
+
+
+@dataclass
+class Setpoint:
+    """What the commander asks of the controller (mirrors ``PoseSetpoint``)."""
+
+    position_ned: np.ndarray
+    quat: np.ndarray
+    velocity_ned: np.ndarray | None = None
+
+
+def level_quat(yaw: float) -> np.ndarray:
+    return euler_to_quat(0.0, 0.0, yaw)
+
+
+class Commander:
+    def __init__(self, params):
+        self.p = params
+        self.armed = False
+        self.main, self.sub = MAIN_AUTO, SUB_LOITER
+        self.flying = False  # controller engaged (take-off started / offboard while armed)
+        self.events: list[tuple[int, str]] = []
+        self.time_us = 0
+        # hold
+        self._hold_pos: np.ndarray | None = None
+        self._hold_yaw = 0.0
+        # take-off / land
+        self._tko_xy = np.zeros(2)
+        self._tko_target_z = 0.0
+        self._ramp_z = 0.0
+        self._land_xy = np.zeros(2)
+        self._landed_since: int | None = None
+        self._stuck_since: int | None = None
+        self._landed_at: int | None = None
+        # offboard
+        self._ob_pos: np.ndarray | None = None
+        self._ob_vel: np.ndarray | None = None
+        self._ob_yaw: float | None = None
+        self._ob_q: np.ndarray | None = None
+        self._ob_pos_t: int | None = None
+        self._ob_att_t: int | None = None
+        self._ob_last_step: int | None = None
+        self.offboard_losses = 0
+        self.home_set = False
+
+    # ------------------------------------------------------------------ helpers
+    def _event(self, text: str) -> None:
+        self.events.append((self.time_us, text))
+
+    @property
+    def custom_mode(self) -> int:
+        return custom_mode(self.main, self.sub)
+
+    @property
+    def mode_name(self) -> str:
+        return mode_name(self.main, self.sub)
+
+    def _set_mode(self, main: int, sub: int, reason: str = "") -> None:
+        if (main, sub) != (self.main, self.sub):
+            if self.main == MAIN_OFFBOARD:
+                self._ob_q = None  # attitude stickiness is per offboard session
+            self.main, self.sub = main, sub
+            self._event(f"mode {mode_name(main, sub)}" + (f" ({reason})" if reason else ""))
+
+    def _enter_hold(self, est, reason: str = "", position: np.ndarray | None = None) -> None:
+        self._hold_pos = np.array(est.position_ned if position is None else position, dtype=float)
+        self._hold_yaw = float(quat_to_euler(est.quat)[2])
+        self._set_mode(MAIN_AUTO, SUB_LOITER, reason)
+
+    def _offboard_fresh(self, t: int) -> bool:
+        last = max(x for x in (self._ob_pos_t, self._ob_att_t, -1) if x is not None)
+        return last >= 0 and t - last <= s_to_us(float(self.p["COM_OF_LOSS_T"]))
+
+    def landed_state(self, est) -> int:
+        if not self.armed:
+            return LANDED_ON_GROUND
+        if self.main == MAIN_AUTO and self.sub == SUB_TAKEOFF:
+            return LANDED_TAKEOFF
+        if self.main == MAIN_AUTO and self.sub == SUB_LAND and self._landed_at is None:
+            return LANDED_LANDING
+        if self.flying and not est.on_ground:
+            return LANDED_IN_AIR
+        return LANDED_ON_GROUND
+
+    # ------------------------------------------------------------------ commands
+    def arm(self, t: int, est, ready: bool) -> int:
+        self.time_us = t
+        if self.armed:
+            return ACCEPTED
+        if not ready:
+            self._event("arm denied: pre-arm checks (no estimate / GPS yet)")
+            return DENIED
+        if not (self.main == MAIN_OFFBOARD or (self.main == MAIN_AUTO and self.sub in (SUB_LOITER, SUB_TAKEOFF, SUB_READY))):
+            self._event(f"arm denied in mode {self.mode_name}")
+            return DENIED
+        self.armed = True
+        self.flying = self.main == MAIN_OFFBOARD
+        self._landed_at = None
+        self._hold_pos = np.array(est.position_ned, dtype=float)
+        self._hold_yaw = float(quat_to_euler(est.quat)[2])
+        self._event("armed")
+        return ACCEPTED
+
+    def disarm(self, t: int, est, force: bool = False) -> int:
+        self.time_us = t
+        if not self.armed:
+            return ACCEPTED
+        if self.flying and not est.on_ground and not force:
+            self._event("disarm denied: not landed")
+            return DENIED
+        self._disarm("commanded" + (" (forced)" if force else ""))
+        return ACCEPTED
+
+    def _disarm(self, why: str) -> None:
+        self.armed = False
+        self.flying = False
+        self._landed_at = None
+        self._event(f"disarmed, {why}")
+
+    def set_mode(self, t: int, est, main: int, sub: int) -> int:
+        self.time_us = t
+        if main == MAIN_OFFBOARD:
+            if not self._offboard_fresh(t):
+                self._event("offboard denied: no setpoint stream")
+                return DENIED
+            if self.main != MAIN_OFFBOARD:
+                self._ob_last_step = t
+                if self._ob_pos is None:
+                    self._ob_pos = np.array(est.position_ned, dtype=float)
+                if self._ob_yaw is None:
+                    self._ob_yaw = float(quat_to_euler(est.quat)[2])
+            self._set_mode(MAIN_OFFBOARD, 0)
+            if self.armed:
+                self.flying = True
+                self._landed_at = None
+            return ACCEPTED
+        if main == MAIN_AUTO and sub == SUB_LOITER:
+            if not (self.main == MAIN_AUTO and self.sub == SUB_LOITER):
+                self._enter_hold(est)
+            return ACCEPTED
+        if main == MAIN_AUTO and sub == SUB_TAKEOFF:
+            return self.takeoff(t, est)
+        if main == MAIN_AUTO and sub == SUB_LAND:
+            return self.land(t, est)
+        if main == MAIN_POSCTL:  # no sticks: position mode == hold here
+            self._enter_hold(est)
+            return ACCEPTED
+        self._event(f"mode {mode_name(main, sub)} denied: not supported")
+        return DENIED
+
+    def takeoff(self, t: int, est, alt_amsl_m: float | None = None, home_alt_m: float | None = None) -> int:
+        self.time_us = t
+        if not self.armed:
+            self._event("takeoff denied: disarmed")
+            return DENIED
+        z = float(est.position_ned[2])
+        if alt_amsl_m is not None and math.isfinite(alt_amsl_m) and home_alt_m is not None:
+            target = -(alt_amsl_m - home_alt_m)
+        else:
+            target = -float(self.p["MIS_TAKEOFF_ALT"])
+        self._tko_xy = np.array(est.position_ned[:2], dtype=float)
+        self._tko_target_z = min(target, z - 0.1)  # always at least a little upwards
+        self._ramp_z = z
+        self._hold_yaw = float(quat_to_euler(est.quat)[2])
+        self.flying = True
+        self._landed_at = None
+        self._set_mode(MAIN_AUTO, SUB_TAKEOFF, f"to {-self._tko_target_z:.2f} m")
+        return ACCEPTED
+
+    def land(self, t: int, est) -> int:
+        self.time_us = t
+        self._land_xy = np.array(est.position_ned[:2], dtype=float)
+        self._ramp_z = float(est.position_ned[2])
+        self._landed_since = None
+        self._stuck_since = None
+        self._landed_at = None if self.flying else t
+        self._hold_yaw = float(quat_to_euler(est.quat)[2])
+        self._set_mode(MAIN_AUTO, SUB_LAND)
+        return ACCEPTED
+
+    def offboard_position(self, t: int, pos=None, vel=None, yaw: float | None = None) -> None:
+        self.time_us = max(self.time_us, t)
+        if pos is not None:
+            self._ob_pos = np.array(pos, dtype=float)
+            self._ob_vel = None if vel is None else np.array(vel, dtype=float)
+        elif vel is not None:
+            self._ob_vel = np.array(vel, dtype=float)
+        if yaw is not None and math.isfinite(yaw):
+            self._ob_yaw = float(yaw)
+        self._ob_pos_t = t
+
+    def offboard_attitude(self, t: int, q) -> None:
+        self.time_us = max(self.time_us, t)
+        qa = np.asarray(q, dtype=float)
+        if qa.shape == (4,) and np.all(np.isfinite(qa)) and np.linalg.norm(qa) > 0.5:
+            self._ob_q = quat_normalize(qa)
+        self._ob_att_t = t
+
+    # ------------------------------------------------------------------ the step
+    def step(self, t: int, est) -> Setpoint | None:
+        """Advance the state machine to sim time ``t``; the setpoint for the controller, or None
+        (disarmed, or armed on the ground: motors idle)."""
+        dt = us_to_s(max(0, t - self.time_us)) if self.time_us else 0.0
+        self.time_us = t
+        if self._hold_pos is None:
+            self._hold_pos = np.array(est.position_ned, dtype=float)
+            self._hold_yaw = float(quat_to_euler(est.quat)[2])
+        # offboard loss failsafe
+        if self.main == MAIN_OFFBOARD and not self._offboard_fresh(t):
+            self.offboard_losses += 1
+            self._enter_hold(est, "offboard setpoints lost")
+        if not self.armed:
+            return None
+        sp: Setpoint | None = None
+        if self.main == MAIN_AUTO and self.sub == SUB_TAKEOFF:
+            v = float(self.p["MPC_TKO_SPEED"])
+            self._ramp_z = max(self._tko_target_z, self._ramp_z - v * dt)
+            vff = np.array([0.0, 0.0, -v if self._ramp_z > self._tko_target_z else 0.0])
+            pos = np.array([self._tko_xy[0], self._tko_xy[1], self._ramp_z])
+            sp = Setpoint(pos, level_quat(self._hold_yaw), vff)
+            if abs(float(est.position_ned[2]) - self._tko_target_z) < float(self.p["NAV_ACC_RAD"]):
+                self._enter_hold(est, "take-off complete",
+                                 position=np.array([self._tko_xy[0], self._tko_xy[1], self._tko_target_z]))
+                self._hold_yaw = float(quat_to_euler(sp.quat)[2])
+        elif self.main == MAIN_AUTO and self.sub == SUB_LAND:
+            if self._landed_at is None:
+                v = float(self.p["MPC_LAND_SPEED"])
+                z = float(est.position_ned[2])
+                self._ramp_z = min(self._ramp_z + v * dt, z + 0.5)
+                sp = Setpoint(np.array([self._land_xy[0], self._land_xy[1], self._ramp_z]),
+                              level_quat(self._hold_yaw), np.array([0.0, 0.0, v]))
+                self._landed_since = (self._landed_since or t) if est.on_ground else None
+                stuck = self._ramp_z > z + 0.25 and abs(float(est.velocity_ned[2])) < 0.1
+                self._stuck_since = (self._stuck_since or t) if stuck else None
+                since = min(x for x in (self._landed_since, self._stuck_since, t + 1) if x is not None)
+                if since <= t and t - since >= s_to_us(0.5):
+                    self._landed_at = t
+                    self.flying = False
+                    self._event("landed")
+            else:
+                delay = float(self.p["COM_DISARM_LAND"])
+                if delay >= 0 and t - self._landed_at >= s_to_us(delay):
+                    self._disarm("auto-disarm after landing")
+                return None
+        elif self.main == MAIN_OFFBOARD:
+            last = self._ob_last_step if self._ob_last_step is not None else t
+            step_dt = us_to_s(max(0, t - last))
+            self._ob_last_step = t
+            if self._ob_vel is not None and self._ob_pos is not None:
+                self._ob_pos = self._ob_pos + self._ob_vel * step_dt
+            pos = self._ob_pos if self._ob_pos is not None else np.array(est.position_ned, dtype=float)
+            yaw = self._ob_yaw if self._ob_yaw is not None else float(quat_to_euler(est.quat)[2])
+            q = self._ob_q if self._ob_q is not None else level_quat(yaw)
+            sp = Setpoint(np.array(pos, dtype=float), np.array(q, dtype=float),
+                          None if self._ob_vel is None else np.array(self._ob_vel))
+        else:  # Hold (and POSCTL mapped to Hold)
+            if not self.flying:
+                return None
+            sp = Setpoint(np.array(self._hold_pos), level_quat(self._hold_yaw), None)
+        if not self.flying:
+            return None
+        return sp
+
+    def status(self) -> dict:
+        return {
+            "armed": self.armed,
+            "mode": self.mode_name,
+            "custom_mode": self.custom_mode,
+            "flying": self.flying,
+            "offboard_losses": self.offboard_losses,
+            "events": [{"time_s": us_to_s(t), "event": e} for t, e in self.events],
+        }

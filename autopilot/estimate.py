@@ -1,0 +1,116 @@
+"""The autopilot's state estimate, from what the simulator link carries.
+
+Like PX4 with ``EKF2`` replaced by ground truth, the estimate *is* HIL_STATE_QUATERNION: attitude
+quaternion and body rates (floats), position (lat/lon degE7, alt mm) and velocity (cm/s). The
+position is converted to NED about the first received HIL_STATE_QUATERNION position with
+pymap3d (PX4 also fixes its local origin once, at the first position it gets). HIL_GPS feeds
+GPS_RAW_INT and the GPS health bits only; HIL_SENSOR carries the time (and the IMU/baro health).
+
+``on_ground`` is a land detector on the estimate (not the simulator's contact flag): within
+``ground_tolerance_m`` of the lowest altitude seen while disarmed and slower than
+``still_speed_m_s``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import pymap3d
+
+from tiltsil.frames import quat_normalize, quat_to_euler
+
+
+@dataclass
+class GpsFix:
+    time_us: int
+    lat_e7: int
+    lon_e7: int
+    alt_mm: int
+    eph_cm: int
+    epv_cm: int
+    vel_cm_s: int
+    vn_cm_s: int
+    ve_cm_s: int
+    vd_cm_s: int
+    cog_cdeg: int
+    fix_type: int
+    satellites: int
+
+
+@dataclass
+class StateEstimate:
+    """What the controller and the telemetry read (``FullPoseController.update``'s ``estimate``)."""
+
+    time_us: int = 0
+    position_ned: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    velocity_ned: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    quat: np.ndarray = field(default_factory=lambda: np.array([1.0, 0.0, 0.0, 0.0]))
+    omega_frd: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    accel_frd: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    lat_e7: int = 0
+    lon_e7: int = 0
+    alt_mm: int = 0
+    on_ground: bool = True
+
+    @property
+    def euler(self) -> np.ndarray:
+        return quat_to_euler(self.quat)
+
+
+class Estimator:
+    def __init__(self, ground_tolerance_m: float = 0.05, still_speed_m_s: float = 0.2):
+        self.state = StateEstimate()
+        self.origin: tuple[float, float, float] | None = None  # lat deg, lon deg, alt m
+        self.origin_e7: tuple[int, int, int] | None = None
+        self.have_state = False
+        self.gps: GpsFix | None = None
+        self.sensor_time_us: int | None = None
+        self.sensor_count = 0
+        self.sensor_fields = 0
+        self.ground_z: float | None = None
+        self._tol = ground_tolerance_m
+        self._still = still_speed_m_s
+
+    @property
+    def ready(self) -> bool:
+        """Pre-arm: a ground-truth state, a sensor stream and a 3-D GPS fix."""
+        return self.have_state and self.sensor_count > 0 and self.gps is not None and self.gps.fix_type >= 3
+
+    def on_hil_sensor(self, msg) -> None:
+        self.sensor_time_us = int(msg.time_usec)
+        self.sensor_count += 1
+        self.sensor_fields |= int(msg.fields_updated)
+        self.state.accel_frd = np.array([msg.xacc, msg.yacc, msg.zacc], dtype=float)
+
+    def on_hil_gps(self, msg) -> None:
+        self.gps = GpsFix(
+            time_us=int(msg.time_usec), lat_e7=int(msg.lat), lon_e7=int(msg.lon), alt_mm=int(msg.alt),
+            eph_cm=int(msg.eph), epv_cm=int(msg.epv), vel_cm_s=int(msg.vel), vn_cm_s=int(msg.vn),
+            ve_cm_s=int(msg.ve), vd_cm_s=int(msg.vd), cog_cdeg=int(msg.cog), fix_type=int(msg.fix_type),
+            satellites=int(msg.satellites_visible),
+        )
+
+    def on_hil_state_quaternion(self, msg, armed: bool) -> None:
+        lat, lon, alt = msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3
+        if self.origin is None:
+            self.origin = (lat, lon, alt)
+            self.origin_e7 = (int(msg.lat), int(msg.lon), int(msg.alt))
+        n, e, d = pymap3d.geodetic2ned(lat, lon, alt, *self.origin)
+        s = self.state
+        s.time_us = int(msg.time_usec)
+        s.position_ned = np.array([n, e, d], dtype=float)
+        s.velocity_ned = np.array([msg.vx, msg.vy, msg.vz], dtype=float) * 0.01
+        s.quat = quat_normalize(np.asarray(msg.attitude_quaternion, dtype=float))
+        s.omega_frd = np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed], dtype=float)
+        s.lat_e7, s.lon_e7, s.alt_mm = int(msg.lat), int(msg.lon), int(msg.alt)
+        if not armed:
+            self.ground_z = d if self.ground_z is None else max(self.ground_z, d)
+        gz = self.ground_z if self.ground_z is not None else d
+        s.on_ground = bool(d > gz - self._tol and np.linalg.norm(s.velocity_ned) < self._still)
+        self.have_state = True
+
+    def height_above_ground(self) -> float:
+        if self.ground_z is None:
+            return 0.0
+        return float(self.ground_z - self.state.position_ned[2])
