@@ -1,0 +1,327 @@
+"""Exact fast solver: the least achievable largest rotor thrust for a wrench (eq. (51)'s inner problem).
+
+For one wrench u it solves
+
+    T*(u) = min_f max_i ||(f_h,i, f_v,i)||_2   s.t.  M f = u,  tilt constraints,
+
+the quantity whose comparison with F_max is the feasibility test of eqs. (16)/(21) (and, divided
+by m g, eq. (51)'s chi_1). With the structured null-space basis of :mod:`allocator.model`,
+f = f0 + a n_a + b n_b and, for a fixed b, rotor i's squared thrust is the parabola
+
+    g_i(a) = A_i^2 (a - c_i(b))^2 + rho_i(b),   rho_i(b) = f_v,i(b)^2.
+
+* Inner problem (a, b fixed): the minimiser of max_i g_i over an interval is either some c_i,
+  a crossing of two parabolas (closed form), or an interval end. Evaluating all candidates
+  and keeping the best is exact.
+* Outer problem: G(b) = min_a max_i g_i is convex in b (partial minimisation of a jointly
+  convex function over a convex set), minimised by golden-section search to ~1e-12 of the
+  bracket, which is exact to double precision for practical purposes.
+* Tilt constraints: unlimited tilt (range >= 180 deg) -- none; range 90 deg (§V, eq. (58):
+  f_v >= 0) -- an interval of b, since f_v depends on b only; range < 90 deg -- the cones
+  |f_h| <= tan(range) f_v, an interval of a for each b plus an interval of b.
+
+Everything is compiled with numba and vectorised over wrenches (``prange``); the cvxpy
+formulation in :mod:`allocator.feasibility_cvx` is the independent reference it is tested
+against (tests/test_feasibility.py).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, prange
+
+_INVPHI = (math.sqrt(5.0) - 1.0) / 2.0
+
+
+@njit(cache=True)
+def _inner(b, P, Q, A, B, C, cone, cc, a2, rho, cand):
+    """min over a of max_i g_i(a, b); returns (value, a*, index of the largest rotor).
+
+    ``cc, a2, rho, cand`` are caller-owned scratch arrays (no allocation in the hot loop)."""
+    n = P.shape[0]
+    alo = -np.inf
+    ahi = np.inf
+    for i in range(n):
+        h0 = P[i] + b * B[i]
+        v = Q[i] + b * C[i]
+        cc[i] = -h0 / A[i]
+        a2[i] = A[i] * A[i]
+        rho[i] = v * v
+        if math.isfinite(cone):
+            # |h0 + a A_i| <= cone * v
+            e1 = (-cone * v - h0) / A[i]
+            e2 = (cone * v - h0) / A[i]
+            lo = min(e1, e2)
+            hi = max(e1, e2)
+            if lo > alo:
+                alo = lo
+            if hi < ahi:
+                ahi = hi
+    if alo > ahi:  # only by rounding inside the feasible b-interval
+        mid = 0.5 * (alo + ahi)
+        alo = mid
+        ahi = mid
+    best = np.inf
+    best_a = 0.0
+    # candidate list: centres, pairwise crossings (up to 2 each), interval ends
+    k = 0
+    for i in range(n):
+        cand[k] = cc[i]
+        k += 1
+    for i in range(n):
+        for j in range(i + 1, n):
+            da = a2[i] - a2[j]
+            lin = -2.0 * (a2[i] * cc[i] - a2[j] * cc[j])
+            const = a2[i] * cc[i] * cc[i] - a2[j] * cc[j] * cc[j] + rho[i] - rho[j]
+            if abs(da) <= 1e-12 * (a2[i] + a2[j]):
+                if lin != 0.0:
+                    cand[k] = -const / lin
+                    k += 1
+            else:
+                disc = lin * lin - 4.0 * da * const
+                if disc >= 0.0:
+                    sq = math.sqrt(disc)
+                    cand[k] = (-lin + sq) / (2.0 * da)
+                    k += 1
+                    cand[k] = (-lin - sq) / (2.0 * da)
+                    k += 1
+    if math.isfinite(alo):
+        cand[k] = alo
+        k += 1
+    if math.isfinite(ahi):
+        cand[k] = ahi
+        k += 1
+    best_i = 0
+    for m in range(k):
+        a = min(max(cand[m], alo), ahi)
+        worst = -1.0
+        wi = 0
+        for i in range(n):
+            d = a - cc[i]
+            g = a2[i] * d * d + rho[i]
+            if g > worst:
+                worst = g
+                wi = i
+        if worst < best:
+            best = worst
+            best_a = a
+            best_i = wi
+    return best, best_a, best_i
+
+
+@njit(cache=True)
+def _b_interval(P, Q, A, B, C, cone):
+    """Feasible interval of b (and whether it is non-empty)."""
+    n = P.shape[0]
+    lo = -np.inf
+    hi = np.inf
+    if math.isnan(cone):
+        # unlimited tilt: bracket from the value at the min-norm point (a = b = 0)
+        f0 = 0.0
+        for i in range(n):
+            g = P[i] * P[i] + Q[i] * Q[i]
+            if g > f0:
+                f0 = g
+        r = math.sqrt(f0) * (1.0 + 1e-9) + 1e-12
+        for i in range(n):
+            if C[i] != 0.0:
+                e1 = (-Q[i] - r) / C[i]
+                e2 = (-Q[i] + r) / C[i]
+                lo = max(lo, min(e1, e2))
+                hi = min(hi, max(e1, e2))
+        return lo, hi, True
+    # f_v,i = Q_i + b C_i >= 0
+    for i in range(n):
+        if C[i] > 0.0:
+            lo = max(lo, -Q[i] / C[i])
+        elif C[i] < 0.0:
+            hi = min(hi, -Q[i] / C[i])
+        elif Q[i] < 0.0:
+            return lo, hi, False
+    if math.isfinite(cone):
+        # lo_i(b) <= hi_j(b) for all pairs: a-intervals of all rotors intersect
+        l0 = np.empty(n)
+        l1 = np.empty(n)
+        h0 = np.empty(n)
+        h1 = np.empty(n)
+        for i in range(n):
+            # endpoints (-cone*v - h)/A and (cone*v - h)/A, v = Q + bC, h = P + bB
+            e10 = (-cone * Q[i] - P[i]) / A[i]
+            e11 = (-cone * C[i] - B[i]) / A[i]
+            e20 = (cone * Q[i] - P[i]) / A[i]
+            e21 = (cone * C[i] - B[i]) / A[i]
+            if A[i] > 0.0:
+                l0[i], l1[i], h0[i], h1[i] = e10, e11, e20, e21
+            else:
+                l0[i], l1[i], h0[i], h1[i] = e20, e21, e10, e11
+        for i in range(n):
+            for j in range(n):
+                coef = l1[i] - h1[j]
+                rhs = h0[j] - l0[i]
+                if coef > 0.0:
+                    hi = min(hi, rhs / coef)
+                elif coef < 0.0:
+                    lo = max(lo, rhs / coef)
+                elif rhs < 0.0:
+                    return lo, hi, False
+    tol = 1e-12 * (1.0 + abs(lo) + abs(hi))
+    if lo > hi + tol:
+        return lo, hi, False
+    if lo > hi:
+        lo = hi
+    return lo, hi, True
+
+
+@njit(cache=True)
+def solve_one(P, Q, A, B, C, cone):
+    """(T*, a*, b*, binding rotor) for one wrench; T* = inf when the tilt constraints cannot be met."""
+    lo, hi, ok = _b_interval(P, Q, A, B, C, cone)
+    if not ok:
+        return np.inf, 0.0, 0.0, -1
+    n = P.shape[0]
+    cc = np.empty(n)
+    a2 = np.empty(n)
+    rho = np.empty(n)
+    cand = np.empty(n + n * (n - 1) + 2)
+    x1 = hi - _INVPHI * (hi - lo)
+    x2 = lo + _INVPHI * (hi - lo)
+    f1, _, _ = _inner(x1, P, Q, A, B, C, cone, cc, a2, rho, cand)
+    f2, _, _ = _inner(x2, P, Q, A, B, C, cone, cc, a2, rho, cand)
+    for _ in range(200):
+        if hi - lo <= 1e-11 * (1.0 + abs(lo) + abs(hi)):
+            break
+        if f1 <= f2:
+            hi = x2
+            x2 = x1
+            f2 = f1
+            x1 = hi - _INVPHI * (hi - lo)
+            f1, _, _ = _inner(x1, P, Q, A, B, C, cone, cc, a2, rho, cand)
+        else:
+            lo = x1
+            x1 = x2
+            f1 = f2
+            x2 = lo + _INVPHI * (hi - lo)
+            f2, _, _ = _inner(x2, P, Q, A, B, C, cone, cc, a2, rho, cand)
+    bstar = x1 if f1 <= f2 else x2
+    g, astar, bind = _inner(bstar, P, Q, A, B, C, cone, cc, a2, rho, cand)
+    # the bracket ends can be better when the optimum sits on a constraint boundary
+    for bb in (lo, hi):
+        gg, aa, ii = _inner(bb, P, Q, A, B, C, cone, cc, a2, rho, cand)
+        if gg < g:
+            g, astar, bstar, bind = gg, aa, bb, ii
+    return math.sqrt(g), astar, bstar, bind
+
+
+@njit(cache=True, parallel=True)
+def solve_batch(P, Q, A, B, C, cone):
+    """Vectorised :func:`solve_one` over K wrenches: P, Q are (K, 4)."""
+    k = P.shape[0]
+    t = np.empty(k)
+    a = np.empty(k)
+    b = np.empty(k)
+    bind = np.empty(k, dtype=np.int64)
+    for m in prange(k):
+        t[m], a[m], b[m], bind[m] = solve_one(P[m], Q[m], A, B, C, cone)
+    return t, a, b, bind
+
+
+@njit(cache=True)
+def _line_min(x0, f0, x1, f1, a, b):
+    """Minimum over [a, b] of the line through (x0, f0), (x1, f1) (a lower bound of a convex
+    function outside [x0, x1])."""
+    if x1 == x0:
+        return min(f0, f1)
+    s = (f1 - f0) / (x1 - x0)
+    return min(f0 + s * (a - x0), f0 + s * (b - x0))
+
+
+@njit(cache=True)
+def _two_line_min(xa, fa, xb, fb, xc, fc, xd, fd, lo, hi):
+    """min over [lo, hi] of max(line(a, b) extended right, line(c, d) extended left)."""
+    s1 = (fb - fa) / (xb - xa) if xb != xa else 0.0
+    s2 = (fd - fc) / (xd - xc) if xd != xc else 0.0
+    best = min(max(fa + s1 * (lo - xa), fc + s2 * (lo - xc)), max(fa + s1 * (hi - xa), fc + s2 * (hi - xc)))
+    if s1 != s2:
+        x = (fc - s2 * xc - fa + s1 * xa) / (s1 - s2)
+        if lo < x < hi:
+            best = min(best, fa + s1 * (x - xa))
+    return best
+
+
+@njit(cache=True)
+def _convex_lower_bound(lo, flo, x1, f1, x2, f2, hi, fhi):
+    """A rigorous lower bound of a convex function on [lo, hi] from four samples."""
+    b1 = _line_min(x1, f1, x2, f2, lo, x1)
+    b2 = _two_line_min(lo, flo, x1, f1, x2, f2, hi, fhi, x1, x2)
+    b3 = _line_min(x1, f1, x2, f2, x2, hi)
+    return min(b1, b2, b3)
+
+
+@njit(cache=True)
+def _golden_max(P, Q, A, B, C, cone, coarse_iters):
+    """max over K wrenches of T*(u_k) for one attitude, pruning wrenches that cannot be the max.
+
+    All K wrenches are bracketed for ``coarse_iters`` golden steps; convexity of G(b) gives a
+    lower and an upper bound of each T*^2. Wrenches whose upper bound is below the largest
+    lower bound cannot attain the maximum and are dropped; the rest are solved exactly.
+    Returns (T_max, index of the hardest wrench, a*, b*, binding rotor)."""
+    k = P.shape[0]
+    n = P.shape[1]
+    cc = np.empty(n)
+    a2 = np.empty(n)
+    rho = np.empty(n)
+    cand = np.empty(n + n * (n - 1) + 2)
+    lb = np.empty(k)
+    ub = np.empty(k)
+    for m in range(k):
+        lo, hi, ok = _b_interval(P[m], Q[m], A, B, C, cone)
+        if not ok:
+            return np.inf, m, 0.0, 0.0, -1
+        flo, _, _ = _inner(lo, P[m], Q[m], A, B, C, cone, cc, a2, rho, cand)
+        fhi, _, _ = _inner(hi, P[m], Q[m], A, B, C, cone, cc, a2, rho, cand)
+        x1 = hi - _INVPHI * (hi - lo)
+        x2 = lo + _INVPHI * (hi - lo)
+        f1, _, _ = _inner(x1, P[m], Q[m], A, B, C, cone, cc, a2, rho, cand)
+        f2, _, _ = _inner(x2, P[m], Q[m], A, B, C, cone, cc, a2, rho, cand)
+        for _ in range(coarse_iters):
+            if f1 <= f2:
+                hi, fhi = x2, f2
+                x2, f2 = x1, f1
+                x1 = hi - _INVPHI * (hi - lo)
+                f1, _, _ = _inner(x1, P[m], Q[m], A, B, C, cone, cc, a2, rho, cand)
+            else:
+                lo, flo = x1, f1
+                x1, f1 = x2, f2
+                x2 = lo + _INVPHI * (hi - lo)
+                f2, _, _ = _inner(x2, P[m], Q[m], A, B, C, cone, cc, a2, rho, cand)
+        ub[m] = min(min(flo, fhi), min(f1, f2))
+        lb[m] = _convex_lower_bound(lo, flo, x1, f1, x2, f2, hi, fhi)
+    floor = lb.max()
+    best_t = -1.0
+    best_m = 0
+    best_a = 0.0
+    best_b = 0.0
+    best_i = 0
+    for m in range(k):
+        if ub[m] < floor:
+            continue
+        t, a, b, i = solve_one(P[m], Q[m], A, B, C, cone)
+        if t > best_t:
+            best_t, best_m, best_a, best_b, best_i = t, m, a, b, i
+    return best_t, best_m, best_a, best_b, best_i
+
+
+@njit(cache=True, parallel=True)
+def solve_max_batch(P, Q, A, B, C, cone, coarse_iters=10):
+    """Vectorised :func:`_golden_max` over S attitudes: P, Q are (S, K, 4)."""
+    s = P.shape[0]
+    t = np.empty(s)
+    km = np.empty(s, dtype=np.int64)
+    a = np.empty(s)
+    b = np.empty(s)
+    bind = np.empty(s, dtype=np.int64)
+    for m in prange(s):
+        t[m], km[m], a[m], b[m], bind[m] = _golden_max(P[m], Q[m], A, B, C, cone, coarse_iters)
+    return t, km, a, b, bind
