@@ -1,0 +1,224 @@
+"""Mission steps -> full-pose setpoints, driven by telemetry on sim time.
+
+This module knows nothing about how telemetry arrives or how setpoints reach the vehicle: the
+in-process runner (:mod:`missions.runner`) feeds it the simulator's state and hands the
+setpoint to the controller; a MAVSDK link can feed it telemetry from a real/SITL vehicle and
+send the setpoint as an offboard command. Every wait is a predicate on telemetry with a
+sim-time timeout (``time_us`` of the telemetry); nothing here sleeps on the wall clock.
+
+Semantics:
+
+* Position steps (``takeoff``, ``goto``, ``land``) and ``hold`` run one after another; a step
+  completes when its predicate holds (within tolerance / on ground / time elapsed) or fails
+  when its timeout expires (recorded as an event, the mission goes on with the next step).
+* Attitude steps (``attitude_step``, ``attitude_ramp``) replace the attitude reference and
+  complete at once: the attitude profile then runs alongside the following position steps
+  (position and attitude are independent, the point of the vehicle).
+* ``takeoff.altitude_m`` is above the start point (the first telemetry position).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Protocol, Sequence
+
+import numpy as np
+
+from autopilot.controller import PoseSetpoint
+from tiltsil.clock import s_to_us
+from tiltsil.frames import euler_to_quat
+
+from .schema import AttitudeRamp, AttitudeStep, Goto, Hold, Land, Step, Takeoff
+
+
+class Telemetry(Protocol):
+    """What the executor reads (a simulator ``VehicleState`` satisfies it)."""
+
+    time_us: int
+    position_ned: np.ndarray
+    velocity_ned: np.ndarray
+    quat: np.ndarray
+    on_ground: bool
+
+
+@dataclass
+class MissionEvent:
+    time_us: int
+    step_index: int
+    kind: str
+    event: str  # "start", "done", "timeout", "ramp_start", "ramp_done", "mission_done"
+    detail: str = ""
+
+    def as_dict(self) -> dict:
+        return {"time_us": self.time_us, "step_index": self.step_index, "kind": self.kind, "event": self.event, "detail": self.detail}
+
+
+@dataclass
+class SetpointInfo:
+    """The setpoint of this tick plus what the metrics need."""
+
+    setpoint: PoseSetpoint
+    step_index: int  # current blocking step (len(steps) when finished)
+    step_kind: str
+    euler_ref_rad: np.ndarray  # (3,) roll, pitch, yaw of the attitude reference
+    attitude_constant_since_us: int | None  # when the attitude reference last changed (None: moving)
+    waypoint_reached_since_us: int | None  # position target reached and unchanged since (None: not)
+    done: bool
+
+
+class _AttitudeProfile:
+    """Attitude reference as a function of telemetry (eq. (57) or a constant)."""
+
+    def __init__(self, step: AttitudeStep | AttitudeRamp | None, now_us: int):
+        self.step = step
+        self.t0_us: int | None = None  # ramp start
+        self.constant_since_us: int | None = now_us if not isinstance(step, AttitudeRamp) else None
+        if isinstance(step, AttitudeStep):
+            self._const = np.radians([step.roll_deg, step.pitch_deg, step.yaw_deg])
+        elif step is None:
+            self._const = np.zeros(3)
+        else:
+            self._const = None
+
+    def euler(self, tel: Telemetry, events: list, index: int) -> np.ndarray:
+        st = self.step
+        if not isinstance(st, AttitudeRamp):
+            return self._const
+        t = tel.time_us
+        yaw = math.radians(st.yaw_deg)
+        if self.t0_us is None:
+            if tel.position_ned[2] <= st.trigger_z_m:
+                self.t0_us = t
+                events.append(MissionEvent(t, index, st.kind, "ramp_start", f"z = {tel.position_ned[2]:.2f} m"))
+            else:
+                return np.array([0.0, 0.0, yaw])
+        s = (t - self.t0_us) / s_to_us(st.duration_s)
+        if s >= 1.0:
+            if self.constant_since_us is None:
+                self.constant_since_us = self.t0_us + s_to_us(st.duration_s)
+                events.append(MissionEvent(t, index, st.kind, "ramp_done", f"beta = {st.beta_deg} deg"))
+            s = 1.0
+        b = math.radians(st.beta_deg) * s
+        return np.array([b, b, yaw])
+
+
+class MissionExecutor:
+    """Turns a step list into setpoints; call :meth:`update` once per control tick."""
+
+    def __init__(self, steps: Sequence[Step]):
+        self.steps = tuple(steps)
+        self.events: list[MissionEvent] = []
+        self.failures: list[str] = []
+        self._index = -1
+        self._start_pos: np.ndarray | None = None
+        self._pos_sp: np.ndarray | None = None
+        self._att: _AttitudeProfile | None = None
+        self._step_t0 = 0
+        self._reached_since: int | None = None
+        self._goto_from: np.ndarray | None = None
+        self._done = False
+
+    @property
+    def done(self) -> bool:
+        return self._done
+
+    @property
+    def step_index(self) -> int:
+        return self._index
+
+    # ------------------------------------------------------------------ stepping
+    def _begin(self, i: int, tel: Telemetry) -> None:
+        self._index = i
+        t = tel.time_us
+        self._step_t0 = t
+        if i >= len(self.steps):
+            if not self._done:
+                self._done = True
+                self.events.append(MissionEvent(t, i, "", "mission_done"))
+            return
+        st = self.steps[i]
+        self.events.append(MissionEvent(t, i, st.kind, "start"))
+        if isinstance(st, (AttitudeStep, AttitudeRamp)):
+            self._att = _AttitudeProfile(st, t)
+            self.events.append(MissionEvent(t, i, st.kind, "done"))
+            self._begin(i + 1, tel)
+            return
+        if isinstance(st, Takeoff):
+            self._set_target(self._start_pos + np.array([0.0, 0.0, -st.altitude_m]))
+        elif isinstance(st, Goto):
+            self._goto_from = self._pos_sp.copy()
+            target = np.array(st.position_ned_m, dtype=float)
+            self._set_target(target if st.speed_m_s is None else self._goto_from.copy())
+        elif isinstance(st, Land):
+            self._reached_since = None
+            self._goto_from = np.array(tel.position_ned, dtype=float)
+
+    def _set_target(self, p: np.ndarray) -> None:
+        changed = self._pos_sp is None or not np.array_equal(p, self._pos_sp)
+        self._pos_sp = np.array(p, dtype=float)
+        if changed:
+            self._reached_since = None
+
+    def _finish(self, tel: Telemetry, event: str = "done", detail: str = "") -> None:
+        st = self.steps[self._index]
+        self.events.append(MissionEvent(tel.time_us, self._index, st.kind, event, detail))
+        if event == "timeout":
+            self.failures.append(f"steps[{self._index}] ({st.kind}): timed out after {detail}")
+        self._begin(self._index + 1, tel)
+
+    def update(self, tel: Telemetry) -> SetpointInfo:
+        t = int(tel.time_us)
+        pos = np.asarray(tel.position_ned, dtype=float)
+        if self._index < 0:
+            self._start_pos = pos.copy()
+            self._pos_sp = pos.copy()
+            self._att = _AttitudeProfile(None, t)
+            self._begin(0, tel)
+        # advance through as many steps as complete on this tick (bounded by the step count)
+        for _ in range(len(self.steps) + 1):
+            if self._done:
+                break
+            st = self.steps[self._index]
+            elapsed = t - self._step_t0
+            if isinstance(st, (Takeoff, Goto)):
+                target = self._start_pos + np.array([0.0, 0.0, -st.altitude_m]) if isinstance(st, Takeoff) else np.array(st.position_ned_m, float)
+                if isinstance(st, Goto) and st.speed_m_s is not None:
+                    d = target - self._goto_from
+                    dist = float(np.linalg.norm(d))
+                    s = min(1.0, st.speed_m_s * elapsed * 1e-6 / dist) if dist > 0 else 1.0
+                    self._set_target(self._goto_from + s * d)
+                err = float(np.linalg.norm(target - pos))
+                if err <= st.tolerance_m and np.array_equal(self._pos_sp, target):
+                    self._reached_since = t
+                    self._finish(tel, "done", f"error {err:.3f} m")
+                    continue
+                if elapsed >= s_to_us(st.timeout_s):
+                    self._finish(tel, "timeout", f"{st.timeout_s:g} s (error {err:.2f} m)")
+                    continue
+            elif isinstance(st, Hold):
+                if elapsed >= s_to_us(st.seconds):
+                    self._finish(tel)
+                    continue
+            elif isinstance(st, Land):
+                z = self._goto_from[2] + st.descent_speed_m_s * elapsed * 1e-6
+                self._pos_sp = np.array([self._goto_from[0], self._goto_from[1], z])
+                if bool(getattr(tel, "on_ground", False)) and elapsed > 0:
+                    self._finish(tel, "done", "touchdown")
+                    continue
+                if elapsed >= s_to_us(st.timeout_s):
+                    self._finish(tel, "timeout", f"{st.timeout_s:g} s")
+                    continue
+            break
+        eul = self._att.euler(tel, self.events, self._index)
+        q = euler_to_quat(float(eul[0]), float(eul[1]), float(eul[2]))
+        kind = self.steps[self._index].kind if not self._done else "done"
+        return SetpointInfo(
+            setpoint=PoseSetpoint(position_ned=self._pos_sp.copy(), quat=q),
+            step_index=self._index,
+            step_kind=kind,
+            euler_ref_rad=np.array(eul, dtype=float),
+            attitude_constant_since_us=self._att.constant_since_us,
+            waypoint_reached_since_us=self._reached_since,
+            done=self._done,
+        )

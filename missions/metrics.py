@@ -1,0 +1,177 @@
+"""Flight data (arrays at the control rate), the summary and the verdict rule.
+
+Verdict rule (``verdict`` in the summary):
+
+``"tracked"`` iff all of
+
+1. every mission step completed before its sim-time timeout;
+2. ``max_attitude_error_deg <= verdict.attitude_tol_deg`` (default 5 deg), where the attitude
+   error is the rotation angle between the vehicle's and the reference attitude, taken over
+   the samples where the attitude reference has been constant for at least
+   ``verdict.settle_s`` (default 2 s) -- i.e. after a step has settled or a ramp of eq. (57)
+   has completed -- while airborne (from the end of the take-off to the first touchdown);
+3. ``max_position_error_m <= verdict.position_tol_m`` (default 0.5 m), the distance to the
+   position setpoint over the samples after each waypoint was reached (inside its tolerance)
+   and until the position setpoint next changes;
+4. no ground contact between the end of the take-off and the start of the landing.
+
+Otherwise ``"not_tracked"``, with the reasons listed in ``verdict_reasons``.
+
+Other figures: ``max_thrust_ratio`` = max over time and rotors of the actual rotor thrust
+(from the simulated rotor speed) over F_max; ``max_demand_ratio`` = the same for the
+allocator's unconstrained demand; ``saturated_s`` = time during which any rotor's commanded
+thrust was at >= 99.5 % of F_max or the allocator reported saturation;
+``envelope_margin_min`` = min over the flight of ``F_max/(m g) - chi(phi, theta)`` at the
+vehicle's current roll and pitch (sampled at 10 Hz while airborne).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+SAT_LEVEL = 0.995
+
+# columns of the control-rate record
+FIELDS = {
+    "t": 1,
+    "pos": 3,
+    "pos_sp": 3,
+    "vel": 3,
+    "euler": 3,
+    "euler_ref": 3,
+    "att_err": 1,  # deg
+    "pos_err": 1,  # m
+    "thrust_ratio": 4,  # actual F_i / F_max
+    "cmd_ratio": 4,  # commanded F_i / F_max
+    "tilt": 4,  # actual tilt deg
+    "tilt_cmd": 4,  # deg
+    "speed": 4,  # rad/s actual
+    "demand": 1,
+    "saturated": 1,
+    "margin": 1,  # nan where not sampled
+    "att_window": 1,
+    "pos_window": 1,
+    "airborne": 1,
+    "step": 1,
+    "wrench": 6,
+    "achieved": 6,
+    "d_force": 3,
+    "d_moment": 3,
+}
+
+
+def _slices() -> dict[str, slice]:
+    out, k = {}, 0
+    for name, n in FIELDS.items():
+        out[name] = slice(k, k + n)
+        k += n
+    return out
+
+
+SLICES = _slices()
+WIDTH = sum(FIELDS.values())
+
+
+class FlightData:
+    """Growable 2-D float array, one row per control tick; columns named by :data:`FIELDS`."""
+
+    def __init__(self, capacity: int = 1024):
+        self._a = np.full((max(16, capacity), WIDTH), np.nan)
+        self.n = 0
+
+    def row(self) -> np.ndarray:
+        if self.n == len(self._a):
+            self._a = np.concatenate([self._a, np.full_like(self._a, np.nan)])
+        r = self._a[self.n]
+        self.n += 1
+        return r
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        a = self._a[: self.n, SLICES[name]]
+        return a[:, 0] if FIELDS[name] == 1 else a
+
+    @property
+    def array(self) -> np.ndarray:
+        return self._a[: self.n]
+
+    @classmethod
+    def from_array(cls, a: np.ndarray) -> "FlightData":
+        d = cls(len(a))
+        d._a[: len(a)] = a
+        d.n = len(a)
+        return d
+
+
+@dataclass
+class Summary:
+    mission: str
+    vehicle: str
+    seed: int
+    verdict: str
+    verdict_reasons: list
+    max_attitude_error_deg: float
+    max_position_error_m: float
+    max_thrust_ratio: float
+    max_demand_ratio: float
+    saturated_s: float
+    envelope_margin_min: float
+    preflight_feasible: bool
+    preflight_feasible_in_wind: bool
+    preflight_margin_min: float
+    preflight_margin_wind_min: float
+    flight_time_s: float
+    wall_time_s: float
+    realtime_factor: float
+    steps_completed: int
+    steps_total: int
+    failures: list
+
+    def to_dict(self) -> dict:
+        d = dict(self.__dict__)
+        for k, v in d.items():
+            if isinstance(v, float) and not math.isfinite(v):
+                d[k] = None  # JSON has no nan/inf
+        return d
+
+
+def _nanmax(x: np.ndarray) -> float:
+    x = x[np.isfinite(x)]
+    return float(x.max()) if x.size else float("nan")
+
+
+def _nanmin(x: np.ndarray) -> float:
+    x = x[np.isfinite(x)]
+    return float(x.min()) if x.size else float("nan")
+
+
+def flight_figures(data: FlightData, control_period_s: float) -> dict:
+    """The per-flight numbers the verdict needs, from the recorded arrays."""
+    att_w = data["att_window"] > 0.5
+    pos_w = data["pos_window"] > 0.5
+    att = data["att_err"]
+    pe = data["pos_err"]
+    sat = data["saturated"] > 0.5
+    return {
+        "max_attitude_error_deg": _nanmax(att[att_w]) if att_w.any() else float("nan"),
+        "max_position_error_m": _nanmax(pe[pos_w]) if pos_w.any() else float("nan"),
+        "max_thrust_ratio": _nanmax(data["thrust_ratio"].ravel()),
+        "max_demand_ratio": _nanmax(data["demand"]),
+        "saturated_s": float(sat.sum()) * control_period_s,
+        "envelope_margin_min": _nanmin(data["margin"]),
+    }
+
+
+def decide(fig: dict, rule, failures: list, crashed: bool) -> tuple[str, list]:
+    reasons = list(failures)
+    a = fig["max_attitude_error_deg"]
+    p = fig["max_position_error_m"]
+    if math.isfinite(a) and a > rule.attitude_tol_deg:
+        reasons.append(f"attitude error {a:.2f} deg > {rule.attitude_tol_deg:g} deg after the reference settled")
+    if math.isfinite(p) and p > rule.position_tol_m:
+        reasons.append(f"position error {p:.3f} m > {rule.position_tol_m:g} m after reaching a waypoint")
+    if crashed:
+        reasons.append("ground contact while airborne")
+    return ("tracked" if not reasons else "not_tracked"), reasons

@@ -1,0 +1,181 @@
+"""MCAP flight log (Foxglove-viewable), written crash-safely.
+
+* Written with the ``mcap`` package's :class:`mcap.writer.Writer` (ZSTD chunks, summary with
+  statistics and indexes) to ``<name>.mcap.part``; :meth:`McapRecorder.close` calls
+  ``finish()`` and renames to ``<name>.mcap``. Use it as a context manager (or call
+  ``close()`` in a ``finally``): an exception or Ctrl-C (``KeyboardInterrupt``; the CLI also
+  maps SIGTERM to it) still leaves a valid, finished file, with ``/mission/status`` saying
+  how the flight ended.
+* Log times are sim time in ns (``time_us * 1000``); ``publish_time`` = log time; every message
+  also carries ``timestamp`` ({sec, nsec}) for Foxglove's panels.
+* Foxglove well-known schemas, JSON Schema encoding: ``/tf`` (``foxglove.FrameTransforms``:
+  world -> body, body -> rotor_i, the rotor frames tilted by alpha_i about their arm) and
+  ``/pose``, ``/setpoint/pose`` (``foxglove.PoseInFrame`` in ``world``). ``world`` is NED and
+  ``body`` FRD; Foxglove only composes transforms, so the axes display as recorded.
+* tiltsil JSON-schema channels: ``/setpoint``, ``/rotors``, ``/wrench``, ``/envelope``,
+  ``/telemetry`` (the flat row replay and plots use), ``/sensors/imu|mag|baro|gps``,
+  ``/preflight``, ``/mission/events``, ``/mission/status``, ``/summary``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+from mcap.writer import CompressionType, Writer
+
+_VEC3 = {"type": "object", "properties": {"x": {"type": "number"}, "y": {"type": "number"}, "z": {"type": "number"}}}
+_QUAT = {
+    "type": "object",
+    "properties": {"x": {"type": "number"}, "y": {"type": "number"}, "z": {"type": "number"}, "w": {"type": "number"}},
+}
+_TIME = {
+    "type": "object",
+    "title": "time",
+    "properties": {"sec": {"type": "integer", "minimum": 0}, "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999}},
+}
+_FRAME_TRANSFORM = {
+    "title": "foxglove.FrameTransform",
+    "type": "object",
+    "properties": {
+        "timestamp": _TIME,
+        "parent_frame_id": {"type": "string"},
+        "child_frame_id": {"type": "string"},
+        "translation": _VEC3,
+        "rotation": _QUAT,
+    },
+}
+SCHEMAS: dict[str, dict] = {
+    "foxglove.FrameTransforms": {
+        "title": "foxglove.FrameTransforms",
+        "description": "An array of FrameTransform messages",
+        "type": "object",
+        "properties": {"transforms": {"type": "array", "items": _FRAME_TRANSFORM}},
+    },
+    "foxglove.PoseInFrame": {
+        "title": "foxglove.PoseInFrame",
+        "description": "A timestamped pose for an object or reference frame in 3D space",
+        "type": "object",
+        "properties": {
+            "timestamp": _TIME,
+            "frame_id": {"type": "string"},
+            "pose": {"type": "object", "properties": {"position": _VEC3, "orientation": _QUAT}},
+        },
+    },
+}
+
+_NUM = {"type": "number"}
+_NUMS = {"type": "array", "items": {"type": "number"}}
+
+
+def _obj(title: str, **props) -> dict:
+    return {"title": title, "type": "object", "properties": {"timestamp": _TIME, **props}}
+
+
+CUSTOM = {
+    "/setpoint": _obj("tiltsil.Setpoint", position_ned_m=_NUMS, quat_wxyz=_NUMS, euler_ref_deg=_NUMS, step_index=_NUM, step_kind={"type": "string"}),
+    "/rotors": _obj(
+        "tiltsil.Rotors",
+        thrust_n=_NUMS,
+        thrust_ratio=_NUMS,
+        thrust_cmd_ratio=_NUMS,
+        speed_rad_s=_NUMS,
+        speed_cmd_rad_s=_NUMS,
+        tilt_deg=_NUMS,
+        tilt_cmd_deg=_NUMS,
+        saturated=_NUMS,
+        demand_ratio=_NUM,
+    ),
+    "/wrench": _obj("tiltsil.Wrench", requested_frd=_NUMS, achieved_frd=_NUMS, force_disturbance_ned=_NUMS, moment_disturbance_frd=_NUMS),
+    "/envelope": _obj("tiltsil.EnvelopeMargin", roll_deg=_NUM, pitch_deg=_NUM, chi=_NUM, limit=_NUM, margin=_NUM),
+    "/telemetry": _obj("tiltsil.TelemetryRow", columns={"type": "array", "items": {"type": "string"}}, row=_NUMS),
+    "/sensors/imu": _obj("tiltsil.Imu", accel_m_s2=_NUMS, gyro_rad_s=_NUMS),
+    "/sensors/mag": _obj("tiltsil.Mag", mag_gauss=_NUMS),
+    "/sensors/baro": _obj("tiltsil.Baro", abs_pressure_hpa=_NUM, pressure_alt_m=_NUM, temperature_c=_NUM),
+    "/sensors/gps": _obj("tiltsil.Gps", lat_deg_e7=_NUM, lon_deg_e7=_NUM, alt_mm=_NUM, vel_ned_cm_s=_NUMS, eph_cm=_NUM, epv_cm=_NUM, fix_type=_NUM, satellites=_NUM),
+    "/preflight": {"title": "tiltsil.Preflight", "type": "object"},
+    "/mission": {"title": "tiltsil.Mission", "type": "object"},
+    "/mission/events": {"title": "tiltsil.MissionEvent", "type": "object"},
+    "/mission/status": {"title": "tiltsil.MissionStatus", "type": "object"},
+    "/summary": {"title": "tiltsil.Summary", "type": "object"},
+}
+FOXGLOVE_TOPICS = {"/tf": "foxglove.FrameTransforms", "/pose": "foxglove.PoseInFrame", "/setpoint/pose": "foxglove.PoseInFrame"}
+
+
+def stamp(time_us: int) -> dict:
+    return {"sec": int(time_us // 1_000_000), "nsec": int(time_us % 1_000_000) * 1000}
+
+
+def _json_default(o: Any):
+    import numpy as np
+
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating, np.integer, np.bool_)):
+        return o.item()
+    raise TypeError(f"not JSON serialisable: {type(o)}")
+
+
+class McapRecorder:
+    """``McapRecorder(path)`` -> ``write(topic, time_us, dict)`` ... ``close(status)``."""
+
+    def __init__(self, path: str | Path, *, library: str = "tiltsil"):
+        self.path = Path(path)
+        if self.path.suffix != ".mcap":
+            self.path = self.path.with_name(self.path.name + ".mcap")
+        self.part = self.path.with_name(self.path.name + ".part")
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._f = open(self.part, "wb")
+        self._w = Writer(self._f, compression=CompressionType.ZSTD, chunk_size=1 << 20)
+        self._w.start(profile="", library=library)
+        self._channels: dict[str, int] = {}
+        self._seq: dict[str, int] = {}
+        self._closed = False
+        self.last_time_us = 0
+        for topic, schema_name in FOXGLOVE_TOPICS.items():
+            sid = self._w.register_schema(name=schema_name, encoding="jsonschema", data=json.dumps(SCHEMAS[schema_name]).encode())
+            self._channels[topic] = self._w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
+        for topic, schema in CUSTOM.items():
+            sid = self._w.register_schema(name=schema["title"], encoding="jsonschema", data=json.dumps(schema).encode())
+            self._channels[topic] = self._w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
+
+    def write(self, topic: str, time_us: int, msg: dict) -> None:
+        if self._closed:
+            return
+        ch = self._channels[topic]
+        t_ns = int(time_us) * 1000
+        if "timestamp" not in msg:
+            msg = {"timestamp": stamp(time_us), **msg}
+        seq = self._seq.get(topic, 0)
+        self._seq[topic] = seq + 1
+        data = json.dumps(msg, default=_json_default, separators=(",", ":")).encode()
+        self._w.add_message(channel_id=ch, log_time=t_ns, data=data, publish_time=t_ns, sequence=seq)
+        self.last_time_us = max(self.last_time_us, int(time_us))
+
+    def close(self, status: str = "finished", detail: str = "") -> Path:
+        """Finish the MCAP (summary, indexes, footer) and rename ``.part`` -> ``.mcap``."""
+        if self._closed:
+            return self.path
+        try:
+            self.write("/mission/status", self.last_time_us, {"status": status, "detail": detail})
+            self._w.finish()
+        finally:
+            self._closed = True
+            self._f.flush()
+            os.fsync(self._f.fileno())
+            self._f.close()
+            os.replace(self.part, self.path)
+        return self.path
+
+    def __enter__(self) -> "McapRecorder":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.close("finished")
+        elif issubclass(exc_type, KeyboardInterrupt):
+            self.close("interrupted", "KeyboardInterrupt")
+        else:
+            self.close("error", f"{exc_type.__name__}: {exc}")

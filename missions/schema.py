@@ -1,0 +1,348 @@
+"""Mission files (TOML): schema, parser and one-line errors.
+
+A mission names its vehicle config, the wind, the seed, the rates, and a list of steps::
+
+    name = "pil_beta61"
+    vehicle = "../../configs/paper_pil.toml"    # relative to the mission file
+    seed = 1
+    duration_limit_s = 120                       # optional sim-time cap of the whole flight
+
+    [rates]                                      # optional
+    physics_hz = 1000
+    control_hz = 250
+    record_hz = 50                               # MCAP telemetry decimation
+
+    [wind]                                       # optional
+    velocity_ned_m_s = [0.0, 1.0, 0.0]           # mean air velocity (NED, "towards")
+    gust_std_m_s = 0.2                           # Gauss-Markov turbulence std per axis
+    gust_tau_s = 2.0
+    seed = 7
+
+    [verdict]                                    # optional; see missions.metrics
+    attitude_tol_deg = 5.0
+    position_tol_m = 0.5
+    settle_s = 2.0
+
+    [[steps]]
+    kind = "attitude_ramp"                       # eq. (57)
+    beta_deg = 61
+
+    [[steps]]
+    kind = "takeoff"
+    altitude_m = 5
+
+Step kinds and their fields (defaults in brackets):
+
+* ``takeoff``: ``altitude_m`` (above the start point), ``tolerance_m`` [0.3], ``timeout_s`` [30].
+* ``goto``: ``position_ned_m`` [x, y, z], ``tolerance_m`` [0.3], ``timeout_s`` [60],
+  ``speed_m_s`` [none: a step setpoint, the paper's; else the setpoint moves at this speed].
+* ``attitude_step``: ``roll_deg``, ``pitch_deg``, ``yaw_deg`` [0 each]; non-blocking.
+* ``attitude_ramp``: eq. (57): roll = pitch = 0 until z <= ``trigger_z_m`` [-2], then ramp to
+  ``beta_deg`` over ``duration_s`` [5], then hold; ``yaw_deg`` [0]; non-blocking.
+* ``hold``: ``seconds``.
+* ``land``: ``descent_speed_m_s`` [0.5], ``timeout_s`` [60]; completes on ground contact.
+
+Attitude steps change the attitude reference and return at once (position and attitude are
+independent); position steps block until reached or timed out (sim time).
+
+Errors are :class:`tiltsil.errors.ConfigError` with one line naming the file, the step index and
+kind, the field and the value.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from tiltsil.config import VehicleConfig, load_vehicle
+from tiltsil.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class Takeoff:
+    altitude_m: float
+    tolerance_m: float = 0.3
+    timeout_s: float = 30.0
+    kind: str = "takeoff"
+
+
+@dataclass(frozen=True)
+class Goto:
+    position_ned_m: tuple[float, float, float]
+    tolerance_m: float = 0.3
+    timeout_s: float = 60.0
+    speed_m_s: float | None = None
+    kind: str = "goto"
+
+
+@dataclass(frozen=True)
+class AttitudeStep:
+    roll_deg: float = 0.0
+    pitch_deg: float = 0.0
+    yaw_deg: float = 0.0
+    kind: str = "attitude_step"
+
+
+@dataclass(frozen=True)
+class AttitudeRamp:
+    beta_deg: float
+    trigger_z_m: float = -2.0
+    duration_s: float = 5.0
+    yaw_deg: float = 0.0
+    kind: str = "attitude_ramp"
+
+
+@dataclass(frozen=True)
+class Hold:
+    seconds: float
+    kind: str = "hold"
+
+
+@dataclass(frozen=True)
+class Land:
+    descent_speed_m_s: float = 0.5
+    timeout_s: float = 60.0
+    kind: str = "land"
+
+
+Step = Takeoff | Goto | AttitudeStep | AttitudeRamp | Hold | Land
+
+
+@dataclass(frozen=True)
+class Wind:
+    velocity_ned_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    gust_std_m_s: float = 0.0
+    gust_tau_s: float = 2.0
+    seed: int = 0
+
+    @property
+    def mean_speed_m_s(self) -> float:
+        return math.sqrt(sum(v * v for v in self.velocity_ned_m_s))
+
+    @property
+    def design_speed_m_s(self) -> float:
+        """Speed used by the pre-flight disturbance check: |mean| + 2 sigma (~97.7 % of gusts)."""
+        return self.mean_speed_m_s + 2.0 * self.gust_std_m_s
+
+
+@dataclass(frozen=True)
+class Rates:
+    physics_hz: float = 1000.0
+    control_hz: float = 250.0
+    record_hz: float = 50.0
+
+
+@dataclass(frozen=True)
+class VerdictRule:
+    attitude_tol_deg: float = 5.0
+    position_tol_m: float = 0.5
+    settle_s: float = 2.0
+
+
+@dataclass(frozen=True)
+class Mission:
+    name: str
+    source: str
+    vehicle_path: str
+    vehicle: VehicleConfig
+    steps: tuple[Step, ...]
+    seed: int = 0
+    wind: Wind = field(default_factory=Wind)
+    rates: Rates = field(default_factory=Rates)
+    verdict: VerdictRule = field(default_factory=VerdictRule)
+    duration_limit_s: float = 600.0
+    description: str = ""
+
+
+# ---------------------------------------------------------------------------------------------
+
+_STEP_TYPES: dict[str, type] = {
+    "takeoff": Takeoff,
+    "goto": Goto,
+    "attitude_step": AttitudeStep,
+    "attitude_ramp": AttitudeRamp,
+    "hold": Hold,
+    "land": Land,
+}
+
+# field -> (type, check) ; type in {"num", "vec3", "int", "str"}; check in {"pos", "nonneg", None}
+_FIELDS: dict[str, dict[str, tuple[str, str | None, bool]]] = {
+    # name: (type, check, required)
+    "takeoff": {"altitude_m": ("num", "pos", True), "tolerance_m": ("num", "pos", False), "timeout_s": ("num", "pos", False)},
+    "goto": {
+        "position_ned_m": ("vec3", None, True),
+        "tolerance_m": ("num", "pos", False),
+        "timeout_s": ("num", "pos", False),
+        "speed_m_s": ("num", "pos", False),
+    },
+    "attitude_step": {"roll_deg": ("num", "angle", False), "pitch_deg": ("num", "angle", False), "yaw_deg": ("num", "angle", False)},
+    "attitude_ramp": {
+        "beta_deg": ("num", "angle", True),
+        "trigger_z_m": ("num", None, False),
+        "duration_s": ("num", "pos", False),
+        "yaw_deg": ("num", "angle", False),
+    },
+    "hold": {"seconds": ("num", "nonneg", True)},
+    "land": {"descent_speed_m_s": ("num", "pos", False), "timeout_s": ("num", "pos", False)},
+}
+
+_SECTION_FIELDS: dict[str, dict[str, tuple[str, str | None, bool]]] = {
+    "wind": {
+        "velocity_ned_m_s": ("vec3", None, False),
+        "gust_std_m_s": ("num", "nonneg", False),
+        "gust_tau_s": ("num", "pos", False),
+        "seed": ("int", "nonneg", False),
+    },
+    "rates": {"physics_hz": ("num", "pos", False), "control_hz": ("num", "pos", False), "record_hz": ("num", "pos", False)},
+    "verdict": {"attitude_tol_deg": ("num", "pos", False), "position_tol_m": ("num", "pos", False), "settle_s": ("num", "nonneg", False)},
+}
+_SECTION_TYPES = {"wind": Wind, "rates": Rates, "verdict": VerdictRule}
+_TOP = {"name", "description", "vehicle", "seed", "duration_limit_s", "wind", "rates", "verdict", "steps"}
+
+
+def _value(where: str, key: str, value: Any, typ: str, check: str | None) -> Any:
+    loc = f"{where}{key} = {value!r}"
+    if typ == "str":
+        if not isinstance(value, str) or not value:
+            raise ConfigError(f"{loc}: expected a non-empty string")
+        return value
+    if typ == "int":
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{loc}: expected an integer")
+        if check == "nonneg" and value < 0:
+            raise ConfigError(f"{loc}: must be >= 0")
+        return value
+    if typ == "vec3":
+        if not isinstance(value, list) or len(value) != 3:
+            raise ConfigError(f"{loc}: expected a list of 3 numbers")
+        return tuple(_value(where, f"{key}[{i}]", v, "num", check) for i, v in enumerate(value))
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ConfigError(f"{loc}: expected a number")
+    v = float(value)
+    if not math.isfinite(v):
+        raise ConfigError(f"{loc}: must be finite")
+    if check == "pos" and v <= 0:
+        raise ConfigError(f"{loc}: must be > 0")
+    if check == "nonneg" and v < 0:
+        raise ConfigError(f"{loc}: must be >= 0")
+    if check == "angle" and abs(v) > 180.0:
+        raise ConfigError(f"{loc}: must be within [-180, 180] deg")
+    return v
+
+
+def _table(where: str, table: Any, spec: dict[str, tuple[str, str | None, bool]], ignore: tuple[str, ...] = ()) -> dict:
+    if not isinstance(table, dict):
+        raise ConfigError(f"{where.rstrip(': ')}: expected a table, got {table!r}")
+    out = {}
+    for key, val in table.items():
+        if key in ignore:
+            continue
+        if key not in spec:
+            raise ConfigError(f"{where}{key} = {val!r}: unknown field (known: {', '.join(spec)})")
+        typ, check, _ = spec[key]
+        out[key] = _value(where, key, val, typ, check)
+    for key, (_, _, required) in spec.items():
+        if required and key not in table:
+            raise ConfigError(f"{where}{key} is missing")
+    return out
+
+
+def _step(src: str, i: int, raw: Any) -> Step:
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{src}: steps[{i}]: expected a table ([[steps]]), got {raw!r}")
+    kind = raw.get("kind")
+    if kind is None:
+        raise ConfigError(f"{src}: steps[{i}]: kind is missing (one of {', '.join(_STEP_TYPES)})")
+    if kind not in _STEP_TYPES:
+        raise ConfigError(f"{src}: steps[{i}]: kind = {kind!r}: unknown step kind (one of {', '.join(_STEP_TYPES)})")
+    where = f"{src}: steps[{i}] ({kind}): "
+    kw = _table(where, raw, _FIELDS[kind], ignore=("kind",))
+    return _STEP_TYPES[kind](**kw)
+
+
+def mission_from_dict(data: dict, source: str = "<dict>", base_dir: Path | None = None, vehicle: VehicleConfig | None = None) -> Mission:
+    """Build and validate a :class:`Mission` from a parsed TOML table."""
+    src = source
+    for key in data:
+        if key not in _TOP:
+            raise ConfigError(f"{src}: {key} = {data[key]!r}: unknown key (known: {', '.join(sorted(_TOP))})")
+    name = _value(f"{src}: ", "name", data.get("name", Path(src).stem), "str", None)
+    desc = data.get("description", "")
+    if not isinstance(desc, str):
+        raise ConfigError(f"{src}: description = {desc!r}: expected a string")
+    if "vehicle" not in data:
+        raise ConfigError(f"{src}: vehicle is missing (path of a vehicle config, relative to the mission file)")
+    vpath = _value(f"{src}: ", "vehicle", data["vehicle"], "str", None)
+    if vehicle is None:
+        p = Path(vpath)
+        if not p.is_absolute():
+            p = (base_dir or Path(".")) / p
+        try:
+            vehicle = load_vehicle(p)
+        except ConfigError as e:
+            raise ConfigError(f"{src}: vehicle = {vpath!r}: {e}") from None
+    seed = _value(f"{src}: ", "seed", data.get("seed", 0), "int", "nonneg")
+    dur = _value(f"{src}: ", "duration_limit_s", data.get("duration_limit_s", 600.0), "num", "pos")
+    sections = {}
+    for sec, cls in _SECTION_TYPES.items():
+        if sec in data:
+            kw = _table(f"{src}: {sec}.", data[sec], _SECTION_FIELDS[sec])
+            sections[sec] = cls(**kw)
+        else:
+            sections[sec] = cls()
+    rates: Rates = sections["rates"]
+    for key in ("physics_hz", "control_hz", "record_hz"):
+        r = getattr(rates, key)
+        period = 1e6 / r
+        if abs(period - round(period)) > 1e-6 * period:
+            raise ConfigError(f"{src}: rates.{key} = {r!r}: not a whole number of microseconds")
+    pp, cp, rp = (round(1e6 / rates.physics_hz), round(1e6 / rates.control_hz), round(1e6 / rates.record_hz))
+    if cp % pp:
+        raise ConfigError(f"{src}: rates.control_hz = {rates.control_hz!r}: the control period must be a multiple of the physics period ({pp} us)")
+    if rp % cp:
+        raise ConfigError(f"{src}: rates.record_hz = {rates.record_hz!r}: the record period must be a multiple of the control period ({cp} us)")
+    raw_steps = data.get("steps")
+    if raw_steps is None:
+        raise ConfigError(f"{src}: steps is missing (a list of [[steps]] tables)")
+    if not isinstance(raw_steps, list) or not raw_steps:
+        raise ConfigError(f"{src}: steps = {raw_steps!r}: expected a non-empty list of [[steps]] tables")
+    steps = tuple(_step(src, i, s) for i, s in enumerate(raw_steps))
+    return Mission(
+        name=name,
+        source=src,
+        vehicle_path=vpath,
+        vehicle=vehicle,
+        steps=steps,
+        seed=seed,
+        wind=sections["wind"],
+        rates=rates,
+        verdict=sections["verdict"],
+        duration_limit_s=dur,
+        description=desc,
+    )
+
+
+def load_mission(path: str | Path, seed: int | None = None) -> Mission:
+    """Read and validate a mission TOML file; ``seed`` overrides the file's."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"{p}: no such mission file") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{p}: is a directory, expected a mission file") from None
+    except OSError as e:
+        raise ConfigError(f"{p}: cannot read ({e.strerror})") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{p}: not valid TOML ({e})") from None
+    m = mission_from_dict(data, source=str(p), base_dir=p.parent)
+    if seed is not None:
+        import dataclasses
+
+        m = dataclasses.replace(m, seed=int(seed))
+    return m
