@@ -1,0 +1,201 @@
+"""SITL transport: the TCP server PX4's ``simulator_mavlink`` connects to (thin; the protocol
+is :class:`bridge.session.LockstepSession`).
+
+One peer at a time. When it goes away (EOF, reset, or a send that cannot complete within
+``send_timeout_s``) its session ends, and the next PX4 that connects gets a fresh session with
+fresh physics from ``make_physics(peer_index)`` -- the vehicle back at its initial state and sim
+time restarting from 0 (a new PX4 process takes its clock from the first HIL_SENSOR).
+A second PX4 connecting while one is active is refused (accepted and closed, logged once).
+"""
+
+from __future__ import annotations
+
+import select
+import socket
+import threading
+import time
+from typing import Callable
+
+from tiltsil.config import VehicleConfig
+
+from .faults import FaultLog, stderr_log
+from .session import LockstepSession, Outbox, SessionOptions
+
+DEFAULT_PORT = 4560
+
+
+class SitlServer:
+    def __init__(
+        self,
+        cfg: VehicleConfig,
+        make_physics: Callable[[int], tuple[object, object]],
+        *,
+        host: str = "127.0.0.1",
+        port: int = DEFAULT_PORT,
+        options: SessionOptions | None = None,
+        log: Callable[[str], None] | None = None,
+        status_every_s: float = 10.0,
+        send_timeout_s: float = 2.0,
+        max_peers: int | None = None,
+    ):
+        self.cfg = cfg
+        self.make_physics = make_physics
+        self.host = host
+        self.port = port
+        self.options = options or SessionOptions()
+        self.log = log or stderr_log
+        self.faults = FaultLog(self.log)
+        self.status_every_s = status_every_s
+        self.send_timeout_s = send_timeout_s
+        self.max_peers = max_peers
+        self.stop_event = threading.Event()
+        self.session: LockstepSession | None = None
+        self.sessions: list[dict] = []  # status of finished sessions
+        self.peers = 0
+        self.refused_peers = 0
+        self._listener: socket.socket | None = None
+        self._peer: socket.socket | None = None
+        self._last_status = time.monotonic()
+        self.ready = threading.Event()
+
+    # ------------------------------------------------------------------ lifecycle
+    def bind(self) -> int:
+        """Create the listening socket; returns the bound port (useful with port 0)."""
+        s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        s.bind((self.host, self.port))
+        s.listen(4)
+        s.setblocking(False)
+        self._listener = s
+        self.port = s.getsockname()[1]
+        self.log(f"tiltsil bridge: vehicle {self.cfg.name}; waiting for PX4 SITL on tcp://{self.host}:{self.port}")
+        self.ready.set()
+        return self.port
+
+    def stop(self) -> None:
+        self.stop_event.set()
+
+    def serve(self) -> None:
+        """Run until :meth:`stop` (or ``max_peers`` sessions have ended)."""
+        if self._listener is None:
+            self.bind()
+        try:
+            while not self.stop_event.is_set():
+                if self._peer is None:
+                    if self.max_peers is not None and self.peers >= self.max_peers:
+                        break
+                    r, _, _ = select.select([self._listener], [], [], 0.05)
+                    if r:
+                        self._accept()
+                    continue
+                self._serve_peer_once()
+        finally:
+            self._end_session("bridge stopping")
+            if self._listener is not None:
+                self._listener.close()
+                self._listener = None
+
+    # ------------------------------------------------------------------ internals
+    def _accept(self) -> None:
+        try:
+            conn, addr = self._listener.accept()
+        except (BlockingIOError, InterruptedError):
+            return
+        conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        conn.settimeout(self.send_timeout_s)
+        self.peers += 1
+        physics, sensors = self.make_physics(self.peers - 1)
+        self.session = LockstepSession(self.cfg, physics, sensors, self.options, self.faults, self.log)
+        self._peer = conn
+        self.log(f"tiltsil bridge: peer {self.peers} connected from {addr[0]}:{addr[1]} (fresh simulation, sim time 0)")
+        self._send(self.session.start(time.monotonic()))
+
+    def _refuse_extra(self) -> None:
+        try:
+            conn, addr = self._listener.accept()
+        except (BlockingIOError, InterruptedError):
+            return
+        self.refused_peers += 1
+        if self.refused_peers == 1:
+            self.log(f"tiltsil bridge: refused a second peer from {addr[0]}:{addr[1]} (one PX4 per bridge; use --instance)")
+        conn.close()
+
+    def _serve_peer_once(self) -> None:
+        sess = self.session
+        now = time.monotonic()
+        wait = min(0.05, sess.next_wakeup(now))
+        try:
+            r, _, _ = select.select([self._peer, self._listener], [], [], wait)
+        except (OSError, ValueError):
+            self._end_session("socket error")
+            return
+        if self._listener in r:
+            self._refuse_extra()
+        if self._peer in r:
+            try:
+                data = self._peer.recv(65536)
+            except (ConnectionError, OSError):
+                data = b""
+            if not data:
+                self._end_session("peer disconnected")
+                return
+            if not self._send(sess.receive(data, time.monotonic())):
+                return
+        if not self._send(sess.tick(time.monotonic())):
+            return
+        now = time.monotonic()
+        if now - self._last_status >= self.status_every_s:
+            self._last_status = now
+            st = sess.status()
+            self.log(
+                f"tiltsil bridge: {st['phase']}, sim t = {st['sim_time_us'] / 1e6:.1f} s, "
+                f"{st['steps']} steps, {st['timeouts']} timeouts"
+            )
+            self.faults.maybe_summarise()
+
+    def _send(self, out: Outbox) -> bool:
+        if not out.to_peer or self._peer is None:
+            return self._peer is not None
+        try:
+            self._peer.sendall(b"".join(out.to_peer))
+            return True
+        except (OSError, socket.timeout):
+            self._end_session("peer vanished (send failed)")
+            return False
+
+    def _end_session(self, why: str) -> None:
+        if self.session is not None:
+            self.session.close()
+            st = self.session.status()
+            st["peer"] = self.peers
+            st["ended"] = why
+            self.sessions.append(st)
+            self.log(
+                f"tiltsil bridge: peer {self.peers}: {why} after {st['steps']} steps "
+                f"(sim t = {st['sim_time_us'] / 1e6:.3f} s, {st['timeouts']} timeouts)"
+            )
+            self.session = None
+        if self._peer is not None:
+            try:
+                self._peer.close()
+            except OSError:
+                pass
+            self._peer = None
+
+    def status(self) -> dict:
+        sessions = list(self.sessions)
+        if self.session is not None:
+            cur = self.session.status()
+            cur["peer"] = self.peers
+            sessions.append(cur)
+        return {
+            "mode": "sitl",
+            "link": f"tcp://{self.host}:{self.port}",
+            "peers": self.peers,
+            "refused_peers": self.refused_peers,
+            "steps": sum(s["steps"] for s in sessions),
+            "timeouts": sum(s["timeouts"] for s in sessions),
+            "faults": self.faults.as_dict(),
+            "sim_time_us": sessions[-1]["sim_time_us"] if sessions else 0,
+            "sessions": sessions,
+        }
