@@ -103,6 +103,7 @@ class Commander:
         self._ob_last_step: int | None = None
         self.offboard_losses = 0
         self.home_set = False
+        self.last_setpoint: Setpoint | None = None
 
     # ------------------------------------------------------------------ helpers
     def _event(self, text: str) -> None:
@@ -259,6 +260,11 @@ class Commander:
 
     # ------------------------------------------------------------------ the step
     def step(self, t: int, est) -> Setpoint | None:
+        sp = self._step(t, est)
+        self.last_setpoint = sp
+        return sp
+
+    def _step(self, t: int, est) -> Setpoint | None:
         """Advance the state machine to sim time ``t``; the setpoint for the controller, or None
         (disarmed, or armed on the ground: motors idle)."""
         dt = us_to_s(max(0, t - self.time_us)) if self.time_us else 0.0

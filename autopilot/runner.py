@@ -1,0 +1,281 @@
+"""``Autopilot``: the built-in controller behind PX4's two faces.
+
+One thread, one ``select`` loop over the simulator TCP socket and the UDP endpoints:
+
+* GCS datagrams are handled as they arrive (every command ACKed at once, in or out of a step);
+* each HIL_SENSOR is one control step at its ``time_usec``: estimator -> commander -> the paper's
+  controller (``autopilot.controller.FullPoseController``) -> ``vehicle_model.actuator_map`` ->
+  exactly one HIL_ACTUATOR_CONTROLS, then the telemetry due at that sim time.
+
+Messages that arrive in the same read as a HIL_SENSOR are applied before it is answered (the
+bridge sends a step's HIL_SENSOR / HIL_GPS / HIL_STATE_QUATERNION together), so the state used is
+the one of the step being answered.
+"""
+
+from __future__ import annotations
+
+import selectors
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from tiltsil.clock import us_to_s
+from tiltsil.config import VehicleConfig
+from vehicle_model.actuator_map import control_from_motor_speed, control_from_tilt
+
+from .commander import Commander
+from .estimate import Estimator
+from .gcs_link import GcsLink
+from .params import ParamStore
+from .sim_link import SimLink, SimLinkClosed
+
+
+@dataclass
+class Ports:
+    instance: int = 0
+    sim_host: str = "127.0.0.1"
+    sim_port: int | None = None  # 4560 + i
+    bind_host: str = "127.0.0.1"
+    target_host: str = "127.0.0.1"
+    mavsdk_port: int | None = None  # remote, 14540 + i
+    mavsdk_local_port: int | None = None  # 14580 + i
+    qgc_port: int | None = 14550  # remote; 0 disables the GCS link
+    qgc_local_port: int | None = None  # 18570 + i
+
+    def resolved(self) -> "Ports":
+        i = self.instance
+        return Ports(
+            instance=i, sim_host=self.sim_host, sim_port=self.sim_port or 4560 + i, bind_host=self.bind_host,
+            target_host=self.target_host, mavsdk_port=self.mavsdk_port or 14540 + i,
+            mavsdk_local_port=self.mavsdk_local_port or 14580 + i, qgc_port=self.qgc_port,
+            qgc_local_port=self.qgc_local_port or 18570 + i,
+        )
+
+
+@dataclass
+class TracePoint:
+    time_us: int
+    position_ned: np.ndarray
+    velocity_ned: np.ndarray
+    quat: np.ndarray
+    mode: str
+    armed: bool
+
+
+@dataclass
+class RunStats:
+    sensor_steps: int = 0
+    answered: int = 0
+    control_steps: int = 0
+    sim_connected: bool = False
+    sim_disconnected: bool = False
+    first_time_us: int | None = None
+    last_time_us: int | None = None
+    non_monotonic: int = 0
+    errors: list[str] = field(default_factory=list)
+
+
+def _default_controller_factory(cfg: VehicleConfig):
+    from .controller import FullPoseController
+
+    return FullPoseController(cfg)
+
+
+class Autopilot:
+    def __init__(self, cfg: VehicleConfig, ports: Ports | None = None,
+                 controller_factory: Callable[[VehicleConfig], object] | None = None,
+                 speed_factor: float = 1.0, trace_every: int = 0, log: Callable[[str], None] | None = None):
+        self.cfg = cfg
+        self.ports = (ports or Ports()).resolved()
+        self.sysid = self.ports.instance + 1
+        self.params = ParamStore(cfg)
+        self.params.set("MAV_SYS_ID", self.sysid)
+        if speed_factor and speed_factor != 1.0:  # as PX4's rcS does for PX4_SIM_SPEED_FACTOR
+            self.params.set("COM_OF_LOSS_T", float(self.params["COM_OF_LOSS_T"]) * speed_factor)
+        self.estimator = Estimator()
+        self.commander = Commander(self.params)
+        self._controller_factory = controller_factory or _default_controller_factory
+        self.controller = None  # built when first needed (the allocator may be costly to set up)
+        self._gains_dirty = True
+        self.params.subscribe(self._on_param)
+        p = self.ports
+        eps = [("mavsdk", p.bind_host, p.mavsdk_local_port, p.target_host, p.mavsdk_port)]
+        if p.qgc_port:
+            eps.append(("qgc", p.bind_host, p.qgc_local_port, p.target_host, p.qgc_port))
+        self.gcs = GcsLink(self.commander, self.estimator, self.params, sysid=self.sysid, endpoints=eps)
+        self.sim = SimLink(p.sim_host, p.sim_port, sysid=self.sysid)
+        self.stats = RunStats()
+        self.trace: list[TracePoint] = []
+        self.trace_every = trace_every
+        self._stop = threading.Event()
+        self._was_flying = False
+        self._pending_sensor = None
+        self._log = log or (lambda s: None)
+        self._wake_r, self._wake_w = None, None
+
+    # ------------------------------------------------------------------ control
+    def stop(self) -> None:
+        """Ask :meth:`run` to return (thread-safe, signal-safe)."""
+        self._stop.set()
+        if self._wake_w is not None:
+            try:
+                self._wake_w.send(b"x")
+            except OSError:
+                pass
+
+    def _on_param(self, name: str, value) -> None:
+        if self.params.is_gain(name):
+            self._gains_dirty = True
+
+    # ------------------------------------------------------------------ the step
+    def _on_sensor(self, msg) -> None:
+        t = int(msg.time_usec)
+        st = self.stats
+        if st.last_time_us is not None and t <= st.last_time_us:
+            st.non_monotonic += 1
+        if st.first_time_us is None:
+            st.first_time_us = t
+        st.last_time_us = t
+        st.sensor_steps += 1
+        self.estimator.on_hil_sensor(msg)
+        self._control_step(t)
+
+    def _control_step(self, t: int) -> None:
+        cmd, est = self.commander, self.estimator
+        sp = cmd.step(t, est.state)
+        if cmd.flying and not self._was_flying:
+            if self._gains_dirty or self.controller is None:
+                self.controller = self._controller_factory(self.params.controller_config(self.cfg))
+                self._gains_dirty = False
+            self.controller.reset()
+        self._was_flying = cmd.flying
+        controls = np.zeros(16)
+        if cmd.armed and sp is not None and est.have_state:
+            from .controller import PoseSetpoint
+
+            out = self.controller.update(t, est.state, PoseSetpoint(sp.position_ned, sp.quat, sp.velocity_ned))
+            controls[0:4] = control_from_motor_speed(self.cfg, out.motor_speed_rad_s)
+            controls[4:8] = control_from_tilt(self.cfg, out.tilt_rad)
+            self.gcs.outputs.thrust_n = np.asarray(getattr(out.allocation, "thrust_n", self.cfg.kf * out.motor_speed_rad_s ** 2), float)
+            self.gcs.outputs.tilt_rad = np.asarray(out.tilt_rad, float)
+            self.stats.control_steps += 1
+        else:
+            self.gcs.outputs.thrust_n = np.zeros(4)
+            self.gcs.outputs.tilt_rad = np.zeros(4)
+        self.gcs.outputs.controls = controls
+        self.sim.send_actuators(t, controls, cmd.armed)
+        self.stats.answered += 1
+        self.gcs.tick(t)
+        if self.trace_every and est.have_state and self.stats.sensor_steps % self.trace_every == 0:
+            s = est.state
+            self.trace.append(TracePoint(t, s.position_ned.copy(), s.velocity_ned.copy(), s.quat.copy(),
+                                         cmd.mode_name, cmd.armed))
+
+    def _handle_sim_messages(self, msgs) -> None:
+        for m in msgs:
+            typ = m.get_type()
+            if typ == "HIL_SENSOR":
+                if self._pending_sensor is not None:
+                    self._on_sensor(self._pending_sensor)
+                self._pending_sensor = m
+            elif typ == "HIL_STATE_QUATERNION":
+                self.estimator.on_hil_state_quaternion(m, armed=self.commander.armed)
+            elif typ == "HIL_GPS":
+                self.estimator.on_hil_gps(m)
+            # HEARTBEAT etc. of the simulator: nothing to do (PX4 ignores them too)
+        if self._pending_sensor is not None:
+            m, self._pending_sensor = self._pending_sensor, None
+            self._on_sensor(m)
+
+    def prepare(self) -> None:
+        """Build the controller and run it once on a dummy state, so that numba compilation and
+        allocator set-up happen before the lockstep starts (not inside a step the bridge waits on)."""
+        if self.controller is not None and not self._gains_dirty:
+            return
+        from .controller import PoseSetpoint
+        from .estimate import StateEstimate
+
+        self.controller = self._controller_factory(self.params.controller_config(self.cfg))
+        self._gains_dirty = False
+        s = StateEstimate()
+        self.controller.update(0, s, PoseSetpoint(np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0])))
+        self.controller.reset()
+
+    # ------------------------------------------------------------------ main loop
+    def run(self) -> RunStats:
+        """Connect to the simulator and serve both faces until :meth:`stop` or the simulator closes."""
+        import socket
+
+        self._wake_r, self._wake_w = socket.socketpair()
+        self._wake_r.setblocking(False)
+        try:
+            def service_gcs():
+                self.gcs.poll()
+                self.gcs.keepalive()
+
+            self.prepare()
+            if not self.sim.connect(self._stop.is_set, on_wait=service_gcs, log=self._log):
+                return self.stats
+            self.stats.sim_connected = True
+            self.sim.send_hello(self.commander.armed)
+            sel = selectors.DefaultSelector()
+            sel.register(self.sim.sock, selectors.EVENT_READ, "sim")
+            for e in self.gcs.endpoints:
+                sel.register(e.sock, selectors.EVENT_READ, "gcs")
+            sel.register(self._wake_r, selectors.EVENT_READ, "wake")
+            while not self._stop.is_set():
+                events = sel.select(timeout=0.2)
+                for key, _ in events:
+                    if key.data == "sim":
+                        try:
+                            self._handle_sim_messages(self.sim.read())
+                        except SimLinkClosed as e:
+                            self._log(f"simulator link closed: {e}")
+                            self.stats.sim_disconnected = True
+                            return self.stats
+                    elif key.data == "gcs":
+                        self.gcs.poll()
+                    else:
+                        try:
+                            self._wake_r.recv(64)
+                        except OSError:
+                            pass
+                self.gcs.keepalive()
+            return self.stats
+        finally:
+            self.sim.close()
+            self.gcs.close()
+            for s in (self._wake_r, self._wake_w):
+                if s is not None:
+                    s.close()
+            self._wake_r = self._wake_w = None
+
+    def start_thread(self) -> threading.Thread:
+        th = threading.Thread(target=self.run, name="tiltsil-autopilot", daemon=True)
+        th.start()
+        return th
+
+    def status(self) -> dict:
+        st = self.stats
+        est = self.estimator
+        s = est.state
+        d = {
+            "instance": self.ports.instance,
+            "sysid": self.sysid,
+            "sim_port": self.ports.sim_port,
+            "sim_connected": st.sim_connected,
+            "sim_disconnected": st.sim_disconnected,
+            "sensor_steps": st.sensor_steps,
+            "answered_steps": st.answered,
+            "unanswered_steps": st.sensor_steps - st.answered,
+            "control_steps": st.control_steps,
+            "non_monotonic_sensor_times": st.non_monotonic,
+            "sim_time_s": us_to_s(st.last_time_us) if st.last_time_us is not None else None,
+            "position_ned_m": [round(float(x), 4) for x in s.position_ned] if est.have_state else None,
+            "commands_received": {str(k): v for k, v in sorted(self.gcs.commands_rx.items())},
+        }
+        d.update(self.commander.status())
+        return d
