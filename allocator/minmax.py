@@ -325,3 +325,152 @@ def solve_max_batch(P, Q, A, B, C, cone, coarse_iters=10):
     for m in prange(s):
         t[m], km[m], a[m], b[m], bind[m] = _golden_max(P[m], Q[m], A, B, C, cone, coarse_iters)
     return t, km, a, b, bind
+
+
+@njit(cache=True)
+def _pq(wrench, m_pinv):
+    f0 = m_pinv @ wrench
+    return f0, f0[0::2].copy(), f0[1::2].copy()
+
+
+@njit(cache=True)
+def _f_ok(f, fmax, cone):
+    """Does f meet the thrust limit and the tilt limits (with a 1e-9 relative slack)?"""
+    tol = 1e-9 * fmax
+    for i in range(f.shape[0] // 2):
+        fh = f[2 * i]
+        fv = f[2 * i + 1]
+        if math.sqrt(fh * fh + fv * fv) > fmax + tol:
+            return False
+        if not math.isnan(cone):
+            if fv < -tol:
+                return False
+            if math.isfinite(cone) and abs(fh) > cone * fv + tol:
+                return False
+    return True
+
+
+@njit(cache=True)
+def _t_of(wrench, m_pinv, A, B, C, cone):
+    _, P, Q = _pq(wrench, m_pinv)
+    t, _, _, _ = solve_one(P, Q, A, B, C, cone)
+    return t
+
+
+@njit(cache=True)
+def _largest_scale(base, target, m_pinv, A, B, C, cone, fmax):
+    """Largest s in [0, 1] with base + s (target - base) feasible (base assumed feasible).
+    T* is convex along the segment, so its sub-level set is an interval: bisection is exact."""
+    lo, hi = 0.0, 1.0
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        if _t_of(base + mid * (target - base), m_pinv, A, B, C, cone) <= fmax:
+            lo = mid
+        else:
+            hi = mid
+    return lo
+
+
+@njit(cache=True)
+def _saturate(wrench, keep, m_pinv, A, B, C, cone, fmax):
+    """The feasible wrench of the saturation priority chain and its scale s (see runtime)."""
+    if _t_of(keep, m_pinv, A, B, C, cone) <= fmax:
+        s = _largest_scale(keep, wrench, m_pinv, A, B, C, cone, fmax)
+        return keep + s * (wrench - keep), s
+    zero = np.zeros(6)
+    force_only = wrench.copy()
+    force_only[3:] = 0.0
+    for target in (keep, wrench, force_only):
+        s = _largest_scale(zero, target, m_pinv, A, B, C, cone, fmax)
+        if s > 1e-6:  # (tiny s pass only through the feasibility tolerance)
+            return s * target, 0.0
+    return zero, -1.0  # signal: no scaled wrench is feasible, use least squares
+
+
+@njit(cache=True)
+def _project_rotor(fh, fv, fmax, cone):
+    """Euclidean projection of one rotor's (f_h, f_v) onto its feasible set: the disc of radius
+    F_max, intersected with f_v >= 0 (cone = inf) or with the sector |f_h| <= cone f_v."""
+    if not math.isnan(cone):
+        if math.isinf(cone):
+            if fv < 0.0:
+                return min(max(fh, -fmax), fmax), 0.0
+        else:
+            if abs(fh) > cone * fv:  # outside the sector: project on the nearer edge ray
+                nrm = math.sqrt(1.0 + cone * cone)
+                eh = (cone / nrm) if fh >= 0.0 else (-cone / nrm)
+                ev = 1.0 / nrm
+                t = max(0.0, fh * eh + fv * ev)
+                t = min(t, fmax)
+                return t * eh, t * ev
+    r = math.sqrt(fh * fh + fv * fv)
+    if r > fmax:
+        return fh * fmax / r, fv * fmax / r
+    return fh, fv
+
+
+@njit(cache=True)
+def least_squares_allocation(wrench, weights, m, lipschitz, fmax, cone, f_init, iters):
+    """argmin_f ||diag(weights) (M f - wrench)||^2 over the per-rotor feasible sets, by
+    accelerated projected gradient (FISTA) with a fixed iteration count from ``f_init``.
+    The last-resort allocation when no scaled version of the wrench is feasible."""
+    w2 = weights * weights
+    x = f_init.copy()
+    for i in range(4):
+        x[2 * i], x[2 * i + 1] = _project_rotor(x[2 * i], x[2 * i + 1], fmax, cone)
+    y = x.copy()
+    tk = 1.0
+    step = 1.0 / lipschitz
+    for _ in range(iters):
+        r = (m @ y - wrench) * w2
+        g = m.T @ r
+        xn = y - step * g
+        for i in range(4):
+            xn[2 * i], xn[2 * i + 1] = _project_rotor(xn[2 * i], xn[2 * i + 1], fmax, cone)
+        tn = 0.5 * (1.0 + math.sqrt(1.0 + 4.0 * tk * tk))
+        y = xn + ((tk - 1.0) / tn) * (xn - x)
+        x = xn
+        tk = tn
+    return x
+
+
+@njit(cache=True)
+def allocate_kernel(wrench, keep, m_pinv, n_a, n_b, A, B, C, cone, fmax, m, weights, lipschitz):
+    """Run-time allocation of one wrench (see :mod:`allocator.runtime`).
+
+    Returns (f, mode, demand, scale): mode 0 = minimum-norm solution, 1 = redistributed in the
+    null space (min-max thrust direction) to meet the limits, 2 = saturated (the wrench was
+    reduced towards ``keep`` by ``scale``), 3 = saturated and no scaled wrench is feasible
+    (weighted least squares); demand = T*(wrench) / F_max."""
+    f0, P, Q = _pq(wrench, m_pinv)
+    if _f_ok(f0, fmax, cone):
+        # demand only matters when saturated; report the min-norm peak ratio here
+        peak = 0.0
+        for i in range(4):
+            peak = max(peak, math.hypot(f0[2 * i], f0[2 * i + 1]))
+        return f0, 0, peak / fmax, 1.0
+    t, a, b, _ = solve_one(P, Q, A, B, C, cone)
+    demand = t / fmax
+    scale = 1.0
+    mode = 1
+    w = wrench.copy()
+    if t > fmax:
+        mode = 2
+        w, scale = _saturate(wrench, keep, m_pinv, A, B, C, cone, fmax)
+        if scale < 0.0:
+            f = least_squares_allocation(wrench, weights, m, lipschitz, fmax, cone, f0, 300)
+            return f, 3, demand, 0.0
+        f0, P, Q = _pq(w, m_pinv)
+        if _f_ok(f0, fmax, cone):
+            return f0, mode, demand, scale
+        t, a, b, _ = solve_one(P, Q, A, B, C, cone)
+    fmm = f0 + a * n_a + b * n_b
+    # move from the min-norm solution towards the min-max one only as far as needed
+    lo, hi = 0.0, 1.0
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        if _f_ok(f0 + mid * (fmm - f0), fmax, cone):
+            hi = mid
+        else:
+            lo = mid
+    return f0 + hi * (fmm - f0), mode, demand, scale

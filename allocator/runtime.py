@@ -1,0 +1,109 @@
+"""Run-time control allocation: body wrench -> rotor thrusts, tilt angles and speeds.
+
+Called by the controller every control step. For a wrench w = [F_B; M_B] (body FRD, N, N m):
+
+1. f = M^+ w, the minimum-norm rotor force vector (eq. (9)), then (F_i, alpha_i) by eq. (15)
+   and rotor speeds omega_i = sqrt(F_i / k_f) by eq. (1). If every F_i <= F_max and every tilt
+   is within range, that is the answer (``mode == "min_norm"``).
+2. Otherwise the null space of M is used (the vehicle is over-actuated: 8 inputs, 6 outputs):
+   the exact min-max-thrust solution of :mod:`allocator.minmax` gives T*(w), the least
+   achievable largest rotor thrust. If T*(w) <= F_max, f moves from the minimum-norm solution
+   towards the min-max one just far enough to meet every limit (``mode == "redistributed"``;
+   the wrench is produced exactly).
+3. If T*(w) > F_max no allocation can produce w: the wrench is *saturated* (``mode ==
+   "saturated"``). Priority (documented, configurable per call): the ``keep`` wrench (default
+   [0, 0, 0, M_B]: keep the moment, give up force) is kept and the rest is scaled,
+   w' = keep + s (w - keep) with the largest s in [0, 1] that is feasible (T* is convex in s,
+   so bisection is exact). If ``keep`` itself is infeasible (e.g. a pure moment with
+   upward-only thrust), the first of keep, w, [F_B; 0] that is feasible at some scale is scaled
+   from zero (``scale`` is then reported as 0). The controller passes keep = [gravity compensation; M_B] so the vehicle gives up lateral
+   manoeuvre before it gives up attitude or altitude. ``demand_ratio = T*(w) / F_max`` says by
+   how much the request exceeded the vehicle (> 1 when saturated).
+
+Cost: ~10 us per call unsaturated (numba kernel), ~0.1-0.3 ms when the null space or the
+saturation search is needed (benchmarks/envelope.py prints the figures).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from tiltsil.config import VehicleConfig
+from vehicle_model.rotor_geometry import body_wrench
+
+from .feasibility import model_for
+from .minmax import allocate_kernel
+
+MODES = ("min_norm", "redistributed", "saturated", "least_squares")
+
+#: Weights of the least-squares fallback on [F_B (1/N); M_B (1/(N m))]: a moment error of
+#: 0.1 N m costs as much as a force error of 1 N (moment first, as the scaling priority).
+LSQ_WEIGHTS = np.array([1.0, 1.0, 1.0, 10.0, 10.0, 10.0])
+
+
+@dataclass(frozen=True)
+class Allocation:
+    """One allocation; arrays are (4,) per rotor unless stated."""
+
+    f: np.ndarray  # (8,) eq. (8) ordering, N
+    thrust_n: np.ndarray  # F_i
+    tilt_rad: np.ndarray  # alpha_i in (-pi, pi]
+    rotor_speed_rad_s: np.ndarray  # omega_i = sqrt(F_i / k_f)
+    requested_wrench: np.ndarray  # (6,)
+    achieved_wrench: np.ndarray  # (6,) = M f
+    mode: str  # one of MODES
+    demand_ratio: float  # T*(requested) / F_max (min-norm peak / F_max when mode == min_norm)
+    scale: float  # s of the saturation priority (1 unless saturated)
+    thrust_ratio: np.ndarray  # F_i / F_max
+
+    @property
+    def saturated(self) -> bool:
+        return self.mode in ("saturated", "least_squares")
+
+
+class Allocator:
+    """Run-time allocator of one vehicle (state-free; safe to share)."""
+
+    def __init__(self, cfg: VehicleConfig):
+        self.cfg = cfg
+        self.model = model_for(cfg)
+        m = self.model
+        wm = LSQ_WEIGHTS[:, None] * m.M
+        lipschitz = float(np.linalg.eigvalsh(wm.T @ wm).max())
+        self._args = (m.M_pinv, m.n_a, m.n_b, m.coeff_A, m.coeff_B, m.coeff_C, m.tilt_cone, m.max_thrust_n,
+                      np.ascontiguousarray(m.M), LSQ_WEIGHTS, lipschitz)
+        self._kf = cfg.kf
+        self._fmax = m.max_thrust_n
+
+    def allocate(self, wrench_frd: np.ndarray, keep: np.ndarray | None = None) -> Allocation:
+        """Allocate body wrench [F_B (N); M_B (N m)] (6,), FRD. ``keep``: the part of the wrench
+        to preserve when saturated (default: the moment)."""
+        w = np.asarray(wrench_frd, dtype=float)
+        if w.shape != (6,) or not np.all(np.isfinite(w)):
+            raise ValueError(f"wrench must be 6 finite numbers, got {w!r}")
+        if keep is None:
+            keep = np.concatenate([np.zeros(3), w[3:]])
+        else:
+            keep = np.asarray(keep, dtype=float)
+        f, mode, demand, scale = allocate_kernel(w, keep, *self._args)
+        fh, fv = f[0::2], f[1::2]
+        thrust = np.hypot(fh, fv)
+        tilt = np.arctan2(fh, fv)
+        return Allocation(
+            f=f,
+            thrust_n=thrust,
+            tilt_rad=tilt,
+            rotor_speed_rad_s=np.sqrt(thrust / self._kf),
+            requested_wrench=w,
+            achieved_wrench=self.model.M @ f,
+            mode=MODES[mode],
+            demand_ratio=float(demand),
+            scale=float(scale),
+            thrust_ratio=thrust / self._fmax,
+        )
+
+    def wrench_of(self, thrust_n: np.ndarray, tilt_rad: np.ndarray) -> np.ndarray:
+        """Wrench produced by given thrusts and tilts (the simulator's model)."""
+        return body_wrench(self.model.geom, thrust_n, tilt_rad)
