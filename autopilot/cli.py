@@ -26,7 +26,8 @@ def register(subparsers) -> None:
         ),
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    p.add_argument("--vehicle", "-c", default=str(_DEFAULT_VEHICLE), help="vehicle config TOML")
+    p.add_argument("--config", "--vehicle", "-c", dest="vehicle", metavar="VEHICLE.toml", default=str(_DEFAULT_VEHICLE),
+                   help="vehicle config TOML (the bridge's --config)")
     p.add_argument("--instance", "-i", type=int, default=0, help="PX4 instance i: sysid i+1, ports 4560+i, 14540+i, 14580+i, 18570+i")
     p.add_argument("--sim-host", default="127.0.0.1", help="simulator (bridge) host")
     p.add_argument("--sim-port", type=int, default=None, help="simulator TCP port [4560+i]")
