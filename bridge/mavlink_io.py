@@ -71,7 +71,7 @@ class Parser:
     def __init__(self):
         self.mav = mavlink2.MAVLink(None)
         self.mav.robust_parsing = True
-        self._fold_garbage = False
+        self._fold_budget = 0  # bytes of a re-scanned bad frame whose faults are already counted
 
     def _rescan(self, data: bytes) -> None:
         """Put ``data`` back in front of the unparsed remainder."""
@@ -138,31 +138,35 @@ class Parser:
                     mav.buf_index = 0
                     mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
                     self._rescan(held[1:])
-                    self._fold_garbage = True
+                    self._fold_budget = 0
                     continue
                 return out
             if isinstance(m, mavlink2.MAVLink_bad_data):
                 raw = bytes(m.data)
                 kind = _classify(m.reason)
-                if kind == "garbage" and self._fold_garbage:
-                    # the rest of a bad frame we already reported, re-scanned: not a new fault
-                    self._fold_garbage = False
+                if self._fold_budget > 0:
+                    # the re-scanned rest of a bad frame we already reported (its bytes, or a
+                    # phantom frame starting at a magic byte inside it): not a new fault
+                    self._fold_budget -= max(1, len(raw))
                     continue
                 if kind != "garbage" and len(raw) > 1:
                     if kind == "bad_crc" and self._valid_frame_inside(raw):
                         kind = "truncated_frame"
                     out.append(BadFrame(kind, m.reason, len(raw)))
                     self._rescan(raw[1:])
-                    self._fold_garbage = True
+                    self._fold_budget = len(raw) - 1
                 else:
                     out.append(BadFrame(kind, m.reason, len(raw)))
+                continue
+            if isinstance(m, mavlink2.MAVLink_unknown) and self._fold_budget > 0:
+                self._fold_budget -= len(m.get_msgbuf())
                 continue
             if isinstance(m, mavlink2.MAVLink_unknown):
                 mb = bytes(m.get_msgbuf())
                 mid = mb[7] | mb[8] << 8 | mb[9] << 16 if mb[:1] == b"\xfd" and len(mb) > 9 else mb[5] if len(mb) > 5 else -1
                 out.append(BadFrame("unknown_message", f"message id {mid}", len(mb)))
                 continue
-            self._fold_garbage = False
+            self._fold_budget = 0
             out.append(m)
 
     def pending_bytes(self) -> int:

@@ -69,11 +69,15 @@ def hil_sensor(enc: Encoder, time_us: int, sample) -> tuple[bytes, int]:
 
 def hil_gps(enc: Encoder, gps) -> bytes:
     vn, ve, vd = _f3(gps.vel_ned_cm_s)
-    ground = math.hypot(vn, ve)
-    if ground >= 10.0:  # cm/s
+    ground = getattr(gps, "vel_cm_s", None)
+    ground = math.hypot(vn, ve) if ground is None else float(ground)
+    cog = getattr(gps, "cog_cdeg", None)
+    if ground < 10.0:  # cm/s: course undefined when (nearly) at rest
+        cog = COG_UNKNOWN
+    elif cog is None:
         cog = _clamp_int((math.degrees(math.atan2(ve, vn)) % 360.0) * 100.0, 0, 35999)
     else:
-        cog = COG_UNKNOWN
+        cog = _clamp_int(cog, 0, 35999)
     msg = enc.mav.hil_gps_encode(
         int(gps.time_utc_us),
         int(gps.fix_type),

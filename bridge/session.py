@@ -41,10 +41,10 @@ from collections import Counter, deque
 from dataclasses import dataclass, field
 from typing import Callable
 
-import pymap3d
 from pymavlink.dialects.v20 import common as mavlink2
 
 from tiltsil.config import VehicleConfig
+from vehicle_model.geodesy import home_from_config, ned_to_geodetic
 
 from . import messages
 from .actuators import LOCKSTEP_FLAG, ActuatorCommand, BadControls, decode_controls, idle_command
@@ -107,6 +107,7 @@ class LockstepSession:
         self.log = log or stderr_log
         self.faults = faults or FaultLog(self.log)
         self.enc = Encoder()
+        self._home = home_from_config(cfg)
         self.parser = Parser()
         self.gcs_parser = Parser()
         self.phase = self.HITL_WAIT if self.opt.hitl else self.FREE_RUN
@@ -154,11 +155,7 @@ class LockstepSession:
         return self.opt.speed_factor if self.opt.speed_factor > 0 else 1.0
 
     def _geodetic(self, pos_ned):
-        env = self.cfg.environment
-        lat, lon, alt = pymap3d.ned2geodetic(
-            float(pos_ned[0]), float(pos_ned[1]), float(pos_ned[2]), env.home_lat_deg, env.home_lon_deg, env.home_alt_m
-        )
-        return float(lat), float(lon), float(alt)
+        return ned_to_geodetic(self._home, pos_ned)
 
     def _step(self) -> list[bytes]:
         """Advance exactly one interval with the current command; return the frames to send."""
