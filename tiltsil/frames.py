@@ -6,7 +6,8 @@
   into the world: ``v_ned = R(q) @ v_frd``; this is the PX4/MAVLink convention
   (``HIL_STATE_QUATERNION.attitude_quaternion``, ``ATTITUDE_QUATERNION``).
 * Euler angles are the ZYX sequence of the paper's eq. (2): yaw psi, then pitch theta, then
-  roll phi; ``R(q) == R_z(psi) R_y(theta) R_x(phi)``.
+  roll phi; ``R(q) == R_z(psi) R_y(theta) R_x(phi)``. (Eq. (2) as printed has a typo in its
+  (1,3) entry: ``s_theta s_psi`` must read ``s_phi s_psi``; tests/test_frames.py shows it.)
 
 Every conversion lives here and is tested round-trip (tests/test_frames.py). Functions are
 ``numba``-compiled so the simulator's compiled kernels can call the very same code.
