@@ -10,9 +10,9 @@ import pytest
 from tiltsil.config import load_vehicle
 from tiltsil.frames import euler_to_quat, quat_to_dcm
 from vehicle_model import dynamics as dyn
-from vehicle_model.rotor_geometry import geometry_from_config, rotor_wrenches, thrust_directions
+from vehicle_model.rotor_geometry import body_wrench, geometry_from_config, rotor_wrenches, thrust_directions
 from vehicle_model.simulator import Simulator
-from vehicle_model.state import OMEGA, POS, QUAT, ROTOR, TILT, VEL
+from vehicle_model.state import OMEGA, QUAT, VEL, make_state_vector
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
@@ -44,22 +44,43 @@ def hover_speed(cfg):
 
 # ------------------------------------------------------------------ rotor model
 def test_compiled_rotor_wrench_equals_rotor_geometry(cfg):
+    # the physics kernel's force/moment must be rotor_geometry's, to 1e-12
     geom = geometry_from_config(cfg)
-    p, J, Jinv, pos, tdir, kappa, spin = dyn.pack_params(cfg, geom)
+    p = dyn.pack_params(cfg, geom)
     rng = np.random.default_rng(3)
-    for _ in range(200):
+    u = np.zeros(dyn.NU)
+    for k in range(200):
         omega = rng.uniform(0.0, cfg.rotor.max_speed_rad_s, 4)
         alpha = rng.uniform(-math.pi, math.pi, 4)
-        thrust = cfg.kf * omega**2
-        f_ref, m_ref = rotor_wrenches(geom, thrust, alpha)
-        f, m = dyn.rotor_wrench(thrust, alpha, pos, tdir, kappa)
-        np.testing.assert_allclose(f, f_ref, rtol=0, atol=1e-12)
-        np.testing.assert_allclose(m, m_ref, rtol=0, atol=1e-12)
-        fb, mb, h = dyn.rotor_sums(omega, alpha, cfg.kf, cfg.rotor.inertia_kg_m2, pos, tdir, kappa, spin)
-        np.testing.assert_allclose(fb, f_ref.sum(0), rtol=0, atol=1e-12)
-        np.testing.assert_allclose(mb, m_ref.sum(0), rtol=0, atol=1e-12)
-        h_ref = (cfg.rotor.inertia_kg_m2 * omega * geom.spin)[:, None] * thrust_directions(geom, alpha)
-        np.testing.assert_allclose(h, h_ref.sum(0), rtol=0, atol=1e-15)
+        q = rng.normal(size=4)
+        x = make_state_vector(quat=q, rotor_speed_rad_s=omega, tilt_rad=alpha)
+        ref = body_wrench(geom, cfg.kf * omega**2, alpha)
+        # zero body rate (no gyro), zero velocity and wind (no drag), no disturbance
+        fn, mb, r = dyn.loads(x, u, p)
+        np.testing.assert_allclose(r.T @ fn, ref[:3], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(mb, ref[3:], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(r, quat_to_dcm(x[QUAT]), rtol=0, atol=0)
+        if k == 0:  # the per-rotor model too (sum over rotors of rotor_wrenches)
+            f_ref, m_ref = rotor_wrenches(geom, cfg.kf * omega**2, alpha)
+            np.testing.assert_allclose(mb, m_ref.sum(0), atol=1e-12)
+
+
+def test_gyro_momentum_uses_rotor_geometry_axes(cfg):
+    # H = sum I_r omega_i spin_i a_i with a_i from rotor_geometry.thrust_directions
+    geom = geometry_from_config(cfg)
+    p = dyn.pack_params(cfg, geom)
+    rng = np.random.default_rng(4)
+    u = np.zeros(dyn.NU)
+    for _ in range(50):
+        omega = rng.uniform(0.0, cfg.rotor.max_speed_rad_s, 4)
+        alpha = rng.uniform(-math.pi, math.pi, 4)
+        wb = rng.normal(size=3)
+        h = ((cfg.rotor.inertia_kg_m2 * omega * geom.spin)[:, None] * thrust_directions(geom, alpha)).sum(0)
+        x0 = make_state_vector(rotor_speed_rad_s=omega, tilt_rad=alpha)
+        x1 = make_state_vector(omega_frd=wb, rotor_speed_rad_s=omega, tilt_rad=alpha)
+        m0 = dyn.loads(x0, u, p)[1]
+        m1 = dyn.loads(x1, u, p)[1]
+        np.testing.assert_allclose(m1 - m0, -np.cross(wb, h), atol=1e-13)
 
 
 def test_hover_speed_is_half_max_for_paper_vehicle(cfg):

@@ -84,7 +84,9 @@ def test_simulator_samples_wind_model(cfg):
     g = GustWind(gust_ned=(0, 3, 0), start_us=0, duration_us=1_000_000)
     sim = Simulator(cfg, wind=g)
     sim.advance(500_000)
-    np.testing.assert_allclose(sim.wind_ned, [0, 3, 0], atol=1e-12)
+    # zero-order hold: the wind in force is the one sampled at the start of the last 4 ms
+    np.testing.assert_array_equal(sim.wind_ned, g.velocity_ned(496_000))
+    assert sim.wind_ned[1] == pytest.approx(3.0, abs=1e-3)
     assert sim.state.on_ground  # a 3 m/s gust does not move a vehicle resting on the ground
 
 

@@ -14,8 +14,8 @@ Equations (NED world, FRD body, R = R(q) body -> world, eq. (3)):
     alpha_i' = clip(wrap(alpha_cmd,i - alpha_i) / tau_s, +-rate)      servo lag + slew limit
 
 * F_B, M_B: sum over rotors of F_i a_i(alpha_i) and p_i x F_i a_i + kappa_i F_i a_i with
-  F_i = k_f omega_i^2 from the ACTUAL rotor speed and tilt (:func:`rotor_wrench` is the
-  compiled twin of :func:`vehicle_model.rotor_geometry.rotor_wrenches`, tested equal to 1e-12).
+  F_i = k_f omega_i^2 from the ACTUAL rotor speed and tilt (:func:`loads` is the compiled
+  twin of :func:`vehicle_model.rotor_geometry.body_wrench`, tested equal to 1e-12).
 * d_f [N], d_m [N m]: body-frame disturbances of eq. (3). The paper writes ``R d_f`` next to
   ``F_B/m`` as an acceleration; here d_f is a force (N) and is divided by m.
 * F_d = -D_b v_b (eq. (4)) with v_b the AIR-relative velocity R^T (v - v_wind); rotated to NED
@@ -45,9 +45,10 @@ from .actuator_map import tilt_max_rad
 from .rotor_geometry import RotorGeometry
 from .state import I_OMEGA, I_POS, I_QUAT, I_ROTOR, I_TILT, I_VEL, NX
 
-# ---- scalar parameter vector p ----
+# ---- parameter vector p: scalars, then J, J^-1 (row-major 3x3), rotor geometry ----
 K_MASS, K_G, K_DLIN, K_DQUAD, K_IR, K_KF, K_TAU_M, K_WMAX, K_TAU_S, K_RATE_S, K_TILT_MAX, K_TILT_WRAP = range(12)
-NP = 12
+P_J, P_JINV, P_POS, P_TDIR, P_KAPPA, P_SPIN = 12, 21, 30, 42, 54, 58
+NP = 62
 # ---- input vector u (held constant over a call of simulate) ----
 U_CMD_W, U_CMD_T, U_WIND, U_DF, U_DM = 0, 4, 8, 11, 14
 NU = 17
@@ -55,8 +56,9 @@ NU = 17
 TWO_PI = 2.0 * math.pi
 
 
-def pack_params(cfg: VehicleConfig, geom: RotorGeometry):
-    """(p, J, Jinv, pos, tdir, kappa, spin): the kernels' parameters from the vehicle config."""
+def pack_params(cfg: VehicleConfig, geom: RotorGeometry) -> np.ndarray:
+    """The kernels' parameter vector p (NP,) from the vehicle config and rotor geometry (one
+    flat array: one argument to unbox per compiled call)."""
     a, env = cfg.airframe, cfg.environment
     p = np.zeros(NP)
     p[K_MASS] = a.mass_kg
@@ -72,24 +74,13 @@ def pack_params(cfg: VehicleConfig, geom: RotorGeometry):
     p[K_TILT_MAX] = tilt_max_rad(cfg)
     p[K_TILT_WRAP] = 0.0 if cfg.tilt_limited else 1.0
     J = np.diag(np.asarray(a.inertia_kg_m2, dtype=float))
-    return (
-        p,
-        J,
-        np.linalg.inv(J),
-        np.ascontiguousarray(geom.position, dtype=float),
-        np.ascontiguousarray(geom.tilt_dir, dtype=float),
-        np.ascontiguousarray(geom.kappa, dtype=float),
-        np.ascontiguousarray(geom.spin, dtype=float),
-    )
-
-
-@njit(cache=True)
-def _mv(a, v):
-    """3x3 matrix times 3-vector (explicit: avoids a BLAS call per product)."""
-    out = np.empty(3)
-    for i in range(3):
-        out[i] = a[i, 0] * v[0] + a[i, 1] * v[1] + a[i, 2] * v[2]
-    return out
+    p[P_J : P_J + 9] = J.reshape(-1)
+    p[P_JINV : P_JINV + 9] = np.linalg.inv(J).reshape(-1)
+    p[P_POS : P_POS + 12] = np.asarray(geom.position, dtype=float).reshape(-1)
+    p[P_TDIR : P_TDIR + 12] = np.asarray(geom.tilt_dir, dtype=float).reshape(-1)
+    p[P_KAPPA : P_KAPPA + 4] = geom.kappa
+    p[P_SPIN : P_SPIN + 4] = geom.spin
+    return p
 
 
 @njit(cache=True)
@@ -108,153 +99,149 @@ def wrap_pi(a):
 
 
 @njit(cache=True)
-def rotor_wrench(thrust, alpha, pos, tdir, kappa):
-    """Per-rotor body force and moment (4, 3) each [N, N m], FRD; the compiled twin of
-    ``rotor_geometry.rotor_wrenches``: a_i = s_alpha tilt_dir_i - c_alpha e_z, f_i = F_i a_i,
-    m_i = p_i x f_i + kappa_i f_i (eqs. (6), (7))."""
-    f = np.empty((4, 3))
-    m = np.empty((4, 3))
+def _loads_into(x, u, p, lo):
+    """Writes lo[0:3] = total non-gravitational force [N] in NED, lo[3:6] = total moment [N m]
+    in FRD (rotors + d_m + gyroscopic, without (J Omega) x Omega); returns R(q).
+
+    The rotor part is the compiled twin of ``rotor_geometry.rotor_wrenches`` summed over the
+    rotors (a_i = s_alpha tilt_dir_i - c_alpha e_z, f_i = F_i a_i, m_i = p_i x f_i +
+    kappa_i f_i, eqs. (6)-(7)), written scalar by scalar to avoid temporaries; tests check it
+    equal to ``rotor_geometry.body_wrench`` to 1e-12."""
+    r = quat_to_dcm(x[I_QUAT : I_QUAT + 4])
+    kf = p[K_KF]
+    ir = p[K_IR]
+    f0 = u[U_DF]
+    f1 = u[U_DF + 1]
+    f2 = u[U_DF + 2]
+    m0 = u[U_DM]
+    m1 = u[U_DM + 1]
+    m2 = u[U_DM + 2]
+    h0 = 0.0
+    h1 = 0.0
+    h2 = 0.0
     for i in range(4):
-        s = math.sin(alpha[i])
-        c = math.cos(alpha[i])
-        fx = thrust[i] * (s * tdir[i, 0])
-        fy = thrust[i] * (s * tdir[i, 1])
-        fz = thrust[i] * (s * tdir[i, 2] - c)
-        f[i, 0] = fx
-        f[i, 1] = fy
-        f[i, 2] = fz
-        m[i, 0] = pos[i, 1] * fz - pos[i, 2] * fy + kappa[i] * fx
-        m[i, 1] = pos[i, 2] * fx - pos[i, 0] * fz + kappa[i] * fy
-        m[i, 2] = pos[i, 0] * fy - pos[i, 1] * fx + kappa[i] * fz
-    return f, m
-
-
-@njit(cache=True)
-def rotor_momentum(omega, alpha, tdir, spin, i_r):
-    """Total rotor angular momentum sum_i I_r omega_i spin_i a_i(alpha_i) [N m s], FRD."""
-    h = np.zeros(3)
-    for i in range(4):
-        k = i_r * omega[i] * spin[i]
-        s = math.sin(alpha[i])
-        c = math.cos(alpha[i])
-        h[0] += k * s * tdir[i, 0]
-        h[1] += k * s * tdir[i, 1]
-        h[2] += k * (s * tdir[i, 2] - c)
-    return h
-
-
-@njit(cache=True)
-def rotor_sums(omega, alpha, kf, i_r, pos, tdir, kappa, spin):
-    """(F_B, M_B, H) [N, N m, N m s], FRD: the rotor wrench summed over rotors with
-    F_i = k_f omega_i^2 (same formula as :func:`rotor_wrench`, fused into one pass), and the
-    rotors' total angular momentum H = sum_i I_r omega_i spin_i a_i."""
-    fb = np.zeros(3)
-    mb = np.zeros(3)
-    h = np.zeros(3)
-    for i in range(4):
-        s = math.sin(alpha[i])
-        c = math.cos(alpha[i])
-        ax = s * tdir[i, 0]
-        ay = s * tdir[i, 1]
-        az = s * tdir[i, 2] - c
-        th = kf * omega[i] * omega[i]
+        s = math.sin(x[I_TILT + i])
+        c = math.cos(x[I_TILT + i])
+        t3 = P_TDIR + 3 * i
+        p3 = P_POS + 3 * i
+        ax = s * p[t3]
+        ay = s * p[t3 + 1]
+        az = s * p[t3 + 2] - c
+        kap = p[P_KAPPA + i]
+        w = x[I_ROTOR + i]
+        th = kf * w * w
         fx = th * ax
         fy = th * ay
         fz = th * az
-        fb[0] += fx
-        fb[1] += fy
-        fb[2] += fz
-        mb[0] += pos[i, 1] * fz - pos[i, 2] * fy + kappa[i] * fx
-        mb[1] += pos[i, 2] * fx - pos[i, 0] * fz + kappa[i] * fy
-        mb[2] += pos[i, 0] * fy - pos[i, 1] * fx + kappa[i] * fz
-        k = i_r * omega[i] * spin[i]
-        h[0] += k * ax
-        h[1] += k * ay
-        h[2] += k * az
-    return fb, mb, h
-
-
-@njit(cache=True)
-def loads(x, u, p, pos, tdir, kappa, spin):
-    """(f_ned, m_frd, r): total non-gravitational force [N] in NED, total moment [N m] in FRD
-    (rotors + d_m + gyroscopic, without the (J Omega) x Omega term), and R(q)."""
-    r = quat_to_dcm(x[I_QUAT : I_QUAT + 4])
-    fb, mb, h = rotor_sums(x[I_ROTOR : I_ROTOR + 4], x[I_TILT : I_TILT + 4], p[K_KF], p[K_IR], pos, tdir, kappa, spin)
-    for j in range(3):
-        fb[j] += u[U_DF + j]
-        mb[j] += u[U_DM + j]
+        f0 += fx
+        f1 += fy
+        f2 += fz
+        m0 += p[p3 + 1] * fz - p[p3 + 2] * fy + kap * fx
+        m1 += p[p3 + 2] * fx - p[p3] * fz + kap * fy
+        m2 += p[p3] * fy - p[p3 + 1] * fx + kap * fz
+        k = ir * w * p[P_SPIN + i]
+        h0 += k * ax
+        h1 += k * ay
+        h2 += k * az
     # gyroscopic torque -Omega x H
-    w0, w1, w2 = x[I_OMEGA], x[I_OMEGA + 1], x[I_OMEGA + 2]
-    mb[0] -= w1 * h[2] - w2 * h[1]
-    mb[1] -= w2 * h[0] - w0 * h[2]
-    mb[2] -= w0 * h[1] - w1 * h[0]
+    w0 = x[I_OMEGA]
+    w1 = x[I_OMEGA + 1]
+    w2 = x[I_OMEGA + 2]
+    lo[3] = m0 - (w1 * h2 - w2 * h1)
+    lo[4] = m1 - (w2 * h0 - w0 * h2)
+    lo[5] = m2 - (w0 * h1 - w1 * h0)
     # body force to NED, plus air-relative drag (eq. (4) and the quadratic wind/drag model)
-    fn = _mv(r, fb)
     vr0 = x[I_VEL] - u[U_WIND]
     vr1 = x[I_VEL + 1] - u[U_WIND + 1]
     vr2 = x[I_VEL + 2] - u[U_WIND + 2]
     k = p[K_DLIN] + p[K_DQUAD] * math.sqrt(vr0 * vr0 + vr1 * vr1 + vr2 * vr2)
-    fn[0] -= k * vr0
-    fn[1] -= k * vr1
-    fn[2] -= k * vr2
-    return fn, mb, r
+    lo[0] = r[0, 0] * f0 + r[0, 1] * f1 + r[0, 2] * f2 - k * vr0
+    lo[1] = r[1, 0] * f0 + r[1, 1] * f1 + r[1, 2] * f2 - k * vr1
+    lo[2] = r[2, 0] * f0 + r[2, 1] * f1 + r[2, 2] * f2 - k * vr2
+    return r
 
 
 @njit(cache=True)
-def derivative(x, u, p, J, Jinv, pos, tdir, kappa, spin, grounded):
-    """dx/dt (NX,). With ``grounded`` the rigid body is held by the ground (only the actuators
-    move); see :func:`simulate`."""
-    dx = np.zeros(NX)
-    if not grounded:
-        fn, mb, r = loads(x, u, p, pos, tdir, kappa, spin)
+def loads(x, u, p):
+    """(f_ned, m_frd, r): total non-gravitational force [N] in NED, total moment [N m] in FRD
+    (rotors + d_m + gyroscopic, without the (J Omega) x Omega term), and R(q)."""
+    lo = np.empty(6)
+    r = _loads_into(x, u, p, lo)
+    return lo[0:3].copy(), lo[3:6].copy(), r
+
+
+@njit(cache=True)
+def _derivative_into(x, u, p, grounded, lo, dx):
+    """dx/dt into ``dx`` (NX,); ``lo`` (6,) is scratch. With ``grounded`` the rigid body is held
+    by the ground (only the actuators move); see :func:`simulate`."""
+    if grounded:
+        for j in range(I_ROTOR):
+            dx[j] = 0.0
+    else:
+        _loads_into(x, u, p, lo)
         inv_m = 1.0 / p[K_MASS]
         for j in range(3):
             dx[I_POS + j] = x[I_VEL + j]
-            dx[I_VEL + j] = fn[j] * inv_m
+            dx[I_VEL + j] = lo[j] * inv_m
         dx[I_VEL + 2] += p[K_G]
         w = x[I_OMEGA : I_OMEGA + 3]
         dq = quat_derivative(x[I_QUAT : I_QUAT + 4], w)
         for j in range(4):
             dx[I_QUAT + j] = dq[j]
-        jw = _mv(J, w)
+        w0 = w[0]
+        w1 = w[1]
+        w2 = w[2]
+        jw0 = p[P_J] * w0 + p[P_J + 1] * w1 + p[P_J + 2] * w2
+        jw1 = p[P_J + 3] * w0 + p[P_J + 4] * w1 + p[P_J + 5] * w2
+        jw2 = p[P_J + 6] * w0 + p[P_J + 7] * w1 + p[P_J + 8] * w2
         # J Omega' = (J Omega) x Omega + M
-        tq = np.empty(3)
-        tq[0] = jw[1] * w[2] - jw[2] * w[1] + mb[0]
-        tq[1] = jw[2] * w[0] - jw[0] * w[2] + mb[1]
-        tq[2] = jw[0] * w[1] - jw[1] * w[0] + mb[2]
-        wd = _mv(Jinv, tq)
+        t0 = jw1 * w2 - jw2 * w1 + lo[3]
+        t1 = jw2 * w0 - jw0 * w2 + lo[4]
+        t2 = jw0 * w1 - jw1 * w0 + lo[5]
         for j in range(3):
-            dx[I_OMEGA + j] = wd[j]
+            dx[I_OMEGA + j] = p[P_JINV + 3 * j] * t0 + p[P_JINV + 3 * j + 1] * t1 + p[P_JINV + 3 * j + 2] * t2
     inv_tm = 1.0 / p[K_TAU_M]
     inv_ts = 1.0 / p[K_TAU_S]
     rate = p[K_RATE_S]
+    wrap = p[K_TILT_WRAP] > 0.5
     for i in range(4):
         dx[I_ROTOR + i] = (u[U_CMD_W + i] - x[I_ROTOR + i]) * inv_tm
         e = u[U_CMD_T + i] - x[I_TILT + i]
-        if p[K_TILT_WRAP] > 0.5:
+        if wrap:
             e = wrap_pi(e)
-        d = e * inv_ts
-        dx[I_TILT + i] = min(rate, max(-rate, d))
+        dx[I_TILT + i] = min(rate, max(-rate, e * inv_ts))
+
+
+@njit(cache=True)
+def derivative(x, u, p, grounded):
+    """dx/dt (NX,) as a new array (see :func:`_derivative_into`)."""
+    dx = np.empty(NX)
+    _derivative_into(x, u, p, grounded, np.empty(6), dx)
     return dx
 
 
 @njit(cache=True)
-def rk4_step(x, u, p, J, Jinv, pos, tdir, kappa, spin, dt, grounded):
-    """One classical RK4 step of length dt [s]; then q renormalised and actuators kept in
-    their ranges (rotor speed in [0, omega_max], tilt in [-alpha_max, alpha_max] or wrapped)."""
-    k1 = derivative(x, u, p, J, Jinv, pos, tdir, kappa, spin, grounded)
-    xt = np.empty(NX)
+def _rk4_into(x, u, p, dt, grounded, ws, xn):
+    """One classical RK4 step of length dt [s] from x into xn, ``ws`` (5, NX) scratch; then q
+    renormalised and actuators kept in their ranges (rotor speed in [0, omega_max], tilt in
+    [-alpha_max, alpha_max] or wrapped into (-pi, pi])."""
+    k1 = ws[0]
+    k2 = ws[1]
+    k3 = ws[2]
+    k4 = ws[3]
+    xt = ws[4]
+    lo = np.empty(6)
+    _derivative_into(x, u, p, grounded, lo, k1)
     h2 = 0.5 * dt
     for j in range(NX):
         xt[j] = x[j] + h2 * k1[j]
-    k2 = derivative(xt, u, p, J, Jinv, pos, tdir, kappa, spin, grounded)
+    _derivative_into(xt, u, p, grounded, lo, k2)
     for j in range(NX):
         xt[j] = x[j] + h2 * k2[j]
-    k3 = derivative(xt, u, p, J, Jinv, pos, tdir, kappa, spin, grounded)
+    _derivative_into(xt, u, p, grounded, lo, k3)
     for j in range(NX):
         xt[j] = x[j] + dt * k3[j]
-    k4 = derivative(xt, u, p, J, Jinv, pos, tdir, kappa, spin, grounded)
-    xn = np.empty(NX)
+    _derivative_into(xt, u, p, grounded, lo, k4)
     h6 = dt / 6.0
     for j in range(NX):
         xn[j] = x[j] + h6 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
@@ -270,22 +257,30 @@ def rk4_step(x, u, p, J, Jinv, pos, tdir, kappa, spin, dt, grounded):
             xn[I_TILT + i] = wrap_pi(xn[I_TILT + i])
         else:
             xn[I_TILT + i] = min(amax, max(-amax, xn[I_TILT + i]))
+
+
+@njit(cache=True)
+def rk4_step(x, u, p, dt, grounded):
+    """One RK4 step (see :func:`_rk4_into`), returning the new state."""
+    xn = np.empty(NX)
+    _rk4_into(x, u, p, dt, grounded, np.empty((5, NX)), xn)
     return xn
 
 
 @njit(cache=True)
-def specific_force(x, u, p, pos, tdir, kappa, spin, grounded):
+def specific_force(x, u, p, grounded):
     """Specific force (non-gravitational force / m) in FRD [m/s^2]: R^T f_ned / m in the air,
     R^T (-G) when held by the ground (the ground carries the weight)."""
     if grounded:
         r = quat_to_dcm(x[I_QUAT : I_QUAT + 4])
         return _mtv(r, np.array([0.0, 0.0, -p[K_G]]))
-    fn, mb, r = loads(x, u, p, pos, tdir, kappa, spin)
-    return _mtv(r, fn) / p[K_MASS]
+    lo = np.empty(6)
+    r = _loads_into(x, u, p, lo)
+    return _mtv(r, lo[0:3]) / p[K_MASS]
 
 
 @njit(cache=True)
-def simulate(x, u, p, J, Jinv, pos, tdir, kappa, spin, dt, n, ground, grounded):
+def simulate(x, u, p, dt, n, ground, grounded):
     """Advance ``x`` in place by ``n`` RK4 steps of ``dt`` [s] with inputs ``u`` held.
 
     Ground contact (flat ground at z = 0, NED) when ``ground``: a latched constraint.
@@ -301,12 +296,15 @@ def simulate(x, u, p, J, Jinv, pos, tdir, kappa, spin, dt, n, ground, grounded):
     out = np.zeros(5)
     td = -1.0
     weight = p[K_MASS] * p[K_G]
+    ws = np.empty((5, NX))
+    xn = np.empty(NX)
+    lo = np.empty(6)
     for _ in range(n):
         if ground and grounded:
-            fn, mb, r = loads(x, u, p, pos, tdir, kappa, spin)
-            if fn[2] + weight < 0.0:
+            _loads_into(x, u, p, lo)
+            if lo[2] + weight < 0.0:
                 grounded = False
-        xn = rk4_step(x, u, p, J, Jinv, pos, tdir, kappa, spin, dt, grounded)
+        _rk4_into(x, u, p, dt, grounded, ws, xn)
         if ground and (not grounded) and xn[I_POS + 2] > 0.0:
             speed = math.sqrt(xn[I_VEL] ** 2 + xn[I_VEL + 1] ** 2 + xn[I_VEL + 2] ** 2)
             td = max(td, speed)
@@ -321,7 +319,7 @@ def simulate(x, u, p, J, Jinv, pos, tdir, kappa, spin, dt, n, ground, grounded):
             grounded = True
         for j in range(NX):
             x[j] = xn[j]
-    sf = specific_force(x, u, p, pos, tdir, kappa, spin, grounded)
+    sf = specific_force(x, u, p, grounded)
     out[0] = 1.0 if grounded else 0.0
     out[1] = sf[0]
     out[2] = sf[1]

@@ -12,7 +12,8 @@ Models (defaults of ``cfg.sensors`` are Gazebo-classic's, PX4-SITL_gazebo-classi
   and cached; the flight area is small) rotated into the body, + white noise
   (density * sqrt(rate)).
 * Barometer (``baro_rate_hz``): ISA troposphere (T0 288.15 K, lapse 0.0065 K/m, p0 101325 Pa,
-  exponent 5.256) at the true MSL altitude; abs_pressure [hPa] with ``baro_noise_pa`` white
+  exponent 5.256) at the MSL altitude home_alt - z (height along home's vertical; it differs
+  from the GPS's ellipsoidal height by d^2/(2 R), 8 cm at d = 1 km, and costs no pymap3d call); abs_pressure [hPa] with ``baro_noise_pa`` white
   noise, pressure_alt [m] carrying the same noise (Gazebo: alt - noise/(g rho)), temperature [degC].
 * GPS (``gps_rate_hz``): measurements of the state ``gps_delay_s`` in the past (a FIFO of the
   true states seen by :meth:`SensorSuite.sample`), white noise per axis with the configured
@@ -128,8 +129,12 @@ class SensorSuite:
         dt = 1.0 / s.imu_rate_hz
         self._gphi = math.exp(-dt / s.gyro_bias_corr_s)
         self._aphi = math.exp(-dt / s.accel_bias_corr_s)
-        self.gyro_bias = s.gyro_bias_sigma * rng.standard_normal(3)
-        self.accel_bias = s.accel_bias_sigma * rng.standard_normal(3)
+        self._gkick = s.gyro_bias_sigma * math.sqrt(1.0 - self._gphi**2)
+        self._akick = s.accel_bias_sigma * math.sqrt(1.0 - self._aphi**2)
+        self._bias_on = s.gyro_bias_sigma > 0.0 or s.accel_bias_sigma > 0.0
+        b = rng.standard_normal(6) if self._bias_on else np.zeros(6)
+        self.gyro_bias = s.gyro_bias_sigma * b[:3]
+        self.accel_bias = s.accel_bias_sigma * b[3:]
         h = self.home
         self.mag_field_ned_gauss = magnetic_field_ned_gauss(h.lat_deg, h.lon_deg, h.alt_m, decimal_year(self.utc_epoch_us))
         self._delay_us = s_to_us(s.gps_delay_s)
@@ -137,11 +142,14 @@ class SensorSuite:
 
     # ------------------------------------------------------------ sensors
     def _imu_sample(self, st: VehicleState):
-        s, rng = self.cfg.sensors, self.rng
-        self.gyro_bias = self._gphi * self.gyro_bias + s.gyro_bias_sigma * math.sqrt(1.0 - self._gphi**2) * rng.standard_normal(3)
-        self.accel_bias = self._aphi * self.accel_bias + s.accel_bias_sigma * math.sqrt(1.0 - self._aphi**2) * rng.standard_normal(3)
-        gyro = st.omega_frd + self.gyro_bias + self.gyro_sigma * rng.standard_normal(3)
-        accel = st.specific_force_frd + self.accel_bias + self.accel_sigma * rng.standard_normal(3)
+        rng = self.rng
+        if self._bias_on:
+            b = rng.standard_normal(6)
+            self.gyro_bias = self._gphi * self.gyro_bias + self._gkick * b[:3]
+            self.accel_bias = self._aphi * self.accel_bias + self._akick * b[3:]
+        n = rng.standard_normal(6)
+        gyro = st.omega_frd + self.gyro_bias + self.gyro_sigma * n[:3]
+        accel = st.specific_force_frd + self.accel_bias + self.accel_sigma * n[3:]
         return accel, gyro
 
     def _mag_sample(self, st: VehicleState) -> np.ndarray:
@@ -149,7 +157,7 @@ class SensorSuite:
         return b + self.mag_sigma * self.rng.standard_normal(3)
 
     def _baro_sample(self, st: VehicleState) -> BaroSample:
-        alt = ned_to_geodetic(self.home, st.position_ned)[2]
+        alt = self.home.alt_m - float(st.position_ned[2])  # along home's vertical (see module doc)
         temp_k = isa_temperature_k(alt)
         noise = self.cfg.sensors.baro_noise_pa * float(self.rng.standard_normal())
         p = isa_pressure_pa(alt) + noise

@@ -34,7 +34,8 @@ class Simulator:
 
     ``ground``: flat ground at z = 0 (the vehicle starts resting on it). ``wind``: None, a
     3-vector (constant, NED, m/s) or a model with ``velocity_ned(time_us, position_ned)``,
-    sampled every ``wind_period_us`` and held in between."""
+    sampled at the start of every ``wind_period_us`` of simulated time and held in between
+    (the specific force reported after ``advance`` uses the wind of the last step)."""
 
     def __init__(
         self,
@@ -95,8 +96,7 @@ class Simulator:
         self._u[dyn.U_CMD_W : dyn.U_CMD_W + 4] = x[ROTOR]
         self._u[dyn.U_CMD_T : dyn.U_CMD_T + 4] = x[TILT]
         self._update_wind()
-        p, _, _, pos, tdir, kappa, spin = self._params
-        self._sf = dyn.specific_force(self._x, self._u, p, pos, tdir, kappa, spin, self._grounded)
+        self._sf = dyn.specific_force(self._x, self._u, self._params, self._grounded)
 
     @property
     def time_us(self) -> int:
@@ -161,26 +161,24 @@ class Simulator:
         if dt_us < 0 or dt_us % self.period_us:
             raise ValueError(f"advance({dt_us}): must be a non-negative multiple of {self.period_us} us")
         steps = dt_us // self.period_us
-        p, J, Jinv, pos, tdir, kappa, spin = self._params
+        x, u, prm, dt, ground = self._x, self._u, self._params, self._dt, self._ground
         while steps > 0:
-            n = steps if self._wind_const else min(steps, self._wind_steps)
-            if not self._wind_const:
+            if self._wind_const:
+                n = steps
+            else:
+                n = min(steps, self._wind_steps)
                 self._update_wind()
-            out = dyn.simulate(self._x, self._u, p, J, Jinv, pos, tdir, kappa, spin, self._dt, n, self._ground, self._grounded)
+            out = dyn.simulate(x, u, prm, dt, n, ground, self._grounded)
             self._grounded = bool(out[0] > 0.5)
-            self._sf = out[1:4].copy()
+            self._sf = out[1:4]
             if out[4] >= 0.0:
                 self.last_touchdown_speed_m_s = float(out[4])
             self._time_us += n * self.period_us
             steps -= n
-        if not self._wind_const:
-            self._update_wind()
-            self._sf = dyn.specific_force(self._x, self._u, p, pos, tdir, kappa, spin, self._grounded)
 
     def derivative(self) -> np.ndarray:
         """dx/dt (NX,) at the current state and inputs (layout of :mod:`vehicle_model.state`)."""
-        p, J, Jinv, pos, tdir, kappa, spin = self._params
-        return dyn.derivative(self._x, self._u, p, J, Jinv, pos, tdir, kappa, spin, self._grounded)
+        return dyn.derivative(self._x, self._u, self._params, self._grounded)
 
     def _update_wind(self) -> None:
         if self._wind is not None:

@@ -72,15 +72,15 @@ class VehicleState:
 
     @classmethod
     def from_vector(cls, time_us: int, x: np.ndarray, on_ground: bool, specific_force_frd: np.ndarray) -> "VehicleState":
-        x = np.array(x, dtype=float)  # one copy, sliced below into independent arrays
+        x = np.array(x, dtype=float)  # one private copy; its disjoint slices are the fields
         return cls(
             time_us=int(time_us),
-            position_ned=x[POS].copy(),
-            velocity_ned=x[VEL].copy(),
-            quat=x[QUAT].copy(),
-            omega_frd=x[OMEGA].copy(),
-            rotor_speed_rad_s=x[ROTOR].copy(),
-            tilt_rad=x[TILT].copy(),
+            position_ned=x[POS],
+            velocity_ned=x[VEL],
+            quat=x[QUAT],
+            omega_frd=x[OMEGA],
+            rotor_speed_rad_s=x[ROTOR],
+            tilt_rad=x[TILT],
             on_ground=bool(on_ground),
             specific_force_frd=np.array(specific_force_frd, dtype=float),
         )
