@@ -34,19 +34,30 @@ Interpretation of Table II (the paper gives bare numbers; these are tiltsil's re
 
 Choices that are not in the paper (documented, not tuned to match any figure):
 
-* The D terms act on the measurement (not on the error), so setpoint steps do not kick. Table
+* The PIDs act on the error (``e = Omega_sp - Omega``, ``e_v = v_sp - v``), D included. Table
   II's rate Kd (0.2 N m s^2/rad for J_xx = 0.025 kg m^2, i.e. Kd/J = 8) cannot be realised by
   differentiating the gyro at 250 Hz: the discrete loop ``Omega_k+1 = Omega_k - (Kd/J)
   (Omega_k - Omega_k-1)`` is unstable for Kd/J > 1 (it diverges within 0.2 s in hover, also
-  with a 20 Hz derivative filter). The default ``derivative="model"`` therefore uses the
-  model's angular acceleration, ``J dOmega/dt = m_pid`` (the observer cancels the rest), which
-  gives the algebraically exact continuous-time law ``m_pid = J/(J+Kd) (Kp e + Ki int e)``:
-  Kd acts as the added inertia it is in continuous time. Likewise the velocity loop
-  ``a_pid = (Kp e_v + Ki int e_v)/(1 + Kd_v)``. ``derivative="measured"`` differentiates the
-  measurement through a first-order low-pass at ``derivative_cutoff_hz`` (for small Kd).
+  with a 20 Hz derivative filter). The default ``derivative="model"`` therefore takes
+  ``dOmega/dt`` from the model, ``J dOmega/dt = m_pid`` (the observer and the gyroscopic
+  compensation cancel the rest), and solves the PID for its output::
+
+      m_pid = J/(J+Kd) (Kp e + Ki int(e) + Kd dOmega_sp/dt)
+
+  (``dOmega_sp/dt`` by a filtered finite difference of the rate setpoint, which is one
+  integration smoother than the gyro). This is the continuous-time PID exactly; per axis the
+  attitude loop then has the characteristic polynomial
+  ``(J+Kd) s^3 + (Kp + Kd Kp2) s^2 + (Kp Kp2 + Ki) s + Ki Kp2``: for roll with Table II's
+  gains, poles at -0.90 and -0.44 +- 0.89j rad/s (a ~1 rad/s attitude loop, zeta ~ 0.44).
+  The velocity loop likewise: ``a_pid = (Kp e_v + Ki int(e_v) + Kd dv_sp/dt) / (1 + Kd)``.
+  ``derivative="measured"`` differentiates the measurements instead (through a first-order
+  low-pass at ``derivative_cutoff_hz``; only for gains with Kd/J << 1).
 * Anti-windup: integrators and both observers freeze their "unexplained" part while the
   allocator reports saturation (conditional integration); the integrators are also clamped to
   ``integrator_limit`` (N m for the rate loop, m/s^2 for the velocity loop).
+* Saturation priority: the allocator is asked to keep ``[m R^T (-g e_z); M_B]`` (gravity
+  compensation and the moment) and to scale the rest (the manoeuvring force) when the wrench
+  is infeasible -- attitude and altitude before lateral motion (``allocator.runtime``).
 * The observers are driven by the wrench the allocator actually *achieved* (``achieved_wrench``),
   not the one requested, so saturation is not mistaken for a disturbance.
 * While ``estimate.on_ground`` is true and the setpoint is below the ground-contact altitude
@@ -135,7 +146,8 @@ _S_OMEGA_PREV = slice(18, 21)
 _S_V_PREV = slice(21, 24)
 _S_DM = slice(24, 27)  # d_m_hat (N m, body)
 _S_DF = slice(27, 30)  # d_f_hat (N, world)
-_N_STATE = 30
+# 30:33 previous rate_sp, 33:36 filtered d(rate_sp)/dt, 36:39 previous v_sp, 39:42 d(v_sp)/dt
+_N_STATE = 42
 
 # parameter vector layout
 # 0:3 rate_kp, 3:6 rate_ki, 6:9 rate_kd, 9:12 att_kp, 12:15 vel_kp, 15:18 vel_ki, 18:21 vel_kd,
@@ -145,12 +157,13 @@ _N_PARAM = 36
 
 
 @njit(cache=True)
-def _control_law(p, s, dt, pos, vel, q, omega, pos_sp, q_sp, vel_ff, omega_ff, hold_integrators):
-    """One control step. Returns (wrench(6), rate_sp(3), vel_sp(3), a_cmd(3)); updates the
-    derivative filters in ``s`` (integrators/observers are updated in :func:`_post_update`)."""
+def _control_law(p, s, dt, pos, vel, q, omega, pos_sp, q_sp, vel_ff, omega_ff, first):
+    """One control step. Returns (wrench(6), rate_sp(3), vel_sp(3), a_cmd(3), e_att(3));
+    updates the derivative filters in ``s`` (integrators/observers: :func:`_post_update`)."""
     J = p[24:27]
     m = p[27]
     g = p[28]
+    measured = p[35] > 0.5
     # ---- attitude outer loop ----
     e_att = quat_error_vector(q, q_sp)
     rate_sp = np.empty(3)
@@ -158,26 +171,6 @@ def _control_law(p, s, dt, pos, vel, q, omega, pos_sp, q_sp, vel_ff, omega_ff, h
     for i in range(3):
         r = p[9 + i] * e_att[i] + omega_ff[i]
         rate_sp[i] = min(rmax, max(-rmax, r))
-    # ---- measured derivatives (first-order low-pass) ----
-    a_lpf = dt / (dt + 1.0 / (2.0 * math.pi * p[32]))
-    for i in range(3):
-        d_om = (omega[i] - s[18 + i]) / dt
-        s[12 + i] += a_lpf * (d_om - s[12 + i])
-        d_v = (vel[i] - s[21 + i]) / dt
-        s[15 + i] += a_lpf * (d_v - s[15 + i])
-        s[18 + i] = omega[i]
-        s[21 + i] = vel[i]
-    # ---- rate inner loop ----
-    Jw = np.array([J[0] * omega[0], J[1] * omega[1], J[2] * omega[2]])
-    gyro = np.array([Jw[1] * omega[2] - Jw[2] * omega[1], Jw[2] * omega[0] - Jw[0] * omega[2], Jw[0] * omega[1] - Jw[1] * omega[0]])
-    moment = np.empty(3)
-    for i in range(3):
-        e = rate_sp[i] - omega[i]
-        if p[35] > 0.5:  # D on the measured (filtered, differentiated) rate
-            m_pid = p[i] * e + s[i] - p[6 + i] * s[12 + i]
-        else:  # D on the model's angular acceleration: J dOmega/dt = m_pid (see docstring)
-            m_pid = (p[i] * e + s[i]) * J[i] / (J[i] + p[6 + i])
-        moment[i] = m_pid - gyro[i] - s[24 + i]
     # ---- position outer loop ----
     vel_sp = np.empty(3)
     for i in range(3):
@@ -185,14 +178,44 @@ def _control_law(p, s, dt, pos, vel, q, omega, pos_sp, q_sp, vel_ff, omega_ff, h
     vn = math.sqrt(vel_sp[0] ** 2 + vel_sp[1] ** 2 + vel_sp[2] ** 2)
     if vn > p[30]:
         vel_sp *= p[30] / vn
-    # ---- velocity inner loop ----
+    if first:
+        for i in range(3):
+            s[18 + i] = omega[i]
+            s[21 + i] = vel[i]
+            s[30 + i] = rate_sp[i]
+            s[36 + i] = vel_sp[i]
+    # ---- derivatives (first-order low-pass of finite differences) ----
+    a_lpf = dt / (dt + 1.0 / (2.0 * math.pi * p[32]))
+    for i in range(3):
+        s[12 + i] += a_lpf * ((omega[i] - s[18 + i]) / dt - s[12 + i])
+        s[15 + i] += a_lpf * ((vel[i] - s[21 + i]) / dt - s[15 + i])
+        s[33 + i] += a_lpf * ((rate_sp[i] - s[30 + i]) / dt - s[33 + i])
+        s[39 + i] += a_lpf * ((vel_sp[i] - s[36 + i]) / dt - s[39 + i])
+        s[18 + i] = omega[i]
+        s[21 + i] = vel[i]
+        s[30 + i] = rate_sp[i]
+        s[36 + i] = vel_sp[i]
+    # ---- rate inner loop: PID on e = Omega_sp - Omega ----
+    Jw = np.array([J[0] * omega[0], J[1] * omega[1], J[2] * omega[2]])
+    gyro = np.array([Jw[1] * omega[2] - Jw[2] * omega[1], Jw[2] * omega[0] - Jw[0] * omega[2], Jw[0] * omega[1] - Jw[1] * omega[0]])
+    moment = np.empty(3)
+    for i in range(3):
+        e = rate_sp[i] - omega[i]
+        kd = p[6 + i]
+        if measured:  # de/dt from the differentiated (filtered) measurement
+            m_pid = p[i] * e + s[i] + kd * (s[33 + i] - s[12 + i])
+        else:  # de/dt = dOmega_sp/dt - m_pid / J  (model), solved for m_pid
+            m_pid = (p[i] * e + s[i] + kd * s[33 + i]) * J[i] / (J[i] + kd)
+        moment[i] = m_pid - gyro[i] - s[24 + i]
+    # ---- velocity inner loop: PID on e_v = v_sp - v ----
     a_cmd = np.empty(3)
     for i in range(3):
         e = vel_sp[i] - vel[i]
-        if p[35] > 0.5:
-            a_pid = p[12 + i] * e + s[3 + i] - p[18 + i] * s[15 + i]
-        else:
-            a_pid = (p[12 + i] * e + s[3 + i]) / (1.0 + p[18 + i])
+        kd = p[18 + i]
+        if measured:
+            a_pid = p[12 + i] * e + s[3 + i] + kd * (s[39 + i] - s[15 + i])
+        else:  # de_v/dt = dv_sp/dt - a_pid
+            a_pid = (p[12 + i] * e + s[3 + i] + kd * s[39 + i]) / (1.0 + kd)
         a_cmd[i] = a_pid - s[27 + i] / m
     R = quat_to_dcm(q)
     f_world = np.array([m * a_cmd[0], m * a_cmd[1], m * (a_cmd[2] - g)])
@@ -253,6 +276,12 @@ class FullPoseController:
 
             allocator = Allocator(cfg)
         self.allocator = allocator
+        import inspect
+
+        try:
+            self._keep_ok = "keep" in inspect.signature(allocator.allocate).parameters
+        except (TypeError, ValueError):
+            self._keep_ok = False
         c = cfg.controller
         lim = self.limits
         p = np.zeros(_N_PARAM)
@@ -298,19 +327,23 @@ class FullPoseController:
         q = np.asarray(estimate.quat, dtype=float)
         om = np.asarray(estimate.omega_frd, dtype=float)
         s = self._s
-        if not self._initialised:  # derivative filters start from the current measurement
-            s[18:21] = om
-            s[21:24] = vel
-            self._initialised = True
+        first = not self._initialised  # derivative filters start from the current values
+        self._initialised = True
         vff = setpoint.velocity_ned if setpoint.velocity_ned is not None else _ZERO3
         wff = setpoint.omega_frd if setpoint.omega_frd is not None else _ZERO3
         pos_sp = np.asarray(setpoint.position_ned, dtype=float)
         q_sp = np.asarray(setpoint.quat, dtype=float)
         hold = bool(getattr(estimate, "on_ground", False)) and pos_sp[2] > pos[2] - 0.05
         wrench, rate_sp, vel_sp, a_cmd, e_att = _control_law(
-            self._p, s, dt, pos, vel, q, om, pos_sp, q_sp, np.asarray(vff, float), np.asarray(wff, float), hold
+            self._p, s, dt, pos, vel, q, om, pos_sp, q_sp, np.asarray(vff, float), np.asarray(wff, float), first
         )
-        alloc = self.allocator.allocate(wrench)
+        if self._keep_ok:  # saturation priority: keep gravity compensation and the moment
+            keep = np.empty(6)
+            keep[0:3] = -self._p[27] * self._p[28] * quat_to_dcm(q)[2, :]
+            keep[3:6] = wrench[3:6]
+            alloc = self.allocator.allocate(wrench, keep=keep)
+        else:
+            alloc = self.allocator.allocate(wrench)
         achieved = np.asarray(getattr(alloc, "achieved_wrench", wrench), dtype=float)
         _post_update(self._p, s, dt, vel, q, om, rate_sp, vel_sp, achieved, bool(alloc.saturated), hold)
         ang = float(quat_angle(q, q_sp))

@@ -189,7 +189,8 @@ class MissionExecutor:
                     s = min(1.0, st.speed_m_s * elapsed * 1e-6 / dist) if dist > 0 else 1.0
                     self._set_target(self._goto_from + s * d)
                 err = float(np.linalg.norm(target - pos))
-                if err <= st.tolerance_m and np.array_equal(self._pos_sp, target):
+                speed = float(np.linalg.norm(tel.velocity_ned))
+                if err <= st.tolerance_m and speed <= st.speed_tolerance_m_s and np.array_equal(self._pos_sp, target):
                     self._reached_since = t
                     self._finish(tel, "done", f"error {err:.3f} m")
                     continue

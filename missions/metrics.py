@@ -97,6 +97,11 @@ class FlightData:
     def array(self) -> np.ndarray:
         return self._a[: self.n]
 
+    @property
+    def raw(self) -> np.ndarray:
+        """The whole buffer (rows >= n are unused)."""
+        return self._a
+
     @classmethod
     def from_array(cls, a: np.ndarray) -> "FlightData":
         d = cls(len(a))
@@ -133,7 +138,7 @@ class Summary:
         d = dict(self.__dict__)
         for k, v in d.items():
             if isinstance(v, float) and not math.isfinite(v):
-                d[k] = None  # JSON has no nan/inf
+                d[k] = None if math.isnan(v) else ("inf" if v > 0 else "-inf")  # JSON has no nan/inf
         return d
 
 
@@ -143,7 +148,7 @@ def _nanmax(x: np.ndarray) -> float:
 
 
 def _nanmin(x: np.ndarray) -> float:
-    x = x[np.isfinite(x)]
+    x = x[~np.isnan(x)]  # -inf (an attitude the tilt limits cannot hold at all) counts
     return float(x.min()) if x.size else float("nan")
 
 

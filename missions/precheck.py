@@ -46,7 +46,7 @@ class AttitudeVerdict:
         return self.limit - self.chi_wind
 
     def to_dict(self) -> dict:
-        return {
+        return _json_safe({
             "step_index": self.step_index,
             "kind": self.kind,
             "phi_deg": self.phi_deg,
@@ -58,7 +58,7 @@ class AttitudeVerdict:
             "margin_wind": self.margin_wind,
             "feasible": bool(self.margin >= 0),
             "feasible_in_wind": bool(self.margin_wind >= 0),
-        }
+        })
 
 
 @dataclass
@@ -86,7 +86,7 @@ class PreflightResult:
         return min((c.margin_wind for c in self.checks), default=float("nan"))
 
     def to_dict(self) -> dict:
-        return {
+        return _json_safe({
             "vehicle": self.vehicle,
             "limit": self.limit,
             "wind_design_speed_m_s": self.wind_speed_m_s,
@@ -96,7 +96,7 @@ class PreflightResult:
             "margin_min": self.margin_min,
             "margin_wind_min": self.margin_wind_min,
             "checks": [c.to_dict() for c in self.checks],
-        }
+        })
 
     def lines(self) -> list[str]:
         out = [
@@ -112,6 +112,16 @@ class PreflightResult:
         if not self.checks:
             out.append("  (no attitude commanded: level flight only)")
         return out
+
+
+def _json_safe(d: dict) -> dict:
+    """nan -> None, +-inf -> "inf"/"-inf" (JSON has neither)."""
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, float) and not math.isfinite(v):
+            v = None if math.isnan(v) else ("inf" if v > 0 else "-inf")
+        out[k] = v
+    return out
 
 
 def wind_disturbance_n(mission: Mission) -> float:

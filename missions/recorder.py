@@ -154,6 +154,16 @@ class McapRecorder:
         self._w.add_message(channel_id=ch, log_time=t_ns, data=data, publish_time=t_ns, sequence=seq)
         self.last_time_us = max(self.last_time_us, int(time_us))
 
+    def write_raw(self, topic: str, time_us: int, json_text: str) -> None:
+        """Write an already-encoded JSON message (must carry its own ``timestamp``)."""
+        if self._closed:
+            return
+        t_ns = int(time_us) * 1000
+        seq = self._seq.get(topic, 0)
+        self._seq[topic] = seq + 1
+        self._w.add_message(channel_id=self._channels[topic], log_time=t_ns, data=json_text.encode(), publish_time=t_ns, sequence=seq)
+        self.last_time_us = max(self.last_time_us, int(time_us))
+
     def close(self, status: str = "finished", detail: str = "") -> Path:
         """Finish the MCAP (summary, indexes, footer) and rename ``.part`` -> ``.mcap``."""
         if self._closed:

@@ -11,6 +11,7 @@ A mission names its vehicle config, the wind, the seed, the rates, and a list of
     physics_hz = 1000
     control_hz = 250
     record_hz = 50                               # MCAP telemetry decimation
+    sensor_hz = 50                               # how often the sensor suite is sampled (log only)
 
     [wind]                                       # optional
     velocity_ned_m_s = [0.0, 1.0, 0.0]           # mean air velocity (NED, "towards")
@@ -33,14 +34,20 @@ A mission names its vehicle config, the wind, the seed, the rates, and a list of
 
 Step kinds and their fields (defaults in brackets):
 
-* ``takeoff``: ``altitude_m`` (above the start point), ``tolerance_m`` [0.3], ``timeout_s`` [30].
-* ``goto``: ``position_ned_m`` [x, y, z], ``tolerance_m`` [0.3], ``timeout_s`` [60],
+* ``takeoff``: ``altitude_m`` (above the start point), ``tolerance_m`` [0.3],
+  ``speed_tolerance_m_s`` [0.3], ``timeout_s`` [30].
+* ``goto``: ``position_ned_m`` [x, y, z], ``tolerance_m`` [0.3], ``speed_tolerance_m_s`` [0.3],
+  ``timeout_s`` [60],
   ``speed_m_s`` [none: a step setpoint, the paper's; else the setpoint moves at this speed].
 * ``attitude_step``: ``roll_deg``, ``pitch_deg``, ``yaw_deg`` [0 each]; non-blocking.
 * ``attitude_ramp``: eq. (57): roll = pitch = 0 until z <= ``trigger_z_m`` [-2], then ramp to
   ``beta_deg`` over ``duration_s`` [5], then hold; ``yaw_deg`` [0]; non-blocking.
 * ``hold``: ``seconds``.
 * ``land``: ``descent_speed_m_s`` [0.5], ``timeout_s`` [60]; completes on ground contact.
+
+A waypoint (take-off altitude or goto target) is *reached* when the vehicle is within
+``tolerance_m`` of it and slower than ``speed_tolerance_m_s`` (passing through the tolerance
+sphere on an overshoot does not count).
 
 Attitude steps change the attitude reference and return at once (position and attitude are
 independent); position steps block until reached or timed out (sim time).
@@ -65,6 +72,7 @@ from tiltsil.errors import ConfigError
 class Takeoff:
     altitude_m: float
     tolerance_m: float = 0.3
+    speed_tolerance_m_s: float = 0.3
     timeout_s: float = 30.0
     kind: str = "takeoff"
 
@@ -73,6 +81,7 @@ class Takeoff:
 class Goto:
     position_ned_m: tuple[float, float, float]
     tolerance_m: float = 0.3
+    speed_tolerance_m_s: float = 0.3
     timeout_s: float = 60.0
     speed_m_s: float | None = None
     kind: str = "goto"
@@ -133,6 +142,7 @@ class Rates:
     physics_hz: float = 1000.0
     control_hz: float = 250.0
     record_hz: float = 50.0
+    sensor_hz: float = 50.0
 
 
 @dataclass(frozen=True)
@@ -171,10 +181,16 @@ _STEP_TYPES: dict[str, type] = {
 # field -> (type, check) ; type in {"num", "vec3", "int", "str"}; check in {"pos", "nonneg", None}
 _FIELDS: dict[str, dict[str, tuple[str, str | None, bool]]] = {
     # name: (type, check, required)
-    "takeoff": {"altitude_m": ("num", "pos", True), "tolerance_m": ("num", "pos", False), "timeout_s": ("num", "pos", False)},
+    "takeoff": {
+        "altitude_m": ("num", "pos", True),
+        "tolerance_m": ("num", "pos", False),
+        "speed_tolerance_m_s": ("num", "pos", False),
+        "timeout_s": ("num", "pos", False),
+    },
     "goto": {
         "position_ned_m": ("vec3", None, True),
         "tolerance_m": ("num", "pos", False),
+        "speed_tolerance_m_s": ("num", "pos", False),
         "timeout_s": ("num", "pos", False),
         "speed_m_s": ("num", "pos", False),
     },
@@ -196,7 +212,7 @@ _SECTION_FIELDS: dict[str, dict[str, tuple[str, str | None, bool]]] = {
         "gust_tau_s": ("num", "pos", False),
         "seed": ("int", "nonneg", False),
     },
-    "rates": {"physics_hz": ("num", "pos", False), "control_hz": ("num", "pos", False), "record_hz": ("num", "pos", False)},
+    "rates": {"physics_hz": ("num", "pos", False), "control_hz": ("num", "pos", False), "record_hz": ("num", "pos", False), "sensor_hz": ("num", "pos", False)},
     "verdict": {"attitude_tol_deg": ("num", "pos", False), "position_tol_m": ("num", "pos", False), "settle_s": ("num", "nonneg", False)},
 }
 _SECTION_TYPES = {"wind": Wind, "rates": Rates, "verdict": VerdictRule}
@@ -294,7 +310,7 @@ def mission_from_dict(data: dict, source: str = "<dict>", base_dir: Path | None 
         else:
             sections[sec] = cls()
     rates: Rates = sections["rates"]
-    for key in ("physics_hz", "control_hz", "record_hz"):
+    for key in ("physics_hz", "control_hz", "record_hz", "sensor_hz"):
         r = getattr(rates, key)
         period = 1e6 / r
         if abs(period - round(period)) > 1e-6 * period:
@@ -304,6 +320,8 @@ def mission_from_dict(data: dict, source: str = "<dict>", base_dir: Path | None 
         raise ConfigError(f"{src}: rates.control_hz = {rates.control_hz!r}: the control period must be a multiple of the physics period ({pp} us)")
     if rp % cp:
         raise ConfigError(f"{src}: rates.record_hz = {rates.record_hz!r}: the record period must be a multiple of the control period ({cp} us)")
+    if round(1e6 / rates.sensor_hz) % cp:
+        raise ConfigError(f"{src}: rates.sensor_hz = {rates.sensor_hz!r}: the sensor period must be a multiple of the control period ({cp} us)")
     raw_steps = data.get("steps")
     if raw_steps is None:
         raise ConfigError(f"{src}: steps is missing (a list of [[steps]] tables)")

@@ -1,0 +1,409 @@
+"""In-process flight: simulator + sensors + controller + mission executor, faster than real time.
+
+One control tick (``rates.control_hz``, default 250 Hz) is::
+
+    state = sim.state                    # truth (an ideal estimator, see below)
+    sample = sensors.sample(state)       # every 1/rates.sensor_hz (default 50 Hz), recorded
+    info = executor.update(state)        # mission steps -> full-pose setpoint (sim time)
+    out = controller.update(t, state, info.setpoint)
+    sim.command(out.motor_speed_rad_s, out.tilt_rad)
+    sim.advance(control period)          # rates.physics_hz RK4 steps (default 1 kHz)
+
+The controller is fed the true state (the paper's PIL flights used PX4's EKF; tiltsil's
+estimator is the colleague-owned ``autopilot.estimate``); the sensor samples are recorded so a
+log carries what an estimator would have seen. Everything runs on the integer-µs sim clock;
+the only wall-clock reads are for the real-time factor and the progress display.
+
+The sensors only feed the log (the controller uses the true state), so they are sampled at
+``rates.sensor_hz`` rather than at the IMU rate: the baro/GPS geodesy costs ~1 ms a sample.
+
+The envelope margin of the current roll/pitch is sampled at 10 Hz while airborne and solved by
+:func:`allocator.feasibility.required_chi` in batches of 20 (2 s of flight).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from autopilot.controller import FullPoseController
+from tiltsil.clock import US_PER_S, rate_to_period_us, s_to_us
+from tiltsil.frames import quat_angle, quat_to_euler
+from vehicle_model.rotor_geometry import geometry_from_config
+
+from .executor import MissionExecutor
+from .metrics import SAT_LEVEL, SLICES, FlightData, Summary, decide, flight_figures
+from .precheck import PreflightResult, preflight_check
+from .recorder import McapRecorder
+
+MARGIN_RATE_HZ = 10.0
+#: columns of FlightData carried by /telemetry (what plots and replay need)
+TELEMETRY_FIELDS = ("t", "pos", "pos_sp", "euler", "euler_ref", "att_err", "pos_err", "thrust_ratio", "cmd_ratio", "tilt", "demand", "saturated", "att_window", "pos_window", "airborne", "step")
+_TELEMETRY_COLS = np.concatenate([np.arange(SLICES[f].start, SLICES[f].stop) for f in TELEMETRY_FIELDS])
+TAIL_S = 1.0  # keep flying this long after the last step
+
+
+@dataclass
+class FlightResult:
+    mission: Any
+    summary: Summary
+    data: FlightData
+    preflight: PreflightResult
+    events: list
+    mcap_path: Path | None = None
+    plot_paths: list = field(default_factory=list)
+
+
+class _MarginBatch:
+    """In-flight envelope margin ``F_max/(m g) - chi(roll, pitch)``, sampled at 10 Hz and solved
+    in batches of ``batch`` samples (the exact solver costs ~0.7 ms for one attitude and
+    ~0.1 ms per attitude in a batch of 20); results go to the data rows and ``/envelope``."""
+
+    def __init__(self, cfg, data: FlightData, rec, batch: int = 20):
+        from allocator.feasibility import required_chi
+
+        self._f = required_chi
+        self.cfg = cfg
+        self.limit = cfg.rotor.max_thrust_to_weight
+        self.data, self.rec, self.batch = data, rec, batch
+        self._pending: list[tuple[int, int, float, float]] = []  # (row, time_us, roll, pitch)
+
+    def add(self, row: int, time_us: int, roll: float, pitch: float) -> None:
+        self._pending.append((row, time_us, roll, pitch))
+        if len(self._pending) >= self.batch:
+            self.flush()
+
+    def flush(self) -> None:
+        if not self._pending:
+            return
+        p = np.array(self._pending)
+        chi = np.atleast_1d(self._f(self.cfg, p[:, 2], p[:, 3]))
+        col = SLICES["margin"].start
+        for (row, t, r, q), c in zip(self._pending, chi):
+            m = self.limit - float(c)
+            self.data.raw[int(row), col] = m
+            if self.rec is not None:
+                self.rec.write(
+                    "/envelope", int(t), {"roll_deg": math.degrees(r), "pitch_deg": math.degrees(q), "chi": float(c), "limit": self.limit, "margin": m}
+                )
+        self._pending.clear()
+
+
+def _wind_model(mission):
+    from vehicle_model.wind import ConstantWind, TurbulentWind
+
+    w = mission.wind
+    if w.gust_std_m_s > 0:
+        s = w.gust_std_m_s
+        return TurbulentWind(np.random.default_rng(w.seed), mean_ned=w.velocity_ned_m_s, sigma_m_s=(s, s, 0.5 * s), tau_s=w.gust_tau_s)
+    if any(v != 0.0 for v in w.velocity_ned_m_s):
+        return ConstantWind(w.velocity_ned_m_s)
+    return None
+
+
+def _rotor_frames(geom, tilt, t_us) -> list[dict]:
+    out = []
+    from .recorder import stamp
+
+    for i in range(4):
+        ax = geom.tilt_axis[i]
+        h = 0.5 * float(tilt[i])
+        s = math.sin(h)
+        out.append(
+            {
+                "timestamp": stamp(t_us),
+                "parent_frame_id": "body",
+                "child_frame_id": f"rotor{i + 1}",
+                "translation": {"x": float(geom.position[i, 0]), "y": float(geom.position[i, 1]), "z": float(geom.position[i, 2])},
+                "rotation": {"x": s * float(ax[0]), "y": s * float(ax[1]), "z": s * float(ax[2]), "w": math.cos(h)},
+            }
+        )
+    return out
+
+
+def _pose(frame: str, p, q, t_us) -> dict:
+    from .recorder import stamp
+
+    return {
+        "timestamp": stamp(t_us),
+        "frame_id": frame,
+        "pose": {
+            "position": {"x": float(p[0]), "y": float(p[1]), "z": float(p[2])},
+            "orientation": {"x": float(q[1]), "y": float(q[2]), "z": float(q[3]), "w": float(q[0])},
+        },
+    }
+
+
+def fly(
+    mission,
+    out_dir: str | Path | None = None,
+    *,
+    allocator=None,
+    progress: Callable[[float, float, str], None] | None = None,
+    plots: bool = True,
+    record: bool = True,
+    stop_after_s: float | None = None,
+) -> FlightResult:
+    """Fly ``mission`` (a :class:`missions.schema.Mission`) in-process and return the result.
+
+    ``out_dir``: where ``<name>.mcap`` and the PNGs go (None: nothing is written).
+    ``allocator``: injected into the controller (default ``allocator.runtime.Allocator``).
+    ``progress(sim_s, limit_s, step_kind)`` is called about once per simulated second.
+    ``stop_after_s``: end the flight at this sim time (tests, benchmarks)."""
+    from vehicle_model.sensors import SensorSuite
+    from vehicle_model.simulator import Simulator
+
+    cfg = mission.vehicle
+    rates = mission.rates
+    ctrl_us = rate_to_period_us(rates.control_hz)
+    rec_every = rate_to_period_us(rates.record_hz) // ctrl_us
+    margin_every = max(1, int(round(rates.control_hz / MARGIN_RATE_HZ)))
+    ss = np.random.SeedSequence(mission.seed)
+    rng_sim, rng_sens = (np.random.default_rng(s) for s in ss.spawn(2))
+    pre = preflight_check(mission)
+
+    sim = Simulator(cfg, rng=rng_sim, wind=_wind_model(mission), physics_rate_hz=rates.physics_hz)
+    sensors = SensorSuite(cfg, rng_sens)
+    ctrl = FullPoseController(cfg, allocator=allocator)
+    exe = MissionExecutor(mission.steps)
+    geom = geometry_from_config(cfg)
+    fmax = cfg.max_thrust_n
+    settle_us = s_to_us(mission.verdict.settle_s)
+    limit_us = s_to_us(mission.duration_limit_s if stop_after_s is None else min(stop_after_s, mission.duration_limit_s))
+    data = FlightData(capacity=int(limit_us // ctrl_us) + 2)
+    S = SLICES
+
+    rec = None
+    if record and out_dir is not None:
+        rec = McapRecorder(Path(out_dir) / f"{mission.name}.mcap")
+    margins = _MarginBatch(cfg, data, rec)
+    sens_every = rate_to_period_us(mission.rates.sensor_hz) // ctrl_us
+    wall0 = time.perf_counter()
+    phase = "pre"  # pre -> air (after the first take-off completes) -> landing
+    crashed = False
+    n_events = 0
+    done_at_us: int | None = None
+    k = 0
+    next_progress = 0
+    status = "finished"
+    try:
+        if rec is not None:
+            rec.write("/mission", 0, _mission_msg(mission))
+            rec.write("/preflight", 0, pre.to_dict())
+        while True:
+            st = sim.state
+            t = st.time_us
+            if t >= limit_us or (done_at_us is not None and t >= done_at_us + s_to_us(TAIL_S)):
+                break
+            smp = sensors.sample(st) if k % sens_every == 0 else None
+            info = exe.update(st)
+            out = ctrl.update(t, st, info.setpoint)
+            sim.command(out.motor_speed_rad_s, out.tilt_rad)
+            # ---- mission phase bookkeeping
+            for ev in exe.events[n_events:]:
+                if ev.event == "done" and ev.kind == "takeoff" and phase == "pre":
+                    phase = "air"
+                if ev.event == "start" and ev.kind == "land":
+                    phase = "landing"
+                if rec is not None:
+                    rec.write("/mission/events", ev.time_us, ev.as_dict())
+            n_events = len(exe.events)
+            if phase == "air" and st.on_ground:
+                crashed = True
+            if exe.done and done_at_us is None:
+                done_at_us = t
+            airborne = phase != "pre" and not st.on_ground
+            # ---- record row
+            eul = quat_to_euler(st.quat)
+            a = out.allocation
+            thr = sim.rotor_thrust_n / fmax
+            cmd = np.asarray(a.thrust_n, dtype=float) / fmax
+            sat_rotor = cmd >= SAT_LEVEL
+            if airborne and k % margin_every == 0:
+                margins.add(data.n, t, float(eul[0]), float(eul[1]))
+            r = data.row()
+            r[S["t"]] = t * 1e-6
+            r[S["pos"]] = st.position_ned
+            r[S["pos_sp"]] = info.setpoint.position_ned
+            r[S["vel"]] = st.velocity_ned
+            r[S["euler"]] = eul
+            r[S["euler_ref"]] = info.euler_ref_rad
+            r[S["att_err"]] = math.degrees(quat_angle(st.quat, info.setpoint.quat))
+            r[S["pos_err"]] = float(np.linalg.norm(info.setpoint.position_ned - st.position_ned))
+            r[S["thrust_ratio"]] = thr
+            r[S["cmd_ratio"]] = cmd
+            r[S["tilt"]] = np.degrees(st.tilt_rad)
+            r[S["tilt_cmd"]] = np.degrees(out.tilt_rad)
+            r[S["speed"]] = st.rotor_speed_rad_s
+            r[S["demand"]] = float(a.demand_ratio)
+            r[S["saturated"]] = float(bool(a.saturated) or bool(sat_rotor.any()))
+            since = info.attitude_constant_since_us
+            r[S["att_window"]] = float(airborne and since is not None and t >= since + settle_us)
+            r[S["pos_window"]] = float(airborne and info.waypoint_reached_since_us is not None)
+            r[S["airborne"]] = float(airborne)
+            r[S["step"]] = info.step_index
+            r[S["wrench"]] = out.wrench_frd
+            r[S["achieved"]] = np.asarray(getattr(a, "achieved_wrench", out.wrench_frd), dtype=float)
+            r[S["d_force"]] = out.force_disturbance_ned
+            r[S["d_moment"]] = out.moment_disturbance_frd
+            if rec is not None:
+                if smp is not None:
+                    _record_sensors(rec, t, smp)
+                if k % rec_every == 0:
+                    _record_tick(rec, t, st, info, out, a, r, thr, cmd, sat_rotor, geom, fmax)
+            if progress is not None and t >= next_progress:
+                progress(t * 1e-6, limit_us * 1e-6, info.step_kind)
+                next_progress = t + US_PER_S
+            sim.advance(ctrl_us)
+            k += 1
+        margins.flush()
+    except KeyboardInterrupt:
+        status = "interrupted"
+        if rec is not None:
+            rec.close("interrupted", f"KeyboardInterrupt at sim t = {sim.time_us * 1e-6:.3f} s")
+        raise
+    except BaseException as e:
+        if rec is not None:
+            rec.close("error", f"{type(e).__name__}: {e}")
+        raise
+    wall = time.perf_counter() - wall0
+    flight_s = sim.time_us * 1e-6
+    fig = flight_figures(data, ctrl_us * 1e-6)
+    failures = list(exe.failures)
+    if not exe.done:
+        failures.append(f"mission not finished within {limit_us * 1e-6:g} s (at steps[{exe.step_index}])")
+    verdict, reasons = decide(fig, mission.verdict, failures, crashed)
+    completed = sum(1 for e in exe.events if e.event == "done")
+    summary = Summary(
+        mission=mission.name,
+        vehicle=cfg.name,
+        seed=mission.seed,
+        verdict=verdict,
+        verdict_reasons=reasons,
+        preflight_feasible=pre.feasible,
+        preflight_feasible_in_wind=pre.feasible_in_wind,
+        preflight_margin_min=pre.margin_min,
+        preflight_margin_wind_min=pre.margin_wind_min,
+        flight_time_s=flight_s,
+        wall_time_s=wall,
+        realtime_factor=flight_s / wall if wall > 0 else float("inf"),
+        steps_completed=completed,
+        steps_total=len(mission.steps),
+        failures=failures,
+        **fig,
+    )
+    result = FlightResult(mission=mission, summary=summary, data=data, preflight=pre, events=list(exe.events))
+    if rec is not None:
+        rec.write("/summary", sim.time_us, summary.to_dict())
+        result.mcap_path = rec.close(status)
+    if plots and out_dir is not None:
+        from .plots import make_plots
+
+        result.plot_paths = make_plots(data, Path(out_dir), mission.name, title=f"{mission.name} ({cfg.name})", limit=cfg.rotor.max_thrust_to_weight)
+    return result
+
+
+def _mission_msg(mission) -> dict:
+    from .metrics import FIELDS
+
+    return {
+        "name": mission.name,
+        "source": mission.source,
+        "vehicle": mission.vehicle.name,
+        "vehicle_path": mission.vehicle_path,
+        "seed": mission.seed,
+        "wind": mission.wind.__dict__,
+        "rates": mission.rates.__dict__,
+        "verdict_rule": mission.verdict.__dict__,
+        "steps": [dict(s.__dict__) for s in mission.steps],
+        "telemetry_fields": {f: FIELDS[f] for f in TELEMETRY_FIELDS},
+        "max_thrust_to_weight": mission.vehicle.rotor.max_thrust_to_weight,
+    }
+
+
+def _record_sensors(rec: McapRecorder, t: int, smp) -> None:
+    if smp.gyro is not None:
+        rec.write("/sensors/imu", t, {"accel_m_s2": smp.accel, "gyro_rad_s": smp.gyro})
+    if smp.mag is not None:
+        rec.write("/sensors/mag", t, {"mag_gauss": smp.mag})
+    if smp.baro is not None:
+        b = smp.baro
+        rec.write("/sensors/baro", t, {"abs_pressure_hpa": b.abs_pressure_hpa, "pressure_alt_m": b.pressure_alt_m, "temperature_c": b.temperature_c})
+    if smp.gps is not None:
+        g = smp.gps
+        rec.write(
+            "/sensors/gps",
+            t,
+            {
+                "lat_deg_e7": g.lat_deg_e7,
+                "lon_deg_e7": g.lon_deg_e7,
+                "alt_mm": g.alt_mm,
+                "vel_ned_cm_s": list(g.vel_ned_cm_s),
+                "eph_cm": g.eph_cm,
+                "epv_cm": g.epv_cm,
+                "fix_type": g.fix_type,
+                "satellites": g.satellites,
+            },
+        )
+
+
+def _record_tick(rec, t, st, info, out, a, row, thr, cmd, sat_rotor, geom, fmax) -> None:
+    from .recorder import stamp
+
+    q = st.quat
+    p = st.position_ned
+    tf = [
+        {
+            "timestamp": stamp(t),
+            "parent_frame_id": "world",
+            "child_frame_id": "body",
+            "translation": {"x": float(p[0]), "y": float(p[1]), "z": float(p[2])},
+            "rotation": {"x": float(q[1]), "y": float(q[2]), "z": float(q[3]), "w": float(q[0])},
+        }
+    ] + _rotor_frames(geom, st.tilt_rad, t)
+    rec.write("/tf", t, {"transforms": tf})
+    rec.write("/pose", t, _pose("world", p, q, t))
+    sp = info.setpoint
+    rec.write("/setpoint/pose", t, _pose("world", sp.position_ned, sp.quat, t))
+    rec.write(
+        "/setpoint",
+        t,
+        {
+            "position_ned_m": sp.position_ned,
+            "quat_wxyz": sp.quat,
+            "euler_ref_deg": np.degrees(info.euler_ref_rad),
+            "step_index": info.step_index,
+            "step_kind": info.step_kind,
+        },
+    )
+    rec.write(
+        "/rotors",
+        t,
+        {
+            "thrust_n": thr * fmax,
+            "thrust_ratio": thr,
+            "thrust_cmd_ratio": cmd,
+            "speed_rad_s": st.rotor_speed_rad_s,
+            "speed_cmd_rad_s": out.motor_speed_rad_s,
+            "tilt_deg": np.degrees(st.tilt_rad),
+            "tilt_cmd_deg": np.degrees(out.tilt_rad),
+            "saturated": sat_rotor.astype(float),
+            "demand_ratio": float(a.demand_ratio),
+        },
+    )
+    rec.write(
+        "/wrench",
+        t,
+        {
+            "requested_frd": out.wrench_frd,
+            "achieved_frd": row[SLICES["achieved"]],
+            "force_disturbance_ned": out.force_disturbance_ned,
+            "moment_disturbance_frd": out.moment_disturbance_frd,
+        },
+    )
+    rec.write_raw("/telemetry", t, '{"timestamp":{"sec":%d,"nsec":%d},"row":[%s]}' % (t // 1_000_000, (t % 1_000_000) * 1000, ",".join(["%.7g" % x if x == x else "null" for x in row[_TELEMETRY_COLS].tolist()])))
