@@ -104,6 +104,9 @@ class Commander:
         self.offboard_losses = 0
         self.home_set = False
         self.last_setpoint: Setpoint | None = None
+        self._airborne = False  # has left the ground since arming (for the auto-disarm)
+        self._ground_since: int | None = None
+        self.offboard_setpoint_log: list[tuple[int, tuple[float, float, float]]] = []  # position changes
 
     # ------------------------------------------------------------------ helpers
     def _event(self, text: str) -> None:
@@ -174,6 +177,8 @@ class Commander:
         return ACCEPTED
 
     def _disarm(self, why: str) -> None:
+        self._airborne = False
+        self._ground_since = None
         self.armed = False
         self.flying = False
         self._landed_at = None
@@ -243,6 +248,9 @@ class Commander:
     def offboard_position(self, t: int, pos=None, vel=None, yaw: float | None = None) -> None:
         self.time_us = max(self.time_us, t)
         if pos is not None:
+            if self._ob_pos is None or not np.array_equal(self._ob_pos, pos):
+                self.offboard_setpoint_log.append((t, tuple(float(x) for x in pos)))
+                del self.offboard_setpoint_log[:-100000]
             self._ob_pos = np.array(pos, dtype=float)
             self._ob_vel = None if vel is None else np.array(vel, dtype=float)
         elif vel is not None:
@@ -278,6 +286,16 @@ class Commander:
             self._enter_hold(est, "offboard setpoints lost")
         if not self.armed:
             return None
+        if self.flying and not est.on_ground:
+            self._airborne = True
+        if self._airborne and est.on_ground and not (self.main == MAIN_AUTO and self.sub == SUB_LAND):
+            self._ground_since = self._ground_since if self._ground_since is not None else t
+            delay = float(self.p["COM_DISARM_LAND"])
+            if delay >= 0 and t - self._ground_since >= s_to_us(delay):
+                self._disarm("auto-disarm: landed")
+                return None
+        else:
+            self._ground_since = None
         sp: Setpoint | None = None
         if self.main == MAIN_AUTO and self.sub == SUB_TAKEOFF:
             v = float(self.p["MPC_TKO_SPEED"])
