@@ -9,7 +9,15 @@ import pytest
 
 from tiltsil.config import load_vehicle
 from tiltsil.frames import euler_to_quat
-from vehicle_model.geodesy import decimal_year, geodetic_to_ned, home_from_config, magnetic_field_ned_gauss, ned_to_geodetic
+from vehicle_model.geodesy import (
+    Home,
+    decimal_year,
+    geodetic_to_ned,
+    home_from_config,
+    magnetic_field_ned_gauss,
+    ned_to_geodetic,
+    ned_to_geodetic_pymap3d,
+)
 from vehicle_model.sensors import DEFAULT_UTC_EPOCH_US, SensorSuite, isa_altitude_m, isa_pressure_pa
 from vehicle_model.simulator import Simulator
 from vehicle_model.state import VehicleState
@@ -119,6 +127,16 @@ def test_geodesy_ellipsoidal_not_flat(cfg):
     # the tangent plane rises above the curved ellipsoid by ~ d^2 / (2 R) = 8 cm at 1 km
     assert alt == pytest.approx(home.alt_m + 1000.0**2 / (2 * 6.37e6), abs=0.01)
     np.testing.assert_allclose(geodetic_to_ned(home, lat, lon, alt), [1000.0, 0.0, 0.0], atol=1e-6)
+
+
+def test_fast_geodetic_equals_pymap3d():
+    rng = np.random.default_rng(0)
+    for home in (Home(47.397742, 8.545594, 488.0), Home(0.0, 0.0, 0.0), Home(-33.9, 151.2, 50.0), Home(78.2, 15.6, -10.0)):
+        for _ in range(50):
+            ned = rng.uniform(-30_000.0, 30_000.0, 3)
+            ned[2] = rng.uniform(-5000.0, 100.0)
+            a, b = ned_to_geodetic(home, ned), ned_to_geodetic_pymap3d(home, ned)
+            assert abs(a[0] - b[0]) < 1e-10 and abs(a[1] - b[1]) < 1e-10 and abs(a[2] - b[2]) < 1e-4
 
 
 def test_gps_delay_rate_and_units(cfg):

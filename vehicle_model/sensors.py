@@ -12,8 +12,7 @@ Models (defaults of ``cfg.sensors`` are Gazebo-classic's, PX4-SITL_gazebo-classi
   and cached; the flight area is small) rotated into the body, + white noise
   (density * sqrt(rate)).
 * Barometer (``baro_rate_hz``): ISA troposphere (T0 288.15 K, lapse 0.0065 K/m, p0 101325 Pa,
-  exponent 5.256) at the MSL altitude home_alt - z (height along home's vertical; it differs
-  from the GPS's ellipsoidal height by d^2/(2 R), 8 cm at d = 1 km, and costs no pymap3d call); abs_pressure [hPa] with ``baro_noise_pa`` white
+  exponent 5.256) at the true MSL altitude (the same geodetic height the GPS reports); abs_pressure [hPa] with ``baro_noise_pa`` white
   noise, pressure_alt [m] carrying the same noise (Gazebo: alt - noise/(g rho)), temperature [degC].
 * GPS (``gps_rate_hz``): measurements of the state ``gps_delay_s`` in the past (a FIFO of the
   true states seen by :meth:`SensorSuite.sample`), white noise per axis with the configured
@@ -157,7 +156,7 @@ class SensorSuite:
         return b + self.mag_sigma * self.rng.standard_normal(3)
 
     def _baro_sample(self, st: VehicleState) -> BaroSample:
-        alt = self.home.alt_m - float(st.position_ned[2])  # along home's vertical (see module doc)
+        alt = ned_to_geodetic(self.home, st.position_ned)[2]
         temp_k = isa_temperature_k(alt)
         noise = self.cfg.sensors.baro_noise_pa * float(self.rng.standard_normal())
         p = isa_pressure_pa(alt) + noise
