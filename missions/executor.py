@@ -70,8 +70,9 @@ class SetpointInfo:
 class _AttitudeProfile:
     """Attitude reference as a function of telemetry (eq. (57) or a constant)."""
 
-    def __init__(self, step: AttitudeStep | AttitudeRamp | None, now_us: int):
+    def __init__(self, step: AttitudeStep | AttitudeRamp | None, now_us: int, index: int = -1):
         self.step = step
+        self.index = index
         self.t0_us: int | None = None  # ramp start
         self.constant_since_us: int | None = now_us if not isinstance(step, AttitudeRamp) else None
         if isinstance(step, AttitudeStep):
@@ -81,7 +82,8 @@ class _AttitudeProfile:
         else:
             self._const = None
 
-    def euler(self, tel: Telemetry, events: list, index: int) -> np.ndarray:
+    def euler(self, tel: Telemetry, events: list) -> np.ndarray:
+        index = self.index
         st = self.step
         if not isinstance(st, AttitudeRamp):
             return self._const
@@ -118,6 +120,8 @@ class MissionExecutor:
         self._reached_since: int | None = None
         self._goto_from: np.ndarray | None = None
         self._done = False
+        self._q_key: tuple | None = None
+        self._q = None
 
     @property
     def done(self) -> bool:
@@ -140,7 +144,7 @@ class MissionExecutor:
         st = self.steps[i]
         self.events.append(MissionEvent(t, i, st.kind, "start"))
         if isinstance(st, (AttitudeStep, AttitudeRamp)):
-            self._att = _AttitudeProfile(st, t)
+            self._att = _AttitudeProfile(st, t, i)
             self.events.append(MissionEvent(t, i, st.kind, "done"))
             self._begin(i + 1, tel)
             return
@@ -211,8 +215,11 @@ class MissionExecutor:
                     self._finish(tel, "timeout", f"{st.timeout_s:g} s")
                     continue
             break
-        eul = self._att.euler(tel, self.events, self._index)
-        q = euler_to_quat(float(eul[0]), float(eul[1]), float(eul[2]))
+        eul = self._att.euler(tel, self.events)
+        key = (float(eul[0]), float(eul[1]), float(eul[2]))
+        if key != self._q_key:  # the quaternion of a constant reference is computed once
+            self._q_key, self._q = key, euler_to_quat(*key)
+        q = self._q
         kind = self.steps[self._index].kind if not self._done else "done"
         return SetpointInfo(
             setpoint=PoseSetpoint(position_ned=self._pos_sp.copy(), quat=q),
