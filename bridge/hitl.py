@@ -131,11 +131,19 @@ class HitlBridge:
         self.ready.set()
         try:
             while not self.stop_event.is_set():
-                if self.ser is None:
-                    if not self._open():
-                        self.stop_event.wait(self.reopen_s)
-                        continue
-                self._once()
+                try:
+                    if self.ser is None:
+                        if not self._open():
+                            self.stop_event.wait(self.reopen_s)
+                            continue
+                    self._once()
+                except Exception as e:  # noqa: BLE001 - a bug must not take the bridge down
+                    import traceback
+
+                    self.faults.counts["internal_error"] += 1
+                    self.log("tiltsil bridge: internal error, restarting the session:\n" + "".join(traceback.format_exception(e)).rstrip())
+                    self._end_session(f"internal error: {e}")
+                    self.stop_event.wait(self.reopen_s)
         finally:
             self._end_session("bridge stopping")
             for s, _ in self.udp:

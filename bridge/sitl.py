@@ -86,9 +86,15 @@ class SitlServer:
                         break
                     r, _, _ = select.select([self._listener], [], [], 0.05)
                     if r:
-                        self._accept()
+                        try:
+                            self._accept()
+                        except Exception as e:  # noqa: BLE001
+                            self._internal_error(e)
                     continue
-                self._serve_peer_once()
+                try:
+                    self._serve_peer_once()
+                except Exception as e:  # noqa: BLE001 - a bug must not take the server down
+                    self._internal_error(e)
         finally:
             self._end_session("bridge stopping")
             if self._listener is not None:
@@ -96,6 +102,14 @@ class SitlServer:
                 self._listener = None
 
     # ------------------------------------------------------------------ internals
+    def _internal_error(self, e: Exception) -> None:
+        import traceback
+
+        self.faults.counts["internal_error"] += 1
+        tb = "".join(traceback.format_exception(e)).rstrip()
+        self.log(f"tiltsil bridge: internal error, ending this peer's session:\n{tb}")
+        self._end_session(f"internal error: {e}")
+
     def _accept(self) -> None:
         try:
             conn, addr = self._listener.accept()
@@ -104,9 +118,9 @@ class SitlServer:
         conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         conn.settimeout(self.send_timeout_s)
         self.peers += 1
+        self._peer = conn
         physics, sensors = self.make_physics(self.peers - 1)
         self.session = LockstepSession(self.cfg, physics, sensors, self.options, self.faults, self.log)
-        self._peer = conn
         self.log(f"tiltsil bridge: peer {self.peers} connected from {addr[0]}:{addr[1]} (fresh simulation, sim time 0)")
         self._send(self.session.start(time.monotonic()))
 

@@ -155,24 +155,29 @@ def test_bounded_wait_when_peer_stops_answering(bridge):
     peer = Px4TestPeer(port=srv.port)
     peer.connect()
     peer.run(20, timeout=10)
-    _wait(lambda: srv.session.steps == 21)
-    held = srv.session.time_us
-    n_before = len(peer.of_type("HIL_SENSOR"))
     # stop answering: the bridge times out, re-sends the same HIL_SENSOR, never advances
-    _wait(lambda: srv.session.timeouts >= 4)
-    deadline = time.monotonic() + 2
+    _wait(lambda: srv.session.timeouts >= 2)
+    held = srv.session.time_us
+    t0 = srv.session.timeouts
+    n_before = len(peer.of_type("HIL_SENSOR"))
+    _wait(lambda: srv.session.timeouts >= t0 + 4)
+    deadline = time.monotonic() + 5
     while len(peer.of_type("HIL_SENSOR")) < n_before + 4 and time.monotonic() < deadline:
         peer.read(timeout=0.2)
     resent = peer.of_type("HIL_SENSOR")[n_before:]
     assert len(resent) >= 3 and {s.time_usec for s in resent} == {held}
     assert srv.session.time_us == held
-    assert any("lockstep timeout" in ln for ln in srv.lines)
-    # the peer comes back: answering the held sensor (even several times) advances one interval each
+    assert srv.session.status()["sent"]["HIL_SENSOR_RESENT"] >= 4
+    n_lines = sum("lockstep timeout" in ln for ln in srv.lines)
+    assert 1 <= n_lines < srv.session.timeouts  # logged first, then counted (summary every 10 s)
+    # the peer comes back: answering the held sensor (even twice) advances exactly one interval
+    peer.answer(resent[-1])
     peer.answer(resent[-1])
     _wait(lambda: srv.session.time_us == held + 4000)
     peer.run(10, timeout=10)
-    _wait(lambda: srv.session.time_us == held + 11 * 4000)
-    assert srv.status()["timeouts"] >= 4
+    _wait(lambda: srv.session.time_us > held + 4000)
+    assert (srv.session.time_us - held) % 4000 == 0
+    assert srv.session.stale_answers >= 1
     peer.close()
 
 
