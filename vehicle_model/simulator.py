@@ -84,7 +84,7 @@ class Simulator:
         x = make_state_vector(position_ned, velocity_ned, quat, omega_frd, rotor_speed_rad_s, tilt_rad)
         bad = sanitize_into(x[ROTOR], x[TILT], x[ROTOR].copy(), x[TILT].copy(), self._wmax, self._amax, self._wrap)
         assert bad == 0  # make_state_vector already rejected non-finite values
-        self._grounded = self._ground and x[2] >= 0.0
+        self._grounded = bool(self._ground and x[2] >= 0.0)
         if self._grounded:
             x[2] = 0.0
             x[VEL] = 0.0
