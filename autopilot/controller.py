@@ -35,12 +35,14 @@ Interpretation of Table II (the paper gives bare numbers; these are tiltsil's re
 Choices that are not in the paper (documented, not tuned to match any figure):
 
 * The PIDs act on the error (``e = Omega_sp - Omega``, ``e_v = v_sp - v``), D included. Table
-  II's rate Kd (0.2 N m s^2/rad for J_xx = 0.025 kg m^2, i.e. Kd/J = 8) cannot be realised by
-  differentiating the gyro at 250 Hz: the discrete loop ``Omega_k+1 = Omega_k - (Kd/J)
-  (Omega_k - Omega_k-1)`` is unstable for Kd/J > 1 (it diverges within 0.2 s in hover, also
-  with a 20 Hz derivative filter). The default ``derivative="model"`` therefore takes
-  ``dOmega/dt`` from the model, ``J dOmega/dt = m_pid`` (the observer and the gyroscopic
-  compensation cancel the rest), and solves the PID for its output::
+  II's rate Kd is large next to the inertia (0.2 N m s^2/rad for J_xx = 0.025 kg m^2, Kd/J =
+  8 s): differentiating the gyro then makes the discrete loop ``Omega_k+1 ~ Omega_k - (Kd/J)
+  (Omega_k - Omega_k-1)`` unstable on a lag-free rigid body (seen in development, also with a
+  20 Hz derivative filter); with the simulator's motor (20 ms) and servo (30 ms) lags it is
+  stable. So that stability does not hinge on actuator lag, the default
+  ``derivative="model"`` takes ``dOmega/dt`` from the model, ``J dOmega/dt = m_pid`` (the
+  observer and the gyroscopic compensation cancel the rest), and solves the PID for its
+  output::
 
       m_pid = J/(J+Kd) (Kp e + Ki int(e) + Kd dOmega_sp/dt)
 
@@ -49,6 +51,8 @@ Choices that are not in the paper (documented, not tuned to match any figure):
   attitude loop then has the characteristic polynomial
   ``(J+Kd) s^3 + (Kp + Kd Kp2) s^2 + (Kp Kp2 + Ki) s + Ki Kp2``: for roll with Table II's
   gains, poles at -0.90 and -0.44 +- 0.89j rad/s (a ~1 rad/s attitude loop, zeta ~ 0.44).
+  On the simulator both realisations agree within a fraction of a degree
+  (tests/test_controller.py).
   The velocity loop likewise: ``a_pid = (Kp e_v + Ki int(e_v) + Kd dv_sp/dt) / (1 + Kd)``.
   ``derivative="measured"`` differentiates the measurements instead (through a first-order
   low-pass at ``derivative_cutoff_hz``; only for gains with Kd/J << 1).
