@@ -26,9 +26,10 @@ Equations (NED world, FRD body, R = R(q) body -> world, eq. (3)):
 * M_gyro = -Omega x sum_i H_i, H_i = I_r omega_i spin_i a_i(alpha_i): the reaction of the
   rotors' angular momentum carried round by the body rotation. The paper's eq. (5) sums
   ``I_r omega_i`` terms without the spin direction spin_i, so as written it would not cancel
-  for the counter-rotating pairs (1,2 CCW vs 3,4 CW); tiltsil keeps the spin sign (and uses the
-  exact tilted axis a_i rather than eq. (5)'s split into c_alpha Z_B and s_alpha X_B/Y_B terms,
-  which also drops eq. (5)'s axis assignment of the tilt direction in favour of geom.tilt_dir).
+  for the counter-rotating pairs (1,2 CCW vs 3,4 CW); tiltsil keeps the spin sign. It also uses
+  the exact tilted axis a_i of rotor_geometry: eq. (5)'s s_alpha terms pair rotors 1,3 with Y_B
+  and 2,4 with X_B, which does not match eq. (7), where rotors 1,2 tilt along x and 3,4 along y.
+  For spin +1 and alpha = 0 the sign agrees with eq. (5): -Omega x (-I_r w e_z) = I_r w Omega x Z_B.
 """
 
 from __future__ import annotations
