@@ -31,8 +31,19 @@ def register(subparsers) -> None:
     r.set_defaults(func=_replay)
 
 
-def _sigterm(signum, frame):  # SIGTERM -> the same clean-up path as Ctrl-C
-    raise KeyboardInterrupt
+class _Stop:
+    """SIGINT/SIGTERM -> set an event the flight loop polls each tick (a handler that raised
+    inside a numba kernel would corrupt the call); a second signal raises at once."""
+
+    def __init__(self):
+        import threading
+
+        self.event = threading.Event()
+
+    def __call__(self, signum, frame):
+        if self.event.is_set():
+            raise KeyboardInterrupt
+        self.event.set()
 
 
 def _fmt(v) -> str:
@@ -47,7 +58,8 @@ def _fly(args) -> int:
 
     mission = load_mission(args.mission, seed=args.seed)
     out = Path(args.out) if args.out else Path("tiltsil-runs") / mission.name
-    old = signal.signal(signal.SIGTERM, _sigterm)
+    stop = _Stop()
+    old = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
     err = sys.stderr
     try:
         from .precheck import preflight_check
@@ -57,11 +69,12 @@ def _fly(args) -> int:
                 print(line, file=err)
         progress_cb, finish = _progress(args.json)
         try:
-            res = fly(mission, out, progress=progress_cb, plots=not args.no_plots)
+            res = fly(mission, out, progress=progress_cb, plots=not args.no_plots, stop_event=stop.event)
         finally:
             finish()
     finally:
-        signal.signal(signal.SIGTERM, old)
+        for s, h in old.items():
+            signal.signal(s, h)
     s = res.summary.to_dict()
     if args.json:
         s["preflight"] = res.preflight.to_dict()

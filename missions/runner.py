@@ -148,13 +148,17 @@ def fly(
     plots: bool = True,
     record: bool = True,
     stop_after_s: float | None = None,
+    stop_event=None,
 ) -> FlightResult:
     """Fly ``mission`` (a :class:`missions.schema.Mission`) in-process and return the result.
 
     ``out_dir``: where ``<name>.mcap`` and the PNGs go (None: nothing is written).
     ``allocator``: injected into the controller (default ``allocator.runtime.Allocator``).
     ``progress(sim_s, limit_s, step_kind)`` is called about once per simulated second.
-    ``stop_after_s``: end the flight at this sim time (tests, benchmarks)."""
+    ``stop_after_s``: end the flight at this sim time (tests, benchmarks).
+    ``stop_event``: a ``threading.Event``; when set (by a signal handler) the loop stops at the
+    next tick boundary and raises ``KeyboardInterrupt`` from Python code, so the log is
+    finished cleanly (a handler raising inside a compiled kernel would corrupt the call)."""
     from vehicle_model.sensors import SensorSuite
     from vehicle_model.simulator import Simulator
 
@@ -196,6 +200,8 @@ def fly(
             rec.write("/mission", 0, _mission_msg(mission))
             rec.write("/preflight", 0, pre.to_dict())
         while True:
+            if stop_event is not None and stop_event.is_set():
+                raise KeyboardInterrupt
             st = sim.state
             t = st.time_us
             if t >= limit_us or (done_at_us is not None and t >= done_at_us + s_to_us(TAIL_S)):

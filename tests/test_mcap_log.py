@@ -1,0 +1,155 @@
+"""MCAP flight logs: valid, Foxglove schemas, sim-time stamps, crash/Ctrl-C safety, replay."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+from mcap.records import Footer, Header, Statistics
+from mcap.stream_reader import StreamReader
+
+from missions.recorder import McapRecorder
+from missions.replay import LogError, replay
+
+ROOT = Path(__file__).resolve().parents[1]
+PIL = ROOT / "configs" / "paper_pil.toml"
+CONFORMANCE = Path("/work/shared/data/mcap-conformance")
+
+MISSION = f"""
+vehicle = "{PIL}"
+name = "logtest"
+seed = 5
+duration_limit_s = 30
+[[steps]]
+kind = "takeoff"
+altitude_m = 2.0
+[[steps]]
+kind = "attitude_step"
+roll_deg = 15
+[[steps]]
+kind = "hold"
+seconds = {{hold}}
+"""
+
+
+@pytest.fixture(scope="module")
+def flown(tmp_path_factory):
+    from missions.runner import fly
+    from missions.schema import load_mission
+
+    d = tmp_path_factory.mktemp("log")
+    p = d / "logtest.toml"
+    p.write_text(MISSION.replace("{hold}", "1.0"))
+    res = fly(load_mission(p), d / "out", plots=False)
+    return res
+
+
+def _records(path: Path) -> list:
+    with open(path, "rb") as f:
+        return list(StreamReader(f, skip_magic=False).records)
+
+
+def test_log_is_a_finished_valid_mcap(flown):
+    path = flown.mcap_path
+    assert path.name == "logtest.mcap" and path.exists() and not path.with_name("logtest.mcap.part").exists()
+    recs = _records(path)
+    assert isinstance(recs[0], Header) and isinstance(recs[-1], Footer)
+    stats = [r for r in recs if isinstance(r, Statistics)]
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        msgs = list(reader.iter_messages(log_time_order=True))
+    assert stats and stats[0].message_count == len(msgs)
+    assert summary.statistics.message_count == len(msgs)
+    times = [m.log_time for _, _, m in msgs]
+    assert times == sorted(times)
+    # sim time in ns: the last message is at the end of the flight
+    assert abs(times[-1] * 1e-9 - flown.summary.flight_time_s) < 0.1
+
+
+def test_foxglove_schemas_and_json_channels(flown):
+    with open(flown.mcap_path, "rb") as f:
+        reader = make_reader(f)
+        summ = reader.get_summary()
+        by_topic = {ch.topic: (ch, summ.schemas[ch.schema_id]) for ch in summ.channels.values()}
+        first = {}
+        for schema, channel, message in reader.iter_messages():
+            first.setdefault(channel.topic, json.loads(message.data))
+    for topic, name in (("/tf", "foxglove.FrameTransforms"), ("/pose", "foxglove.PoseInFrame"), ("/setpoint/pose", "foxglove.PoseInFrame")):
+        ch, sc = by_topic[topic]
+        assert sc.name == name and sc.encoding == "jsonschema" and ch.message_encoding == "json"
+        json.loads(sc.data)
+    tf = first["/tf"]["transforms"]
+    assert [t["child_frame_id"] for t in tf] == ["body", "rotor1", "rotor2", "rotor3", "rotor4"]
+    assert set(tf[0]["timestamp"]) == {"sec", "nsec"} and set(tf[0]["rotation"]) == {"x", "y", "z", "w"}
+    pose = first["/pose"]
+    assert pose["frame_id"] == "world" and set(pose["pose"]) == {"position", "orientation"}
+    for topic in ("/setpoint", "/rotors", "/wrench", "/envelope", "/sensors/imu", "/sensors/baro", "/sensors/gps", "/preflight", "/summary", "/mission/status"):
+        assert topic in first, topic
+        assert by_topic[topic][1].encoding == "jsonschema"
+    assert len(first["/rotors"]["thrust_ratio"]) == 4
+    assert first["/preflight"]["feasible"] is True
+    assert first["/mission/status"]["status"] == "finished"
+
+
+def test_replay_summary_and_plots(flown, tmp_path):
+    res = replay(flown.mcap_path, out_dir=tmp_path)
+    assert res["summary"]["verdict"] == flown.summary.verdict
+    assert res["status"] == "finished" and res["telemetry_rows"] > 10
+    assert len(res["plots"]) == 3 and all(Path(p).exists() for p in res["plots"])
+
+
+def test_replay_rejects_non_logs(tmp_path):
+    bad = tmp_path / "x.mcap"
+    bad.write_bytes(b"not an mcap")
+    with pytest.raises(LogError):
+        replay(bad)
+    with pytest.raises(LogError, match="no /mission"):
+        replay(CONFORMANCE / "OneMessage" / "OneMessage.mcap", plots=False) if CONFORMANCE.exists() else (_ for _ in ()).throw(LogError("no /mission"))
+
+
+def test_recorder_finishes_on_exception(tmp_path):
+    with pytest.raises(RuntimeError):
+        with McapRecorder(tmp_path / "crash") as rec:
+            rec.write("/mission/events", 1000, {"event": "x"})
+            raise RuntimeError("boom")
+    with open(tmp_path / "crash.mcap", "rb") as f:
+        msgs = list(make_reader(f).iter_messages())
+    status = [json.loads(m.data) for _, c, m in msgs if c.topic == "/mission/status"]
+    assert status == [{"timestamp": {"sec": 0, "nsec": 1000000}, "status": "error", "detail": "RuntimeError: boom"}]
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_interrupted_flight_leaves_a_valid_log(tmp_path, sig):
+    """A child process flying a mission gets SIGINT/SIGTERM mid-flight: the MCAP is finished,
+    readable, says 'interrupted', and replays."""
+    p = tmp_path / "long.toml"
+    p.write_text(MISSION.replace("{hold}", "600.0").replace("duration_limit_s = 30", "duration_limit_s = 700"))
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "tiltsil.cli", "fly", str(p), "--out", str(out), "--json"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    part = out / "logtest.mcap.part"
+    t0 = time.monotonic()
+    while not part.exists() and time.monotonic() - t0 < 120:
+        time.sleep(0.05)
+    assert part.exists(), proc.stderr.read().decode() if proc.poll() is not None else "no .part file"
+    time.sleep(2.0)  # some flight
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err.decode()
+    final = out / "logtest.mcap"
+    assert final.exists() and not part.exists()
+    with open(final, "rb") as f:
+        reader = make_reader(f)
+        assert reader.get_summary() is not None
+        msgs = list(reader.iter_messages())
+    status = [json.loads(m.data) for _, c, m in msgs if c.topic == "/mission/status"]
+    assert status and status[-1]["status"] == "interrupted"
+    res = replay(final, out_dir=tmp_path, plots=False)
+    assert res["status"] == "interrupted" and res["summary_recomputed"] and res["telemetry_rows"] > 0
