@@ -346,3 +346,15 @@ def test_options_validation():
         SessionOptions(speed_factor=-1)
     with pytest.raises(ValueError):
         SessionOptions(timeout_s=0)
+
+
+def test_non_lockstep_peer_stays_free_running(make, cfg):
+    """A PX4 built without lockstep (flags bit 0 clear): commands apply, time stays paced."""
+    sess, phys, w, _ = make(speed_factor=1.0, timeout_s=0.1)
+    w.decode(sess.start(0.0))
+    w.decode(sess.receive(w.act(4000, [0.5] * 4, mode=129, flags=0), 0.001))
+    assert sess.phase == sess.FREE_RUN and phys.time_us == 4000
+    msgs = w.decode(sess.tick(0.0120001))
+    assert [s.time_usec for s in _sensors(msgs)] == [8000, 12000, 16000]
+    assert phys.commands[-1][0][0] == pytest.approx(0.5 * cfg.rotor.max_speed_rad_s)
+    assert sess.timeouts == 0
