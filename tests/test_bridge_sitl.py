@@ -245,3 +245,39 @@ def test_bad_input_over_tcp_and_peer_vanishing_mid_frame(bridge):
     p2.run(3, timeout=10)
     p2.close()
     assert srv.status()["peers"] == 2
+
+
+def _free_port() -> int:
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    p = s.getsockname()[1]
+    s.close()
+    return p
+
+
+def test_lockstep_with_tiltsil_autopilot_process(bridge):
+    """The project's PX4 stand-in (`tiltsil autopilot`, another process) against the bridge."""
+    import signal
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[1]
+    srv = bridge(timeout_s=5.0)
+    ap = subprocess.Popen(
+        [sys.executable, "-m", "tiltsil.cli", "autopilot", "--config", str(CONFIGS / "paper_pil.toml"),
+         "--sim-port", str(srv.port), "--qgc-port", "0", "--mavsdk-port", str(_free_port()),
+         "--mavsdk-local-port", str(_free_port()), "--quiet"],
+        cwd=root, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+    )
+    try:
+        _wait(lambda: srv.session is not None and srv.session.answers >= 500, timeout=120)
+        st = srv.session.status()
+    finally:
+        ap.send_signal(signal.SIGTERM)
+        try:
+            ap.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            ap.kill()
+    assert st["phase"] == "lockstep" and st["hil_state_requested"]
+    assert st["timeouts"] == 0 and srv.faults.as_dict() == {}
+    assert st["received"]["HIL_ACTUATOR_CONTROLS"] >= 500
