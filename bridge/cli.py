@@ -122,6 +122,8 @@ def run(args) -> int:
         )
     except ValueError as e:
         raise TiltsilError(str(e)) from None
+    if kind == "serial" and args.speed_factor != 1.0:
+        print("tiltsil bridge: HITL runs in real time; --speed-factor ignored", file=sys.stderr)
     make = physics_factory(cfg, args.seed)
 
     def log(line: str) -> None:

@@ -70,6 +70,8 @@ class HitlBridge:
             s.bind((bind_host, 0))
             s.setblocking(False)
             self.udp.append((s, addr))
+        self.status_every_s = 10.0
+        self._last_status = time.monotonic()
         self.ready = threading.Event()
 
     def stop(self) -> None:
@@ -181,6 +183,12 @@ class HitlBridge:
                     self._write(sess.receive_gcs(data, time.monotonic()))
         if self.ser is not None:
             self._write(sess.tick(time.monotonic()))
+        now = time.monotonic()
+        if now - self._last_status >= self.status_every_s:
+            self._last_status = now
+            st = sess.status()
+            self.log(f"tiltsil bridge: HITL {st['phase']}, sim t = {st['sim_time_us'] / 1e6:.1f} s, {st['steps']} steps")
+            self.faults.maybe_summarise()
 
     def status(self) -> dict:
         sessions = list(self.sessions)
