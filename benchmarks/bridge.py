@@ -69,14 +69,19 @@ def session_only(cfg, reps: int) -> float:
     sess.start(0.0)
     controls = [0.0] * 16
 
-    def run(n):
-        for _ in range(n):
-            frame = peer.hil_actuator_controls_encode(sess.time_us, controls, 1, 1).pack(peer)
-            out = sess.receive(frame, 0.0)
-            assert out.to_peer
+    def frames(n):  # the peer's answers, packed outside the timed loop
+        t = sess.time_us
+        return [peer.hil_actuator_controls_encode(t + 4000 * k, controls, 1, 1).pack(peer) for k in range(n)]
 
-    run(100)
-    return _best(run, reps)
+    best = math.inf
+    for n in (100, reps, reps, reps, reps, reps):
+        fs = frames(n)
+        t0 = time.perf_counter()
+        for f in fs:
+            out = sess.receive(f, 0.0)
+        best = min(best, (time.perf_counter() - t0) / n)
+        assert out.to_peer and sess.stale_answers == 0
+    return best
 
 
 def _free_port() -> int:
