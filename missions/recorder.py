@@ -118,6 +118,9 @@ def _json_default(o: Any):
     raise TypeError(f"not JSON serialisable: {type(o)}")
 
 
+_ENC = json.JSONEncoder(default=_json_default, separators=(",", ":"), check_circular=False).encode
+
+
 class McapRecorder:
     """``McapRecorder(path)`` -> ``write(topic, time_us, dict)`` ... ``close(status)``."""
 
@@ -150,7 +153,7 @@ class McapRecorder:
             msg = {"timestamp": stamp(time_us), **msg}
         seq = self._seq.get(topic, 0)
         self._seq[topic] = seq + 1
-        data = json.dumps(msg, default=_json_default, separators=(",", ":")).encode()
+        data = _ENC(msg).encode()
         self._w.add_message(channel_id=ch, log_time=t_ns, data=data, publish_time=t_ns, sequence=seq)
         self.last_time_us = max(self.last_time_us, int(time_us))
 

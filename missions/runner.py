@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
+from numba import njit
 
 from autopilot.controller import FullPoseController
 from tiltsil.clock import US_PER_S, rate_to_period_us, s_to_us
@@ -57,6 +58,45 @@ class FlightResult:
     events: list
     mcap_path: Path | None = None
     plot_paths: list = field(default_factory=list)
+
+
+_OFF = np.array([SLICES[f].start for f in ("t", "pos", "pos_sp", "vel", "euler", "euler_ref", "att_err", "pos_err", "thrust_ratio", "cmd_ratio", "tilt", "tilt_cmd", "speed", "wrench", "achieved", "d_force", "d_moment")])
+_O_DEMAND, _O_SAT, _O_ATTW, _O_POSW, _O_AIR, _O_STEP, _O_EUL = (
+    SLICES[f].start for f in ("demand", "saturated", "att_window", "pos_window", "airborne", "step", "euler")
+)
+
+
+@njit(cache=True)
+def _fill_row(r, o, t_s, pos, pos_sp, vel, q, q_sp, eul_ref, thr, cmd, tilt, tilt_cmd, speed, wrench, achieved, d_f, d_m, sat_level):
+    """Write one control-rate row (the columns of missions.metrics.FIELDS); returns whether any
+    rotor's commanded thrust is at its limit."""
+    r[o[0]] = t_s
+    eul = quat_to_euler(q)
+    pe = 0.0
+    for i in range(3):
+        r[o[1] + i] = pos[i]
+        r[o[2] + i] = pos_sp[i]
+        r[o[3] + i] = vel[i]
+        r[o[4] + i] = eul[i]
+        r[o[5] + i] = eul_ref[i]
+        r[o[15] + i] = d_f[i]
+        r[o[16] + i] = d_m[i]
+        pe += (pos_sp[i] - pos[i]) ** 2
+    r[o[6]] = math.degrees(quat_angle(q, q_sp))
+    r[o[7]] = math.sqrt(pe)
+    sat = False
+    for i in range(4):
+        r[o[8] + i] = thr[i]
+        r[o[9] + i] = cmd[i]
+        r[o[10] + i] = math.degrees(tilt[i])
+        r[o[11] + i] = math.degrees(tilt_cmd[i])
+        r[o[12] + i] = speed[i]
+        if cmd[i] >= sat_level:
+            sat = True
+    for i in range(6):
+        r[o[13] + i] = wrench[i]
+        r[o[14] + i] = achieved[i]
+    return sat
 
 
 class _MarginBatch:
@@ -106,36 +146,38 @@ def _wind_model(mission):
     return None
 
 
-def _rotor_frames(geom, tilt, t_us) -> list[dict]:
-    out = []
-    from .recorder import stamp
+class _RotorFrames:
+    """body -> rotor_i transforms: at the hub, turned by alpha_i about the tilt axis."""
 
-    for i in range(4):
-        ax = geom.tilt_axis[i]
-        h = 0.5 * float(tilt[i])
-        s = math.sin(h)
-        out.append(
-            {
-                "timestamp": stamp(t_us),
-                "parent_frame_id": "body",
-                "child_frame_id": f"rotor{i + 1}",
-                "translation": {"x": float(geom.position[i, 0]), "y": float(geom.position[i, 1]), "z": float(geom.position[i, 2])},
-                "rotation": {"x": s * float(ax[0]), "y": s * float(ax[1]), "z": s * float(ax[2]), "w": math.cos(h)},
-            }
-        )
-    return out
+    def __init__(self, geom):
+        self.axes = geom.tilt_axis.tolist()  # computed once (a property that calls np.cross)
+        self.pos = [{"x": p[0], "y": p[1], "z": p[2]} for p in geom.position.tolist()]
+
+    def __call__(self, tilt, ts: dict) -> list[dict]:
+        out = []
+        for i, a in enumerate(tilt.tolist()):
+            ax = self.axes[i]
+            h = 0.5 * a
+            s = math.sin(h)
+            out.append(
+                {
+                    "timestamp": ts,
+                    "parent_frame_id": "body",
+                    "child_frame_id": f"rotor{i + 1}",
+                    "translation": self.pos[i],
+                    "rotation": {"x": s * ax[0], "y": s * ax[1], "z": s * ax[2], "w": math.cos(h)},
+                }
+            )
+        return out
 
 
-def _pose(frame: str, p, q, t_us) -> dict:
-    from .recorder import stamp
-
+def _pose(frame: str, p, q, ts: dict) -> dict:
+    p = p.tolist()
+    q = q.tolist()
     return {
-        "timestamp": stamp(t_us),
+        "timestamp": ts,
         "frame_id": frame,
-        "pose": {
-            "position": {"x": float(p[0]), "y": float(p[1]), "z": float(p[2])},
-            "orientation": {"x": float(q[1]), "y": float(q[2]), "z": float(q[3]), "w": float(q[0])},
-        },
+        "pose": {"position": {"x": p[0], "y": p[1], "z": p[2]}, "orientation": {"x": q[1], "y": q[2], "z": q[3], "w": q[0]}},
     }
 
 
@@ -175,7 +217,7 @@ def fly(
     sensors = SensorSuite(cfg, rng_sens)
     ctrl = FullPoseController(cfg, allocator=allocator)
     exe = MissionExecutor(mission.steps)
-    geom = geometry_from_config(cfg)
+    frames = _RotorFrames(geometry_from_config(cfg))
     fmax = cfg.max_thrust_n
     settle_us = s_to_us(mission.verdict.settle_s)
     limit_us = s_to_us(mission.duration_limit_s if stop_after_s is None else min(stop_after_s, mission.duration_limit_s))
@@ -225,43 +267,29 @@ def fly(
                 done_at_us = t
             airborne = phase != "pre" and not st.on_ground
             # ---- record row
-            eul = quat_to_euler(st.quat)
             a = out.allocation
-            thr = sim.rotor_thrust_n / fmax
-            cmd = np.asarray(a.thrust_n, dtype=float) / fmax
-            sat_rotor = cmd >= SAT_LEVEL
-            if airborne and k % margin_every == 0:
-                margins.add(data.n, t, float(eul[0]), float(eul[1]))
             r = data.row()
-            r[S["t"]] = t * 1e-6
-            r[S["pos"]] = st.position_ned
-            r[S["pos_sp"]] = info.setpoint.position_ned
-            r[S["vel"]] = st.velocity_ned
-            r[S["euler"]] = eul
-            r[S["euler_ref"]] = info.euler_ref_rad
-            r[S["att_err"]] = math.degrees(quat_angle(st.quat, info.setpoint.quat))
-            r[S["pos_err"]] = float(np.linalg.norm(info.setpoint.position_ned - st.position_ned))
-            r[S["thrust_ratio"]] = thr
-            r[S["cmd_ratio"]] = cmd
-            r[S["tilt"]] = np.degrees(st.tilt_rad)
-            r[S["tilt_cmd"]] = np.degrees(out.tilt_rad)
-            r[S["speed"]] = st.rotor_speed_rad_s
-            r[S["demand"]] = float(a.demand_ratio)
-            r[S["saturated"]] = float(bool(a.saturated) or bool(sat_rotor.any()))
+            thr, cmd = sim.rotor_thrust_n / fmax, a.thrust_n / fmax
+            sat_any = _fill_row(
+                r, _OFF, t * 1e-6, st.position_ned, info.setpoint.position_ned, st.velocity_ned, st.quat, info.setpoint.quat,
+                info.euler_ref_rad, thr, cmd, st.tilt_rad, out.tilt_rad, st.rotor_speed_rad_s, out.wrench_frd,
+                a.achieved_wrench, out.force_disturbance_ned, out.moment_disturbance_frd, SAT_LEVEL,
+            )
             since = info.attitude_constant_since_us
-            r[S["att_window"]] = float(airborne and since is not None and t >= since + settle_us)
-            r[S["pos_window"]] = float(airborne and info.waypoint_reached_since_us is not None)
-            r[S["airborne"]] = float(airborne)
-            r[S["step"]] = info.step_index
-            r[S["wrench"]] = out.wrench_frd
-            r[S["achieved"]] = np.asarray(getattr(a, "achieved_wrench", out.wrench_frd), dtype=float)
-            r[S["d_force"]] = out.force_disturbance_ned
-            r[S["d_moment"]] = out.moment_disturbance_frd
+            r[_O_DEMAND] = a.demand_ratio
+            r[_O_SAT] = 1.0 if (a.saturated or sat_any) else 0.0
+            r[_O_ATTW] = 1.0 if (airborne and since is not None and t >= since + settle_us) else 0.0
+            r[_O_POSW] = 1.0 if (airborne and info.waypoint_reached_since_us is not None) else 0.0
+            r[_O_AIR] = 1.0 if airborne else 0.0
+            r[_O_STEP] = info.step_index
+            if airborne and k % margin_every == 0:
+                margins.add(data.n - 1, t, float(r[_O_EUL]), float(r[_O_EUL + 1]))
+            sat_rotor = cmd >= SAT_LEVEL
             if rec is not None:
                 if smp is not None:
                     _record_sensors(rec, t, smp)
                 if k % rec_every == 0:
-                    _record_tick(rec, t, st, info, out, a, r, thr, cmd, sat_rotor, geom, fmax)
+                    _record_tick(rec, t, st, info, out, a, r, thr, cmd, sat_rotor, frames, fmax)
             if progress is not None and t >= next_progress:
                 progress(t * 1e-6, limit_us * 1e-6, info.step_kind)
                 next_progress = t + US_PER_S
@@ -334,9 +362,9 @@ def _mission_msg(mission) -> dict:
 
 def _record_sensors(rec: McapRecorder, t: int, smp) -> None:
     if smp.gyro is not None:
-        rec.write("/sensors/imu", t, {"accel_m_s2": smp.accel, "gyro_rad_s": smp.gyro})
+        rec.write("/sensors/imu", t, {"accel_m_s2": smp.accel.tolist(), "gyro_rad_s": smp.gyro.tolist()})
     if smp.mag is not None:
-        rec.write("/sensors/mag", t, {"mag_gauss": smp.mag})
+        rec.write("/sensors/mag", t, {"mag_gauss": smp.mag.tolist()})
     if smp.baro is not None:
         b = smp.baro
         rec.write("/sensors/baro", t, {"abs_pressure_hpa": b.abs_pressure_hpa, "pressure_alt_m": b.pressure_alt_m, "temperature_c": b.temperature_c})
@@ -358,31 +386,33 @@ def _record_sensors(rec: McapRecorder, t: int, smp) -> None:
         )
 
 
-def _record_tick(rec, t, st, info, out, a, row, thr, cmd, sat_rotor, geom, fmax) -> None:
+def _record_tick(rec, t, st, info, out, a, row, thr, cmd, sat_rotor, frames, fmax) -> None:
     from .recorder import stamp
 
-    q = st.quat
-    p = st.position_ned
+    ts = stamp(t)
+    q = st.quat.tolist()
+    p = st.position_ned.tolist()
     tf = [
         {
-            "timestamp": stamp(t),
+            "timestamp": ts,
             "parent_frame_id": "world",
             "child_frame_id": "body",
-            "translation": {"x": float(p[0]), "y": float(p[1]), "z": float(p[2])},
-            "rotation": {"x": float(q[1]), "y": float(q[2]), "z": float(q[3]), "w": float(q[0])},
+            "translation": {"x": p[0], "y": p[1], "z": p[2]},
+            "rotation": {"x": q[1], "y": q[2], "z": q[3], "w": q[0]},
         }
-    ] + _rotor_frames(geom, st.tilt_rad, t)
-    rec.write("/tf", t, {"transforms": tf})
-    rec.write("/pose", t, _pose("world", p, q, t))
+    ] + frames(st.tilt_rad, ts)
+    rec.write("/tf", t, {"timestamp": ts, "transforms": tf})
+    rec.write("/pose", t, _pose("world", st.position_ned, st.quat, ts))
     sp = info.setpoint
-    rec.write("/setpoint/pose", t, _pose("world", sp.position_ned, sp.quat, t))
+    rec.write("/setpoint/pose", t, _pose("world", sp.position_ned, sp.quat, ts))
     rec.write(
         "/setpoint",
         t,
         {
-            "position_ned_m": sp.position_ned,
-            "quat_wxyz": sp.quat,
-            "euler_ref_deg": np.degrees(info.euler_ref_rad),
+            "timestamp": ts,
+            "position_ned_m": sp.position_ned.tolist(),
+            "quat_wxyz": sp.quat.tolist(),
+            "euler_ref_deg": np.degrees(info.euler_ref_rad).tolist(),
             "step_index": info.step_index,
             "step_kind": info.step_kind,
         },
@@ -391,14 +421,15 @@ def _record_tick(rec, t, st, info, out, a, row, thr, cmd, sat_rotor, geom, fmax)
         "/rotors",
         t,
         {
-            "thrust_n": thr * fmax,
-            "thrust_ratio": thr,
-            "thrust_cmd_ratio": cmd,
-            "speed_rad_s": st.rotor_speed_rad_s,
-            "speed_cmd_rad_s": out.motor_speed_rad_s,
-            "tilt_deg": np.degrees(st.tilt_rad),
-            "tilt_cmd_deg": np.degrees(out.tilt_rad),
-            "saturated": sat_rotor.astype(float),
+            "timestamp": ts,
+            "thrust_n": (thr * fmax).tolist(),
+            "thrust_ratio": thr.tolist(),
+            "thrust_cmd_ratio": cmd.tolist(),
+            "speed_rad_s": st.rotor_speed_rad_s.tolist(),
+            "speed_cmd_rad_s": out.motor_speed_rad_s.tolist(),
+            "tilt_deg": np.degrees(st.tilt_rad).tolist(),
+            "tilt_cmd_deg": np.degrees(out.tilt_rad).tolist(),
+            "saturated": sat_rotor.astype(float).tolist(),
             "demand_ratio": float(a.demand_ratio),
         },
     )
@@ -406,10 +437,16 @@ def _record_tick(rec, t, st, info, out, a, row, thr, cmd, sat_rotor, geom, fmax)
         "/wrench",
         t,
         {
-            "requested_frd": out.wrench_frd,
-            "achieved_frd": row[SLICES["achieved"]],
-            "force_disturbance_ned": out.force_disturbance_ned,
-            "moment_disturbance_frd": out.moment_disturbance_frd,
+            "timestamp": ts,
+            "requested_frd": out.wrench_frd.tolist(),
+            "achieved_frd": row[SLICES["achieved"]].tolist(),
+            "force_disturbance_ned": out.force_disturbance_ned.tolist(),
+            "moment_disturbance_frd": out.moment_disturbance_frd.tolist(),
         },
     )
-    rec.write_raw("/telemetry", t, '{"timestamp":{"sec":%d,"nsec":%d},"row":[%s]}' % (t // 1_000_000, (t % 1_000_000) * 1000, ",".join(["%.7g" % x if x == x else "null" for x in row[_TELEMETRY_COLS].tolist()])))
+    rec.write_raw(
+        "/telemetry",
+        t,
+        '{"timestamp":{"sec":%d,"nsec":%d},"row":[%s]}'
+        % (ts["sec"], ts["nsec"], ",".join(["%.7g" % x if x == x else "null" for x in row[_TELEMETRY_COLS].tolist()])),
+    )

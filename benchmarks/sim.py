@@ -1,0 +1,134 @@
+"""In-process flight speed: real-time factor of ``tiltsil fly`` and the cost of each part.
+
+    python benchmarks/sim.py [MISSION.toml] [--seconds S] [--repeat N] [--json]
+
+Default mission: missions/paper/pil_beta61.toml (1 kHz physics, 250 Hz control). Prints
+
+* the real-time factor of a full in-process flight (sim seconds per wall second), with the
+  MCAP recording on and off (plots excluded);
+* the cost per control tick (4 ms of sim time) of each part, measured in isolation on states
+  of the same flight: physics (``Simulator.advance`` of 4 RK4 steps + ``state``), the
+  allocator, the controller including the allocator, the mission executor, the sensor suite,
+  and the MCAP recording (averaged over all ticks).
+
+Timings are the best of ``--repeat`` runs (the machine may be shared).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import numpy as np  # noqa: E402
+
+
+def _best(fn, n: int, repeat: int) -> float:
+    """Best-of-``repeat`` mean seconds per call of ``fn`` over ``n`` calls."""
+    best = math.inf
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        for _ in range(n):
+            fn()
+        best = min(best, (time.perf_counter() - t0) / n)
+    return best
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("mission", nargs="?", default=str(ROOT / "missions" / "paper" / "pil_beta61.toml"))
+    ap.add_argument("--seconds", type=float, default=None, help="fly only this much sim time")
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args(argv)
+
+    import tempfile
+
+    from autopilot.controller import FullPoseController
+    from allocator.runtime import Allocator
+    from missions.executor import MissionExecutor
+    from missions.runner import fly
+    from missions.schema import load_mission
+    from vehicle_model.sensors import SensorSuite
+    from vehicle_model.simulator import Simulator
+
+    m = load_mission(args.mission)
+    ctrl_us = round(1e6 / m.rates.control_hz)
+    out: dict = {"mission": m.name, "physics_hz": m.rates.physics_hz, "control_hz": m.rates.control_hz, "record_hz": m.rates.record_hz}
+    with tempfile.TemporaryDirectory() as d:
+        fly(m, d, plots=False, stop_after_s=1.0)  # JIT warm-up
+        for rec in (True, False):
+            best = None
+            for _ in range(args.repeat):
+                r = fly(m, d, plots=False, record=rec, stop_after_s=args.seconds)
+                if best is None or r.summary.realtime_factor > best.summary.realtime_factor:
+                    best = r
+            key = "recording" if rec else "no_recording"
+            out[f"rtf_{key}"] = best.summary.realtime_factor
+            out[f"wall_s_{key}"] = best.summary.wall_time_s
+            out["flight_s"] = best.summary.flight_time_s
+            out[f"us_per_tick_{key}"] = best.summary.wall_time_s / (best.summary.flight_time_s * 1e6 / ctrl_us) * 1e6
+            if rec:
+                data = best.data
+
+    # ---- parts in isolation, on states of the flight
+    cfg = m.vehicle
+    rows = data.array
+    idx = np.linspace(0, len(rows) - 1, 200).astype(int)
+    from missions.metrics import SLICES
+
+    sim = Simulator(cfg, rng=np.random.default_rng(0), physics_rate_hz=m.rates.physics_hz)
+    w_h = math.sqrt(cfg.weight_n / 4 / cfg.kf)
+    sim.reset(position_ned=(0, 0, -5), rotor_speed_rad_s=(w_h,) * 4)
+    sim.command(np.full(4, w_h), np.zeros(4))
+
+    def phys():
+        sim.advance(ctrl_us)
+        return sim.state
+
+    n = 500
+    parts = {"physics_advance_and_state": _best(phys, n, args.repeat)}
+    alloc = Allocator(cfg)
+    wrenches = [rows[i, SLICES["wrench"]].copy() for i in idx]
+    it = iter(range(10**9))
+    parts["allocator"] = _best(lambda: alloc.allocate(wrenches[next(it) % len(wrenches)]), n, args.repeat)
+    ctrl = FullPoseController(cfg)
+    from autopilot.controller import PoseSetpoint
+    from tiltsil.frames import euler_to_quat
+
+    st = sim.state
+    sp = PoseSetpoint(np.array([1.0, 1.0, -5.0]), euler_to_quat(0.5, 0.5, 0.0))
+    tk = iter(range(1, 10**9))
+    parts["controller_incl_allocator"] = _best(lambda: ctrl.update(next(tk) * ctrl_us, st, sp), n, args.repeat)
+    exe = MissionExecutor(m.steps)
+    exe.update(st)
+    parts["mission_executor"] = _best(lambda: exe.update(st), n, args.repeat)
+    sens = SensorSuite(cfg, np.random.default_rng(0))
+    ts = iter(range(1, 10**9))
+    from dataclasses import replace
+
+    parts["sensor_suite_sample_250hz"] = _best(lambda: sens.sample(replace(st, time_us=next(ts) * ctrl_us)), 250, args.repeat)
+    parts["recording_per_tick_avg"] = max(0.0, (out["us_per_tick_recording"] - out["us_per_tick_no_recording"]) * 1e-6)
+    out["cost_per_tick_us"] = {k: v * 1e6 for k, v in parts.items()}
+    out["tick_sim_us"] = ctrl_us
+    if args.json:
+        print(json.dumps(out))
+        return 0
+    print(f"mission {m.name}: physics {m.rates.physics_hz:g} Hz, control {m.rates.control_hz:g} Hz, record {m.rates.record_hz:g} Hz, {out['flight_s']:.1f} s of flight")
+    print(f"  real-time factor, MCAP recording on : {out['rtf_recording']:7.1f} x  ({out['us_per_tick_recording']:6.0f} us per control tick)")
+    print(f"  real-time factor, recording off     : {out['rtf_no_recording']:7.1f} x  ({out['us_per_tick_no_recording']:6.0f} us per control tick)")
+    print(f"  budget for 50 x: {ctrl_us / 50:.0f} us per control tick")
+    print("  cost per control tick (4 ms of sim time), parts in isolation:")
+    for k, v in out["cost_per_tick_us"].items():
+        print(f"    {k:32s} {v:8.1f} us")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
