@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import functools
 import math
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -144,7 +145,9 @@ class DMaxProblem:
         cp = self.cp
         self.U0.value = u0.T
         self.dU.value = du.T
-        self.problem.solve(solver=cp.CLARABEL, tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10)
+        with warnings.catch_warnings():  # OPTIMAL_INACCURATE is accepted below (tested to 1e-8 N)
+            warnings.simplefilter("ignore", UserWarning)
+            self.problem.solve(solver=cp.CLARABEL, tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10)
         if self.problem.status in (cp.INFEASIBLE, cp.INFEASIBLE_INACCURATE):
             return math.nan
         if self.problem.status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE):

@@ -233,7 +233,7 @@ def diagonal_limit_deg(cfg: VehicleConfig, sign: int = 1, **kw) -> float:
 
 def square_limit_deg(
     cfg: VehicleConfig, *, vertices: str = "paper", method: str = "fast", eps=None, gamma=None,
-    edge_samples: int = 181, tol_deg: float = 1e-6, lo_deg: float | None = None, hi_deg: float | None = None,
+    edge_samples: int = 121, tol_deg: float = 1e-6, lo_deg: float | None = None, hi_deg: float | None = None,
 ) -> float:
     """Largest s such that the square |phi|, |theta| <= s is feasible, checking the square's edge
     (sampled with ``edge_samples`` points per half-edge) by bisection on s in [lo_deg, hi_deg]
@@ -318,12 +318,13 @@ def summarize(
     how the grid itself is solved)."""
     grid = grid or compute_grid(cfg, vertices=vertices, method=method, progress=progress)
     kw = dict(vertices=vertices, method="fast")
+    rkw = dict(kw, scan_step_deg=grid.step_deg)  # scan the rays at the grid's step, then bisect
     # axis limits in the positive direction; with the paper set the negative side is identical.
-    th0 = ray_limit_deg(cfg, (0.0, 1.0), **kw)
-    ph0 = ray_limit_deg(cfg, (1.0, 0.0), **kw)
+    th0 = ray_limit_deg(cfg, (0.0, 1.0), **rkw)
+    ph0 = ray_limit_deg(cfg, (1.0, 0.0), **rkw)
     if vertices != "paper":
-        th0 = min(th0, ray_limit_deg(cfg, (0.0, -1.0), **kw))
-        ph0 = min(ph0, ray_limit_deg(cfg, (-1.0, 0.0), **kw))
+        th0 = min(th0, ray_limit_deg(cfg, (0.0, -1.0), **rkw))
+        ph0 = min(ph0, ray_limit_deg(cfg, (-1.0, 0.0), **rkw))
     sq = largest_square_deg(grid)
     return EnvelopeSummary(
         grid=grid,
@@ -332,6 +333,6 @@ def summarize(
         max_phi_deg_at_theta0=ph0,
         max_square_deg=sq,
         max_square_exact_deg=square_limit_deg(cfg, lo_deg=sq, hi_deg=sq + grid.step_deg, **kw) if sq >= 0 else -math.inf,
-        diagonal_deg=diagonal_limit_deg(cfg, 1, **kw),
-        antidiagonal_deg=diagonal_limit_deg(cfg, -1, **kw),
+        diagonal_deg=diagonal_limit_deg(cfg, 1, **rkw),
+        antidiagonal_deg=diagonal_limit_deg(cfg, -1, **rkw),
     )

@@ -35,6 +35,7 @@ from __future__ import annotations
 import functools
 import math
 import time
+import warnings
 from dataclasses import dataclass, field
 
 import cvxpy as cp
@@ -98,7 +99,9 @@ class SCAProblem:
     def solve(self, u: np.ndarray, du: np.ndarray, theta_k: float) -> tuple[np.ndarray, float, str]:
         self.v0.value = u - du * theta_k
         self.dv.value = du
-        self.problem.solve(solver=cp.CLARABEL, **CLARABEL_OPTS)
+        with warnings.catch_warnings():  # OPTIMAL_INACCURATE is reported through the status
+            warnings.simplefilter("ignore", UserWarning)
+            self.problem.solve(solver=cp.CLARABEL, **CLARABEL_OPTS)
         st = self.problem.status
         if st not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE):
             return np.full(8, np.nan), math.nan, st

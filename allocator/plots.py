@@ -1,0 +1,171 @@
+"""Figures 1-4 (and 15-16 for the §V vehicle) and crash-safe writing of every output file.
+
+Every file is written to a temporary file in the destination directory and then renamed over the
+target (``os.replace`` is atomic on POSIX), so an interrupted run (Ctrl-C) leaves either the old
+file or the new one, never half of one.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import io
+import os
+import tempfile
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from tiltsil.errors import TiltsilError  # noqa: E402
+
+
+# ---------------------------------------------------------------- atomic output
+def ensure_dir(path: str | Path) -> Path:
+    p = Path(path)
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise TiltsilError(f"{p}: cannot create output directory ({e.strerror})") from None
+    if not p.is_dir():
+        raise TiltsilError(f"{p}: not a directory")
+    return p
+
+
+@contextlib.contextmanager
+def _atomic(path: Path, mode: str):
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, mode) as fh:
+            yield fh
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_write_text(path: str | Path, text: str) -> Path:
+    with _atomic(Path(path), "w") as fh:
+        fh.write(text)
+    return Path(path)
+
+
+def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
+    with _atomic(Path(path), "wb") as fh:
+        fh.write(data)
+    return Path(path)
+
+
+def write_csv(path: str | Path, header: Sequence[str], rows: Iterable[Sequence]) -> Path:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(header)
+    for r in rows:
+        w.writerow([_fmt(x) for x in r])
+    return atomic_write_text(path, buf.getvalue())
+
+
+def _fmt(x):
+    if isinstance(x, (float, np.floating)):
+        return repr(float(x)) if np.isfinite(x) else ("inf" if x > 0 else ("-inf" if x < 0 else "nan"))
+    return x
+
+
+def save_figure(fig, path: str | Path, dpi: int = 130) -> Path:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight")
+    plt.close(fig)
+    return atomic_write_bytes(path, buf.getvalue())
+
+
+# ---------------------------------------------------------------- figures
+def fig_envelope(summary, title: str = ""):
+    """Fig. 1 / 15: chi map, the feasible set's boundary (Algorithm 1) and the largest square."""
+    g = summary.grid
+    a = g.angles_deg
+    fig, ax = plt.subplots(figsize=(6.4, 5.6))
+    chi = np.where(np.isfinite(g.chi), g.chi, np.nan)
+    im = ax.pcolormesh(a, a, chi.T, shading="nearest", cmap="Greys", alpha=0.55)
+    fig.colorbar(im, ax=ax, label=r"required $\chi$ = max rotor thrust / $mg$ (blank: tilt-infeasible)")
+    if g.feasible.any() and not g.feasible.all():
+        ax.contour(a, a, g.margin.T if np.all(np.isfinite(g.chi)) else np.where(g.feasible, 1.0, -1.0).T,
+                   levels=[0.0], colors="tab:blue", linewidths=1.8)
+    b = summary.boundary
+    if len(b):
+        ax.plot(b[:, 0], b[:, 1], ".", ms=2.5, color="tab:blue", label=f"Algorithm 1 boundary points ({len(b)})")
+    s = summary.max_square_exact_deg
+    if np.isfinite(s) and s > 0:
+        ax.fill([-s, s, s, -s], [-s, -s, s, s], color="tab:red", alpha=0.3,
+                label=rf"largest square $|\phi|,|\theta| \leq$ {s:.4f}°")
+    ax.set_xlabel(r"roll $\phi$ [deg]")
+    ax.set_ylabel(r"pitch $\theta$ [deg]")
+    ax.set_xlim(-90, 90)
+    ax.set_ylim(-90, 90)
+    ax.set_aspect("equal")
+    ax.set_title(title or f"Feasible set S ({g.vertices} vertices, limit {g.limit:g} mg)")
+    ax.legend(loc="lower left", fontsize=7)
+    return fig
+
+
+def fig_sca(result, bisection_deg: float | None = None, title: str = ""):
+    """Fig. 2: theta_k of every (q, j) SCA sequence."""
+    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    cmap = plt.get_cmap("tab10")
+    for r in result.runs:
+        ax.plot(range(len(r.theta_deg)), r.theta_deg, marker="o", ms=2.5, lw=0.9, color=cmap((r.q - 1) % 10),
+                alpha=0.8 if r.family == 1 else 0.45, ls="-" if r.family == 1 else "--")
+    for q in range(1, 5):
+        ax.plot([], [], color=cmap(q - 1), label=f"q = {q} (eq. (27))")
+    if bisection_deg is not None:
+        ax.axhline(bisection_deg, color="k", lw=0.8, ls=":", label=f"bisection {bisection_deg:.6f}°")
+    ax.set_xlabel("SCA iteration k")
+    ax.set_ylabel(r"$\theta_k$ [deg]")
+    ax.set_title(title or rf"SCA convergence, min over (q, j): $\theta^{{max}}$ = {result.theta_max_deg:.6f}°")
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    return fig
+
+
+def fig_min_thrust(curves, title: str = ""):
+    """Fig. 3: chi_1 along theta = +phi and theta = -phi."""
+    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    for a, (lab, st) in enumerate((("θ = φ", "-"), ("θ = −φ", "--"))):
+        ax.plot(curves.phi_deg, curves.chi[a], st, label=lab)
+    ax.axhline(curves.limit, color="tab:red", lw=0.8, ls=":", label=f"vehicle limit {curves.limit:g}")
+    if np.isfinite(curves.chi1_max):
+        ax.axhline(curves.chi1_max, color="k", lw=0.8, ls=":", label=rf"max $\chi_1$ = {curves.chi1_max:.4f}")
+    ax.set_xlabel(r"$\phi$ [deg]")
+    ax.set_ylabel(r"$\chi_1$ (per-rotor thrust / $mg$)")
+    ax.set_xlim(-90, 90)
+    ax.set_title(title or "Minimum thrust-to-weight, eqs. (51)-(52)")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    return fig
+
+
+def fig_disturbance(curves, cfg, d_marker: float | None = None, title: str = ""):
+    """Fig. 4 / 16: D(phi) (eq. (55)) and the wind speed of eq. (56) under the chosen reading."""
+    from .disturbance import d_to_wind
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    ax.plot(curves.phi_deg, curves.d[0], "-", label="θ = φ")
+    ax.plot(curves.phi_deg, curves.d[1], "--", label="θ = −φ")
+    if d_marker is not None:
+        ax.axhline(d_marker, color="tab:red", lw=0.8, ls=":", label=f"D = {d_marker:.4f}")
+    ax.set_xlabel(r"$\phi$ [deg]")
+    ax.set_ylabel("max disturbance bound D [N, N m]")
+    ax2 = ax.twinx()
+    ax2.plot(curves.phi_deg, d_to_wind(cfg, curves.d_min, curves.reading), color="tab:green", lw=0.9)
+    ax2.set_ylabel(f"wind speed $v_m$ [m/s] (reading '{curves.reading}')", color="tab:green")
+    ax.set_title(title or "Disturbance bound, eqs. (54)-(56)")
+    ax.legend(fontsize=8, loc="upper left")
+    ax.grid(alpha=0.3)
+    return fig
