@@ -154,6 +154,11 @@ def hitl_airframe(cfg: VehicleConfig) -> str:
     lines += [""]
     lines += _param_lines(output_functions("HIL_ACT_FUNC"))
     lines += [
+        "# pwm_out_sim reports a channel sitting at its disarmed value as 0: put the tilt servos'",
+        "# disarmed value at their centre (HIL_ACT_MIN/MAX 0/1000), else a servo at -1 would read 0",
+    ]
+    lines += _param_lines({f"HIL_ACT_DIS{i}": 500 for i in range(5, 9)})
+    lines += [
         "",
         "# disable some checks to allow to fly",
         "# - with usb",

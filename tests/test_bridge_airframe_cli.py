@@ -79,6 +79,7 @@ def test_generated_params_match_rotor_geometry(path):
         f"HIL_ACT_FUNC{i}": (100 + i if i <= 4 else 196 + i) for i in range(1, 9)
     }
     assert {k: v for k, v in h.items() if k in geometry_params(cfg)} == {k: v for k, v in p.items() if k in geometry_params(cfg)}
+    assert all(h[f"HIL_ACT_DIS{i}"] == 500 for i in range(5, 9))  # servo disarmed value = centre
     for k in ("CBRK_SUPPLY_CHK", "CBRK_IO_SAFETY", "CBRK_USB_CHK"):
         assert k in h
 
