@@ -107,7 +107,10 @@ def make_plots(data, out_dir: Path, name: str, *, title: str = "", limit: float 
     ax[1].legend(ncol=4, fontsize=8)
     m = data["margin"]
     ok = np.isfinite(m)
-    ax[2].plot(t[ok], m[ok], ".-", ms=2, color="C4", label="envelope margin F_max/mg - chi")
+    ax[2].plot(t[ok], m[ok], ".", ms=2, color="C4", label="envelope margin F_max/mg - chi")
+    infeasible = np.isneginf(m)
+    if infeasible.any():  # chi = inf: the tilt limits cannot realise the envelope's wrenches at all
+        ax[2].plot(t[infeasible], np.zeros(int(infeasible.sum())), "x", ms=3, color="C3", label="outside (tilt limit: chi = inf)")
     ax[2].axhline(0.0, color="k", lw=0.8, ls=":")
     sat = data["saturated"] > 0.5
     if sat.any():
