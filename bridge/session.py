@@ -135,6 +135,12 @@ class LockstepSession:
         self._behind_logged = False
         self._last_timeout_log = -math.inf
         self._started = False
+        imu_period_us = 1e6 / cfg.sensors.imu_rate_hz
+        if abs(imu_period_us - self.opt.interval_us) > 1e-6 * self.opt.interval_us:
+            self.log(
+                f"tiltsil bridge: warning: sensors.imu_rate_hz = {cfg.sensors.imu_rate_hz:g} but HIL_SENSOR goes out every "
+                f"{self.opt.interval_us} us; samples without accel/gyro will lack those fields_updated bits"
+            )
         if self.opt.interval_us % getattr(physics, "period_us", 1):
             raise ValueError(f"interval {self.opt.interval_us} us is not a multiple of the physics period")
 
