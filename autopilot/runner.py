@@ -76,6 +76,9 @@ class RunStats:
     last_time_us: int | None = None
     non_monotonic: int = 0
     errors: list[str] = field(default_factory=list)
+    max_step_wall_s: float = 0.0  # longest HIL_SENSOR -> HIL_ACTUATOR_CONTROLS processing (wall)
+    max_step_at_us: int | None = None
+    slow_steps: int = 0  # steps that took > 50 ms of wall time
 
 
 def _default_controller_factory(cfg: VehicleConfig):
@@ -132,6 +135,19 @@ class Autopilot:
 
     # ------------------------------------------------------------------ the step
     def _on_sensor(self, msg) -> None:
+        w0 = time.perf_counter()
+        try:
+            self._on_sensor_inner(msg)
+        finally:
+            dt = time.perf_counter() - w0
+            st = self.stats
+            if dt > st.max_step_wall_s:
+                st.max_step_wall_s = dt
+                st.max_step_at_us = int(msg.time_usec)
+            if dt > 0.05:
+                st.slow_steps += 1
+
+    def _on_sensor_inner(self, msg) -> None:
         t = int(msg.time_usec)
         st = self.stats
         if st.last_time_us is not None and t <= st.last_time_us:
@@ -156,7 +172,11 @@ class Autopilot:
         if cmd.armed and sp is not None and est.have_state:
             from .controller import PoseSetpoint
 
+            _w = time.perf_counter()
             out = self.controller.update(t, est.state, PoseSetpoint(sp.position_ned, sp.quat, sp.velocity_ned))
+            _w = time.perf_counter() - _w
+            if _w > 0.05:  # the bridge's default lockstep bound is 100 ms of wall time
+                self._log(f"slow controller update: {_w * 1e3:.0f} ms of wall time at sim t = {t * 1e-6:.3f} s")
             controls[0:4] = control_from_motor_speed(self.cfg, out.motor_speed_rad_s)
             controls[4:8] = control_from_tilt(self.cfg, out.tilt_rad)
             self.gcs.outputs.thrust_n = np.asarray(getattr(out.allocation, "thrust_n", self.cfg.kf * out.motor_speed_rad_s ** 2), float)
@@ -200,8 +220,14 @@ class Autopilot:
 
         self.controller = self._controller_factory(self.params.controller_config(self.cfg))
         self._gains_dirty = False
+        from tiltsil.frames import euler_to_quat
+
         s = StateEstimate()
-        self.controller.update(0, s, PoseSetpoint(np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0])))
+        s.on_ground = False
+        # hover, a large attitude, a large position error (saturation paths of the allocator)
+        for k, (pos, roll) in enumerate(((np.zeros(3), 0.0), (np.array([0.0, 0.0, -1.0]), 1.2),
+                                         (np.array([30.0, -30.0, -30.0]), 2.5), (np.array([0.0, 0.0, 30.0]), -3.0))):
+            self.controller.update(4000 * (k + 1), s, PoseSetpoint(pos, euler_to_quat(roll, 0.3 * roll, 0.5 * roll)))
         self.controller.reset()
 
     # ------------------------------------------------------------------ main loop
@@ -272,10 +298,17 @@ class Autopilot:
             "answered_steps": st.answered,
             "unanswered_steps": st.sensor_steps - st.answered,
             "control_steps": st.control_steps,
+            "max_step_wall_ms": round(st.max_step_wall_s * 1e3, 3),
+            "max_step_at_s": us_to_s(st.max_step_at_us) if st.max_step_at_us is not None else None,
+            "slow_steps": st.slow_steps,
             "non_monotonic_sensor_times": st.non_monotonic,
             "sim_time_s": us_to_s(st.last_time_us) if st.last_time_us is not None else None,
             "position_ned_m": [round(float(x), 4) for x in s.position_ned] if est.have_state else None,
             "commands_received": {str(k): v for k, v in sorted(self.gcs.commands_rx.items())},
         }
         d.update(self.commander.status())
+        log = self.commander.offboard_setpoint_log
+        d["offboard_position_setpoints"] = len(log)
+        d["offboard_position_setpoint_changes"] = [
+            {"time_us": t, "position_ned": [round(x, 4) for x in p]} for t, p in log[:5000]]
         return d

@@ -11,6 +11,8 @@ Full pose through MAVSDK. MAVSDK's offboard plugin streams one setpoint type at 
   (type_mask 71: body rates and thrust ignored), sent when it changes and at least every
   ``attitude_refresh_s`` of sim time.
 
+Both are queued with the plugins' synchronous calls on the event loop (see :func:`_call_now`).
+
 ``tiltsil autopilot`` combines the two into one full-pose setpoint (each keeps its last value).
 Telemetry for the executor: LOCAL_POSITION_NED through ``MavlinkDirect`` (it carries
 ``time_boot_ms``, the vehicle's sim-time clock, with position and velocity in one sample), the
@@ -103,6 +105,20 @@ class MavsdkLink:
             asyncio.create_task(self._watch_mode()),
             asyncio.create_task(self._watch_local_position()),
         ]
+
+    def _attitude_fields(self, q, time_us: int) -> dict:
+        return {
+            "time_boot_ms": int(time_us // 1000),
+            "target_system": self.sysid,
+            "target_component": 1,
+            "type_mask": ATTITUDE_TYPE_MASK,
+            "q": [float(x) for x in q],
+            "body_roll_rate": 0.0,
+            "body_pitch_rate": 0.0,
+            "body_yaw_rate": 0.0,
+            "thrust": 0.0,
+            "thrust_body": [0.0, 0.0, 0.0],
+        }
 
     async def close(self) -> None:
         for t in self._tasks:
@@ -214,21 +230,10 @@ class MavsdkLink:
         q = tuple(float(x) for x in quat)
         if not force and q == self._last_att_sent and time_us - self._last_att_time < self.attitude_refresh_us:
             return
-        fields = {
-            "time_boot_ms": int(time_us // 1000),
-            "target_system": self.sysid,
-            "target_component": 1,
-            "type_mask": ATTITUDE_TYPE_MASK,
-            "q": list(q),
-            "body_roll_rate": 0.0,
-            "body_pitch_rate": 0.0,
-            "body_yaw_rate": 0.0,
-            "thrust": 0.0,
-            "thrust_body": [0.0, 0.0, 0.0],
-        }
-        await self.direct.send_message(MavlinkMessage(
-            message_name="SET_ATTITUDE_TARGET", system_id=0, component_id=0, target_system_id=self.sysid,
-            target_component_id=1, fields_json=json.dumps(fields)))
+        fields = self._attitude_fields(q, time_us)
+        msg = MavlinkMessage(message_name="SET_ATTITUDE_TARGET", system_id=0, component_id=0, target_system_id=self.sysid,
+                             target_component_id=1, fields_json=json.dumps(fields))
+        await _call_now(self.direct, "send_message", msg)
         self._last_att_sent = q
         self._last_att_time = time_us
 
@@ -238,7 +243,7 @@ class MavsdkLink:
         p = (float(position_ned[0]), float(position_ned[1]), float(position_ned[2]), math.degrees(float(yaw_rad)))
         if p == self._last_pos_sent:
             return
-        await self.offboard.set_position_ned(PositionNedYaw(*p))
+        await _call_now(self.offboard, "set_position_ned", PositionNedYaw(*p))
         self._last_pos_sent = p
 
     async def send_pose(self, setpoint, time_us: int = 0) -> None:
@@ -252,6 +257,17 @@ class MavsdkLink:
     async def start_offboard(self, setpoint, time_us: int = 0) -> None:
         await self.send_pose(setpoint, time_us)
         await self.offboard.start()
+
+
+async def _call_now(plugin_async, name: str, *args):
+    """Call a MAVSDK plugin method that only queues a message (a ~0.1 ms C call) right here on the
+    event loop. The asyncio wrappers run every call through the loop's default thread pool, and
+    there the first SET_ATTITUDE_TARGET of a flight was measured to wait 0.6-1.9 s of wall time
+    (several seconds of sim time at 5x real time), long enough to distort a setpoint sequence."""
+    sync = getattr(plugin_async, "_plugin", None)
+    if sync is not None:
+        return getattr(sync, name)(*args)
+    return await getattr(plugin_async, name)(*args)
 
 
 async def fly_mission(link: MavsdkLink, steps, sim_timeout_s: float = 600.0, wall_timeout_s: float = 600.0,

@@ -41,20 +41,32 @@ def free_port(kind=socket.SOCK_DGRAM) -> int:
 class Stack:
     """``tiltsil bridge`` + ``tiltsil autopilot`` on free loopback ports."""
 
-    def __init__(self, speed_factor: float = 0.0, extra_ap_args=()):
+    # Lockstep bound of the bridge: 500 ms of wall time instead of the default 100 ms. On a 2-core
+    # machine running bridge + autopilot + MAVSDK + pytest, the default was exceeded about once
+    # per 20000 steps (a 40-60 ms controller/allocator step plus a scheduling delay); see
+    # docs/autopilot.md. Any timeout is still counted and fails the tests.
+    LOCKSTEP_TIMEOUT_MS = 500
+
+    def __init__(self, speed_factor: float = 0.0, extra_ap_args=(), log_dir: Path | None = None):
+        import tempfile
+
+        self.log_dir = Path(log_dir or tempfile.mkdtemp(prefix="tiltsil_stack_"))
+        self.ap_log = open(self.log_dir / "autopilot.stderr", "wb")
+        self.br_log = open(self.log_dir / "bridge.stderr", "wb")
         self.sim_port = free_port(socket.SOCK_STREAM)
         self.api_port = free_port()
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         py = [sys.executable, "-m", "tiltsil.cli"]
         self.bridge = subprocess.Popen(
             py + ["bridge", "--config", str(VEHICLE), "--link", f"tcp://127.0.0.1:{self.sim_port}",
-                  "--speed-factor", str(speed_factor), "--max-peers", "1", "--json", "--quiet"],
-            cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+                  "--speed-factor", str(speed_factor), "--max-peers", "1", "--json",
+                  "--lockstep-timeout-ms", str(self.LOCKSTEP_TIMEOUT_MS)],
+            cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=self.br_log)
         self.autopilot = subprocess.Popen(
             py + ["autopilot", "--config", str(VEHICLE), "--sim-port", str(self.sim_port), "--instance", "7",
                   "--mavsdk-port", str(self.api_port), "--mavsdk-local-port", str(free_port()), "--qgc-port", "0",
-                  "--json", "--quiet", *extra_ap_args],
-            cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+                  "--json", *extra_ap_args],
+            cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=self.ap_log)
         self.url = f"udpin://127.0.0.1:{self.api_port}"
 
     def stop(self) -> tuple[dict, dict]:
