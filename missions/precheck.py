@@ -13,8 +13,10 @@ path roll = pitch = 0 .. beta), two questions, both answered by the allocator's 
 
 Note on eq. (56): inverting ``v_m = sqrt(2 D / (3 rho A C_d))`` gives ``D = 1.5 rho A C_d v^2``
 (0.059 N at 1 m/s for Table I), while the paper quotes D = 0.034 at ~1 m/s for §V; tiltsil
-uses the drag force itself (0.0196 N at 1 m/s, an upper bound of its infinity-norm) and prints
-D so the reader can compare.
+uses the drag force itself (0.0196 N at 1 m/s, an upper bound of its infinity-norm; the
+allocator's "axis" reading, see :mod:`allocator.disturbance`) and prints D so the reader can
+compare. Each check also reports the largest D the attitude rejects (eq. (54),
+``allocator.disturbance.d_bound_fast``) and its wind speed (eq. (56)).
 """
 
 from __future__ import annotations
@@ -36,6 +38,8 @@ class AttitudeVerdict:
     chi: float
     chi_wind: float
     limit: float
+    d_max: float = float("nan")  # eq. (54): largest D this attitude rejects (0: infeasible)
+    v_max_m_s: float = float("nan")  # eq. (56): the wind speed of d_max
 
     @property
     def margin(self) -> float:
@@ -56,6 +60,8 @@ class AttitudeVerdict:
             "limit": self.limit,
             "margin": self.margin,
             "margin_wind": self.margin_wind,
+            "d_max_n": self.d_max,
+            "wind_max_m_s": self.v_max_m_s,
             "feasible": bool(self.margin >= 0),
             "feasible_in_wind": bool(self.margin_wind >= 0),
         })
@@ -107,7 +113,8 @@ class PreflightResult:
             wflag = "ok" if c.margin_wind >= 0 else "OUTSIDE in wind"
             out.append(
                 f"  steps[{c.step_index}] {c.kind}: roll {c.phi_deg:+.1f} pitch {c.theta_deg:+.1f} deg: chi = {c.chi:.4f} "
-                f"(margin {c.margin:+.4f}) {flag}; with D: chi = {c.chi_wind:.4f} (margin {c.margin_wind:+.4f}) {wflag}"
+                f"(margin {c.margin:+.4f}) {flag}; with D: chi = {c.chi_wind:.4f} (margin {c.margin_wind:+.4f}) {wflag}; "
+                f"rejects D <= {c.d_max:.4f} N (wind <= {c.v_max_m_s:.2f} m/s)"
             )
         if not self.checks:
             out.append("  (no attitude commanded: level flight only)")
@@ -125,10 +132,11 @@ def _json_safe(d: dict) -> dict:
 
 
 def wind_disturbance_n(mission: Mission) -> float:
-    """D = 1/2 rho A C_d v^2 for the mission's design wind speed [N]."""
-    cfg = mission.vehicle
-    v = mission.wind.design_speed_m_s
-    return 0.5 * cfg.environment.air_density_kg_m3 * cfg.airframe.reference_area_m2 * cfg.airframe.aero_drag_coefficient * v * v
+    """D = 1/2 rho A C_d v^2 for the mission's design wind speed [N]
+    (:func:`allocator.disturbance.wind_to_d`, its default "axis" reading)."""
+    from allocator.disturbance import wind_to_d
+
+    return float(wind_to_d(mission.vehicle, mission.wind.design_speed_m_s))
 
 
 def commanded_attitudes(mission: Mission) -> list[tuple[int, str, float, float]]:
@@ -144,6 +152,7 @@ def commanded_attitudes(mission: Mission) -> list[tuple[int, str, float, float]]
 
 
 def preflight_check(mission: Mission) -> PreflightResult:
+    from allocator.disturbance import d_bound_fast, d_to_wind
     from allocator.feasibility import required_chi
 
     cfg = mission.vehicle
@@ -163,5 +172,7 @@ def preflight_check(mission: Mission) -> PreflightResult:
         else:
             chi = float(required_chi(cfg, math.radians(phi), math.radians(theta), eps=eps, gamma=gamma))
             chi_w = float(required_chi(cfg, math.radians(phi), math.radians(theta), eps=eps + d, gamma=gamma + d))
-        res.checks.append(AttitudeVerdict(i, kind, float(phi), float(theta), chi, chi_w, res.limit))
+        dmax = float(d_bound_fast(cfg, math.radians(phi), math.radians(theta), wrenches="paper", tol=1e-6))
+        v = float(d_to_wind(cfg, dmax))
+        res.checks.append(AttitudeVerdict(i, kind, float(phi), float(theta), chi, chi_w, res.limit, dmax, v))
     return res
