@@ -1,5 +1,9 @@
 """The allocation model: eq. (10)'s matrix, its pseudo-inverse and a structured null-space basis.
 
+M is evaluated from the simulator's compiled force/moment kernel
+(:func:`vehicle_model.dynamics.effectiveness_from_kernel`), so allocation and physics are one
+model; it equals eq. (10) as printed (tests/test_feasibility.py).
+
 M (6x8) has full row rank (det(M M^T) = 256 l^4 (k_m^2/k_f^2 + l^2), §III), so every wrench u
 has the 2-parameter family of rotor force vectors (eq. (8) ordering)
 
@@ -22,7 +26,8 @@ import numpy as np
 import scipy.linalg
 
 from tiltsil.config import VehicleConfig
-from vehicle_model.rotor_geometry import RotorGeometry, effectiveness_matrix, geometry_from_config
+from vehicle_model.dynamics import effectiveness_from_kernel
+from vehicle_model.rotor_geometry import RotorGeometry, geometry_from_config
 
 
 @dataclass(frozen=True)
@@ -60,7 +65,8 @@ class AllocationModel:
 def build_model(cfg: VehicleConfig) -> AllocationModel:
     """Build the :class:`AllocationModel` of a vehicle (cheap; cache it per config)."""
     geom = geometry_from_config(cfg)
-    M = effectiveness_matrix(geom)
+    M = effectiveness_from_kernel(cfg, geom)  # the simulator's own force/moment code
+    M.setflags(write=False)
     M_pinv = np.linalg.pinv(M)
     N = scipy.linalg.null_space(M)  # (8, 2), orthonormal
     if N.shape[1] != 2:

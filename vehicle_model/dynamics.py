@@ -327,3 +327,29 @@ def simulate(x, u, p, dt, n, ground, grounded):
     out[3] = sf[2]
     out[4] = td
     return out
+
+
+def effectiveness_from_kernel(cfg: VehicleConfig, geom: RotorGeometry) -> np.ndarray:
+    """Eq. (10)'s 6x8 matrix M evaluated from the simulator's own compiled force/moment kernel.
+
+    Column 2i (f_h,i) is the body wrench the physics produces with rotor i at thrust 1 N and
+    tilt 90 deg, column 2i+1 (f_v,i) at tilt 0 -- level attitude, at rest, no wind, no rotor
+    inertia effects. The allocator uses this matrix, so the allocation and the simulated
+    vehicle are one model by construction (tests/test_feasibility.py also checks it against
+    eq. (10) as printed and against :func:`rotor_geometry.effectiveness_matrix`)."""
+    p = pack_params(cfg, geom)
+    p[K_IR] = 0.0  # the gyroscopic term is not part of M
+    u = np.zeros(NU)
+    m = np.zeros((6, 8))
+    speed = math.sqrt(1.0 / cfg.kf)
+    for i in range(4):
+        for col, alpha in ((2 * i, math.pi / 2), (2 * i + 1, 0.0)):
+            x = np.zeros(NX)
+            x[I_QUAT] = 1.0
+            x[I_ROTOR + i] = speed
+            x[I_TILT + i] = alpha
+            f_ned, m_frd, r = loads(x, u, p)
+            m[:3, col] = r.T @ f_ned
+            m[3:, col] = m_frd
+    m[np.abs(m) < 1e-12] = 0.0
+    return m
