@@ -153,3 +153,30 @@ def test_interrupted_flight_leaves_a_valid_log(tmp_path, sig):
     assert status and status[-1]["status"] == "interrupted"
     res = replay(final, out_dir=tmp_path, plots=False)
     assert res["status"] == "interrupted" and res["summary_recomputed"] and res["telemetry_rows"] > 0
+
+
+def _shape(types: list[str]) -> list[str]:
+    """Record-type sequence with runs collapsed and the data section's interleaving of
+    Schema/Channel/Message/MessageIndex reduced to its set (what the conformance files fix)."""
+    import itertools
+
+    out = [k for k, _ in itertools.groupby(t for t in types if t != "MessageIndex")]
+    i0, i1 = out.index("Header") + 1, out.index("DataEnd")
+    data = sorted(set(out[i0:i1]))
+    return [out[0], *data, *out[i1:]]
+
+
+@pytest.mark.skipif(not CONFORMANCE.exists(), reason="no conformance data")
+def test_log_layout_matches_the_conformance_expectation(flown):
+    """Our writer's options (chunked, chunk index, message index, repeated schemas and
+    channels, statistics, summary offsets) are conformance variant ch-chx-mx-rch-rsh-st-sum:
+    the record layout of our log must match that file's expected record sequence."""
+    exp = json.loads((CONFORMANCE / "TenMessages" / "TenMessages-ch-chx-mx-rch-rsh-st-sum.json").read_text())
+    exp_types = [r["type"] for r in exp["records"]]
+    with open(flown.mcap_path, "rb") as f:
+        ours = [type(r).__name__ for r in StreamReader(f).records]
+    assert _shape(ours) == _shape(exp_types)
+    # and the conformance file itself reads back as its JSON says (same reader we test with)
+    with open(CONFORMANCE / "TenMessages" / "TenMessages-ch-chx-mx-rch-rsh-st-sum.mcap", "rb") as f:
+        theirs = [type(r).__name__ for r in StreamReader(f).records]
+    assert _shape(theirs) == _shape(exp_types)
