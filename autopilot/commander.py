@@ -18,6 +18,8 @@ Behaviour, PX4's where PX4 defines it:
 * Land (21): the setpoint descends at ``MPC_LAND_SPEED`` above the land point; landed when the
   estimate's land detector says on ground (or the vehicle stops 0.25 m above a setpoint that keeps
   sinking) for 0.5 s; motors then idle and the vehicle disarms after ``COM_DISARM_LAND``.
+* After having been airborne, on the ground (land detector) for ``COM_DISARM_LAND`` in any mode ->
+  disarm (PX4's auto-disarm). No pre-flight auto-disarm (PX4's ``COM_DISARM_PRFLT``) here.
 * Hold: position captured on entry, attitude level at the current yaw.
 * Offboard (DO_SET_MODE 6): needs a setpoint received within ``COM_OF_LOSS_T``. Position comes from
   the last SET_POSITION_TARGET_LOCAL_NED (velocity-only targets move the position setpoint),

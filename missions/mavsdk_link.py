@@ -256,7 +256,9 @@ class MavsdkLink:
 
     async def start_offboard(self, setpoint, time_us: int = 0) -> None:
         await self.send_pose(setpoint, time_us)
-        await self.offboard.start()
+        # blocking until the DO_SET_MODE ACK (milliseconds on a live link); not through the thread
+        # pool, where a stall would let the single setpoint go stale before the mode switch
+        await _call_now(self.offboard, "start")
 
 
 async def _call_now(plugin_async, name: str, *args):
@@ -273,7 +275,7 @@ async def _call_now(plugin_async, name: str, *args):
 async def fly_mission(link: MavsdkLink, steps, sim_timeout_s: float = 600.0, wall_timeout_s: float = 600.0,
                       record: bool = True) -> MavsdkFlight:
     """Run the mission ``steps`` with :class:`~missions.executor.MissionExecutor` over ``link``:
-    wait for pre-arm, arm, start offboard at the current position, then one executor update per
+    wait for pre-arm, arm, start offboard with the executor's first setpoint, then one executor update per
     telemetry sample (sim time), each setpoint sent with :meth:`MavsdkLink.send_pose`; when the
     mission is done, wait for the vehicle to disarm (the autopilot auto-disarms after landing) or
     disarm it when it is on the ground."""
@@ -283,27 +285,28 @@ async def fly_mission(link: MavsdkLink, steps, sim_timeout_s: float = 600.0, wal
 
     out = MavsdkFlight()
     await link.wait_ready()
-    tel = await link.next_sample()
-    start = PoseSetpoint(position_ned=tel.position_ned.copy(), quat=np.array([1.0, 0.0, 0.0, 0.0]))
     await link.action.arm()
-    await link.start_offboard(start, tel.time_us)
+    await link.wait_until(lambda s: s.armed, sim_timeout_s=5.0)
     exe = MissionExecutor(steps)
+    # the executor's first setpoint is the one offboard starts with: no extra ground setpoint
+    # before it, so the flight begins as the in-process one does (armed, motors idle, first
+    # mission setpoint at once)
+    tel = await link.next_sample()
+    if record:
+        out.samples.append(tel)
+    info = exe.update(tel)
+    out.first_setpoint_time_us = tel.time_us
+    await link.start_offboard(info.setpoint, tel.time_us)
     link.drain()
     loop = asyncio.get_running_loop()
     wall_end = loop.time() + wall_timeout_s
-    t0 = None
-    while True:
+    t0 = tel.time_us
+    while not exe.done:
         tel = await link.next_sample(max(0.1, wall_end - loop.time()))
-        if t0 is None:
-            t0 = tel.time_us
         if record:
             out.samples.append(tel)
         info = exe.update(tel)
-        if out.first_setpoint_time_us is None:
-            out.first_setpoint_time_us = tel.time_us
         await link.send_pose(info.setpoint, tel.time_us)
-        if exe.done:
-            break
         if tel.time_us - t0 > sim_timeout_s * 1e6:
             out.failures.append(f"mission not finished within {sim_timeout_s} s of sim time")
             break

@@ -40,7 +40,7 @@ from missions.runner import fly  # noqa: E402
 from missions.schema import load_mission  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from test_mavsdk_flight import ROOT, VEHICLE, Stack  # noqa: E402
+from test_mavsdk_flight import SPEED, VEHICLE, Stack  # noqa: E402
 
 POS_TOL_M = 0.10
 HOLD_S = 60.0
@@ -93,7 +93,7 @@ def flights(tmp_path_factory):
     ref = fly(mission, out_dir=None, plots=False, record=False)
 
     trace = tmp / "trace.jsonl"
-    stack = Stack(speed_factor=0.0, extra_ap_args=("--trace", str(trace)), log_dir=tmp)
+    stack = Stack(speed_factor=SPEED, extra_ap_args=("--trace", str(trace)), log_dir=tmp)
 
     async def run():
         link = MavsdkLink(stack.url)
@@ -115,7 +115,7 @@ def flights(tmp_path_factory):
 
 def test_lockstep_no_missed_steps(flights):
     mission, ref, flight, ap, br, rows, tmp = flights
-    assert flight.done and not flight.failures, flight.failures
+    assert flight.done and not flight.failures, (flight.failures, ap["events"])
     assert br["timeouts"] == 0, (tmp / "bridge.stderr").read_text()[-2000:]
     assert ap["unanswered_steps"] == 0
     assert ap["non_monotonic_sensor_times"] == 0  # no HIL_SENSOR re-sent, none answered twice

@@ -28,6 +28,10 @@ from tiltsil.frames import euler_to_quat, quat_to_euler  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 VEHICLE = ROOT / "configs" / "paper_pil.toml"
+# Bridge pacing (x real time) and the same factor for the autopilot, which scales COM_OF_LOSS_T by
+# it as PX4 does for PX4_SIM_SPEED_FACTOR: MAVSDK streams offboard setpoints at 20 Hz of *wall*
+# time, so an unpaced simulation (5x real time here) leaves only ~0.2 s of wall time of slack.
+SPEED = 3.0
 
 
 def free_port(kind=socket.SOCK_DGRAM) -> int:
@@ -63,7 +67,7 @@ class Stack:
                   "--lockstep-timeout-ms", str(self.LOCKSTEP_TIMEOUT_MS)],
             cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=self.br_log)
         self.autopilot = subprocess.Popen(
-            py + ["autopilot", "--config", str(VEHICLE), "--sim-port", str(self.sim_port), "--instance", "7",
+            py + ["autopilot", "--config", str(VEHICLE), "--speed-factor", str(speed_factor or 1.0), "--sim-port", str(self.sim_port), "--instance", "7",
                   "--mavsdk-port", str(self.api_port), "--mavsdk-local-port", str(free_port()), "--qgc-port", "0",
                   "--json", *extra_ap_args],
             cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=self.ap_log)
@@ -91,7 +95,7 @@ class Stack:
 
 @pytest.fixture
 def stack():
-    s = Stack(speed_factor=0.0)
+    s = Stack(speed_factor=SPEED)
     yield s
     if s.autopilot.poll() is None or s.bridge.poll() is None:
         s.stop()
