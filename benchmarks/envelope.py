@@ -1,0 +1,103 @@
+"""Envelope benchmark: full 1-degree grid (fast, exact margins), cvxpy per attitude, their ratio, and
+the run-time allocation cost per call (if ``allocator.runtime`` exists).
+
+    python benchmarks/envelope.py [--config configs/paper_pil.toml] [--repeat 5] [--sample 60]
+
+All timings are after warm-up (numba JIT/cache load, cvxpy compilation); the machine's core count
+and load average are printed with them because the grid kernel is parallel (numba prange).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from allocator.envelope import compute_grid  # noqa: E402
+from allocator.feasibility import required_chi  # noqa: E402
+from tiltsil.config import load_vehicle  # noqa: E402
+
+
+def _best(fn, repeat):
+    ts = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    return min(ts), statistics.median(ts)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--config", default="configs/paper_pil.toml")
+    ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--sample", type=int, default=60, help="attitudes for the cvxpy timing")
+    a = ap.parse_args(argv)
+    cfg = load_vehicle(a.config)
+    try:
+        import numba
+
+        threads = numba.get_num_threads()
+    except Exception:  # pragma: no cover
+        threads = "?"
+    load = os.getloadavg() if hasattr(os, "getloadavg") else ("?",)
+    print(f"config {cfg.name}; {os.cpu_count()} cores, numba threads {threads}, "
+          f"load average {', '.join(f'{x:.2f}' for x in load)}")
+
+    # warm-up: numba (JIT or cache load) and thread pool
+    compute_grid(cfg, step_deg=10.0)
+    g = compute_grid(cfg)
+    best, med = _best(lambda: compute_grid(cfg), a.repeat)
+    print(f"fast grid, 181 x 181 = {g.chi.size} attitudes ({g.evaluated} solved, quadrant symmetry), "
+          f"{64 if cfg.upward_only else 32} wrenches each, exact margins: "
+          f"best {best * 1e3:.0f} ms, median {med * 1e3:.0f} ms (after warm-up; goal < 1 s)")
+    per_fast = best / g.evaluated
+
+    # cvxpy reference, per attitude, deterministic sample of the quadrant
+    rng = np.random.default_rng(0)
+    pts = np.radians(rng.uniform(0.0, 90.0, (a.sample, 2)))
+    required_chi(cfg, 0.1, 0.2, method="cvxpy")  # compile the DPP problem once
+    t0 = time.perf_counter()
+    cvx = np.array([float(required_chi(cfg, p, t, method="cvxpy")) for p, t in pts])
+    per_cvx = (time.perf_counter() - t0) / a.sample
+    fast = required_chi(cfg, pts[:, 0], pts[:, 1])
+    fin = np.isfinite(fast)
+    rel = float(np.max(np.abs(cvx[fin] - fast[fin]) / fast[fin])) if fin.any() else float("nan")
+    print(f"cvxpy/Clarabel: {per_cvx * 1e3:.2f} ms per attitude ({a.sample}-attitude sample; max rel. "
+          f"diff to fast {rel:.1e}); full grid would take {per_cvx * g.evaluated:.0f} s with symmetry")
+    print(f"fast: {per_fast * 1e6:.1f} us per attitude; ratio cvxpy / fast = {per_cvx / per_fast:.0f}x")
+
+    try:
+        from allocator.runtime import Allocator
+    except ImportError:
+        print("run-time allocation: allocator.runtime not available yet")
+        return 0
+    alloc = Allocator(cfg)
+    w_easy = np.array([0.3, -0.2, -cfg.weight_n, 0.05, -0.05, 0.02])  # near hover: min-norm suffices
+    ph, th = np.radians(55.0), np.radians(55.0)
+    from allocator.wrench_set import weight_body
+
+    w_hard = np.concatenate([-weight_body(cfg, ph, th), [0.5, 0.5, 0.2]])  # tilted: null space needed
+    w_sat = np.array([0.0, 0.0, -3 * cfg.weight_n, 0.0, 0.0, 0.0])  # beyond the vehicle
+    for name, w in (("unsaturated (near hover)", w_easy), ("tilted 55/55 deg", w_hard), ("saturated", w_sat)):
+        for _ in range(200):
+            out = alloc.allocate(w)
+        n = 5000 if name.startswith("unsat") else 1000
+        t0 = time.perf_counter()
+        for _ in range(n):
+            out = alloc.allocate(w)
+        dt = (time.perf_counter() - t0) / n
+        goal = " (goal < 50 us)" if name.startswith("unsat") else ""
+        print(f"run-time allocation, {name}: {dt * 1e6:.1f} us per call, mode {out.mode}{goal}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
