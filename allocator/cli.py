@@ -99,6 +99,8 @@ def _emit(args, result: dict, rows: list[tuple[str, str]], title: str, files=())
 
 
 def _fmt(x, nd=6):
+    if x is None:
+        return "non-finite (null)"
     if isinstance(x, bool):
         return "yes" if x else "no"
     if isinstance(x, float):

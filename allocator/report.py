@@ -78,6 +78,22 @@ def run_grid(cfg: VehicleConfig, *, out=None, vertices="paper", method="fast", p
     return res, files, s
 
 
+def binding_at_limit(cfg: VehicleConfig, limit_deg: float, vertices: str = "paper") -> dict:
+    """What stops the diagonal at ``limit_deg``: checked 1e-4 deg beyond it. ``kind`` is "thrust"
+    (a rotor would exceed F_max) or "tilt" (the tilt limits alone cannot produce some wrench)."""
+    if not math.isfinite(limit_deg) or limit_deg >= 90.0:
+        return {"kind": "none", "wrench": None, "rotor": None, "chi_at_limit": None}
+    at = check_attitude(cfg, limit_deg, limit_deg, vertices=vertices)
+    past = check_attitude(cfg, limit_deg + 1e-4, limit_deg + 1e-4, vertices=vertices)
+    tilt = not math.isfinite(past.chi)
+    return {
+        "kind": "tilt" if tilt else "thrust",
+        "wrench": past.binding_wrench,
+        "rotor": None if tilt else past.binding_rotor,
+        "chi_at_limit": at.chi,
+    }
+
+
 # ---------------------------------------------------------------- max attitude (Fig. 2)
 def run_max_attitude(cfg: VehicleConfig, *, out=None, vertices="paper", method="fast", progress=None):
     sca = run_sca(cfg, progress=progress)
@@ -87,6 +103,7 @@ def run_max_attitude(cfg: VehicleConfig, *, out=None, vertices="paper", method="
     res["sca_minus_bisection_deg"] = sca.theta_max_deg - bis
     res["bisection_method"] = method
     res["bisection_vertices"] = vertices
+    res["binds"] = binding_at_limit(cfg, bis, vertices)
     files = []
     if (o := _out(out)) is not None:
         rows = []
@@ -197,7 +214,6 @@ def build_report(cfg: VehicleConfig, out, *, vertices="paper", method="fast", d=
     dd, f4, _ = run_disturbance(cfg, out=o, vertices=vertices, d=d, reading=reading, progress=progress)
     hover = run_check(cfg, 0.0, 0.0, vertices=vertices)
     diag = g["diagonal_limit_deg"]
-    at_lim = run_check(cfg, math.floor(diag), math.floor(diag), vertices=vertices) if diag > 0 else hover
     pv = PAPER_VALUES.get(cfg.name, {})
 
     def paper(key):
@@ -238,9 +254,16 @@ def build_report(cfg: VehicleConfig, out, *, vertices="paper", method="fast", d=
     L.append(f"Grid: {len(f1) and 'envelope_grid.csv'} (181 × 181 attitudes, exact margin = limit − χ), "
              f"boundary points `envelope_boundary.csv`. Grid time {g['grid_seconds']:.2f} s ({method}). "
              f"Largest χ on the grid: {_f(g['chi_max_on_grid'])}.\n")
-    L.append(f"Binding at the diagonal ({math.floor(diag) if diag > 0 else 0}°, {math.floor(diag) if diag > 0 else 0}°): "
-             f"wrench `{at_lim['binding_wrench']}`, rotor {at_lim['binding_rotor']}, χ = {_f(at_lim['chi'])} "
-             f"(limit {_f(at_lim['limit'])}).\n")
+    b = m["binds"]
+    if b["kind"] == "tilt":
+        L.append(f"What binds at the diagonal limit: the **tilt limits** (f_v ≥ 0, eq. (58)) -- just beyond it wrench "
+                 f"`{b['wrench']}` cannot be produced at any thrust; the thrust needed at the limit is only "
+                 f"χ = {_f(b['chi_at_limit'])} (limit {cfg.rotor.max_thrust_to_weight:g}).\n")
+    elif b["kind"] == "thrust":
+        L.append(f"What binds at the diagonal limit: **rotor thrust** -- wrench `{b['wrench']}`, rotor {b['rotor']} "
+                 f"reaches F_max (χ = {_f(b['chi_at_limit'], 6)} at the limit).\n")
+    else:
+        L.append("Nothing binds on the diagonal: every |φ| = |θ| up to 90° is feasible.\n")
 
     L.append("## Largest attitude by SCA (Fig. 2, eqs. (25)-(30))\n")
     L.append("![Fig. 2](fig2_sca.png)\n")
