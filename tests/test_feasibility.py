@@ -134,10 +134,11 @@ def test_fast_matches_cvxpy_upward_only(hw):
     """§V variant (f_v >= 0, eqs. (58)-(59)): 64 wrenches; tilt-infeasible attitudes must agree too."""
     full = os.environ.get("TILTSIL_FULL_GRID") == "1"
     p, t = _sample_quadrant(hw, full)
-    if not full:  # an infeasible attitude costs 64 single solves in cvxpy: thin the sample
-        fin = np.isfinite(required_chi(hw, np.radians(p), np.radians(t)))
-        keep = np.concatenate([np.flatnonzero(fin)[::4], np.flatnonzero(~fin)[::25]])
-        p, t = p[keep], t[keep]
+    # an attitude the tilt limits rule out costs 64 single cvxpy solves (the batch is infeasible):
+    # thin those (all of them near the boundary are in the sample), and the finite ones by default
+    fin = np.isfinite(required_chi(hw, np.radians(p), np.radians(t)))
+    keep = np.concatenate([np.flatnonzero(fin)[:: 1 if full else 4], np.flatnonzero(~fin)[:: 5 if full else 25]])
+    p, t = p[keep], t[keep]
     _compare(hw, p, t)
 
 
