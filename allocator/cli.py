@@ -171,6 +171,8 @@ def cmd_check(args) -> int:
     theta = _number("--theta", args.theta, -90.0, 90.0)
     res = run_check(cfg, phi, theta, vertices=args.vertices, method=args.method)
     rows = [(k, _fmt(v, 4) if not isinstance(v, list) else ", ".join(_fmt(x, 3) for x in v)) for k, v in res.items()]
+    if res["binds"] == "tilt":
+        rows.append(("note", "the tilt limits alone cannot produce this wrench (chi = inf)"))
     verdict = "FEASIBLE" if res["feasible"] else "INFEASIBLE"
     return _emit(args, res, rows, f"{cfg.name}: attitude ({phi:g}°, {theta:g}°) is {verdict}")
 

@@ -188,7 +188,19 @@ def run_disturbance(cfg: VehicleConfig, *, out=None, vertices="paper", method="f
 
 
 def run_check(cfg: VehicleConfig, phi_deg: float, theta_deg: float, *, vertices="paper", method="fast"):
-    return check_attitude(cfg, phi_deg, theta_deg, vertices=vertices, method=method).to_dict()
+    """The AttitudeCheck dict plus ``binds``: "thrust" (the hardest wrench is limited by rotor
+    ``binding_rotor``'s thrust; feasible iff its margin >= 0) or "tilt". Where the tilt limits make
+    a wrench impossible (chi = inf) there is no binding rotor and no meaningful per-rotor solution,
+    so those fields are null rather than the solver's placeholder values."""
+    d = check_attitude(cfg, phi_deg, theta_deg, vertices=vertices, method=method).to_dict()
+    if not math.isfinite(d["chi"]):
+        d["binds"] = "tilt"
+        d["binding_rotor"] = None
+        d["rotor_thrust_ratio"] = None
+        d["rotor_tilt_deg"] = None
+    else:
+        d["binds"] = "thrust"
+    return d
 
 
 # ---------------------------------------------------------------- report
@@ -251,7 +263,7 @@ def build_report(cfg: VehicleConfig, out, *, vertices="paper", method="fast", d=
 
     L.append("## Feasible set (Fig. 1, Algorithm 1)\n")
     L.append("![Fig. 1](fig1_envelope.png)\n")
-    L.append(f"Grid: {len(f1) and 'envelope_grid.csv'} (181 × 181 attitudes, exact margin = limit − χ), "
+    L.append("Grid: `envelope_grid.csv` (181 × 181 attitudes, exact margin = limit − χ), "
              f"boundary points `envelope_boundary.csv`. Grid time {g['grid_seconds']:.2f} s ({method}). "
              f"Largest χ on the grid: {_f(g['chi_max_on_grid'])}.\n")
     b = m["binds"]

@@ -13,8 +13,11 @@ iteration k by the convex problem (25)-(26) with the wrench linearised at theta_
 It is compiled once per vehicle as a cvxpy DPP problem whose Parameters are the affine wrench
 (``v0 = v_q(theta_k) - v_q'(theta_k) theta_k`` and ``dv = v_q'(theta_k)``) and F_max, solved with
 Clarabel; every iteration only updates the Parameters. Lemma 2 makes the linearised wrench at
-least as large, component by component, as the true one on [0, pi/2], so every iterate is feasible
-for (24) and the sequence theta_k is non-decreasing (Theorem 1) -- both are recorded and tested.
+least as large, component by component, as the true one, so every iterate is feasible for (24)
+and the sequence theta_k is non-decreasing (Theorem 1) -- both are recorded and tested. Caveats
+(tested): the u_3 part of Lemma 2 needs cos^2 concave, true only for |theta| <= 45 deg, not on all
+of [-pi/2, pi/2] as the paper states; and with f_v >= 0 (§V) a larger vertical wrench *relaxes*
+the tilt constraint, so §V sequences can overshoot before converging (``SCARun.monotone``).
 
 The sign of eq. (20). ``sign(W_bj)`` is piecewise constant on (0, pi/2]; at the start point
 theta_0 = 0 (eq. (29)) the paper's convention sign(0) = +1 would give the linearisation at the
