@@ -474,3 +474,43 @@ def allocate_kernel(wrench, keep, m_pinv, n_a, n_b, A, B, C, cone, fmax, m, weig
         else:
             lo = mid
     return f0 + hi * (fmm - f0), mode, demand, scale
+
+
+#: layout of the output vector of :func:`allocate_into` (per-rotor arrays are (4,))
+OUT_F, OUT_THRUST, OUT_TILT, OUT_SPEED, OUT_ACHIEVED, OUT_RATIO = 0, 8, 12, 16, 20, 26
+OUT_N = 30
+
+
+@njit(cache=True)
+def allocate_into(out, wrench, keep, has_keep, m_pinv, n_a, n_b, A, B, C, cone, fmax, m, weights, lipschitz, kf):
+    """:func:`allocate_kernel` plus the per-rotor post-processing of
+    :meth:`allocator.runtime.Allocator.allocate`, in one compiled call.
+
+    Writes into ``out`` (``OUT_N``,): f (8), thrust F_i = hypot(f_h, f_v), tilt
+    atan2(f_h, f_v), speed sqrt(F_i / k_f), achieved wrench M f (6), thrust ratio F_i / F_max.
+    ``keep`` is ignored unless ``has_keep`` (then the default [0, 0, 0, M_B] is used).
+    Returns (mode, demand, scale); mode -1 means the wrench was not 6 finite numbers (nothing
+    else is computed)."""
+    for i in range(6):
+        if not math.isfinite(wrench[i]):
+            return -1, 0.0, 0.0
+    kp = np.empty(6)
+    for i in range(6):
+        kp[i] = keep[i] if has_keep else (wrench[i] if i >= 3 else 0.0)
+    f, mode, demand, scale = allocate_kernel(wrench, kp, m_pinv, n_a, n_b, A, B, C, cone, fmax, m, weights, lipschitz)
+    for j in range(8):
+        out[OUT_F + j] = f[j]
+    for i in range(4):
+        fh = f[2 * i]
+        fv = f[2 * i + 1]
+        t = math.hypot(fh, fv)
+        out[OUT_THRUST + i] = t
+        out[OUT_TILT + i] = math.atan2(fh, fv)
+        out[OUT_SPEED + i] = math.sqrt(t / kf)
+        out[OUT_RATIO + i] = t / fmax
+    for r in range(6):
+        acc = 0.0
+        for j in range(8):
+            acc += m[r, j] * f[j]
+        out[OUT_ACHIEVED + r] = acc
+    return mode, demand, scale

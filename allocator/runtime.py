@@ -34,7 +34,7 @@ from tiltsil.config import VehicleConfig
 from vehicle_model.rotor_geometry import body_wrench
 
 from .feasibility import model_for
-from .minmax import allocate_kernel
+from .minmax import OUT_N, allocate_into
 
 MODES = ("min_norm", "redistributed", "saturated", "least_squares")
 
@@ -62,6 +62,19 @@ class Allocation:
     def saturated(self) -> bool:
         return self.mode in ("saturated", "least_squares")
 
+    @classmethod
+    def _make(cls, fields: dict) -> "Allocation":
+        """The instance ``cls(**fields)`` without the frozen ``__init__``'s per-field
+        ``object.__setattr__`` (~2.5 us of the ~5 us an unsaturated allocation costs); every
+        field must be given. Equal, hashable, immutable and printed as a normal instance."""
+        obj = _new(cls)
+        obj.__dict__.update(fields)
+        return obj
+
+
+_new = object.__new__
+_NO_KEEP = np.zeros(6)
+
 
 class Allocator:
     """Run-time allocator of one vehicle (state-free; safe to share)."""
@@ -81,27 +94,31 @@ class Allocator:
         """Allocate body wrench [F_B (N); M_B (N m)] (6,), FRD. ``keep``: the part of the wrench
         to preserve when saturated (default: the moment)."""
         w = np.asarray(wrench_frd, dtype=float)
-        if w.shape != (6,) or not np.all(np.isfinite(w)):
+        if w.shape != (6,):
             raise ValueError(f"wrench must be 6 finite numbers, got {w!r}")
         if keep is None:
-            keep = np.concatenate([np.zeros(3), w[3:]])
+            keep, has_keep = _NO_KEEP, False
         else:
-            keep = np.asarray(keep, dtype=float)
-        f, mode, demand, scale = allocate_kernel(w, keep, *self._args)
-        fh, fv = f[0::2], f[1::2]
-        thrust = np.hypot(fh, fv)
-        tilt = np.arctan2(fh, fv)
-        return Allocation(
-            f=f,
-            thrust_n=thrust,
-            tilt_rad=tilt,
-            rotor_speed_rad_s=np.sqrt(thrust / self._kf),
-            requested_wrench=w,
-            achieved_wrench=self.model.M @ f,
-            mode=MODES[mode],
-            demand_ratio=float(demand),
-            scale=float(scale),
-            thrust_ratio=thrust / self._fmax,
+            keep, has_keep = np.asarray(keep, dtype=float), True
+        # one compiled call: finiteness check, allocation, thrust/tilt/speed, M f (bit-equal
+        # to the former numpy post-processing: same libm hypot/atan2/sqrt, M f summed in order)
+        out = np.empty(OUT_N)
+        mode, demand, scale = allocate_into(out, w, keep, has_keep, *self._args, self._kf)
+        if mode < 0:
+            raise ValueError(f"wrench must be 6 finite numbers, got {w!r}")
+        return Allocation._make(
+            {
+                "f": out[0:8],
+                "thrust_n": out[8:12],
+                "tilt_rad": out[12:16],
+                "rotor_speed_rad_s": out[16:20],
+                "requested_wrench": w,
+                "achieved_wrench": out[20:26],
+                "mode": MODES[mode],
+                "demand_ratio": float(demand),
+                "scale": float(scale),
+                "thrust_ratio": out[26:30],
+            }
         )
 
     def wrench_of(self, thrust_n: np.ndarray, tilt_rad: np.ndarray) -> np.ndarray:
