@@ -104,6 +104,8 @@ def _inner(b, P, Q, A, B, C, cone, cc, a2, rho, cand):
             if g > worst:
                 worst = g
                 wi = i
+                if worst >= best:  # this candidate cannot win (exactly: the test below fails)
+                    break
         if worst < best:
             best = worst
             best_a = a
@@ -357,6 +359,87 @@ def _t_of(wrench, m_pinv, A, B, C, cone):
     return t
 
 
+#: relative margin (on T*^2) by which the convexity lower bound must exceed F_max^2 before
+#: :func:`solve_le` answers "infeasible" early (rounding in G is ~1e-15 relative)
+_LB_MARGIN = 1e-9
+
+
+@njit(cache=True)
+def solve_le(P, Q, A, B, C, cone, fmax):
+    """``solve_one(P, Q, A, B, C, cone)[0] <= fmax``, decided with fewer golden steps.
+
+    The golden-section iterates of :func:`solve_one` are followed exactly; it stops as soon as
+    the answer is known:
+
+    * some iterate has sqrt(G) <= fmax: solve_one's final value is <= every iterate's (the
+      retained point's value never increases and the final ends can only lower it), so its
+      answer is "feasible" too -- exactly, no tolerance;
+    * the convexity lower bound of G on the bracket (:func:`_convex_lower_bound`, from the
+      bracket ends and the two interior points) exceeds fmax^2 by the relative margin
+      ``_LB_MARGIN``: "infeasible" (differs from solve_one only if G were non-convex by more
+      than that margin through rounding, ~1e6 times its size).
+
+    Otherwise it finishes as solve_one does and compares its result."""
+    lo, hi, ok = _b_interval(P, Q, A, B, C, cone)
+    if not ok:
+        return False
+    n = P.shape[0]
+    cc = np.empty(n)
+    a2 = np.empty(n)
+    rho = np.empty(n)
+    cand = np.empty(n + n * (n - 1) + 2)
+    lim = fmax * (1.0 + _LB_MARGIN)
+    lim2 = lim * lim
+    x1 = hi - _INVPHI * (hi - lo)
+    x2 = lo + _INVPHI * (hi - lo)
+    f1, _, _ = _inner(x1, P, Q, A, B, C, cone, cc, a2, rho, cand)
+    if math.sqrt(f1) <= fmax:
+        return True
+    f2, _, _ = _inner(x2, P, Q, A, B, C, cone, cc, a2, rho, cand)
+    if math.sqrt(f2) <= fmax:
+        return True
+    bounded = math.isfinite(lo) and math.isfinite(hi)
+    flo = fhi = 0.0
+    if bounded:
+        flo, _, _ = _inner(lo, P, Q, A, B, C, cone, cc, a2, rho, cand)
+        fhi, _, _ = _inner(hi, P, Q, A, B, C, cone, cc, a2, rho, cand)
+    for _ in range(200):
+        if hi - lo <= 1e-11 * (1.0 + abs(lo) + abs(hi)):
+            break
+        if bounded and _convex_lower_bound(lo, flo, x1, f1, x2, f2, hi, fhi) > lim2:
+            return False
+        if f1 <= f2:
+            hi, fhi = x2, f2
+            x2 = x1
+            f2 = f1
+            x1 = hi - _INVPHI * (hi - lo)
+            f1, _, _ = _inner(x1, P, Q, A, B, C, cone, cc, a2, rho, cand)
+            if math.sqrt(f1) <= fmax:
+                return True
+        else:
+            lo, flo = x1, f1
+            x1 = x2
+            f1 = f2
+            x2 = lo + _INVPHI * (hi - lo)
+            f2, _, _ = _inner(x2, P, Q, A, B, C, cone, cc, a2, rho, cand)
+            if math.sqrt(f2) <= fmax:
+                return True
+    bstar = x1 if f1 <= f2 else x2
+    g, _, _ = _inner(bstar, P, Q, A, B, C, cone, cc, a2, rho, cand)
+    for bb in (lo, hi):
+        gg, _, _ = _inner(bb, P, Q, A, B, C, cone, cc, a2, rho, cand)
+        if gg < g:
+            g = gg
+    return math.sqrt(g) <= fmax
+
+
+@njit(cache=True)
+def _t_le(wrench, m_pinv, A, B, C, cone, fmax):
+    """``_t_of(wrench, ...) <= fmax`` (see :func:`solve_le`)."""
+    _, P, Q = _pq(wrench, m_pinv)
+    return solve_le(P, Q, A, B, C, cone, fmax)
+
+
 @njit(cache=True)
 def _largest_scale(base, target, m_pinv, A, B, C, cone, fmax):
     """Largest s in [0, 1] with base + s (target - base) feasible (base assumed feasible).
@@ -364,7 +447,7 @@ def _largest_scale(base, target, m_pinv, A, B, C, cone, fmax):
     lo, hi = 0.0, 1.0
     for _ in range(40):
         mid = 0.5 * (lo + hi)
-        if _t_of(base + mid * (target - base), m_pinv, A, B, C, cone) <= fmax:
+        if _t_le(base + mid * (target - base), m_pinv, A, B, C, cone, fmax):
             lo = mid
         else:
             hi = mid
@@ -374,7 +457,7 @@ def _largest_scale(base, target, m_pinv, A, B, C, cone, fmax):
 @njit(cache=True)
 def _saturate(wrench, keep, m_pinv, A, B, C, cone, fmax):
     """The feasible wrench of the saturation priority chain and its scale s (see runtime)."""
-    if _t_of(keep, m_pinv, A, B, C, cone) <= fmax:
+    if _t_le(keep, m_pinv, A, B, C, cone, fmax):
         s = _largest_scale(keep, wrench, m_pinv, A, B, C, cone, fmax)
         return keep + s * (wrench - keep), s
     zero = np.zeros(6)

@@ -97,3 +97,26 @@ def test_bad_wrench_is_refused():
     cfg = load_vehicle(ROOT / "configs" / "paper_pil.toml")
     with pytest.raises(ValueError):
         Allocator(cfg).allocate(np.array([0, 0, np.nan, 0, 0, 0.0]))
+
+
+@pytest.mark.parametrize("name", ["paper_pil", "inhouse_hw", "paper_min_thrust"])
+def test_early_exit_decision_equals_the_full_solve(name):
+    """minmax.solve_le (the saturation search's feasibility test) answers exactly as comparing
+    solve_one's T* with F_max, also for limits at T* itself and a hair either side."""
+    from allocator.feasibility import model_for
+    from allocator.minmax import _pq, solve_le, solve_one
+
+    cfg = load_vehicle(ROOT / "configs" / f"{name}.toml")
+    m = model_for(cfg)
+    rng = np.random.default_rng(7)
+    mg = cfg.airframe.mass_kg * cfg.environment.gravity_m_s2
+    n = 0
+    for _ in range(300):
+        w = np.concatenate([rng.normal(0, 0.8 * mg, 3), rng.normal(0, 0.3, 3)])
+        _, P, Q = _pq(w, m.M_pinv)
+        t = solve_one(P, Q, m.coeff_A, m.coeff_B, m.coeff_C, m.tilt_cone)[0]
+        limits = [m.max_thrust_n] + ([t, t * (1 + 1e-12), t * (1 - 1e-12), t * 1.01, t * 0.99] if np.isfinite(t) else [])
+        for lim in limits:
+            assert solve_le(P, Q, m.coeff_A, m.coeff_B, m.coeff_C, m.tilt_cone, lim) == (t <= lim)
+            n += 1
+    assert n > 300
