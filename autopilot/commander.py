@@ -284,7 +284,8 @@ class Commander:
             self._hold_yaw = float(quat_to_euler(est.quat)[2])
         # offboard loss failsafe
         if self.main == MAIN_OFFBOARD and not self._offboard_fresh(t):
-            self.offboard_losses += 1
+            if self.armed:  # counted as a failsafe only when armed (a GCS that closes after the
+                self.offboard_losses += 1  # auto-disarm also stops the stream; PX4 leaves offboard then too)
             self._enter_hold(est, "offboard setpoints lost")
         if not self.armed:
             return None
