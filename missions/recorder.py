@@ -22,9 +22,11 @@ from __future__ import annotations
 
 import json
 import os
+import struct
 from pathlib import Path
 from typing import Any
 
+from mcap.records import MessageIndex
 from mcap.writer import CompressionType, Writer
 
 _VEC3 = {"type": "object", "properties": {"x": {"type": "number"}, "y": {"type": "number"}, "z": {"type": "number"}}}
@@ -132,17 +134,82 @@ except ImportError:  # pragma: no cover - depends on the environment
         return _JSON_ENC(msg).encode()
 
 
-class McapRecorder:
-    """``McapRecorder(path)`` -> ``write(topic, time_us, dict)`` ... ``close(status)``."""
+#: MCAP Message record header: opcode 0x05, record length, channel id, sequence, log and
+#: publish time (the byte layout ``mcap.records.Message.write`` produces)
+_MSG_HDR = struct.Struct("<BQHIQQ")
+_MSG_OP = 0x05
 
-    def __init__(self, path: str | Path, *, library: str = "tiltsil"):
+
+class _FastMessages:
+    """Appends Message records straight into the ``mcap`` Writer's open chunk, with the same
+    bookkeeping ``Writer.add_message`` does (chunk message index and time range, file
+    statistics, chunk finalisation past ``chunk_size``), one ``struct.pack`` per message:
+    ~1.5 us instead of ~9 us. Needs the ``mcap`` 1.x Writer internals; :meth:`attach` returns
+    None when they are not there (the recorder then calls ``add_message``). The file is
+    byte-identical to the ``add_message`` one (tests/test_mcap_log.py)."""
+
+    __slots__ = ("_cb", "_stats", "_finalize", "_chunk_size")
+
+    @classmethod
+    def attach(cls, w: Writer, chunk_size: int) -> "_FastMessages | None":
+        cb = getattr(w, "_Writer__chunk_builder", None)
+        stats = getattr(w, "_Writer__statistics", None)
+        fin = getattr(w, "_Writer__maybe_finalize_chunk", None)
+        rw = getattr(cb, "record_writer", None)
+        need = ("num_messages", "message_start_time", "message_end_time", "message_indices")
+        if cb is None or stats is None or fin is None or not hasattr(rw, "_buffer") or not all(hasattr(cb, a) for a in need):
+            return None
+        if not all(hasattr(stats, a) for a in ("message_count", "message_start_time", "message_end_time", "channel_message_counts")):
+            return None
+        self = cls()
+        self._cb, self._stats, self._finalize, self._chunk_size = cb, stats, fin, chunk_size
+        return self
+
+    def add(self, channel_id: int, t_ns: int, data: bytes, sequence: int) -> None:
+        cb = self._cb
+        buf = cb.record_writer._buffer  # (a new BytesIO after every chunk)
+        offset = buf.tell()
+        if cb.num_messages == 0:
+            cb.message_start_time = t_ns
+        elif t_ns < cb.message_start_time:
+            cb.message_start_time = t_ns
+        if t_ns > cb.message_end_time:
+            cb.message_end_time = t_ns
+        idx = cb.message_indices.get(channel_id)
+        if idx is None:
+            idx = cb.message_indices[channel_id] = MessageIndex(channel_id=channel_id, records=[])
+        idx.records.append((t_ns, offset))
+        cb.num_messages += 1
+        buf.write(_MSG_HDR.pack(_MSG_OP, 22 + len(data), channel_id, sequence, t_ns, t_ns))
+        buf.write(data)
+        st = self._stats
+        if st.message_count == 0:
+            st.message_start_time = t_ns
+        elif t_ns < st.message_start_time:
+            st.message_start_time = t_ns
+        if t_ns > st.message_end_time:
+            st.message_end_time = t_ns
+        st.channel_message_counts[channel_id] += 1
+        st.message_count += 1
+        if offset + 31 + len(data) > self._chunk_size:
+            self._finalize()
+
+
+class McapRecorder:
+    """``McapRecorder(path)`` -> ``write(topic, time_us, dict)`` ... ``close(status)``.
+
+    ``fast=False`` writes every message through ``mcap.writer.Writer.add_message`` (the
+    reference path; the default appends the same bytes directly, see ``_FastMessages``)."""
+
+    def __init__(self, path: str | Path, *, library: str = "tiltsil", fast: bool = True):
         self.path = Path(path)
         if self.path.suffix != ".mcap":
             self.path = self.path.with_name(self.path.name + ".mcap")
         self.part = self.path.with_name(self.path.name + ".part")
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._f = open(self.part, "wb")
-        self._w = Writer(self._f, compression=CompressionType.ZSTD, chunk_size=1 << 20)
+        chunk_size = 1 << 20
+        self._w = Writer(self._f, compression=CompressionType.ZSTD, chunk_size=chunk_size)
         self._w.start(profile="", library=library)
         self._channels: dict[str, int] = {}
         self._seq: dict[str, int] = {}
@@ -154,6 +221,11 @@ class McapRecorder:
         for topic, schema in CUSTOM.items():
             sid = self._w.register_schema(name=schema["title"], encoding="jsonschema", data=json.dumps(schema).encode())
             self._channels[topic] = self._w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
+        fm = _FastMessages.attach(self._w, chunk_size) if fast else None
+        self._add = fm.add if fm is not None else self._add_message
+
+    def _add_message(self, channel_id: int, t_ns: int, data: bytes, sequence: int) -> None:
+        self._w.add_message(channel_id=channel_id, log_time=t_ns, data=data, publish_time=t_ns, sequence=sequence)
 
     def write(self, topic: str, time_us: int, msg: dict) -> None:
         if self._closed:
@@ -164,9 +236,9 @@ class McapRecorder:
             msg = {"timestamp": stamp(time_us), **msg}
         seq = self._seq.get(topic, 0)
         self._seq[topic] = seq + 1
-        data = _encode(msg)
-        self._w.add_message(channel_id=ch, log_time=t_ns, data=data, publish_time=t_ns, sequence=seq)
-        self.last_time_us = max(self.last_time_us, int(time_us))
+        self._add(ch, t_ns, _encode(msg), seq)
+        if time_us > self.last_time_us:
+            self.last_time_us = int(time_us)
 
     def write_raw(self, topic: str, time_us: int, json_text: str) -> None:
         """Write an already-encoded JSON message (must carry its own ``timestamp``)."""
@@ -175,8 +247,9 @@ class McapRecorder:
         t_ns = int(time_us) * 1000
         seq = self._seq.get(topic, 0)
         self._seq[topic] = seq + 1
-        self._w.add_message(channel_id=self._channels[topic], log_time=t_ns, data=json_text.encode(), publish_time=t_ns, sequence=seq)
-        self.last_time_us = max(self.last_time_us, int(time_us))
+        self._add(self._channels[topic], t_ns, json_text.encode(), seq)
+        if time_us > self.last_time_us:
+            self.last_time_us = int(time_us)
 
     def close(self, status: str = "finished", detail: str = "") -> Path:
         """Finish the MCAP (summary, indexes, footer) and rename ``.part`` -> ``.mcap``."""

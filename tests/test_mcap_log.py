@@ -180,3 +180,25 @@ def test_log_layout_matches_the_conformance_expectation(flown):
     with open(CONFORMANCE / "TenMessages" / "TenMessages-ch-chx-mx-rch-rsh-st-sum.mcap", "rb") as f:
         theirs = [type(r).__name__ for r in StreamReader(f).records]
     assert _shape(theirs) == _shape(exp_types)
+
+
+def test_fast_message_path_writes_the_same_bytes_as_add_message(tmp_path):
+    """McapRecorder appends Message records itself (fast=True); the file must be byte-identical
+    to the one mcap's Writer.add_message writes, across chunk boundaries."""
+    import numpy as np
+
+    paths = []
+    for fast in (True, False):
+        rng = np.random.default_rng(3)
+        with McapRecorder(tmp_path / f"f{int(fast)}.mcap", fast=fast) as rec:
+            for k in range(6000):  # > 1 MiB of JSON: several chunks
+                t = 4000 * k
+                rec.write("/rotors", t, {"thrust_n": rng.normal(size=4).tolist(), "demand_ratio": float(rng.random())})
+                if k % 5 == 0:
+                    rec.write("/sensors/imu", t, {"accel_m_s2": rng.normal(size=3).tolist(), "gyro_rad_s": rng.normal(size=3).tolist()})
+                    rec.write_raw("/telemetry", t, '{"timestamp":{"sec":%d,"nsec":0},"row":[%s]}' % (t // 10**6, ",".join("%.7g" % x for x in rng.normal(size=40))))
+        paths.append(rec.path)
+    a, b = (p.read_bytes() for p in paths)
+    with open(paths[0], "rb") as f:
+        assert make_reader(f).get_summary().statistics.chunk_count > 1
+    assert a == b
