@@ -54,10 +54,13 @@ def main(argv=None) -> int:
     # warm-up: numba (JIT or cache load) and thread pool
     compute_grid(cfg, step_deg=10.0)
     g = compute_grid(cfg)
+    c0 = time.process_time()
     best, med = _best(lambda: compute_grid(cfg), a.repeat)
+    cpu = (time.process_time() - c0) / a.repeat
     print(f"fast grid, 181 x 181 = {g.chi.size} attitudes ({g.evaluated} solved, quadrant symmetry), "
           f"{64 if cfg.upward_only else 32} wrenches each, exact margins: "
-          f"best {best * 1e3:.0f} ms, median {med * 1e3:.0f} ms (after warm-up; goal < 1 s)")
+          f"best {best * 1e3:.0f} ms, median {med * 1e3:.0f} ms wall (after warm-up; goal < 1 s); "
+          f"{cpu * 1e3:.0f} ms CPU per grid, i.e. ~{cpu / max(1, os.cpu_count() or 1) * 1e3:.0f} ms wall on idle cores")
     per_fast = best / g.evaluated
 
     # cvxpy reference, per attitude, deterministic sample of the quadrant
