@@ -119,17 +119,22 @@ def fig_sca(result, bisection_deg: float | None = None, title: str = ""):
     """Fig. 2: theta_k of every (q, j) SCA sequence."""
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
     cmap = plt.get_cmap("tab10")
+    styles = {1: "-", 2: "--", 3: "-.", 4: ":"}
     for r in result.runs:
-        ax.plot(range(len(r.theta_deg)), r.theta_deg, marker="o", ms=2.5, lw=0.9, color=cmap((r.q - 1) % 10),
-                alpha=0.8 if r.family == 1 else 0.45, ls="-" if r.family == 1 else "--")
+        ax.plot(range(len(r.theta_deg)), r.theta_deg, marker="o" if r.family == 1 else "x", ms=3, lw=1.0,
+                color=cmap((r.j - 1) % 10), alpha=0.85, ls=styles[r.q])
+    for j in range(1, 9):
+        ax.plot([], [], color=cmap(j - 1), label=f"N{j}")
     for q in range(1, 5):
-        ax.plot([], [], color=cmap(q - 1), label=f"q = {q} (eq. (27))")
+        ax.plot([], [], color="k", ls=styles[q], label=f"q = {q}")
+    if any(r.family == -1 for r in result.runs):
+        ax.plot([], [], "kx", label="eq. (59) family")
     if bisection_deg is not None:
         ax.axhline(bisection_deg, color="k", lw=0.8, ls=":", label=f"bisection {bisection_deg:.6f}°")
     ax.set_xlabel("SCA iteration k")
     ax.set_ylabel(r"$\theta_k$ [deg]")
     ax.set_title(title or rf"SCA convergence, min over (q, j): $\theta^{{max}}$ = {result.theta_max_deg:.6f}°")
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=6, ncol=3)
     ax.grid(alpha=0.3)
     return fig
 
