@@ -86,6 +86,8 @@ from typing import Any, Protocol
 import numpy as np
 from numba import njit
 
+from allocator.minmax import OUT_ACHIEVED as _OA_ACH
+from allocator.minmax import allocate_into
 from tiltsil.config import VehicleConfig
 from tiltsil.frames import quat_angle, quat_error_vector, quat_to_dcm
 
@@ -265,6 +267,42 @@ def _post_update(p, s, dt, vel, q, omega, rate_sp, vel_sp, achieved, saturated, 
             s[3 + i] = min(lv, max(-lv, s[3 + i] + p[15 + i] * (vel_sp[i] - vel[i]) * dt))
 
 
+# output vector of _control_step: the allocator's block (allocator.minmax.OUT_*) first, then
+_O_WRENCH, _O_RATE_SP, _O_VEL_SP, _O_ACMD, _O_DF, _O_DM = 30, 36, 39, 42, 45, 48
+_N_OUT = 51
+
+
+@njit(cache=True)
+def _control_step(out, p, s, dt, pos, vel, q, omega, pos_sp, q_sp, vel_ff, omega_ff, first, hold,
+                  m_pinv, n_a, n_b, A, B, C, cone, fmax, m, weights, lipschitz, kf):
+    """One whole control step with the default allocator, in one compiled call: exactly
+    :func:`_control_law`, the ``keep`` wrench, :func:`allocator.minmax.allocate_into` and
+    :func:`_post_update` as :meth:`FullPoseController.update` calls them one by one.
+    Writes ``out`` (see the ``_O_*`` offsets); returns (mode, demand, scale, attitude angle);
+    mode -1: the wrench was not finite (integrators and observers not updated)."""
+    wrench, rate_sp, vel_sp, a_cmd, _ = _control_law(p, s, dt, pos, vel, q, omega, pos_sp, q_sp, vel_ff, omega_ff, first)
+    R = quat_to_dcm(q)
+    keep = np.empty(6)
+    c = -p[27] * p[28]
+    for i in range(3):
+        keep[i] = c * R[2, i]
+        keep[3 + i] = wrench[3 + i]
+    mode, demand, scale = allocate_into(out, wrench, keep, True, m_pinv, n_a, n_b, A, B, C, cone, fmax, m, weights, lipschitz, kf)
+    for i in range(6):
+        out[_O_WRENCH + i] = wrench[i]
+    for i in range(3):
+        out[_O_RATE_SP + i] = rate_sp[i]
+        out[_O_VEL_SP + i] = vel_sp[i]
+        out[_O_ACMD + i] = a_cmd[i]
+    if mode < 0:
+        return mode, demand, scale, 0.0
+    _post_update(p, s, dt, vel, q, omega, rate_sp, vel_sp, out[_OA_ACH:_OA_ACH + 6], mode >= 2, hold)
+    for i in range(3):
+        out[_O_DF + i] = s[27 + i]
+        out[_O_DM + i] = s[24 + i]
+    return mode, demand, scale, quat_angle(q, q_sp)
+
+
 class FullPoseController:
     """The paper's two-loop controller (see the module docstring for the laws and units).
 
@@ -280,6 +318,11 @@ class FullPoseController:
 
             allocator = Allocator(cfg)
         self.allocator = allocator
+        from allocator.runtime import MODES, Allocation, Allocator
+
+        # the default allocator runs inside the controller's compiled step (_control_step)
+        self._fused = type(allocator) is Allocator
+        self._make_allocation, self._modes = Allocation._make, MODES
         import inspect
 
         try:
@@ -338,6 +381,8 @@ class FullPoseController:
         pos_sp = np.asarray(setpoint.position_ned, dtype=float)
         q_sp = np.asarray(setpoint.quat, dtype=float)
         hold = bool(getattr(estimate, "on_ground", False)) and pos_sp[2] > pos[2] - 0.05
+        if self._fused:
+            return self._update_fused(time_us, dt, s, pos, vel, q, om, pos_sp, q_sp, np.asarray(vff, float), np.asarray(wff, float), first, hold)
         wrench, rate_sp, vel_sp, a_cmd, e_att = _control_law(
             self._p, s, dt, pos, vel, q, om, pos_sp, q_sp, np.asarray(vff, float), np.asarray(wff, float), first
         )
@@ -366,4 +411,49 @@ class FullPoseController:
         )
 
 
+    def _update_fused(self, time_us, dt, s, pos, vel, q, om, pos_sp, q_sp, vff, wff, first, hold) -> ControlOutput:
+        """:meth:`update` with the default ``Allocator``: the same computations in one compiled
+        call (:func:`_control_step`), the same outputs."""
+        al = self.allocator
+        out = np.empty(_N_OUT)
+        mode, demand, scale, ang = _control_step(out, self._p, s, dt, pos, vel, q, om, pos_sp, q_sp, vff, wff, first, hold, *al._args, al._kf)
+        wrench = out[30:36]
+        if mode < 0:
+            raise ValueError(f"wrench must be 6 finite numbers, got {wrench.copy()!r}")
+        speed = out[16:20]
+        tilt = out[12:16]
+        alloc = self._make_allocation(
+            {
+                "f": out[0:8],
+                "thrust_n": out[8:12],
+                "tilt_rad": tilt,
+                "rotor_speed_rad_s": speed,
+                "requested_wrench": wrench,
+                "achieved_wrench": out[20:26],
+                "mode": self._modes[mode],
+                "demand_ratio": float(demand),
+                "scale": float(scale),
+                "thrust_ratio": out[26:30],
+            }
+        )
+        o = _new(ControlOutput)
+        o.__dict__.update(
+            {
+                "time_us": time_us,
+                "wrench_frd": wrench,
+                "allocation": alloc,
+                "motor_speed_rad_s": speed,
+                "tilt_rad": tilt,
+                "rate_setpoint_frd": out[36:39],
+                "velocity_setpoint_ned": out[39:42],
+                "accel_command_ned": out[42:45],
+                "force_disturbance_ned": out[45:48],
+                "moment_disturbance_frd": out[48:51],
+                "attitude_error_rad": float(ang),
+            }
+        )
+        return o
+
+
+_new = object.__new__
 _ZERO3 = np.zeros(3)
