@@ -15,7 +15,7 @@ import sys
 from .errors import TiltsilError
 
 # Packages whose ``cli`` module registers subcommands, in help order.
-_COMMAND_MODULES = ("allocator.cli", "missions.cli", "bridge.cli", "autopilot.cli")
+_COMMAND_MODULES = ("tiltsil.reproduce", "allocator.cli", "missions.cli", "bridge.cli", "autopilot.cli")
 
 
 def build_parser() -> argparse.ArgumentParser:
