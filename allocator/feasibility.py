@@ -59,9 +59,9 @@ class AttitudeCheck:
     chi: float  # required per-rotor thrust-to-weight
     limit: float  # the vehicle's F_max / (m g)
     binding_wrench: str  # label of the hardest wrench, e.g. "u1:r3:N5"
-    binding_rotor: int  # 1-based rotor that reaches chi at that wrench
-    rotor_thrust_ratio: tuple[float, ...]  # per-rotor F_i/(m g) at the hardest wrench
-    rotor_tilt_deg: tuple[float, ...]
+    binding_rotor: int | None  # 1-based rotor that reaches chi at that wrench (None: tilt binds)
+    rotor_thrust_ratio: tuple[float, ...] | None  # per-rotor F_i/(m g) at the hardest wrench
+    rotor_tilt_deg: tuple[float, ...] | None
     method: str
     vertices: str
 
@@ -73,6 +73,12 @@ class AttitudeCheck:
     def feasible(self) -> bool:
         return bool(self.chi <= self.limit)
 
+    @property
+    def binds(self) -> str:
+        """"tilt" when the tilt limits alone rule the hardest wrench out (chi = inf), else
+        "thrust" (rotor ``binding_rotor`` reaches chi)."""
+        return "tilt" if not np.isfinite(self.chi) else "thrust"
+
     def to_dict(self) -> dict:
         return {
             "phi_deg": self.phi_deg,
@@ -81,10 +87,11 @@ class AttitudeCheck:
             "chi": self.chi,
             "limit": self.limit,
             "margin": self.margin,
+            "binds": self.binds,
             "binding_wrench": self.binding_wrench,
             "binding_rotor": self.binding_rotor,
-            "rotor_thrust_ratio": list(self.rotor_thrust_ratio),
-            "rotor_tilt_deg": list(self.rotor_tilt_deg),
+            "rotor_thrust_ratio": None if self.rotor_thrust_ratio is None else list(self.rotor_thrust_ratio),
+            "rotor_tilt_deg": None if self.rotor_tilt_deg is None else list(self.rotor_tilt_deg),
             "method": self.method,
             "vertices": self.vertices,
         }
@@ -147,6 +154,12 @@ def check_attitude(
     fk = f[k]
     thrust = np.hypot(fk[0::2], fk[1::2])
     tilt = np.degrees(np.arctan2(fk[0::2], fk[1::2]))
+    if not np.isfinite(t[k]):  # no allocation exists: there is no binding rotor or thrust to show
+        return AttitudeCheck(
+            phi_deg=float(phi_deg), theta_deg=float(theta_deg), chi=float("inf"),
+            limit=cfg.rotor.max_thrust_to_weight, binding_wrench=wrench_labels(cfg, vertices)[k],
+            binding_rotor=None, rotor_thrust_ratio=None, rotor_tilt_deg=None, method=method, vertices=vertices,
+        )
     return AttitudeCheck(
         phi_deg=float(phi_deg),
         theta_deg=float(theta_deg),

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import functools
 import math
+import warnings
 
 import cvxpy as cp
 import numpy as np
@@ -59,7 +60,9 @@ class MinMaxThrustProblem:
 def _single(big: MinMaxThrustProblem, w: np.ndarray) -> float:
     p = _problem(big.cfg, 1)
     p.U.value = np.asarray(w, float).reshape(6, 1)
-    p.problem.solve(solver=cp.CLARABEL)
+    with warnings.catch_warnings():  # an infeasible wrench is an answer here, not a warning
+        warnings.simplefilter("ignore", UserWarning)
+        p.problem.solve(solver=cp.CLARABEL)
     if p.problem.status in (cp.INFEASIBLE, cp.INFEASIBLE_INACCURATE):
         return math.inf
     return float(p.t.value[0])

@@ -16,8 +16,9 @@ Two vertex sets are offered:
   symmetric in the signs of phi and theta, which is what makes Fig. 1 symmetric).
 * ``"tight"`` -- the 64 corners of eq. (14)/(17) themselves at the attitude (phi, theta):
   F_bj = -W_bj +- eps, M_bj = +- gamma. This is the necessary-and-sufficient condition for
-  eq. (14) at that one attitude; it admits slightly larger attitudes than the paper's test
-  (see the README's comparison table).
+  eq. (14) at that one attitude. In practice it gives the same limits as the paper's set for
+  all shipped vehicles: the hardest wrench of the paper's set is its outer corner
+  F_bj = -W_bj - eps sign(W_bj), which is also a corner of the tight box.
 
 ``sign`` is the paper's non-zero sign (sign(0) = +1, §I-B).
 """
