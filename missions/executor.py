@@ -76,33 +76,37 @@ class _AttitudeProfile:
         self.t0_us: int | None = None  # ramp start
         self.constant_since_us: int | None = now_us if not isinstance(step, AttitudeRamp) else None
         if isinstance(step, AttitudeStep):
-            self._const = np.radians([step.roll_deg, step.pitch_deg, step.yaw_deg])
+            self._const = tuple(float(v) for v in np.radians([step.roll_deg, step.pitch_deg, step.yaw_deg]))
         elif step is None:
-            self._const = np.zeros(3)
+            self._const = (0.0, 0.0, 0.0)
         else:
             self._const = None
+            self._yaw = math.radians(step.yaw_deg)
+            self._beta = math.radians(step.beta_deg)
+            self._dur_us = s_to_us(step.duration_s)
 
-    def euler(self, tel: Telemetry, events: list) -> np.ndarray:
-        index = self.index
+    def euler(self, tel: Telemetry, events: list) -> tuple[float, float, float]:
+        """(roll, pitch, yaw) [rad] of the reference at ``tel.time_us``."""
         st = self.step
-        if not isinstance(st, AttitudeRamp):
+        if self._const is not None:
             return self._const
         t = tel.time_us
-        yaw = math.radians(st.yaw_deg)
+        yaw = self._yaw
         if self.t0_us is None:
-            if tel.position_ned[2] <= st.trigger_z_m:
+            z = tel.position_ned[2]
+            if z <= st.trigger_z_m:
                 self.t0_us = t
-                events.append(MissionEvent(t, index, st.kind, "ramp_start", f"z = {tel.position_ned[2]:.2f} m"))
+                events.append(MissionEvent(t, self.index, st.kind, "ramp_start", f"z = {z:.2f} m"))
             else:
-                return np.array([0.0, 0.0, yaw])
-        s = (t - self.t0_us) / s_to_us(st.duration_s)
+                return (0.0, 0.0, yaw)
+        s = (t - self.t0_us) / self._dur_us
         if s >= 1.0:
             if self.constant_since_us is None:
-                self.constant_since_us = self.t0_us + s_to_us(st.duration_s)
-                events.append(MissionEvent(t, index, st.kind, "ramp_done", f"beta = {st.beta_deg} deg"))
+                self.constant_since_us = self.t0_us + self._dur_us
+                events.append(MissionEvent(t, self.index, st.kind, "ramp_done", f"beta = {st.beta_deg} deg"))
             s = 1.0
-        b = math.radians(st.beta_deg) * s
-        return np.array([b, b, yaw])
+        b = self._beta * s
+        return (b, b, yaw)
 
 
 class MissionExecutor:
@@ -122,6 +126,9 @@ class MissionExecutor:
         self._done = False
         self._q_key: tuple | None = None
         self._q = None
+        self._tgt_index = -2  # step index whose (fixed) target is cached in _tgt
+        self._tgt: np.ndarray | None = None
+        self._tgt_timeout_us = 0
 
     @property
     def done(self) -> bool:
@@ -186,19 +193,23 @@ class MissionExecutor:
             st = self.steps[self._index]
             elapsed = t - self._step_t0
             if isinstance(st, (Takeoff, Goto)):
-                target = self._start_pos + np.array([0.0, 0.0, -st.altitude_m]) if isinstance(st, Takeoff) else np.array(st.position_ned_m, float)
+                if self._tgt_index != self._index:  # the target of a step is fixed: once per step
+                    self._tgt = self._start_pos + np.array([0.0, 0.0, -st.altitude_m]) if isinstance(st, Takeoff) else np.array(st.position_ned_m, float)
+                    self._tgt_index = self._index
+                    self._tgt_timeout_us = s_to_us(st.timeout_s)
+                target = self._tgt
                 if isinstance(st, Goto) and st.speed_m_s is not None:
                     d = target - self._goto_from
                     dist = float(np.linalg.norm(d))
                     s = min(1.0, st.speed_m_s * elapsed * 1e-6 / dist) if dist > 0 else 1.0
                     self._set_target(self._goto_from + s * d)
-                err = float(np.linalg.norm(target - pos))
-                speed = float(np.linalg.norm(tel.velocity_ned))
-                if err <= st.tolerance_m and speed <= st.speed_tolerance_m_s and np.array_equal(self._pos_sp, target):
+                e = target - pos
+                err = math.sqrt(e.dot(e))  # == np.linalg.norm (which is sqrt(x.dot(x)))
+                if err <= st.tolerance_m and _norm(tel.velocity_ned) <= st.speed_tolerance_m_s and np.array_equal(self._pos_sp, target):
                     self._reached_since = t
                     self._finish(tel, "done", f"error {err:.3f} m")
                     continue
-                if elapsed >= s_to_us(st.timeout_s):
+                if elapsed >= self._tgt_timeout_us:
                     self._finish(tel, "timeout", f"{st.timeout_s:g} s (error {err:.2f} m)")
                     continue
             elif isinstance(st, Hold):
@@ -215,18 +226,33 @@ class MissionExecutor:
                     self._finish(tel, "timeout", f"{st.timeout_s:g} s")
                     continue
             break
-        eul = self._att.euler(tel, self.events)
-        key = (float(eul[0]), float(eul[1]), float(eul[2]))
+        key = self._att.euler(tel, self.events)
         if key != self._q_key:  # the quaternion of a constant reference is computed once
             self._q_key, self._q = key, euler_to_quat(*key)
         q = self._q
         kind = self.steps[self._index].kind if not self._done else "done"
-        return SetpointInfo(
-            setpoint=PoseSetpoint(position_ned=self._pos_sp.copy(), quat=q),
-            step_index=self._index,
-            step_kind=kind,
-            euler_ref_rad=np.array(eul, dtype=float),
-            attitude_constant_since_us=self._att.constant_since_us,
-            waypoint_reached_since_us=self._reached_since,
-            done=self._done,
+        # (PoseSetpoint(...) and SetpointInfo(...) without the dataclass __init__: every tick)
+        sp = _new(PoseSetpoint)
+        sp.__dict__.update({"position_ned": self._pos_sp.copy(), "quat": q, "velocity_ned": None, "omega_frd": None})
+        info = _new(SetpointInfo)
+        info.__dict__.update(
+            {
+                "setpoint": sp,
+                "step_index": self._index,
+                "step_kind": kind,
+                "euler_ref_rad": np.array(key, dtype=float),
+                "attitude_constant_since_us": self._att.constant_since_us,
+                "waypoint_reached_since_us": self._reached_since,
+                "done": self._done,
+            }
         )
+        return info
+
+
+_new = object.__new__
+
+
+def _norm(v) -> float:
+    """``float(np.linalg.norm(v))`` of a 3-vector, without its generic dispatch."""
+    v = np.asarray(v, dtype=float)
+    return math.sqrt(v.dot(v))

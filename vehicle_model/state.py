@@ -26,6 +26,8 @@ ROTOR = slice(13, 17)
 TILT = slice(17, 21)
 NX = 21
 
+_new = object.__new__
+
 # integer offsets, for the numba kernels (module globals are compile-time constants there)
 I_POS, I_VEL, I_QUAT, I_OMEGA, I_ROTOR, I_TILT = 0, 3, 6, 10, 13, 17
 
@@ -73,17 +75,23 @@ class VehicleState:
     @classmethod
     def from_vector(cls, time_us: int, x: np.ndarray, on_ground: bool, specific_force_frd: np.ndarray) -> "VehicleState":
         x = np.array(x, dtype=float)  # one private copy; its disjoint slices are the fields
-        return cls(
-            time_us=int(time_us),
-            position_ned=x[POS],
-            velocity_ned=x[VEL],
-            quat=x[QUAT],
-            omega_frd=x[OMEGA],
-            rotor_speed_rad_s=x[ROTOR],
-            tilt_rad=x[TILT],
-            on_ground=bool(on_ground),
-            specific_force_frd=np.array(specific_force_frd, dtype=float),
+        # the instance cls(...) would build, without the frozen __init__'s per-field
+        # object.__setattr__ (this runs every control tick): ~2.7 -> ~1.3 us
+        obj = _new(cls)
+        obj.__dict__.update(
+            {
+                "time_us": int(time_us),
+                "position_ned": x[POS],
+                "velocity_ned": x[VEL],
+                "quat": x[QUAT],
+                "omega_frd": x[OMEGA],
+                "rotor_speed_rad_s": x[ROTOR],
+                "tilt_rad": x[TILT],
+                "on_ground": bool(on_ground),
+                "specific_force_frd": np.array(specific_force_frd, dtype=float),
+            }
         )
+        return obj
 
     def to_vector(self) -> np.ndarray:
         """The flat state vector (NX,) of this snapshot."""
