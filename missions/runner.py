@@ -40,7 +40,7 @@ from vehicle_model.rotor_geometry import geometry_from_config
 from .executor import MissionExecutor
 from .metrics import SAT_LEVEL, SLICES, FlightData, Summary, decide, flight_figures
 from .precheck import PreflightResult, preflight_check
-from .recorder import McapRecorder
+from .recorder import McapRecorder, stamp
 
 MARGIN_RATE_HZ = 10.0
 #: columns of FlightData carried by /telemetry (what plots and replay need)
@@ -60,16 +60,17 @@ class FlightResult:
     plot_paths: list = field(default_factory=list)
 
 
-_OFF = np.array([SLICES[f].start for f in ("t", "pos", "pos_sp", "vel", "euler", "euler_ref", "att_err", "pos_err", "thrust_ratio", "cmd_ratio", "tilt", "tilt_cmd", "speed", "wrench", "achieved", "d_force", "d_moment")])
-_O_DEMAND, _O_SAT, _O_ATTW, _O_POSW, _O_AIR, _O_STEP, _O_EUL = (
-    SLICES[f].start for f in ("demand", "saturated", "att_window", "pos_window", "airborne", "step", "euler")
-)
+_OFF = np.array([SLICES[f].start for f in ("t", "pos", "pos_sp", "vel", "euler", "euler_ref", "att_err", "pos_err", "thrust_ratio", "cmd_ratio", "tilt", "tilt_cmd", "speed", "wrench", "achieved", "d_force", "d_moment",
+                                            "demand", "saturated", "att_window", "pos_window", "airborne", "step")])
+_O_EUL = SLICES["euler"].start
 
 
 @njit(cache=True)
-def _fill_row(r, o, t_s, pos, pos_sp, vel, q, q_sp, eul_ref, thr, cmd, tilt, tilt_cmd, speed, wrench, achieved, d_f, d_m, sat_level):
-    """Write one control-rate row (the columns of missions.metrics.FIELDS); returns whether any
-    rotor's commanded thrust is at its limit."""
+def _fill_row(r, o, t_s, pos, pos_sp, vel, q, q_sp, eul_ref, speed, kf, thrust_cmd, fmax, tilt, tilt_cmd, wrench, achieved, d_f, d_m,
+              sat_level, demand, alloc_saturated, att_window, pos_window, airborne, step):
+    """Write one control-rate row (the columns of missions.metrics.FIELDS): thrust ratio
+    k_f omega_i^2 / F_max from the actual rotor speeds, commanded ratio F_i / F_max; "saturated"
+    is the allocator's flag or any commanded ratio at ``sat_level``."""
     r[o[0]] = t_s
     eul = quat_to_euler(q)
     pe = 0.0
@@ -84,19 +85,26 @@ def _fill_row(r, o, t_s, pos, pos_sp, vel, q, q_sp, eul_ref, thr, cmd, tilt, til
         pe += (pos_sp[i] - pos[i]) ** 2
     r[o[6]] = math.degrees(quat_angle(q, q_sp))
     r[o[7]] = math.sqrt(pe)
-    sat = False
+    sat = alloc_saturated
     for i in range(4):
-        r[o[8] + i] = thr[i]
-        r[o[9] + i] = cmd[i]
+        w = speed[i]
+        cmd = thrust_cmd[i] / fmax
+        r[o[8] + i] = kf * w * w / fmax  # == Simulator.rotor_thrust_n / F_max
+        r[o[9] + i] = cmd
         r[o[10] + i] = math.degrees(tilt[i])
         r[o[11] + i] = math.degrees(tilt_cmd[i])
-        r[o[12] + i] = speed[i]
-        if cmd[i] >= sat_level:
+        r[o[12] + i] = w
+        if cmd >= sat_level:
             sat = True
     for i in range(6):
         r[o[13] + i] = wrench[i]
         r[o[14] + i] = achieved[i]
-    return sat
+    r[o[17]] = demand
+    r[o[18]] = 1.0 if sat else 0.0
+    r[o[19]] = 1.0 if att_window else 0.0
+    r[o[20]] = 1.0 if pos_window else 0.0
+    r[o[21]] = 1.0 if airborne else 0.0
+    r[o[22]] = step
 
 
 class _MarginBatch:
@@ -219,6 +227,7 @@ def fly(
     exe = MissionExecutor(mission.steps)
     frames = _RotorFrames(geometry_from_config(cfg))
     fmax = cfg.max_thrust_n
+    kf = cfg.kf
     settle_us = s_to_us(mission.verdict.settle_s)
     limit_us = s_to_us(mission.duration_limit_s if stop_after_s is None else min(stop_after_s, mission.duration_limit_s))
     data = FlightData(capacity=int(limit_us // ctrl_us) + 2)
@@ -253,43 +262,40 @@ def fly(
             out = ctrl.update(t, st, info.setpoint)
             sim.command(out.motor_speed_rad_s, out.tilt_rad)
             # ---- mission phase bookkeeping
-            for ev in exe.events[n_events:]:
-                if ev.event == "done" and ev.kind == "takeoff" and phase == "pre":
-                    phase = "air"
-                if ev.event == "start" and ev.kind == "land":
-                    phase = "landing"
-                if rec is not None:
-                    rec.write("/mission/events", ev.time_us, ev.as_dict())
-            n_events = len(exe.events)
-            if phase == "air" and st.on_ground:
+            if len(exe.events) > n_events:
+                for ev in exe.events[n_events:]:
+                    if ev.event == "done" and ev.kind == "takeoff" and phase == "pre":
+                        phase = "air"
+                    if ev.event == "start" and ev.kind == "land":
+                        phase = "landing"
+                    if rec is not None:
+                        rec.write("/mission/events", ev.time_us, ev.as_dict())
+                n_events = len(exe.events)
+            on_ground = st.on_ground
+            if phase == "air" and on_ground:
                 crashed = True
-            if exe.done and done_at_us is None:
+            if done_at_us is None and exe.done:
                 done_at_us = t
-            airborne = phase != "pre" and not st.on_ground
+            airborne = phase != "pre" and not on_ground
             # ---- record row
             a = out.allocation
             r = data.row()
-            thr, cmd = sim.rotor_thrust_n / fmax, a.thrust_n / fmax
-            sat_any = _fill_row(
-                r, _OFF, t * 1e-6, st.position_ned, info.setpoint.position_ned, st.velocity_ned, st.quat, info.setpoint.quat,
-                info.euler_ref_rad, thr, cmd, st.tilt_rad, out.tilt_rad, st.rotor_speed_rad_s, out.wrench_frd,
-                a.achieved_wrench, out.force_disturbance_ned, out.moment_disturbance_frd, SAT_LEVEL,
-            )
+            sp = info.setpoint
             since = info.attitude_constant_since_us
-            r[_O_DEMAND] = a.demand_ratio
-            r[_O_SAT] = 1.0 if (a.saturated or sat_any) else 0.0
-            r[_O_ATTW] = 1.0 if (airborne and since is not None and t >= since + settle_us) else 0.0
-            r[_O_POSW] = 1.0 if (airborne and info.waypoint_reached_since_us is not None) else 0.0
-            r[_O_AIR] = 1.0 if airborne else 0.0
-            r[_O_STEP] = info.step_index
+            _fill_row(
+                r, _OFF, t * 1e-6, st.position_ned, sp.position_ned, st.velocity_ned, st.quat, sp.quat, info.euler_ref_rad,
+                st.rotor_speed_rad_s, kf, a.thrust_n, fmax, st.tilt_rad, out.tilt_rad, out.wrench_frd, a.achieved_wrench,
+                out.force_disturbance_ned, out.moment_disturbance_frd, SAT_LEVEL, a.demand_ratio, a.saturated,
+                airborne and since is not None and t >= since + settle_us, airborne and info.waypoint_reached_since_us is not None,
+                airborne, info.step_index,
+            )
             if airborne and k % margin_every == 0:
                 margins.add(data.n - 1, t, float(r[_O_EUL]), float(r[_O_EUL + 1]))
-            sat_rotor = cmd >= SAT_LEVEL
             if rec is not None:
                 if smp is not None:
                     _record_sensors(rec, t, smp)
                 if k % rec_every == 0:
-                    _record_tick(rec, t, st, info, out, a, r, thr, cmd, sat_rotor, frames, fmax)
+                    _record_tick(rec, t, st, info, out, a, r, frames, fmax)
             if progress is not None and t >= next_progress:
                 progress(t * 1e-6, limit_us * 1e-6, info.step_kind)
                 next_progress = t + US_PER_S
@@ -361,19 +367,21 @@ def _mission_msg(mission) -> dict:
 
 
 def _record_sensors(rec: McapRecorder, t: int, smp) -> None:
+    ts = stamp(t)  # (written first, as McapRecorder.write would add it)
     if smp.gyro is not None:
-        rec.write("/sensors/imu", t, {"accel_m_s2": smp.accel.tolist(), "gyro_rad_s": smp.gyro.tolist()})
+        rec.write("/sensors/imu", t, {"timestamp": ts, "accel_m_s2": smp.accel.tolist(), "gyro_rad_s": smp.gyro.tolist()})
     if smp.mag is not None:
-        rec.write("/sensors/mag", t, {"mag_gauss": smp.mag.tolist()})
+        rec.write("/sensors/mag", t, {"timestamp": ts, "mag_gauss": smp.mag.tolist()})
     if smp.baro is not None:
         b = smp.baro
-        rec.write("/sensors/baro", t, {"abs_pressure_hpa": b.abs_pressure_hpa, "pressure_alt_m": b.pressure_alt_m, "temperature_c": b.temperature_c})
+        rec.write("/sensors/baro", t, {"timestamp": ts, "abs_pressure_hpa": b.abs_pressure_hpa, "pressure_alt_m": b.pressure_alt_m, "temperature_c": b.temperature_c})
     if smp.gps is not None:
         g = smp.gps
         rec.write(
             "/sensors/gps",
             t,
             {
+                "timestamp": ts,
                 "lat_deg_e7": g.lat_deg_e7,
                 "lon_deg_e7": g.lon_deg_e7,
                 "alt_mm": g.alt_mm,
@@ -386,12 +394,23 @@ def _record_sensors(rec: McapRecorder, t: int, smp) -> None:
         )
 
 
-def _record_tick(rec, t, st, info, out, a, row, thr, cmd, sat_rotor, frames, fmax) -> None:
-    from .recorder import stamp
+_C_POS_SP, _C_EUL_REF, _C_THR, _C_CMD, _C_TILT, _C_TILT_CMD, _C_SPEED, _C_WRENCH, _C_ACH, _C_DF, _C_DM = (
+    SLICES[f] for f in ("pos_sp", "euler_ref", "thrust_ratio", "cmd_ratio", "tilt", "tilt_cmd", "speed", "wrench", "achieved", "d_force", "d_moment")
+)
+_C_DEMAND = SLICES["demand"].start
+#: the /telemetry row as one %-template ("%.7g" per column; NaN -> null below)
+_TELEMETRY_FMT = '{"timestamp":{"sec":%d,"nsec":%d},"row":[' + ",".join(["%.7g"] * len(_TELEMETRY_COLS)) + "]}"
 
+
+def _record_tick(rec, t, st, info, out, a, row, frames, fmax) -> None:
+    """The 50 Hz messages (``record_hz``): /tf, /pose, /setpoint/pose, /setpoint, /rotors,
+    /wrench, /telemetry. The numbers come from the tick's row (one ``tolist``; the row holds
+    them exactly: the same float64 values, degrees by the same x * 180/pi)."""
     ts = stamp(t)
+    R = row.tolist()
     q = st.quat.tolist()
     p = st.position_ned.tolist()
+    pose = {"position": {"x": p[0], "y": p[1], "z": p[2]}, "orientation": {"x": q[1], "y": q[2], "z": q[3], "w": q[0]}}
     tf = [
         {
             "timestamp": ts,
@@ -402,35 +421,47 @@ def _record_tick(rec, t, st, info, out, a, row, thr, cmd, sat_rotor, frames, fma
         }
     ] + frames(st.tilt_rad, ts)
     rec.write("/tf", t, {"timestamp": ts, "transforms": tf})
-    rec.write("/pose", t, _pose("world", st.position_ned, st.quat, ts))
+    rec.write("/pose", t, {"timestamp": ts, "frame_id": "world", "pose": pose})
     sp = info.setpoint
-    rec.write("/setpoint/pose", t, _pose("world", sp.position_ned, sp.quat, ts))
+    psp = R[_C_POS_SP]
+    qsp = sp.quat.tolist()
+    rec.write(
+        "/setpoint/pose",
+        t,
+        {
+            "timestamp": ts,
+            "frame_id": "world",
+            "pose": {"position": {"x": psp[0], "y": psp[1], "z": psp[2]}, "orientation": {"x": qsp[1], "y": qsp[2], "z": qsp[3], "w": qsp[0]}},
+        },
+    )
     rec.write(
         "/setpoint",
         t,
         {
             "timestamp": ts,
-            "position_ned_m": sp.position_ned.tolist(),
-            "quat_wxyz": sp.quat.tolist(),
-            "euler_ref_deg": np.degrees(info.euler_ref_rad).tolist(),
+            "position_ned_m": psp,
+            "quat_wxyz": qsp,
+            "euler_ref_deg": [math.degrees(x) for x in R[_C_EUL_REF]],
             "step_index": info.step_index,
             "step_kind": info.step_kind,
         },
     )
+    thr = R[_C_THR]
+    cmd = R[_C_CMD]
     rec.write(
         "/rotors",
         t,
         {
             "timestamp": ts,
-            "thrust_n": (thr * fmax).tolist(),
-            "thrust_ratio": thr.tolist(),
-            "thrust_cmd_ratio": cmd.tolist(),
-            "speed_rad_s": st.rotor_speed_rad_s.tolist(),
+            "thrust_n": [x * fmax for x in thr],
+            "thrust_ratio": thr,
+            "thrust_cmd_ratio": cmd,
+            "speed_rad_s": R[_C_SPEED],
             "speed_cmd_rad_s": out.motor_speed_rad_s.tolist(),
-            "tilt_deg": np.degrees(st.tilt_rad).tolist(),
-            "tilt_cmd_deg": np.degrees(out.tilt_rad).tolist(),
-            "saturated": sat_rotor.astype(float).tolist(),
-            "demand_ratio": float(a.demand_ratio),
+            "tilt_deg": R[_C_TILT],
+            "tilt_cmd_deg": R[_C_TILT_CMD],
+            "saturated": [1.0 if c >= SAT_LEVEL else 0.0 for c in cmd],
+            "demand_ratio": R[_C_DEMAND],
         },
     )
     rec.write(
@@ -438,15 +469,10 @@ def _record_tick(rec, t, st, info, out, a, row, thr, cmd, sat_rotor, frames, fma
         t,
         {
             "timestamp": ts,
-            "requested_frd": out.wrench_frd.tolist(),
-            "achieved_frd": row[SLICES["achieved"]].tolist(),
-            "force_disturbance_ned": out.force_disturbance_ned.tolist(),
-            "moment_disturbance_frd": out.moment_disturbance_frd.tolist(),
+            "requested_frd": R[_C_WRENCH],
+            "achieved_frd": R[_C_ACH],
+            "force_disturbance_ned": R[_C_DF],
+            "moment_disturbance_frd": R[_C_DM],
         },
     )
-    rec.write_raw(
-        "/telemetry",
-        t,
-        '{"timestamp":{"sec":%d,"nsec":%d},"row":[%s]}'
-        % (ts["sec"], ts["nsec"], ",".join(["%.7g" % x if x == x else "null" for x in row[_TELEMETRY_COLS].tolist()])),
-    )
+    rec.write_raw("/telemetry", t, (_TELEMETRY_FMT % (ts["sec"], ts["nsec"], *row[_TELEMETRY_COLS].tolist())).replace("nan", "null"))
