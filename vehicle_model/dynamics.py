@@ -101,14 +101,34 @@ def wrap_pi(a):
 
 @njit(cache=True)
 def _loads_into(x, u, p, lo):
+    """:func:`_loads_core` and R(q) as a new (3, 3) array (for the callers that need R)."""
+    _loads_core(x, u, p, lo)
+    return quat_to_dcm(x[I_QUAT : I_QUAT + 4])
+
+
+@njit(cache=True)
+def _loads_core(x, u, p, lo):
     """Writes lo[0:3] = total non-gravitational force [N] in NED, lo[3:6] = total moment [N m]
     in FRD (rotors + d_m + gyroscopic, without (J Omega) x Omega); returns R(q).
 
     The rotor part is the compiled twin of ``rotor_geometry.rotor_wrenches`` summed over the
     rotors (a_i = s_alpha tilt_dir_i - c_alpha e_z, f_i = F_i a_i, m_i = p_i x f_i +
     kappa_i f_i, eqs. (6)-(7)), written scalar by scalar to avoid temporaries; tests check it
-    equal to ``rotor_geometry.body_wrench`` to 1e-12."""
-    r = quat_to_dcm(x[I_QUAT : I_QUAT + 4])
+    equal to ``rotor_geometry.body_wrench`` to 1e-12. No allocation (it runs 4x per RK4
+    step): R(q) is formed in scalars, with :func:`tiltsil.frames.quat_to_dcm`'s expressions."""
+    qw = x[I_QUAT]
+    qx = x[I_QUAT + 1]
+    qy = x[I_QUAT + 2]
+    qz = x[I_QUAT + 3]
+    r00 = 1.0 - 2.0 * (qy * qy + qz * qz)
+    r01 = 2.0 * (qx * qy - qw * qz)
+    r02 = 2.0 * (qx * qz + qw * qy)
+    r10 = 2.0 * (qx * qy + qw * qz)
+    r11 = 1.0 - 2.0 * (qx * qx + qz * qz)
+    r12 = 2.0 * (qy * qz - qw * qx)
+    r20 = 2.0 * (qx * qz - qw * qy)
+    r21 = 2.0 * (qy * qz + qw * qx)
+    r22 = 1.0 - 2.0 * (qx * qx + qy * qy)
     kf = p[K_KF]
     ir = p[K_IR]
     f0 = u[U_DF]
@@ -156,10 +176,9 @@ def _loads_into(x, u, p, lo):
     vr1 = x[I_VEL + 1] - u[U_WIND + 1]
     vr2 = x[I_VEL + 2] - u[U_WIND + 2]
     k = p[K_DLIN] + p[K_DQUAD] * math.sqrt(vr0 * vr0 + vr1 * vr1 + vr2 * vr2)
-    lo[0] = r[0, 0] * f0 + r[0, 1] * f1 + r[0, 2] * f2 - k * vr0
-    lo[1] = r[1, 0] * f0 + r[1, 1] * f1 + r[1, 2] * f2 - k * vr1
-    lo[2] = r[2, 0] * f0 + r[2, 1] * f1 + r[2, 2] * f2 - k * vr2
-    return r
+    lo[0] = r00 * f0 + r01 * f1 + r02 * f2 - k * vr0
+    lo[1] = r10 * f0 + r11 * f1 + r12 * f2 - k * vr1
+    lo[2] = r20 * f0 + r21 * f1 + r22 * f2 - k * vr2
 
 
 @njit(cache=True)
@@ -179,19 +198,24 @@ def _derivative_into(x, u, p, grounded, lo, dx):
         for j in range(I_ROTOR):
             dx[j] = 0.0
     else:
-        _loads_into(x, u, p, lo)
+        _loads_core(x, u, p, lo)
         inv_m = 1.0 / p[K_MASS]
         for j in range(3):
             dx[I_POS + j] = x[I_VEL + j]
             dx[I_VEL + j] = lo[j] * inv_m
         dx[I_VEL + 2] += p[K_G]
-        w = x[I_OMEGA : I_OMEGA + 3]
-        dq = quat_derivative(x[I_QUAT : I_QUAT + 4], w)
-        for j in range(4):
-            dx[I_QUAT + j] = dq[j]
-        w0 = w[0]
-        w1 = w[1]
-        w2 = w[2]
+        w0 = x[I_OMEGA]
+        w1 = x[I_OMEGA + 1]
+        w2 = x[I_OMEGA + 2]
+        # tiltsil.frames.quat_derivative (0.5 q (x) [0, Omega]) term by term, without arrays
+        q0 = x[I_QUAT]
+        q1 = x[I_QUAT + 1]
+        q2 = x[I_QUAT + 2]
+        q3 = x[I_QUAT + 3]
+        dx[I_QUAT] = 0.5 * (q0 * 0.0 - q1 * w0 - q2 * w1 - q3 * w2)
+        dx[I_QUAT + 1] = 0.5 * (q0 * w0 + q1 * 0.0 + q2 * w2 - q3 * w1)
+        dx[I_QUAT + 2] = 0.5 * (q0 * w1 - q1 * w2 + q2 * 0.0 + q3 * w0)
+        dx[I_QUAT + 3] = 0.5 * (q0 * w2 + q1 * w1 - q2 * w0 + q3 * 0.0)
         jw0 = p[P_J] * w0 + p[P_J + 1] * w1 + p[P_J + 2] * w2
         jw1 = p[P_J + 3] * w0 + p[P_J + 4] * w1 + p[P_J + 5] * w2
         jw2 = p[P_J + 6] * w0 + p[P_J + 7] * w1 + p[P_J + 8] * w2
@@ -222,16 +246,17 @@ def derivative(x, u, p, grounded):
 
 
 @njit(cache=True)
-def _rk4_into(x, u, p, dt, grounded, ws, xn):
-    """One classical RK4 step of length dt [s] from x into xn, ``ws`` (5, NX) scratch; then q
-    renormalised and actuators kept in their ranges (rotor speed in [0, omega_max], tilt in
-    [-alpha_max, alpha_max] or wrapped into (-pi, pi])."""
+def _rk4_into(x, u, p, dt, grounded, ws, xn, lo=None):
+    """One classical RK4 step of length dt [s] from x into xn, ``ws`` (5, NX) scratch (``lo``
+    (6,) too, allocated if not given); then q renormalised and actuators kept in their ranges
+    (rotor speed in [0, omega_max], tilt in [-alpha_max, alpha_max] or wrapped into (-pi, pi])."""
     k1 = ws[0]
     k2 = ws[1]
     k3 = ws[2]
     k4 = ws[3]
     xt = ws[4]
-    lo = np.empty(6)
+    if lo is None:
+        lo = np.empty(6)
     _derivative_into(x, u, p, grounded, lo, k1)
     h2 = 0.5 * dt
     for j in range(NX):
@@ -246,10 +271,17 @@ def _rk4_into(x, u, p, dt, grounded, ws, xn):
     h6 = dt / 6.0
     for j in range(NX):
         xn[j] = x[j] + h6 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
-    if not grounded:
-        qn = quat_normalize(xn[I_QUAT : I_QUAT + 4])
-        for j in range(4):
-            xn[I_QUAT + j] = qn[j]
+    if not grounded:  # tiltsil.frames.quat_normalize, in place
+        q0 = xn[I_QUAT]
+        q1 = xn[I_QUAT + 1]
+        q2 = xn[I_QUAT + 2]
+        q3 = xn[I_QUAT + 3]
+        nq = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)
+        sq = 1.0 / nq if q0 >= 0.0 else -1.0 / nq
+        xn[I_QUAT] = q0 * sq
+        xn[I_QUAT + 1] = q1 * sq
+        xn[I_QUAT + 2] = q2 * sq
+        xn[I_QUAT + 3] = q3 * sq
     wmax = p[K_WMAX]
     amax = p[K_TILT_MAX]
     for i in range(4):
@@ -302,10 +334,10 @@ def simulate(x, u, p, dt, n, ground, grounded):
     lo = np.empty(6)
     for _ in range(n):
         if ground and grounded:
-            _loads_into(x, u, p, lo)
+            _loads_core(x, u, p, lo)
             if lo[2] + weight < 0.0:
                 grounded = False
-        _rk4_into(x, u, p, dt, grounded, ws, xn)
+        _rk4_into(x, u, p, dt, grounded, ws, xn, lo)
         if ground and (not grounded) and xn[I_POS + 2] > 0.0:
             speed = math.sqrt(xn[I_VEL] ** 2 + xn[I_VEL + 1] ** 2 + xn[I_VEL + 2] ** 2)
             td = max(td, speed)
