@@ -23,11 +23,13 @@ from __future__ import annotations
 import json
 import os
 import struct
+import threading
+import zlib
 from pathlib import Path
 from typing import Any
 
-from mcap.records import MessageIndex
-from mcap.writer import CompressionType, Writer
+from mcap.records import Chunk, ChunkIndex, MessageIndex
+from mcap.writer import CompressionType, IndexType, Writer
 
 _VEC3 = {"type": "object", "properties": {"x": {"type": "number"}, "y": {"type": "number"}, "z": {"type": "number"}}}
 _QUAT = {
@@ -143,27 +145,43 @@ _MSG_OP = 0x05
 class _FastMessages:
     """Appends Message records straight into the ``mcap`` Writer's open chunk, with the same
     bookkeeping ``Writer.add_message`` does (chunk message index and time range, file
-    statistics, chunk finalisation past ``chunk_size``), one ``struct.pack`` per message:
-    ~1.5 us instead of ~9 us. Needs the ``mcap`` 1.x Writer internals; :meth:`attach` returns
-    None when they are not there (the recorder then calls ``add_message``). The file is
-    byte-identical to the ``add_message`` one (tests/test_mcap_log.py)."""
+    statistics), one ``struct.pack`` per message: ~1 us instead of ~6 us.
 
-    __slots__ = ("_cb", "_stats", "_finalize", "_chunk_size")
+    A full chunk (past ``chunk_size``) is handed to a worker thread that compresses it
+    (``zstandard.compress``, as the Writer does; it releases the GIL, so on a multi-core
+    machine the ~5 ms per MiB leave the flight loop) while the next chunk fills; the compressed
+    chunk is written -- Chunk record, MessageIndex records, ChunkIndex, exactly as
+    ``Writer``'s chunk finalisation writes them -- when the next chunk is full or at
+    :meth:`drain` (called before ``finish``/``flush``). At most one chunk is pending.
+
+    Needs the ``mcap`` 1.x Writer internals; :meth:`attach` returns None when they are not there
+    (the recorder then calls ``add_message``). The file is byte-identical to the
+    ``add_message`` one (tests/test_mcap_log.py)."""
+
+    _NEED = ("chunk_builder", "statistics", "stream", "record_builder", "chunk_indices", "index_types", "enable_crcs", "compression", "flush")
+
+    def __init__(self, w: Writer, chunk_size: int):
+        self._w = w
+        self._cb = w._Writer__chunk_builder
+        self._stats = w._Writer__statistics
+        self._chunk_size = chunk_size
+        self._pending: tuple | None = None  # (thread, builder, result dict)
 
     @classmethod
     def attach(cls, w: Writer, chunk_size: int) -> "_FastMessages | None":
-        cb = getattr(w, "_Writer__chunk_builder", None)
-        stats = getattr(w, "_Writer__statistics", None)
-        fin = getattr(w, "_Writer__maybe_finalize_chunk", None)
+        if not all(hasattr(w, "_Writer__" + a) for a in cls._NEED):
+            return None
+        cb = w._Writer__chunk_builder
+        stats = w._Writer__statistics
         rw = getattr(cb, "record_writer", None)
-        need = ("num_messages", "message_start_time", "message_end_time", "message_indices")
-        if cb is None or stats is None or fin is None or not hasattr(rw, "_buffer") or not all(hasattr(cb, a) for a in need):
+        need = ("num_messages", "message_start_time", "message_end_time", "message_indices", "end", "reset")
+        if cb is None or not hasattr(rw, "_buffer") or not all(hasattr(cb, a) for a in need):
             return None
-        if not all(hasattr(stats, a) for a in ("message_count", "message_start_time", "message_end_time", "channel_message_counts")):
+        if not all(hasattr(stats, a) for a in ("message_count", "message_start_time", "message_end_time", "channel_message_counts", "chunk_count")):
             return None
-        self = cls()
-        self._cb, self._stats, self._finalize, self._chunk_size = cb, stats, fin, chunk_size
-        return self
+        if w._Writer__compression not in (CompressionType.ZSTD, CompressionType.NONE):
+            return None
+        return cls(w, chunk_size)
 
     def add(self, channel_id: int, t_ns: int, data: bytes, sequence: int) -> None:
         cb = self._cb
@@ -192,7 +210,76 @@ class _FastMessages:
         st.channel_message_counts[channel_id] += 1
         st.message_count += 1
         if offset + 31 + len(data) > self._chunk_size:
-            self._finalize()
+            self._rotate()
+
+    # ---------------------------------------------------------------- chunks
+    def _rotate(self) -> None:
+        """Detach the full chunk (the Writer gets a fresh builder) and compress it in a thread."""
+        self.drain()
+        full = self._cb
+        self._cb = self._w._Writer__chunk_builder = type(full)()
+        res: dict = {}
+        data = full.end()
+        zstd = self._w._Writer__compression == CompressionType.ZSTD
+        crcs = self._w._Writer__enable_crcs
+
+        def work():
+            res["data"] = data
+            res["compressed"] = _zstd_compress(data) if zstd else data
+            res["crc"] = zlib.crc32(data) if crcs else 0
+
+        th = threading.Thread(target=work, name="mcap-chunk", daemon=True)
+        th.start()
+        self._pending = (th, full, res)
+
+    def drain(self) -> None:
+        """Write the pending compressed chunk, if any (the Writer's own chunk layout)."""
+        if self._pending is None:
+            return
+        th, full, res = self._pending
+        self._pending = None
+        th.join()
+        w = self._w
+        data, comp = res["data"], res["compressed"]
+        w._Writer__statistics.chunk_count += 1
+        chunk = Chunk(
+            compression="zstd" if w._Writer__compression == CompressionType.ZSTD else "",
+            data=comp,
+            message_start_time=full.message_start_time,
+            message_end_time=full.message_end_time,
+            uncompressed_crc=res["crc"],
+            uncompressed_size=len(data),
+        )
+        rb = w._Writer__record_builder
+        w._Writer__flush()
+        chunk_start = w._Writer__stream.tell()
+        chunk.write(rb)
+        index = ChunkIndex(
+            message_start_time=chunk.message_start_time,
+            message_end_time=chunk.message_end_time,
+            chunk_start_offset=chunk_start,
+            chunk_length=rb.count,
+            message_index_offsets={},
+            message_index_length=0,
+            compression=chunk.compression,
+            compressed_size=len(comp),
+            uncompressed_size=chunk.uncompressed_size,
+        )
+        w._Writer__flush()
+        mi_start = w._Writer__stream.tell()
+        if w._Writer__index_types & IndexType.MESSAGE:
+            for cid, mi in full.message_indices.items():
+                index.message_index_offsets[cid] = mi_start + rb.count
+                mi.write(rb)
+        index.message_index_length = rb.count
+        w._Writer__flush()
+        w._Writer__chunk_indices.append(index)
+
+
+def _zstd_compress(data: bytes) -> bytes:
+    import zstandard
+
+    return zstandard.compress(data)
 
 
 class McapRecorder:
@@ -221,8 +308,8 @@ class McapRecorder:
         for topic, schema in CUSTOM.items():
             sid = self._w.register_schema(name=schema["title"], encoding="jsonschema", data=json.dumps(schema).encode())
             self._channels[topic] = self._w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
-        fm = _FastMessages.attach(self._w, chunk_size) if fast else None
-        self._add = fm.add if fm is not None else self._add_message
+        self._fast = _FastMessages.attach(self._w, chunk_size) if fast else None
+        self._add = self._fast.add if self._fast is not None else self._add_message
 
     def _add_message(self, channel_id: int, t_ns: int, data: bytes, sequence: int) -> None:
         self._w.add_message(channel_id=channel_id, log_time=t_ns, data=data, publish_time=t_ns, sequence=sequence)
@@ -257,6 +344,8 @@ class McapRecorder:
             return self.path
         try:
             self.write("/mission/status", self.last_time_us, {"status": status, "detail": detail})
+            if self._fast is not None:
+                self._fast.drain()
             self._w.finish()
         finally:
             self._closed = True
