@@ -329,6 +329,22 @@ def solve_max_batch(P, Q, A, B, C, cone, coarse_iters=10):
     return t, km, a, b, bind
 
 
+@njit(cache=True, nogil=True)
+def solve_max_batch_serial(P, Q, A, B, C, cone, coarse_iters=10):
+    """:func:`solve_max_batch` on the calling thread only and without the GIL (for a worker
+    thread next to a running flight): the same :func:`_golden_max` per attitude, so the same
+    values."""
+    s = P.shape[0]
+    t = np.empty(s)
+    km = np.empty(s, dtype=np.int64)
+    a = np.empty(s)
+    b = np.empty(s)
+    bind = np.empty(s, dtype=np.int64)
+    for m in range(s):
+        t[m], km[m], a[m], b[m], bind[m] = _golden_max(P[m], Q[m], A, B, C, cone, coarse_iters)
+    return t, km, a, b, bind
+
+
 @njit(cache=True)
 def _pq(wrench, m_pinv):
     f0 = m_pinv @ wrench

@@ -24,6 +24,7 @@ The envelope margin of the current roll/pitch is sampled at 10 Hz while airborne
 from __future__ import annotations
 
 import math
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -109,37 +110,79 @@ def _fill_row(r, o, t_s, pos, pos_sp, vel, q, q_sp, eul_ref, speed, kf, thrust_c
 
 class _MarginBatch:
     """In-flight envelope margin ``F_max/(m g) - chi(roll, pitch)``, sampled at 10 Hz and solved
-    in batches of ``batch`` samples (the exact solver costs ~0.7 ms for one attitude and
-    ~0.1 ms per attitude in a batch of 20); results go to the data rows and ``/envelope``."""
+    in batches of ``batch`` samples (~0.2 ms per attitude); results go to the data rows and
+    ``/envelope``.
+
+    A batch is solved in a worker thread while the flight goes on (the kernel,
+    :func:`allocator.minmax.solve_max_batch_serial`, releases the GIL; the same values as
+    :func:`allocator.feasibility.required_chi`, which the flight would otherwise wait ~4 ms
+    for every 2 s of flight); its results are written by the flight's thread when the next
+    batch is submitted and at :meth:`flush` -- fixed points of the tick sequence, so the log
+    and the rows do not depend on thread timing."""
 
     def __init__(self, cfg, data: FlightData, rec, batch: int = 20):
-        from allocator.feasibility import required_chi
+        from allocator.feasibility import model_for
 
-        self._f = required_chi
         self.cfg = cfg
+        self.model = model_for(cfg)
         self.limit = cfg.rotor.max_thrust_to_weight
         self.data, self.rec, self.batch = data, rec, batch
         self._pending: list[tuple[int, int, float, float]] = []  # (row, time_us, roll, pitch)
+        self._job: tuple | None = None  # (thread, samples, result dict)
 
     def add(self, row: int, time_us: int, roll: float, pitch: float) -> None:
         self._pending.append((row, time_us, roll, pitch))
         if len(self._pending) >= self.batch:
-            self.flush()
+            self._submit()
 
-    def flush(self) -> None:
-        if not self._pending:
+    def _chi(self, samples, res: dict) -> None:
+        """chi of the samples' attitudes, as required_chi(cfg, roll, pitch) computes it."""
+        from allocator.minmax import solve_max_batch_serial
+        from allocator.wrench_set import attitude_wrenches
+
+        try:
+            p = np.array(samples)
+            m = self.model
+            u = attitude_wrenches(self.cfg, p[:, 2], p[:, 3], None, None, "paper")
+            k = u.shape[-2]
+            f0 = u.reshape(-1, k, 6) @ m.M_pinv.T
+            P = np.ascontiguousarray(f0[..., 0::2])
+            Q = np.ascontiguousarray(f0[..., 1::2])
+            t, _, _, _, _ = solve_max_batch_serial(P, Q, m.coeff_A, m.coeff_B, m.coeff_C, m.tilt_cone, 10)
+            res["chi"] = t.reshape(u.shape[:-2]) / self.cfg.weight_n
+        except BaseException as e:  # re-raised by the flight's thread in _finish
+            res["error"] = e
+
+    def _submit(self) -> None:
+        self._finish()
+        samples, self._pending = self._pending, []
+        res: dict = {}
+        th = threading.Thread(target=self._chi, args=(samples, res), name="envelope-margin", daemon=True)
+        th.start()
+        self._job = (th, samples, res)
+
+    def _finish(self) -> None:
+        if self._job is None:
             return
-        p = np.array(self._pending)
-        chi = np.atleast_1d(self._f(self.cfg, p[:, 2], p[:, 3]))
+        th, samples, res = self._job
+        self._job = None
+        th.join()
+        if "error" in res:
+            raise res["error"]
+        chi = np.atleast_1d(res["chi"])
         col = SLICES["margin"].start
-        for (row, t, r, q), c in zip(self._pending, chi):
+        for (row, t, r, q), c in zip(samples, chi):
             m = self.limit - float(c)
             self.data.raw[int(row), col] = m
             if self.rec is not None:
                 self.rec.write(
                     "/envelope", int(t), {"roll_deg": math.degrees(r), "pitch_deg": math.degrees(q), "chi": float(c), "limit": self.limit, "margin": m}
                 )
-        self._pending.clear()
+
+    def flush(self) -> None:
+        if self._pending:
+            self._submit()
+        self._finish()
 
 
 def _wind_model(mission):
