@@ -2,8 +2,11 @@
 
 Like PX4 with ``EKF2`` replaced by ground truth, the estimate *is* HIL_STATE_QUATERNION: attitude
 quaternion and body rates (floats), position (lat/lon degE7, alt mm) and velocity (cm/s). The
-position is converted to NED about the first received HIL_STATE_QUATERNION position with
-pymap3d (PX4 also fixes its local origin once, at the first position it gets). HIL_GPS feeds
+position is converted to NED about the first received HIL_STATE_QUATERNION position (PX4 also
+fixes its local origin once, at the first position it gets) with pymap3d's WGS-84
+``geodetic2ned`` formulas, evaluated in scalar ``math`` with the origin's ECEF position and
+rotation computed once (:class:`NedFrame`; equal to ``pymap3d.geodetic2ned`` to < 1e-9 m, see
+tests/test_autopilot_gcs.py) -- pymap3d itself cost ~8 us per call, on every step. HIL_GPS feeds
 GPS_RAW_INT and the GPS health bits only; HIL_SENSOR carries the time (and the IMU/baro health).
 
 ``on_ground`` is a land detector on the estimate (not the simulator's contact flag): within
@@ -13,12 +16,45 @@ GPS_RAW_INT and the GPS health bits only; HIL_SENSOR carries the time (and the I
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
-import pymap3d
 
 from tiltsil.frames import quat_normalize, quat_to_euler
+
+# WGS-84 (pymap3d's default ellipsoid)
+_WGS84_A = 6378137.0
+_WGS84_B = 6356752.31424518
+_WGS84_E2 = 1.0 - (_WGS84_B / _WGS84_A) ** 2
+
+
+def _geodetic2ecef(lat_deg: float, lon_deg: float, alt_m: float) -> tuple[float, float, float]:
+    lat, lon = math.radians(lat_deg), math.radians(lon_deg)
+    slat, clat = math.sin(lat), math.cos(lat)
+    n = _WGS84_A ** 2 / math.sqrt(_WGS84_A ** 2 * clat * clat + _WGS84_B ** 2 * slat * slat)
+    return ((n + alt_m) * clat * math.cos(lon), (n + alt_m) * clat * math.sin(lon),
+            (n * (_WGS84_B / _WGS84_A) ** 2 + alt_m) * slat)
+
+
+class NedFrame:
+    """Local NED about a fixed geodetic origin: ``pymap3d.geodetic2ned(lat, lon, alt, *origin)``
+    with the origin's ECEF position and the ECEF -> ENU rotation precomputed."""
+
+    def __init__(self, lat0_deg: float, lon0_deg: float, alt0_m: float):
+        self.x0, self.y0, self.z0 = _geodetic2ecef(lat0_deg, lon0_deg, alt0_m)
+        lat0, lon0 = math.radians(lat0_deg), math.radians(lon0_deg)
+        self.sl, self.cl = math.sin(lat0), math.cos(lat0)
+        self.so, self.co = math.sin(lon0), math.cos(lon0)
+
+    def ned(self, lat_deg: float, lon_deg: float, alt_m: float) -> tuple[float, float, float]:
+        x, y, z = _geodetic2ecef(lat_deg, lon_deg, alt_m)
+        u, v, w = x - self.x0, y - self.y0, z - self.z0
+        t = self.co * u + self.so * v
+        east = -self.so * u + self.co * v
+        up = self.cl * t + self.sl * w
+        north = -self.sl * t + self.cl * w
+        return north, east, -up
 
 
 @dataclass
@@ -63,6 +99,7 @@ class Estimator:
         self.state = StateEstimate()
         self.origin: tuple[float, float, float] | None = None  # lat deg, lon deg, alt m
         self.origin_e7: tuple[int, int, int] | None = None
+        self._ned: NedFrame | None = None
         self.have_state = False
         self.gps: GpsFix | None = None
         self.sensor_time_us: int | None = None
@@ -96,18 +133,20 @@ class Estimator:
         if self.origin is None:
             self.origin = (lat, lon, alt)
             self.origin_e7 = (int(msg.lat), int(msg.lon), int(msg.alt))
-        n, e, d = pymap3d.geodetic2ned(lat, lon, alt, *self.origin)
+            self._ned = NedFrame(*self.origin)
+        n, e, d = self._ned.ned(lat, lon, alt)
         s = self.state
         s.time_us = int(msg.time_usec)
-        s.position_ned = np.array([n, e, d], dtype=float)
-        s.velocity_ned = np.array([msg.vx, msg.vy, msg.vz], dtype=float) * 0.01
-        s.quat = quat_normalize(np.asarray(msg.attitude_quaternion, dtype=float))
-        s.omega_frd = np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed], dtype=float)
+        s.position_ned = np.array((n, e, d))
+        vx, vy, vz = msg.vx * 0.01, msg.vy * 0.01, msg.vz * 0.01
+        s.velocity_ned = np.array((vx, vy, vz))
+        s.quat = quat_normalize(np.array(msg.attitude_quaternion, dtype=float))
+        s.omega_frd = np.array((msg.rollspeed, msg.pitchspeed, msg.yawspeed), dtype=float)
         s.lat_e7, s.lon_e7, s.alt_mm = int(msg.lat), int(msg.lon), int(msg.alt)
         if not armed:
             self.ground_z = d if self.ground_z is None else max(self.ground_z, d)
         gz = self.ground_z if self.ground_z is not None else d
-        s.on_ground = bool(d > gz - self._tol and np.linalg.norm(s.velocity_ned) < self._still)
+        s.on_ground = bool(d > gz - self._tol and math.sqrt(vx * vx + vy * vy + vz * vz) < self._still)
         self.have_state = True
 
     def height_above_ground(self) -> float:

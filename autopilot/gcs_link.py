@@ -136,6 +136,7 @@ class GcsLink:
             self._parsers[name] = p
         self.intervals_us = {k: int(round(1e6 / v)) for k, v in DEFAULT_RATES_HZ.items()}
         self._next_due: dict[str, int] = {}
+        self._earliest_due = 0  # sim time before which tick() has nothing to send
         self._last_hb_wall = 0.0
         self._last_hb_sim: int | None = None
         self.keepalive_wall_s = keepalive_wall_s
@@ -306,6 +307,7 @@ class GcsLink:
         else:
             self.intervals_us[name] = max(iv, 1000)  # PX4 caps streams well below the 250 Hz step
         self._next_due.pop(name, None)
+        self._earliest_due = 0
         return cm.ACCEPTED
 
     def _handle_position_target(self, m) -> None:
@@ -342,14 +344,28 @@ class GcsLink:
 
     # ------------------------------------------------------------------ telemetry
     def tick(self, t_us: int) -> None:
-        """Send every stream that is due at sim time ``t_us``; call once per step."""
+        """Send every stream that is due at sim time ``t_us``; call once per step.
+
+        At the default rates about 0.6 messages are due per 4 ms step, so most steps send
+        nothing: ``_earliest_due`` (the smallest next-due time, 0 while some stream has not
+        gone out yet) lets those steps return at once instead of walking every stream."""
+        if t_us < self._earliest_due and not self._param_stream:
+            return
+        earliest = None
         for name, iv in self.intervals_us.items():
             if iv <= 0:
                 continue
             due = self._next_due.get(name)
             if due is None or t_us >= due:
                 if self.send_message(name):
-                    self._next_due[name] = (t_us if due is None or t_us - due > iv else due) + iv
+                    due = self._next_due[name] = (t_us if due is None or t_us - due > iv else due) + iv
+                else:
+                    due = None  # nothing to send yet: try again next step
+            if due is None:
+                earliest = 0
+            elif earliest is None or due < earliest:
+                earliest = due
+        self._earliest_due = earliest if earliest is not None else 1 << 62
         self._drain_param_stream()
 
     def keepalive(self) -> None:

@@ -14,6 +14,7 @@ the one of the step being answered.
 
 from __future__ import annotations
 
+import gc
 import selectors
 import threading
 import time
@@ -79,6 +80,22 @@ class RunStats:
     max_step_wall_s: float = 0.0  # longest HIL_SENSOR -> HIL_ACTUATOR_CONTROLS processing (wall)
     max_step_at_us: int | None = None
     slow_steps: int = 0  # steps that took > 50 ms of wall time
+    # per-step wall-time split (perf_counter_ns): read+decode+estimate+control+send of the
+    # answer (what the simulator waits for), and the work after the answer went out (telemetry,
+    # trace), which overlaps with the simulator's next physics step
+    answer_ns: int = 0  # bytes read -> answer packed
+    send_ns: int = 0  # the send() call (on loopback it runs the TCP stack for both ends)
+    after_ns: int = 0
+    first_sensor_wall_ns: int | None = None
+    last_sensor_wall_ns: int | None = None
+    gc_collections: int = 0  # full (generation 2) collections during the run
+    gc_max_ms: float = 0.0
+
+
+_ZERO4 = np.zeros(4)
+_ZERO4.flags.writeable = False
+_ZERO16 = np.zeros(16)
+_ZERO16.flags.writeable = False
 
 
 def _default_controller_factory(cfg: VehicleConfig):
@@ -116,6 +133,9 @@ class Autopilot:
         self._stop = threading.Event()
         self._was_flying = False
         self._pending_sensor = None
+        self._answer_sent_ns = 0
+        self._answer_ready_ns = 0
+        self._gc_t0: float | None = None
         self._log = log or (lambda s: None)
         self._wake_r, self._wake_w = None, None
 
@@ -134,18 +154,27 @@ class Autopilot:
             self._gains_dirty = True
 
     # ------------------------------------------------------------------ the step
-    def _on_sensor(self, msg) -> None:
-        w0 = time.perf_counter()
+    def _on_sensor(self, msg, t_read_ns: int | None = None) -> None:
+        w0 = time.perf_counter_ns()
         try:
             self._on_sensor_inner(msg)
         finally:
-            dt = time.perf_counter() - w0
+            w1 = time.perf_counter_ns()
             st = self.stats
+            dt = (w1 - w0) * 1e-9
             if dt > st.max_step_wall_s:
                 st.max_step_wall_s = dt
                 st.max_step_at_us = int(msg.time_usec)
             if dt > 0.05:
                 st.slow_steps += 1
+            sent = self._answer_sent_ns or w1
+            ready = self._answer_ready_ns or sent
+            st.answer_ns += ready - (w0 if t_read_ns is None else t_read_ns)
+            st.send_ns += sent - ready
+            st.after_ns += w1 - sent
+            if st.first_sensor_wall_ns is None:
+                st.first_sensor_wall_ns = w0
+            st.last_sensor_wall_ns = w1
 
     def _on_sensor_inner(self, msg) -> None:
         t = int(msg.time_usec)
@@ -168,7 +197,7 @@ class Autopilot:
                 self._gains_dirty = False
             self.controller.reset()
         self._was_flying = cmd.flying
-        controls = np.zeros(16)
+        outputs = self.gcs.outputs
         if cmd.armed and sp is not None and est.have_state:
             from .controller import PoseSetpoint
 
@@ -177,16 +206,22 @@ class Autopilot:
             _w = time.perf_counter() - _w
             if _w > 0.05:  # the bridge's default lockstep bound is 100 ms of wall time
                 self._log(f"slow controller update: {_w * 1e3:.0f} ms of wall time at sim t = {t * 1e-6:.3f} s")
+            controls = np.zeros(16)
             controls[0:4] = control_from_motor_speed(self.cfg, out.motor_speed_rad_s)
             controls[4:8] = control_from_tilt(self.cfg, out.tilt_rad)
-            self.gcs.outputs.thrust_n = np.asarray(getattr(out.allocation, "thrust_n", self.cfg.kf * out.motor_speed_rad_s ** 2), float)
-            self.gcs.outputs.tilt_rad = np.asarray(out.tilt_rad, float)
+            self._answer_ready_ns = time.perf_counter_ns()
+            self.sim.send_actuators(t, controls, cmd.armed)
+            self._answer_sent_ns = time.perf_counter_ns()
+            outputs.thrust_n = np.asarray(getattr(out.allocation, "thrust_n", self.cfg.kf * out.motor_speed_rad_s ** 2), float)
+            outputs.tilt_rad = np.asarray(out.tilt_rad, float)
+            outputs.controls = controls
             self.stats.control_steps += 1
         else:
-            self.gcs.outputs.thrust_n = np.zeros(4)
-            self.gcs.outputs.tilt_rad = np.zeros(4)
-        self.gcs.outputs.controls = controls
-        self.sim.send_actuators(t, controls, cmd.armed)
+            self._answer_ready_ns = time.perf_counter_ns()
+            self.sim.send_actuators(t, _ZERO16, cmd.armed)
+            self._answer_sent_ns = time.perf_counter_ns()
+            if outputs.controls is not _ZERO16:
+                outputs.thrust_n, outputs.tilt_rad, outputs.controls = _ZERO4, _ZERO4, _ZERO16
         self.stats.answered += 1
         self.gcs.tick(t)
         if self.trace_every and est.have_state and self.stats.sensor_steps % self.trace_every == 0:
@@ -194,12 +229,13 @@ class Autopilot:
             self.trace.append(TracePoint(t, s.position_ned.copy(), s.velocity_ned.copy(), s.quat.copy(),
                                          cmd.mode_name, cmd.armed))
 
-    def _handle_sim_messages(self, msgs) -> None:
+    def _handle_sim_messages(self, msgs, t_read_ns: int | None = None) -> None:
         for m in msgs:
             typ = m.get_type()
             if typ == "HIL_SENSOR":
                 if self._pending_sensor is not None:
-                    self._on_sensor(self._pending_sensor)
+                    self._on_sensor(self._pending_sensor, t_read_ns)
+                    t_read_ns = None
                 self._pending_sensor = m
             elif typ == "HIL_STATE_QUATERNION":
                 self.estimator.on_hil_state_quaternion(m, armed=self.commander.armed)
@@ -208,7 +244,17 @@ class Autopilot:
             # HEARTBEAT etc. of the simulator: nothing to do (PX4 ignores them too)
         if self._pending_sensor is not None:
             m, self._pending_sensor = self._pending_sensor, None
-            self._on_sensor(m)
+            self._on_sensor(m, t_read_ns)
+
+    def _gc_callback(self, phase: str, info: dict) -> None:
+        if info.get("generation") != 2:
+            return
+        if phase == "start":
+            self._gc_t0 = time.perf_counter()
+        elif self._gc_t0 is not None:
+            self.stats.gc_collections += 1
+            self.stats.gc_max_ms = max(self.stats.gc_max_ms, (time.perf_counter() - self._gc_t0) * 1e3)
+            self._gc_t0 = None
 
     def prepare(self) -> None:
         """Build the controller and run it once on a dummy state, so that numba compilation and
@@ -243,6 +289,13 @@ class Autopilot:
                 self.gcs.keepalive()
 
             self.prepare()
+            # Everything built so far (modules, numba dispatchers, the allocator) lives for the
+            # whole run: move it out of the collector's reach. A full collection then scans only
+            # what the run itself allocates (~0.1 ms) instead of ~125 000 start-up objects
+            # (25-35 ms, more under load), which used to land inside a step the simulator waits on.
+            gc.collect()
+            gc.freeze()
+            gc.callbacks.append(self._gc_callback)
             if not self.sim.connect(self._stop.is_set, on_wait=service_gcs, log=self._log):
                 return self.stats
             self.stats.sim_connected = True
@@ -257,7 +310,8 @@ class Autopilot:
                 for key, _ in events:
                     if key.data == "sim":
                         try:
-                            self._handle_sim_messages(self.sim.read())
+                            t_read = time.perf_counter_ns()
+                            self._handle_sim_messages(self.sim.read(), t_read)
                         except SimLinkClosed as e:
                             self._log(f"simulator link closed: {e}")
                             self.stats.sim_disconnected = True
@@ -272,6 +326,8 @@ class Autopilot:
                 self.gcs.keepalive()
             return self.stats
         finally:
+            if self._gc_callback in gc.callbacks:
+                gc.callbacks.remove(self._gc_callback)
             self.sim.close()
             self.gcs.close()
             for s in (self._wake_r, self._wake_w):
@@ -283,6 +339,18 @@ class Autopilot:
         th = threading.Thread(target=self.run, name="tiltsil-autopilot", daemon=True)
         th.start()
         return th
+
+    def _step_wall_us(self) -> dict | None:
+        """Mean wall time per answered step: ``answer`` = from reading the simulator's bytes to
+        the HIL_ACTUATOR_CONTROLS packed, ``send`` = the send() call, ``after`` = telemetry/trace
+        work after it went out, and the lockstep rate between the first and the last HIL_SENSOR."""
+        st = self.stats
+        n = st.sensor_steps
+        if not n or st.first_sensor_wall_ns is None:
+            return None
+        span = (st.last_sensor_wall_ns - st.first_sensor_wall_ns) * 1e-9
+        return {"answer": round(st.answer_ns / n / 1e3, 2), "send": round(st.send_ns / n / 1e3, 2), "after": round(st.after_ns / n / 1e3, 2),
+                "steps_per_s": round((n - 1) / span, 1) if span > 0 else None}
 
     def status(self) -> dict:
         st = self.stats
@@ -301,6 +369,9 @@ class Autopilot:
             "max_step_wall_ms": round(st.max_step_wall_s * 1e3, 3),
             "max_step_at_s": us_to_s(st.max_step_at_us) if st.max_step_at_us is not None else None,
             "slow_steps": st.slow_steps,
+            "step_wall_us": self._step_wall_us(),
+            "gc_full_collections": st.gc_collections,
+            "gc_full_max_ms": round(st.gc_max_ms, 3),
             "non_monotonic_sensor_times": st.non_monotonic,
             "sim_time_s": us_to_s(st.last_time_us) if st.last_time_us is not None else None,
             "position_ned_m": [round(float(x), 4) for x in s.position_ned] if est.have_state else None,

@@ -20,6 +20,9 @@ from pymavlink.dialects.v20 import common as mavlink2
 MAV_CMD_SET_MESSAGE_INTERVAL = 511
 HIL_STATE_QUATERNION_ID = 115
 LOCKSTEP_FLAG = 1
+_MODE_ARMED = mavlink2.MAV_MODE_FLAG_SAFETY_ARMED | 1  # 129
+_MODE_DISARMED = 1
+_ZEROS16 = [0.0] * 16
 
 
 class SimLinkClosed(ConnectionError):
@@ -37,6 +40,7 @@ class SimLink:
         self.rx_messages = 0
         self.tx_actuators = 0
         self.bytes_rx = 0
+        self._act_msg = mavlink2.MAVLink_hil_actuator_controls_message(0, _ZEROS16, _MODE_DISARMED, LOCKSTEP_FLAG)
 
     # ------------------------------------------------------------------ connection
     def connect(self, should_stop: Callable[[], bool] = lambda: False, retry_s: float = 0.005,
@@ -77,16 +81,31 @@ class SimLink:
 
     # ------------------------------------------------------------------ I/O
     def _send(self, msg) -> None:
-        buf = bytes(msg.pack(self.mav))
+        buf = msg.pack(self.mav)  # pymavlink frames it (one pack per message)
         self.mav.seq = (self.mav.seq + 1) % 256
-        assert self.sock is not None
-        self.sock.setblocking(True)
+        self._write(buf)
+
+    def _write(self, buf: bytes) -> None:
+        """Write ``buf`` whole. The socket is non-blocking: one ``send`` normally takes all of
+        a frame this small; only when the kernel buffer is full does it fall back to a blocking
+        ``sendall`` of the rest (two extra system calls, off the common path)."""
+        sock = self.sock
+        assert sock is not None
         try:
-            self.sock.sendall(buf)
+            n = sock.send(buf)
+        except (BlockingIOError, InterruptedError):
+            n = 0
+        except (BrokenPipeError, ConnectionResetError) as e:
+            raise SimLinkClosed(str(e)) from e
+        if n == len(buf):
+            return
+        sock.setblocking(True)
+        try:
+            sock.sendall(buf[n:])
         except (BrokenPipeError, ConnectionResetError) as e:
             raise SimLinkClosed(str(e)) from e
         finally:
-            self.sock.setblocking(False)
+            sock.setblocking(False)
 
     def send_hello(self, armed: bool = False) -> None:
         """The one HEARTBEAT and the HIL_STATE_QUATERNION interval request PX4 sends on connect."""
@@ -96,10 +115,20 @@ class SimLink:
                                                 HIL_STATE_QUATERNION_ID, self.state_interval_us, 0, 0, 0, 0, 0))
 
     def send_actuators(self, time_usec: int, controls, armed: bool) -> None:
-        ctl = [float(c) for c in controls] if armed else [0.0] * 16
-        ctl = (ctl + [0.0] * 16)[:16]
-        mode = (mavlink2.MAV_MODE_FLAG_SAFETY_ARMED | 1) if armed else 1
-        self._send(self.mav.hil_actuator_controls_encode(int(time_usec), ctl, mode, LOCKSTEP_FLAG))
+        """One HIL_ACTUATOR_CONTROLS. ``controls``: up to 16 values (a numpy array or a sequence);
+        all 0 when disarmed. The message object is built once and re-packed every step."""
+        msg = self._act_msg
+        if armed:
+            ctl = controls.tolist() if hasattr(controls, "tolist") else [float(c) for c in controls]
+            if len(ctl) != 16:
+                ctl = (ctl + _ZEROS16)[:16]
+            msg.controls = ctl
+            msg.mode = _MODE_ARMED
+        else:
+            msg.controls = _ZEROS16
+            msg.mode = _MODE_DISARMED
+        msg.time_usec = int(time_usec)
+        self._send(msg)
         self.tx_actuators += 1
 
     def read(self) -> list:

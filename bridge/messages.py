@@ -17,6 +17,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from pymavlink.dialects.v20 import common as mavlink2
 
 from .mavlink_io import Encoder
 
@@ -31,6 +32,9 @@ _INT32 = 2**31 - 1
 
 
 def _f3(v) -> tuple[float, float, float]:
+    if type(v) is np.ndarray and v.shape == (3,):
+        a, b, c = v.tolist()  # Python floats (float64 -> float, exact)
+        return float(a), float(b), float(c)
     a = np.asarray(v, dtype=float).reshape(3)
     return float(a[0]), float(a[1]), float(a[2])
 
@@ -41,30 +45,51 @@ def _clamp_int(v: float, lo: int, hi: int) -> int:
     return int(max(lo, min(hi, round(v))))
 
 
+def _reusable(enc: Encoder, cls, *args):
+    """One message object of ``cls`` per encoder, re-filled and re-packed every step (pymavlink
+    packs from the object's attributes; building a fresh object cost more than packing it)."""
+    cache = enc.__dict__.setdefault("_msg_cache", {})
+    msg = cache.get(cls)
+    if msg is None:
+        msg = cache[cls] = cls(*args)
+    return msg
+
+
 def hil_sensor(enc: Encoder, time_us: int, sample) -> tuple[bytes, int]:
     """HIL_SENSOR (id 0) for one SensorSample; returns (frame, fields_updated)."""
+    m = _reusable(enc, mavlink2.MAVLink_hil_sensor_message, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0)
     fields = 0
-    acc = gyr = mag = (0.0, 0.0, 0.0)
-    abs_p = alt = temp = 0.0
-    if getattr(sample, "accel", None) is not None:
-        acc = _f3(sample.accel)
+    acc = getattr(sample, "accel", None)
+    if acc is not None:
+        m.xacc, m.yacc, m.zacc = _f3(acc)
         fields |= ACCEL_BITS
-    if getattr(sample, "gyro", None) is not None:
-        gyr = _f3(sample.gyro)
+    else:
+        m.xacc = m.yacc = m.zacc = 0.0
+    gyr = getattr(sample, "gyro", None)
+    if gyr is not None:
+        m.xgyro, m.ygyro, m.zgyro = _f3(gyr)
         fields |= GYRO_BITS
-    if getattr(sample, "mag", None) is not None:
-        mag = _f3(sample.mag)
+    else:
+        m.xgyro = m.ygyro = m.zgyro = 0.0
+    mag = getattr(sample, "mag", None)
+    if mag is not None:
+        m.xmag, m.ymag, m.zmag = _f3(mag)
         fields |= MAG_BITS
+    else:
+        m.xmag = m.ymag = m.zmag = 0.0
     baro = getattr(sample, "baro", None)
     if baro is not None:
-        abs_p = float(baro.abs_pressure_hpa)
-        alt = float(baro.pressure_alt_m)
-        temp = float(baro.temperature_c)
+        m.abs_pressure = float(baro.abs_pressure_hpa)
+        m.pressure_alt = float(baro.pressure_alt_m)
+        m.temperature = float(baro.temperature_c)
         fields |= BARO_BITS
-    msg = enc.mav.hil_sensor_encode(
-        int(time_us), *acc, *gyr, *mag, abs_p, 0.0, alt, temp, fields, 0
-    )
-    return enc.pack(msg), fields
+    else:
+        m.abs_pressure = m.pressure_alt = m.temperature = 0.0
+    m.time_usec = int(time_us)
+    m.diff_pressure = 0.0
+    m.fields_updated = fields
+    m.id = 0
+    return enc.pack(m), fields
 
 
 def hil_gps(enc: Encoder, gps) -> bytes:
@@ -99,27 +124,25 @@ def hil_gps(enc: Encoder, gps) -> bytes:
 
 
 def hil_state_quaternion(enc: Encoder, state, lat_deg: float, lon_deg: float, alt_m: float) -> bytes:
-    q = [float(x) for x in np.asarray(state.quat, dtype=float).reshape(4)]
-    p, qr, r = _f3(state.omega_frd)
-    vx, vy, vz = (v * 100.0 for v in _f3(state.velocity_ned))
-    ax, ay, az = (a / G0 * 1000.0 for a in _f3(state.specific_force_frd))
-    speed = math.sqrt(vx * vx + vy * vy + vz * vz)
-    msg = enc.mav.hil_state_quaternion_encode(
-        int(state.time_us),
-        q,
-        p,
-        qr,
-        r,
-        _clamp_int(lat_deg * 1e7, -_INT32, _INT32),
-        _clamp_int(lon_deg * 1e7, -_INT32, _INT32),
-        _clamp_int(alt_m * 1000.0, -_INT32, _INT32),
-        _clamp_int(vx, -_INT16, _INT16),
-        _clamp_int(vy, -_INT16, _INT16),
-        _clamp_int(vz, -_INT16, _INT16),
-        _clamp_int(speed, 0, 65535),
-        _clamp_int(speed, 0, 65535),
-        _clamp_int(ax, -_INT16, _INT16),
-        _clamp_int(ay, -_INT16, _INT16),
-        _clamp_int(az, -_INT16, _INT16),
-    )
-    return enc.pack(msg)
+    m = _reusable(enc, mavlink2.MAVLink_hil_state_quaternion_message, 0, [1.0, 0.0, 0.0, 0.0],
+                  0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0)
+    q = state.quat
+    m.attitude_quaternion = q.tolist() if type(q) is np.ndarray and q.shape == (4,) else [
+        float(x) for x in np.asarray(q, dtype=float).reshape(4)]
+    m.rollspeed, m.pitchspeed, m.yawspeed = _f3(state.omega_frd)
+    vx, vy, vz = _f3(state.velocity_ned)
+    vx, vy, vz = vx * 100.0, vy * 100.0, vz * 100.0
+    ax, ay, az = _f3(state.specific_force_frd)
+    speed = _clamp_int(math.sqrt(vx * vx + vy * vy + vz * vz), 0, 65535)
+    m.time_usec = int(state.time_us)
+    m.lat = _clamp_int(lat_deg * 1e7, -_INT32, _INT32)
+    m.lon = _clamp_int(lon_deg * 1e7, -_INT32, _INT32)
+    m.alt = _clamp_int(alt_m * 1000.0, -_INT32, _INT32)
+    m.vx = _clamp_int(vx, -_INT16, _INT16)
+    m.vy = _clamp_int(vy, -_INT16, _INT16)
+    m.vz = _clamp_int(vz, -_INT16, _INT16)
+    m.ind_airspeed = m.true_airspeed = speed
+    m.xacc = _clamp_int(ax / G0 * 1000.0, -_INT16, _INT16)
+    m.yacc = _clamp_int(ay / G0 * 1000.0, -_INT16, _INT16)
+    m.zacc = _clamp_int(az / G0 * 1000.0, -_INT16, _INT16)
+    return enc.pack(m)

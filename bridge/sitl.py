@@ -10,6 +10,7 @@ A second PX4 connecting while one is active is refused (accepted and closed, log
 
 from __future__ import annotations
 
+import gc
 import select
 import socket
 import threading
@@ -57,6 +58,22 @@ class SitlServer:
         self._peer: socket.socket | None = None
         self._last_status = time.monotonic()
         self.ready = threading.Event()
+        self._reset_wall_stats()
+
+    def _reset_wall_stats(self) -> None:
+        # per-step wall time (perf_counter_ns) of the lockstep steps of this session
+        self._work_ns = 0  # answer read -> next HIL_SENSOR (+ HIL_STATE_QUATERNION ...) packed
+        self._send_ns = 0  # the sendall() of those frames
+        self._work_n = 0
+        self._first_ns: int | None = None
+        self._last_ns: int | None = None
+
+    def _wall_stats(self) -> dict | None:
+        if not self._work_n:
+            return None
+        span = (self._last_ns - self._first_ns) * 1e-9
+        return {"work": round(self._work_ns / self._work_n / 1e3, 2), "send": round(self._send_ns / self._work_n / 1e3, 2),
+                "steps_per_s": round((self._work_n - 1) / span, 1) if span > 0 else None}
 
     # ------------------------------------------------------------------ lifecycle
     def bind(self) -> int:
@@ -121,6 +138,12 @@ class SitlServer:
         self._peer = conn
         physics, sensors = self.make_physics(self.peers - 1)
         self.session = LockstepSession(self.cfg, physics, sensors, self.options, self.faults, self.log)
+        # Everything built so far (modules, numba dispatchers, this session's physics) lives for
+        # the session: keep it out of the cyclic collector, whose full passes over ~125 000
+        # start-up objects took 25-35 ms (more under load) in the middle of a lockstep step.
+        gc.collect()
+        gc.freeze()
+        self._reset_wall_stats()
         self.log(f"tiltsil bridge: peer {self.peers} connected from {addr[0]}:{addr[1]} (fresh simulation, sim time 0)")
         self._send(self.session.start(time.monotonic()))
 
@@ -146,6 +169,7 @@ class SitlServer:
         if self._listener in r:
             self._refuse_extra()
         if self._peer in r:
+            t0 = time.perf_counter_ns()
             try:
                 data = self._peer.recv(65536)
             except (ConnectionError, OSError):
@@ -153,8 +177,19 @@ class SitlServer:
             if not data:
                 self._end_session("peer disconnected")
                 return
-            if not self._send(sess.receive(data, time.monotonic())):
+            answers = sess.answers
+            out = sess.receive(data, time.monotonic())
+            t1 = time.perf_counter_ns()
+            if not self._send(out):
                 return
+            if sess.answers != answers:
+                t2 = time.perf_counter_ns()
+                self._work_ns += t1 - t0
+                self._send_ns += t2 - t1
+                self._work_n += 1
+                if self._first_ns is None:
+                    self._first_ns = t2
+                self._last_ns = t2
         if not self._send(sess.tick(time.monotonic())):
             return
         now = time.monotonic()
@@ -183,6 +218,7 @@ class SitlServer:
             st = self.session.status()
             st["peer"] = self.peers
             st["ended"] = why
+            st["step_wall_us"] = self._wall_stats()
             self.sessions.append(st)
             self.log(
                 f"tiltsil bridge: peer {self.peers}: {why} after {st['steps']} steps "
@@ -201,6 +237,7 @@ class SitlServer:
         if self.session is not None:
             cur = self.session.status()
             cur["peer"] = self.peers
+            cur["step_wall_us"] = self._wall_stats()
             sessions.append(cur)
         return {
             "mode": "sitl",

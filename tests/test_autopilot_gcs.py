@@ -345,3 +345,19 @@ def test_offboard_timeout_falls_back_to_hold():
         assert np.allclose(hold.position_ned, r.ap.estimator.state.position_ned)  # at the current position
     finally:
         r.close()
+
+
+def test_ned_frame_equals_pymap3d():
+    """The estimator's NED conversion (origin ECEF + rotation precomputed, scalar math) is
+    pymap3d.geodetic2ned to float rounding, over +-1 km and -50..+500 m about the origin."""
+    import pymap3d
+
+    from autopilot.estimate import NedFrame
+
+    rng = np.random.default_rng(7)
+    frame = NedFrame(*HOME)
+    for _ in range(2000):
+        lat = HOME[0] + rng.uniform(-0.01, 0.01)
+        lon = HOME[1] + rng.uniform(-0.01, 0.01)
+        alt = HOME[2] + rng.uniform(-50.0, 500.0)
+        assert np.allclose(frame.ned(lat, lon, alt), pymap3d.geodetic2ned(lat, lon, alt, *HOME), rtol=0, atol=1e-8)

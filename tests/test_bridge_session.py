@@ -358,3 +358,25 @@ def test_non_lockstep_peer_stays_free_running(make, cfg):
     assert [s.time_usec for s in _sensors(msgs)] == [8000, 12000, 16000]
     assert phys.commands[-1][0][0] == pytest.approx(0.5 * cfg.rotor.max_speed_rad_s)
     assert sess.timeouts == 0
+
+
+def test_reused_message_objects_carry_no_stale_fields():
+    """messages.py re-fills one pymavlink message object per encoder: a sample without a group
+    must not inherit the previous sample's values, and the frames decode to what was given."""
+    from bridge import messages
+    from bridge.mavlink_io import Encoder
+
+    enc = Encoder()
+    full = NS(accel=np.array([0.1, 0.2, -9.8]), gyro=np.array([0.01, 0.02, 0.03]), mag=np.array([0.2, 0.0, 0.4]),
+              baro=NS(abs_pressure_hpa=955.5, pressure_alt_m=488.0, temperature_c=21.0))
+    imu_only = NS(accel=np.array([1.0, 2.0, 3.0]), gyro=np.array([4.0, 5.0, 6.0]), mag=None, baro=None)
+    p = Parser()
+    f1, bits1 = messages.hil_sensor(enc, 4000, full)
+    f2, bits2 = messages.hil_sensor(enc, 8000, imu_only)
+    m1, m2 = p.feed(f1 + f2)
+    assert bits1 == ACCEL_BITS | GYRO_BITS | MAG_BITS | BARO_BITS and bits2 == ACCEL_BITS | GYRO_BITS
+    assert (m1.time_usec, m1.abs_pressure, m1.temperature) == (4000, pytest.approx(955.5), pytest.approx(21.0))
+    assert (m2.time_usec, m2.fields_updated) == (8000, bits2)
+    assert (m2.xmag, m2.ymag, m2.zmag, m2.abs_pressure, m2.pressure_alt, m2.temperature) == (0, 0, 0, 0, 0, 0)
+    assert [m2.xacc, m2.ygyro] == [1.0, 5.0]
+    assert m1.get_seq() + 1 == m2.get_seq()
