@@ -88,7 +88,7 @@ def _ecef_to_geodetic(x: float, y: float, z: float) -> tuple[float, float, float
 def ned_to_geodetic(home: Home, ned) -> tuple[float, float, float]:
     """(lat [deg], lon [deg], alt [m MSL]) of a point ``ned`` [m] about ``home`` (WGS-84;
     equal to :func:`ned_to_geodetic_pymap3d`, ~100x faster)."""
-    n, e, d = (float(v) for v in ned)
+    n, e, d = ned.tolist() if type(ned) is np.ndarray and ned.dtype == np.float64 else (float(v) for v in ned)
     (x0, y0, z0), r = _local_frame(home)
     x = x0 + r[0][0] * n + r[0][1] * e + r[0][2] * d
     y = y0 + r[1][0] * n + r[1][1] * e + r[1][2] * d

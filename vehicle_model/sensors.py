@@ -161,7 +161,7 @@ class SensorSuite:
         noise = self.cfg.sensors.baro_noise_pa * float(self.rng.standard_normal())
         p = isa_pressure_pa(alt) + noise
         rho = ISA_RHO0 * (temp_k / ISA_T0_K) ** (ISA_EXPONENT - 1.0)
-        return BaroSample(abs_pressure_hpa=p / 100.0, pressure_alt_m=alt - noise / (self.gravity * rho), temperature_c=temp_k - 273.15)
+        return _make(BaroSample, {"abs_pressure_hpa": p / 100.0, "pressure_alt_m": alt - noise / (self.gravity * rho), "temperature_c": temp_k - 273.15})
 
     def _gps_sample(self, t: int) -> GpsSample:
         s, rng = self.cfg.sensors, self.rng
@@ -178,18 +178,21 @@ class SensorSuite:
         lat, lon, alt = ned_to_geodetic(self.home, p)
         vn, ve, vd = (int(round(c * 100.0)) for c in v)
         cog = int(round(math.degrees(math.atan2(v[1], v[0])) * 100.0)) % 36000
-        return GpsSample(
-            lat_deg_e7=int(round(lat * 1e7)),
-            lon_deg_e7=int(round(lon * 1e7)),
-            alt_mm=int(round(alt * 1000.0)),
-            vel_ned_cm_s=(vn, ve, vd),
-            vel_cm_s=int(round(math.hypot(v[0], v[1]) * 100.0)),
-            cog_cdeg=cog,
-            eph_cm=max(1, min(65534, int(round(s.gps_horizontal_sigma_m * 100.0)))),
-            epv_cm=max(1, min(65534, int(round(s.gps_vertical_sigma_m * 100.0)))),
-            fix_type=3,
-            satellites=10,
-            time_utc_us=self.utc_epoch_us + int(tm),
+        return _make(
+            GpsSample,
+            {
+                "lat_deg_e7": int(round(lat * 1e7)),
+                "lon_deg_e7": int(round(lon * 1e7)),
+                "alt_mm": int(round(alt * 1000.0)),
+                "vel_ned_cm_s": (vn, ve, vd),
+                "vel_cm_s": int(round(math.hypot(v[0], v[1]) * 100.0)),
+                "cog_cdeg": cog,
+                "eph_cm": max(1, min(65534, int(round(s.gps_horizontal_sigma_m * 100.0)))),
+                "epv_cm": max(1, min(65534, int(round(s.gps_vertical_sigma_m * 100.0)))),
+                "fix_type": 3,
+                "satellites": 10,
+                "time_utc_us": self.utc_epoch_us + int(tm),
+            },
         )
 
     # ------------------------------------------------------------ public
@@ -212,4 +215,12 @@ class SensorSuite:
             baro = self._baro_sample(st)
         if self._gps.due(t):
             gps = self._gps_sample(t)
-        return SensorSample(time_us=t, accel=accel, gyro=gyro, mag=mag, baro=baro, gps=gps)
+        return _make(SensorSample, {"time_us": t, "accel": accel, "gyro": gyro, "mag": mag, "baro": baro, "gps": gps})
+
+
+def _make(cls, fields: dict):
+    """``cls(**fields)`` of a frozen dataclass without its per-field ``object.__setattr__``
+    (samples are made at the sensor rates); every field must be given."""
+    obj = object.__new__(cls)
+    obj.__dict__.update(fields)
+    return obj
