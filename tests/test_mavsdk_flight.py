@@ -28,9 +28,9 @@ from tiltsil.frames import euler_to_quat, quat_to_euler  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 VEHICLE = ROOT / "configs" / "paper_pil.toml"
-# Bridge pacing (x real time) and the same factor for the autopilot, which scales COM_OF_LOSS_T by
-# it as PX4 does for PX4_SIM_SPEED_FACTOR: MAVSDK streams offboard setpoints at 20 Hz of *wall*
-# time, so an unpaced simulation (5x real time here) leaves only ~0.2 s of wall time of slack.
+# Bridge pacing (x real time), and the same factor for the autopilot (as PX4_SIM_SPEED_FACTOR).
+# MAVSDK streams offboard setpoints at 20 Hz of *wall* time, so the faster the simulation runs,
+# the more sim time a wall-clock stall of the ground-station side is; see Stack for the bounds.
 SPEED = 3.0
 
 
@@ -45,13 +45,24 @@ def free_port(kind=socket.SOCK_DGRAM) -> int:
 class Stack:
     """``tiltsil bridge`` + ``tiltsil autopilot`` on free loopback ports."""
 
-    # Lockstep bound of the bridge: 500 ms of wall time instead of the default 100 ms. On a 2-core
-    # machine running bridge + autopilot + MAVSDK + pytest, the default was exceeded about once
-    # per 20000 steps (a 40-60 ms controller/allocator step plus a scheduling delay); see
-    # docs/autopilot.md. Any timeout is still counted and fails the tests.
-    LOCKSTEP_TIMEOUT_MS = 500
+    # Neither of these two wall-clock bounds is what these tests are about, and both used to make
+    # them fail when the machine was busy (tests/test_mavsdk_flight.py::test_offboard_loss_to_hold
+    # is the test of the offboard-loss rule, driven on sim time):
+    #
+    # * the bridge's lockstep bound: 10 s of wall time instead of the default 100 ms. A loaded
+    #   2-core machine (bridge + autopilot + mavsdk_server + pytest + whatever else runs) was
+    #   measured to stall one of the two processes for 40-220 ms now and then. Every timeout is
+    #   still counted and fails the tests: one now means a real hang, not a slow machine.
+    # * COM_OF_LOSS_T: 30 s of sim time instead of 1 s x speed factor. MAVSDK streams offboard
+    #   setpoints at 20 Hz of *wall* time while the simulation runs on; a mavsdk_server or
+    #   asyncio stall of a few hundred ms of wall time under load was several seconds of sim
+    #   time, and the autopilot (rightly) fell back to Hold. ``offboard_losses == 0`` is still
+    #   asserted: the stream must not stop for 30 s of sim time.
+    LOCKSTEP_TIMEOUT_MS = 10_000
+    OFFBOARD_LOSS_T_S = 30.0
 
-    def __init__(self, speed_factor: float = 0.0, extra_ap_args=(), log_dir: Path | None = None):
+    def __init__(self, speed_factor: float = 0.0, extra_ap_args=(), log_dir: Path | None = None,
+                 offboard_loss_s: float | None = None):
         import tempfile
 
         self.log_dir = Path(log_dir or tempfile.mkdtemp(prefix="tiltsil_stack_"))
@@ -59,6 +70,7 @@ class Stack:
         self.br_log = open(self.log_dir / "bridge.stderr", "wb")
         self.sim_port = free_port(socket.SOCK_STREAM)
         self.api_port = free_port()
+        loss = self.OFFBOARD_LOSS_T_S if offboard_loss_s is None else offboard_loss_s
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         py = [sys.executable, "-m", "tiltsil.cli"]
         self.bridge = subprocess.Popen(
@@ -69,7 +81,7 @@ class Stack:
         self.autopilot = subprocess.Popen(
             py + ["autopilot", "--config", str(VEHICLE), "--speed-factor", str(speed_factor or 1.0), "--sim-port", str(self.sim_port), "--instance", "7",
                   "--mavsdk-port", str(self.api_port), "--mavsdk-local-port", str(free_port()), "--qgc-port", "0",
-                  "--json", *extra_ap_args],
+                  "--param", f"COM_OF_LOSS_T={loss}", "--json", *extra_ap_args],
             cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=self.ap_log)
         self.url = f"udpin://127.0.0.1:{self.api_port}"
 
@@ -185,3 +197,51 @@ async def test_mavsdk_user_flight(stack):
     events = [e["event"] for e in ap["events"]]
     assert "armed" in events and "mode OFFBOARD" in events and "mode LAND" in events and "landed" in events
     assert ap["offboard_losses"] == 0
+
+
+def test_offboard_loss_to_hold():
+    """The offboard-loss rule through the real processes, on sim time only: one setpoint and the
+    switch to Offboard in ONE datagram (so no wall-clock gap can fall between them), then
+    silence. The autopilot must fall back to Hold exactly COM_OF_LOSS_T of sim time after that
+    setpoint (within one 4 ms step), armed, however fast or slow the machine is."""
+    from pymavlink import mavutil
+    from pymavlink.dialects.v20 import common as M
+
+    loss_s = 0.5
+    stack = Stack(speed_factor=SPEED, offboard_loss_s=loss_s)
+    gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{stack.api_port}", source_system=255, source_component=190,
+                                     dialect="common")
+    try:
+        def wait(typ, cond=lambda m: True, timeout=60.0):  # wall-clock guard against a dead link only
+            import time
+
+            end = time.monotonic() + timeout
+            while time.monotonic() < end:
+                m = gcs.recv_match(type=typ, blocking=True, timeout=0.5)
+                if m is not None and cond(m):
+                    return m
+            raise TimeoutError(typ)
+
+        hb = wait("HEARTBEAT")
+        sysid = hb.get_srcSystem()
+        wait("SYS_STATUS", lambda m: m.onboard_control_sensors_health & M.MAV_SYS_STATUS_PREARM_CHECK)
+        gcs.mav.command_long_send(sysid, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+        assert wait("COMMAND_ACK", lambda m: m.command == M.MAV_CMD_COMPONENT_ARM_DISARM).result == M.MAV_RESULT_ACCEPTED
+        sp = M.MAVLink_set_position_target_local_ned_message(0, sysid, 1, M.MAV_FRAME_LOCAL_NED, 0b0000_1111_1111_1000,
+                                                             0.0, 0.0, -2.0, 0, 0, 0, 0, 0, 0, 0.0, 0.0)
+        mode = M.MAVLink_command_long_message(sysid, 1, M.MAV_CMD_DO_SET_MODE, 0, 129, 6, 0, 0, 0, 0, 0)
+        gcs.write(sp.pack(gcs.mav) + mode.pack(gcs.mav))
+        assert wait("COMMAND_ACK", lambda m: m.command == M.MAV_CMD_DO_SET_MODE).result == M.MAV_RESULT_ACCEPTED
+        hold = wait("HEARTBEAT", lambda m: m.custom_mode == (4 << 16 | 3 << 24))
+        assert hold.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED
+    finally:
+        ap, br = stack.stop()
+        gcs.close()
+    assert ap["offboard_losses"] == 1 and ap["armed"]
+    assert ap["unanswered_steps"] == 0 and br["timeouts"] == 0
+    (t_sp,) = [c["time_us"] for c in ap["offboard_position_setpoint_changes"]]
+    t_off = [e["time_s"] for e in ap["events"] if e["event"] == "mode OFFBOARD"]
+    t_lost = [e["time_s"] for e in ap["events"] if "offboard setpoints lost" in e["event"]]
+    assert len(t_off) == 1 and len(t_lost) == 1, ap["events"]
+    assert t_sp <= t_off[0] * 1e6 <= t_sp + 4000  # the setpoint and the mode switch: same step
+    assert loss_s * 1e6 < t_lost[0] * 1e6 - t_sp <= loss_s * 1e6 + 4000 + 1  # exactly COM_OF_LOSS_T of sim time
