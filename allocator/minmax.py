@@ -65,10 +65,13 @@ def _inner(b, P, Q, A, B, C, cone, cc, a2, rho, cand):
         ahi = mid
     best = np.inf
     best_a = 0.0
-    # candidate list: centres, pairwise crossings (up to 2 each), interval ends
+    # candidate list: centres, pairwise crossings (up to 2 each), interval ends; cand[o + m]
+    # holds candidate m's "owner" rotor (whose parabola it lies on; -1 for interval ends)
+    o = cand.shape[0] // 2
     k = 0
     for i in range(n):
         cand[k] = cc[i]
+        cand[o + k] = i
         k += 1
     for i in range(n):
         for j in range(i + 1, n):
@@ -78,24 +81,36 @@ def _inner(b, P, Q, A, B, C, cone, cc, a2, rho, cand):
             if abs(da) <= 1e-12 * (a2[i] + a2[j]):
                 if lin != 0.0:
                     cand[k] = -const / lin
+                    cand[o + k] = i
                     k += 1
             else:
                 disc = lin * lin - 4.0 * da * const
                 if disc >= 0.0:
                     sq = math.sqrt(disc)
                     cand[k] = (-lin + sq) / (2.0 * da)
+                    cand[o + k] = i
                     k += 1
                     cand[k] = (-lin - sq) / (2.0 * da)
+                    cand[o + k] = i
                     k += 1
     if math.isfinite(alo):
         cand[k] = alo
+        cand[o + k] = -1
         k += 1
     if math.isfinite(ahi):
         cand[k] = ahi
+        cand[o + k] = -1
         k += 1
     best_i = 0
     for m in range(k):
         a = min(max(cand[m], alo), ahi)
+        own = int(cand[o + m])
+        if own >= 0 and best < np.inf:
+            # max_i g_i(a) >= g_own(a): if that is already no better than the best, this
+            # candidate cannot win (exactly: the test below would fail) -- skip it
+            d = a - cc[own]
+            if a2[own] * d * d + rho[own] >= best:
+                continue
         worst = -1.0
         wi = 0
         for i in range(n):
@@ -186,7 +201,7 @@ def solve_one(P, Q, A, B, C, cone):
     cc = np.empty(n)
     a2 = np.empty(n)
     rho = np.empty(n)
-    cand = np.empty(n + n * (n - 1) + 2)
+    cand = np.empty(2 * (n + n * (n - 1) + 2))  # candidates, then their owner rotors
     x1 = hi - _INVPHI * (hi - lo)
     x2 = lo + _INVPHI * (hi - lo)
     f1, _, _ = _inner(x1, P, Q, A, B, C, cone, cc, a2, rho, cand)
@@ -274,7 +289,7 @@ def _golden_max(P, Q, A, B, C, cone, coarse_iters):
     cc = np.empty(n)
     a2 = np.empty(n)
     rho = np.empty(n)
-    cand = np.empty(n + n * (n - 1) + 2)
+    cand = np.empty(2 * (n + n * (n - 1) + 2))  # candidates, then their owner rotors
     lb = np.empty(k)
     ub = np.empty(k)
     for m in range(k):
@@ -403,7 +418,7 @@ def solve_le(P, Q, A, B, C, cone, fmax):
     cc = np.empty(n)
     a2 = np.empty(n)
     rho = np.empty(n)
-    cand = np.empty(n + n * (n - 1) + 2)
+    cand = np.empty(2 * (n + n * (n - 1) + 2))  # candidates, then their owner rotors
     lim = fmax * (1.0 + _LB_MARGIN)
     lim2 = lim * lim
     x1 = hi - _INVPHI * (hi - lo)
