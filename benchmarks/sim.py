@@ -2,14 +2,19 @@
 
     python benchmarks/sim.py [MISSION.toml] [--seconds S] [--repeat N] [--json]
 
-Default mission: missions/paper/pil_beta61.toml (1 kHz physics, 250 Hz control). Prints
+Default mission: missions/paper/pil_beta61.toml (1 kHz physics, 250 Hz control). After a
+numba warm-up flight it prints
 
 * the real-time factor of a full in-process flight (sim seconds per wall second), with the
   MCAP recording on and off (plots excluded);
-* the cost per control tick (4 ms of sim time) of each part, measured in isolation on states
-  of the same flight: physics (``Simulator.advance`` of 4 RK4 steps + ``state``), the
-  allocator, the controller including the allocator, the mission executor, the sensor suite,
-  and the MCAP recording (averaged over all ticks).
+* the cost per control tick (4 ms of sim time) of each part *in the flight* (recording on):
+  one instrumented flight times every call of the physics (``Simulator.state``, ``command``,
+  ``advance``), the controller (``FullPoseController.update``, which includes the allocator),
+  the mission executor, the sensor suite and the logging (message building, JSON, MCAP), and
+  reports the rest of the tick loop as "runner loop"; the allocator share is measured by
+  replaying the flight's wrenches (with the controller's keep wrench) through
+  ``Allocator.allocate``; the timers add ~0.3 us per timed call;
+* the same parts in isolation (best of ``--repeat``) on a hover state.
 
 Timings are the best of ``--repeat`` runs (the machine may be shared).
 """
@@ -40,6 +45,108 @@ def _best(fn, n: int, repeat: int) -> float:
     return best
 
 
+class _Timers:
+    """Wraps methods/functions with perf_counter timers (outermost call only, so a timed call
+    inside another timed part is not counted twice); ``restore()`` undoes it."""
+
+    def __init__(self):
+        self.total: dict[str, float] = {}
+        self.calls: dict[str, int] = {}
+        self._undo: list = []
+        self._depth = 0
+
+    def wrap(self, owner, name: str, part: str, prop: bool = False) -> None:
+        orig = owner.__dict__[name] if isinstance(owner, type) else getattr(owner, name)
+        fn = orig.fget if prop else orig
+        pc = time.perf_counter
+        self.total.setdefault(part, 0.0)
+        self.calls.setdefault(part, 0)
+
+        def timed(*a, **k):
+            if self._depth:
+                return fn(*a, **k)
+            self._depth += 1
+            t0 = pc()
+            try:
+                return fn(*a, **k)
+            finally:
+                self.total[part] += pc() - t0
+                self.calls[part] += 1
+                self._depth -= 1
+
+        setattr(owner, name, property(timed) if prop else timed)
+        self._undo.append((owner, name, orig))
+
+    def restore(self) -> None:
+        for owner, name, orig in reversed(self._undo):
+            setattr(owner, name, orig)
+        self._undo.clear()
+
+
+def in_flight_costs(mission, out_dir, seconds=None) -> tuple[dict, float, object]:
+    """Per-tick cost [s] of each part in one instrumented flight (recording on); returns
+    (parts, ticks, FlightResult)."""
+    from autopilot.controller import FullPoseController
+    from missions import runner
+    from missions.executor import MissionExecutor
+    from missions.recorder import McapRecorder
+    from vehicle_model.sensors import SensorSuite
+    from vehicle_model.simulator import Simulator
+
+    tm = _Timers()
+    tm.wrap(Simulator, "state", "physics (state, command, advance)", prop=True)
+    tm.wrap(Simulator, "command", "physics (state, command, advance)")
+    tm.wrap(Simulator, "advance", "physics (state, command, advance)")
+    tm.wrap(FullPoseController, "update", "controller incl. allocator")
+    tm.wrap(MissionExecutor, "update", "mission executor")
+    tm.wrap(SensorSuite, "sample", "sensors (50 Hz)")
+    for f in ("_record_tick", "_record_sensors"):
+        tm.wrap(runner, f, "logging (build + JSON + MCAP)")
+    tm.wrap(McapRecorder, "write", "logging (build + JSON + MCAP)")
+    tm.wrap(runner._MarginBatch, "flush", "envelope margin (10 Hz, batched)")
+    try:
+        r = runner.fly(mission, out_dir, plots=False, record=True, stop_after_s=seconds)
+    finally:
+        tm.restore()
+    ticks = r.summary.flight_time_s * mission.rates.control_hz
+    parts = {k: v / ticks for k, v in tm.total.items()}
+    parts["runner loop (the rest)"] = max(0.0, r.summary.wall_time_s / ticks - sum(parts.values()))
+    return parts, ticks, r
+
+
+def allocator_share(mission, data, repeat: int) -> tuple[float, dict]:
+    """Mean seconds per tick of Allocator.allocate over the flight's requested wrenches, with
+    the controller's keep wrench [-m g R^T e_z; M_B] (R from the row's Euler angles), and the
+    count of ticks per mode."""
+    from allocator.runtime import Allocator
+    from missions.metrics import SLICES
+    from tiltsil.frames import euler_to_quat, quat_to_dcm
+
+    cfg = mission.vehicle
+    al = Allocator(cfg)
+    rows = data.array
+    mg = cfg.airframe.mass_kg * cfg.environment.gravity_m_s2
+    jobs = []
+    for row in rows:
+        w = row[SLICES["wrench"]].copy()
+        e = row[SLICES["euler"]]
+        keep = np.empty(6)
+        keep[0:3] = -mg * quat_to_dcm(euler_to_quat(e[0], e[1], e[2]))[2, :]
+        keep[3:6] = w[3:6]
+        jobs.append((w, keep))
+    modes: dict = {}
+    for w, keep in jobs:
+        md = al.allocate(w, keep=keep).mode
+        modes[md] = modes.get(md, 0) + 1
+    best = math.inf
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        for w, keep in jobs:
+            al.allocate(w, keep=keep)
+        best = min(best, (time.perf_counter() - t0) / len(jobs))
+    return best, modes
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("mission", nargs="?", default=str(ROOT / "missions" / "paper" / "pil_beta61.toml"))
@@ -62,7 +169,7 @@ def main(argv=None) -> int:
     ctrl_us = round(1e6 / m.rates.control_hz)
     out: dict = {"mission": m.name, "physics_hz": m.rates.physics_hz, "control_hz": m.rates.control_hz, "record_hz": m.rates.record_hz}
     with tempfile.TemporaryDirectory() as d:
-        fly(m, d, plots=False, stop_after_s=1.0)  # JIT warm-up
+        fly(m, d, plots=False, stop_after_s=1.0)  # JIT warm-up (numba caches, first calls)
         for rec in (True, False):
             best = None
             for _ in range(args.repeat):
@@ -76,6 +183,12 @@ def main(argv=None) -> int:
             out[f"us_per_tick_{key}"] = best.summary.wall_time_s / (best.summary.flight_time_s * 1e6 / ctrl_us) * 1e6
             if rec:
                 data = best.data
+        flight_parts, _, inst = in_flight_costs(m, d, args.seconds)
+    alloc_s, modes = allocator_share(m, data, args.repeat)
+    out["in_flight_us_per_tick"] = {k: v * 1e6 for k, v in flight_parts.items()}
+    out["in_flight_instrumented_us_per_tick"] = inst.summary.wall_time_s / (inst.summary.flight_time_s * 1e6 / ctrl_us) * 1e6
+    out["allocator_in_flight_us_per_tick"] = alloc_s * 1e6
+    out["allocator_modes"] = modes
 
     # ---- parts in isolation, on states of the flight
     cfg = m.vehicle
@@ -124,9 +237,15 @@ def main(argv=None) -> int:
     print(f"  real-time factor, MCAP recording on : {out['rtf_recording']:7.1f} x  ({out['us_per_tick_recording']:6.0f} us per control tick)")
     print(f"  real-time factor, recording off     : {out['rtf_no_recording']:7.1f} x  ({out['us_per_tick_no_recording']:6.0f} us per control tick)")
     print(f"  budget for 50 x: {ctrl_us / 50:.0f} us per control tick")
+    print(f"  cost per control tick in the flight (recording on, instrumented: {out['in_flight_instrumented_us_per_tick']:.0f} us per tick):")
+    for k, v in out["in_flight_us_per_tick"].items():
+        print(f"    {k:36s} {v:8.1f} us")
+        if k.startswith("controller"):
+            mm = ", ".join(f"{c} {md}" for md, c in sorted(modes.items(), key=lambda x: -x[1]))
+            print(f"      of which allocator (replayed)      {alloc_s * 1e6:8.1f} us   ({mm})")
     print("  cost per control tick (4 ms of sim time), parts in isolation:")
     for k, v in out["cost_per_tick_us"].items():
-        print(f"    {k:32s} {v:8.1f} us")
+        print(f"    {k:36s} {v:8.1f} us")
     return 0
 
 

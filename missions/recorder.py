@@ -6,6 +6,9 @@
   ``close()`` in a ``finally``): an exception or Ctrl-C (``KeyboardInterrupt``; the CLI also
   maps SIGTERM to it) still leaves a valid, finished file, with ``/mission/status`` saying
   how the flight ended.
+* Messages go straight into the open chunk (``_FastMessages``: the bytes ``add_message``
+  would write, ~1 us a message) and full 1 MiB chunks are zstd-compressed in a worker thread
+  while the next one fills; ``McapRecorder(path, fast=False)`` uses ``add_message`` throughout.
 * Messages are JSON (``orjson`` when installed, else the standard ``json``; NaN -> null with
   orjson). Log times are sim time in ns (``time_us * 1000``); ``publish_time`` = log time; every message
   also carries ``timestamp`` ({sec, nsec}) for Foxglove's panels.

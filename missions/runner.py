@@ -15,10 +15,20 @@ log carries what an estimator would have seen. Everything runs on the integer-µ
 the only wall-clock reads are for the real-time factor and the progress display.
 
 The sensors only feed the log (the controller uses the true state), so they are sampled at
-``rates.sensor_hz`` rather than at the IMU rate: the baro/GPS geodesy costs ~1 ms a sample.
+``rates.sensor_hz`` (default 50 Hz) rather than at the IMU rate (~17 us a sample with every
+sensor due; the geodesy is the closed form of :func:`vehicle_model.geodesy.ned_to_geodetic`).
 
-The envelope margin of the current roll/pitch is sampled at 10 Hz while airborne and solved by
-:func:`allocator.feasibility.required_chi` in batches of 20 (2 s of flight).
+The envelope margin of the current roll/pitch is sampled at 10 Hz while airborne and solved as
+:func:`allocator.feasibility.required_chi` does, in batches of 20 (2 s of flight), each in a
+worker thread while the flight goes on (see :class:`_MarginBatch`).
+
+Logging rates (MCAP, :mod:`missions.recorder`): ``/tf``, ``/pose``, ``/setpoint/pose``,
+``/setpoint``, ``/rotors``, ``/wrench`` and ``/telemetry`` at ``rates.record_hz`` (default
+50 Hz: Foxglove's 3D panel and plots need no more, and every control-rate row is kept in
+``FlightData`` anyway); ``/sensors/*`` at the sensor sampling (``sensor_hz``, each sensor only
+when it has a new reading, e.g. GPS at 10 Hz); ``/envelope`` at 10 Hz; events as they happen.
+Per 4 ms control tick the flight costs ~60-80 us on the shared 2-core machine with the log on
+(``python benchmarks/sim.py`` prints the parts).
 """
 
 from __future__ import annotations
