@@ -59,12 +59,11 @@ kind, the field and the value.
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from tiltsil.config import VehicleConfig, load_vehicle
+from tiltsil.config import VehicleConfig, load_vehicle, read_toml
 from tiltsil.errors import ConfigError
 
 
@@ -346,18 +345,7 @@ def mission_from_dict(data: dict, source: str = "<dict>", base_dir: Path | None 
 def load_mission(path: str | Path, seed: int | None = None) -> Mission:
     """Read and validate a mission TOML file; ``seed`` overrides the file's."""
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError(f"{p}: no such mission file") from None
-    except IsADirectoryError:
-        raise ConfigError(f"{p}: is a directory, expected a mission file") from None
-    except OSError as e:
-        raise ConfigError(f"{p}: cannot read ({e.strerror})") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"{p}: not valid TOML ({e})") from None
+    data = read_toml(p, "mission")
     m = mission_from_dict(data, source=str(p), base_dir=p.parent)
     if seed is not None:
         import dataclasses

@@ -19,16 +19,6 @@ from tiltsil.config import load_vehicle
 from tiltsil.errors import TiltsilError
 
 
-@pytest.fixture(scope="module")
-def pil():
-    return load_vehicle("configs/paper_pil.toml")
-
-
-@pytest.fixture(scope="module")
-def hw():
-    return load_vehicle("configs/inhouse_hw.toml")
-
-
 def test_wind_readings(pil):
     assert float(wind_to_d(pil, 1.0, "axis")) == pytest.approx(0.0196, abs=1e-12)
     assert float(wind_to_d(pil, 1.0, "paper")) == pytest.approx(0.034, abs=5e-4)  # the paper's number

@@ -7,7 +7,7 @@ import pytest
 
 from allocator.model import build_model
 from tiltsil.config import load_vehicle
-from vehicle_model.rotor_geometry import body_wrench, effectiveness_matrix
+from vehicle_model.rotor_geometry import effectiveness_matrix
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -34,8 +34,7 @@ def test_matrix_is_eq10_and_the_python_model(name):
     l, k = cfg.airframe.arm_length_m, cfg.rotor.km_over_kf_m
     np.testing.assert_allclose(m.M, paper_eq10(l, k), atol=1e-12)
     np.testing.assert_allclose(m.M, effectiveness_matrix(m.geom), atol=1e-12)
-    assert np.linalg.matrix_rank(m.M) == 6
-    assert np.linalg.det(m.M @ m.M.T) == pytest.approx(256 * l**4 * (k**2 + l**2), rel=1e-12)
+    # (rank, det(M M^T) and M f vs the rotor-by-rotor wrench: tests/test_feasibility.py)
 
 
 def test_other_geometry_scales_as_the_closed_form(tmp_path):
@@ -54,14 +53,3 @@ def test_null_space_structure_used_by_the_fast_solver():
     assert np.all(m.n_a[1::2] == 0.0)  # f_v independent of a
     assert abs(m.n_a @ m.n_b) < 1e-12
 
-
-def test_M_f_is_the_sum_of_rotor_wrenches():
-    cfg = load_vehicle(ROOT / "configs" / "paper_pil.toml")
-    m = build_model(cfg)
-    rng = np.random.default_rng(3)
-    for _ in range(50):
-        thrust = rng.uniform(0, cfg.max_thrust_n, 4)
-        alpha = rng.uniform(-np.pi, np.pi, 4)
-        f = np.empty(8)
-        f[0::2], f[1::2] = thrust * np.sin(alpha), thrust * np.cos(alpha)  # eq. (8)
-        np.testing.assert_allclose(m.M @ f, body_wrench(m.geom, thrust, alpha), atol=1e-12)

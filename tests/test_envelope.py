@@ -18,16 +18,6 @@ from tiltsil.config import load_vehicle
 
 
 @pytest.fixture(scope="module")
-def pil():
-    return load_vehicle("configs/paper_pil.toml")
-
-
-@pytest.fixture(scope="module")
-def hw():
-    return load_vehicle("configs/inhouse_hw.toml")
-
-
-@pytest.fixture(scope="module")
 def pil_summary(pil):
     return env.summarize(pil)
 

@@ -21,20 +21,9 @@ import pytest
 
 from allocator.feasibility import check_attitude, min_max_thrust, model_for, required_chi
 from allocator.wrench_set import attitude_wrenches
-from tiltsil.config import load_vehicle
 from vehicle_model.rotor_geometry import body_wrench, geometry_from_config, thrust_and_tilt
 
 REL_TOL = 1e-6
-
-
-@pytest.fixture(scope="module")
-def pil():
-    return load_vehicle("configs/paper_pil.toml")
-
-
-@pytest.fixture(scope="module")
-def hw():
-    return load_vehicle("configs/inhouse_hw.toml")
 
 
 def test_matrix_rank_and_determinant(pil):

@@ -13,11 +13,6 @@ from tiltsil.config import load_vehicle
 
 
 @pytest.fixture(scope="module")
-def pil():
-    return load_vehicle("configs/paper_pil.toml")
-
-
-@pytest.fixture(scope="module")
 def curves(pil):
     return min_thrust_curves(pil)
 

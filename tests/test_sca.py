@@ -15,11 +15,6 @@ from tiltsil.config import load_vehicle
 
 
 @pytest.fixture(scope="module")
-def pil():
-    return load_vehicle("configs/paper_pil.toml")
-
-
-@pytest.fixture(scope="module")
 def pil_sca(pil):
     return run_sca(pil)
 

@@ -270,17 +270,26 @@ def _cross_check(cfg: VehicleConfig) -> None:
             raise ConfigError(f"{src}: {key} = {val!r}: must be > 0 (PX4 rejects a noise-free baro)")
 
 
-def load_vehicle(path: str | Path) -> VehicleConfig:
-    """Read and validate a vehicle TOML file (see ``configs/*.toml``)."""
+def read_toml(path: str | Path, what: str) -> dict:
+    """Parse a TOML file; any failure is one :class:`ConfigError` line naming the file.
+    ``what`` names the kind of file in messages ("vehicle config", "mission")."""
     p = Path(path)
     try:
         text = p.read_text(encoding="utf-8")
     except FileNotFoundError:
-        raise ConfigError(f"{p}: no such vehicle config file") from None
+        raise ConfigError(f"{p}: no such {what} file") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{p}: is a directory, expected a {what} file") from None
     except OSError as e:
         raise ConfigError(f"{p}: cannot read ({e.strerror})") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{p}: not a text file (expected TOML)") from None
     try:
-        data = tomllib.loads(text)
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{p}: not valid TOML ({e})") from None
-    return vehicle_from_dict(data, source=str(p))
+
+
+def load_vehicle(path: str | Path) -> VehicleConfig:
+    """Read and validate a vehicle TOML file (see ``configs/*.toml``)."""
+    return vehicle_from_dict(read_toml(path, "vehicle config"), source=str(Path(path)))
