@@ -3,9 +3,13 @@
 
 Structure (the paper's, after its ref. [43]):
 
-* Attitude, outer loop: P on the quaternion error,
-  ``Omega_sp = Kp2 * quat_error_vector(q, q_d)`` (body frame, rad/s), clamped component-wise to
-  ``airframe.max_body_rate_rad_s`` (Table I's "maximum angular velocity", 2 rad/s).
+* Attitude, outer loop: P on the quaternion error plus the reference's body rates,
+  ``Omega_sp = Kp2 * quat_error_vector(q, q_d) + Omega_ff`` (body frame, rad/s), clamped
+  component-wise to ``airframe.max_body_rate_rad_s`` (Table I's "maximum angular velocity",
+  2 rad/s). ``Omega_ff = PoseSetpoint.omega_frd`` (zero if None); the mission executor supplies
+  it during eq. (57) ramps (``missions.executor``), so a ramp is tracked without the lag of the
+  ~1 rad/s attitude loop. The angular-acceleration feed-forward comes with it: the D term acts
+  on ``dOmega_sp/dt`` (below), which contains ``dOmega_ff/dt``.
 * Attitude, inner loop: PID on the body-rate error plus a first-order disturbance observer
   (time constant ``tau_d``), plus compensation of the rigid-body gyroscopic term of eq. (3)::
 
@@ -19,6 +23,19 @@ Structure (the paper's, after its ref. [43]):
       F_B  = m R^T (a_cmd - g e_z)        (NED: gravity is +g e_z, so this compensates it)
 
   and the wrench ``[F_B; M_B]`` goes to ``allocator.runtime.Allocator.allocate``.
+* Envelope box (``ControllerLimits.envelope_box``, default on): before allocation the
+  *manoeuvring* part of the force, ``dF_B = F_B - m R^T (-g e_z) = m R^T a_cmd`` (body axes,
+  disturbance compensation included), is clipped to ``|dF_Bj| <= eps`` and the moment demand
+  (gyroscopic compensation and observer included) to ``|M_Bj| <= gamma``, j = 1..3, with
+  ``eps = cfg.envelope.force_margin_n`` and ``gamma = cfg.envelope.moment_margin_nm``. That is
+  exactly the box of the paper's eq. (14) (``-eps <= F_Bj + W_Bj <= eps``, ``-gamma <= M_Bj <=
+  gamma``, with ``W_B = m R^T g e_z`` of eq. (12)): whenever the current roll/pitch is inside the
+  envelope (chi(phi, theta) <= F_max / (m g)), every demanded wrench is producible by eq. (14)'s
+  guarantee and the allocator does not saturate. It is a design rule (the envelope's eps and
+  gamma are the controller's authority), not a tuning: a large position step then gives an
+  acceleration-limited move (``eps / m`` per body axis) instead of a saturated one. While a
+  component is clipped the loop behind it is treated as saturated (anti-windup below).
+  ``envelope_box=False`` restores the unclipped demand.
 
 Interpretation of Table II (the paper gives bare numbers; these are tiltsil's readings, also in
 ``tiltsil.config.Controller``):
@@ -56,8 +73,11 @@ Choices that are not in the paper (documented, not tuned to match any figure):
   The velocity loop likewise: ``a_pid = (Kp e_v + Ki int(e_v) + Kd dv_sp/dt) / (1 + Kd)``.
   ``derivative="measured"`` differentiates the measurements instead (through a first-order
   low-pass at ``derivative_cutoff_hz``; only for gains with Kd/J << 1).
-* Anti-windup: integrators and both observers freeze their "unexplained" part while the
-  allocator reports saturation (conditional integration); the integrators are also clamped to
+* Anti-windup: integrators freeze while the allocator reports saturation (conditional
+  integration) -- the velocity integrator also while any body force component is clipped by the
+  envelope box, the rate integrator of axis j while ``M_Bj`` is clipped; both observers are
+  driven by the wrench actually achieved (below), which is the clipped one, so neither
+  saturation nor the clip is mistaken for a disturbance. The integrators are also clamped to
   ``integrator_limit`` (N m for the rate loop, m/s^2 for the velocity loop).
 * Saturation priority: the allocator is asked to keep ``[m R^T (-g e_z); M_B]`` (gravity
   compensation and the moment) and to scale the rest (the manoeuvring force) when the wrench
@@ -131,6 +151,8 @@ class ControllerLimits:
     derivative_cutoff_hz: float = 20.0
     rate_integrator_limit_nm: float = 1.0
     velocity_integrator_limit_m_s2: float = 3.0
+    # clip the manoeuvring force to +-eps and the moment to +-gamma per body axis (eq. (14))
+    envelope_box: bool = True
 
 
 class _AllocatorLike(Protocol):
@@ -158,14 +180,17 @@ _N_STATE = 42
 # parameter vector layout
 # 0:3 rate_kp, 3:6 rate_ki, 6:9 rate_kd, 9:12 att_kp, 12:15 vel_kp, 15:18 vel_ki, 18:21 vel_kd,
 # 21:24 pos_kp, 24:27 J, 27 mass, 28 g, 29 tau, 30 vmax, 31 ratemax, 32 lpf_hz, 33 i_rate_lim,
-# 34 i_vel_lim, 35 derivative mode (0 model, 1 measured)
-_N_PARAM = 36
+# 34 i_vel_lim, 35 derivative mode (0 model, 1 measured), 36 envelope box (0 off, 1 on),
+# 37 eps (N), 38 gamma (N m)
+_N_PARAM = 39
 
 
 @njit(cache=True)
 def _control_law(p, s, dt, pos, vel, q, omega, pos_sp, q_sp, vel_ff, omega_ff, first):
-    """One control step. Returns (wrench(6), rate_sp(3), vel_sp(3), a_cmd(3), e_att(3));
-    updates the derivative filters in ``s`` (integrators/observers: :func:`_post_update`)."""
+    """One control step. Returns (wrench(6), rate_sp(3), vel_sp(3), a_cmd(3), e_att(3),
+    clip(4)): ``clip[0]`` 1 if a force component was clipped by the envelope box, ``clip[1:4]``
+    1 per clipped moment axis; ``a_cmd`` is the (clipped) commanded acceleration. Updates the
+    derivative filters in ``s`` (integrators/observers: :func:`_post_update`)."""
     J = p[24:27]
     m = p[27]
     g = p[28]
@@ -213,6 +238,17 @@ def _control_law(p, s, dt, pos, vel, q, omega, pos_sp, q_sp, vel_ff, omega_ff, f
         else:  # de/dt = dOmega_sp/dt - m_pid / J  (model), solved for m_pid
             m_pid = (p[i] * e + s[i] + kd * s[33 + i]) * J[i] / (J[i] + kd)
         moment[i] = m_pid - gyro[i] - s[24 + i]
+    box = p[36] > 0.5
+    clip = np.zeros(4)
+    if box:  # eq. (14): |M_Bj| <= gamma
+        gam = p[38]
+        for i in range(3):
+            if moment[i] > gam:
+                moment[i] = gam
+                clip[1 + i] = 1.0
+            elif moment[i] < -gam:
+                moment[i] = -gam
+                clip[1 + i] = 1.0
     # ---- velocity inner loop: PID on e_v = v_sp - v ----
     a_cmd = np.empty(3)
     for i in range(3):
@@ -224,17 +260,36 @@ def _control_law(p, s, dt, pos, vel, q, omega, pos_sp, q_sp, vel_ff, omega_ff, f
             a_pid = (p[12 + i] * e + s[3 + i] + kd * s[39 + i]) / (1.0 + kd)
         a_cmd[i] = a_pid - s[27 + i] / m
     R = quat_to_dcm(q)
-    f_world = np.array([m * a_cmd[0], m * a_cmd[1], m * (a_cmd[2] - g)])
-    force = R.T @ f_world
+    if box:  # eq. (14): |F_Bj + W_Bj| <= eps, i.e. the manoeuvring part m R^T a_cmd clipped
+        eps = p[37]
+        dfb = R.T @ (m * a_cmd)
+        clipped = False
+        for i in range(3):
+            if dfb[i] > eps:
+                dfb[i] = eps
+                clipped = True
+            elif dfb[i] < -eps:
+                dfb[i] = -eps
+                clipped = True
+        if clipped:
+            clip[0] = 1.0
+            a_cmd = (R @ dfb) / m
+        force = np.empty(3)
+        for i in range(3):  # gravity compensation m R^T (-g e_z) = -m g R[2, :]
+            force[i] = dfb[i] - m * g * R[2, i]
+    else:
+        f_world = np.array([m * a_cmd[0], m * a_cmd[1], m * (a_cmd[2] - g)])
+        force = R.T @ f_world
     wrench = np.empty(6)
     wrench[0:3] = force
     wrench[3:6] = moment
-    return wrench, rate_sp, vel_sp, a_cmd, e_att
+    return wrench, rate_sp, vel_sp, a_cmd, e_att, clip
 
 
 @njit(cache=True)
-def _post_update(p, s, dt, vel, q, omega, rate_sp, vel_sp, achieved, saturated, hold):
-    """Integrators and observers, driven by the achieved wrench (see module docstring)."""
+def _post_update(p, s, dt, vel, q, omega, rate_sp, vel_sp, achieved, saturated, hold, clip):
+    """Integrators and observers, driven by the achieved wrench (see module docstring);
+    ``clip`` from :func:`_control_law` conditions the integrators like saturation does."""
     J = p[24:27]
     m = p[27]
     g = p[28]
@@ -261,10 +316,12 @@ def _post_update(p, s, dt, vel, q, omega, rate_sp, vel_sp, achieved, saturated, 
         s[9 + i] += -dt * (f_world[i] + gz + s[27 + i]) / tau
         s[27 + i] = s[9 + i] + m * vel[i] / tau
         if not saturated:
-            li = p[33]
-            s[i] = min(li, max(-li, s[i] + p[3 + i] * (rate_sp[i] - omega[i]) * dt))
-            lv = p[34]
-            s[3 + i] = min(lv, max(-lv, s[3 + i] + p[15 + i] * (vel_sp[i] - vel[i]) * dt))
+            if clip[1 + i] < 0.5:
+                li = p[33]
+                s[i] = min(li, max(-li, s[i] + p[3 + i] * (rate_sp[i] - omega[i]) * dt))
+            if clip[0] < 0.5:
+                lv = p[34]
+                s[3 + i] = min(lv, max(-lv, s[3 + i] + p[15 + i] * (vel_sp[i] - vel[i]) * dt))
 
 
 # output vector of _control_step: the allocator's block (allocator.minmax.OUT_*) first, then
@@ -280,7 +337,7 @@ def _control_step(out, p, s, dt, pos, vel, q, omega, pos_sp, q_sp, vel_ff, omega
     :func:`_post_update` as :meth:`FullPoseController.update` calls them one by one.
     Writes ``out`` (see the ``_O_*`` offsets); returns (mode, demand, scale, attitude angle);
     mode -1: the wrench was not finite (integrators and observers not updated)."""
-    wrench, rate_sp, vel_sp, a_cmd, _ = _control_law(p, s, dt, pos, vel, q, omega, pos_sp, q_sp, vel_ff, omega_ff, first)
+    wrench, rate_sp, vel_sp, a_cmd, _, clip = _control_law(p, s, dt, pos, vel, q, omega, pos_sp, q_sp, vel_ff, omega_ff, first)
     R = quat_to_dcm(q)
     keep = np.empty(6)
     c = -p[27] * p[28]
@@ -296,7 +353,7 @@ def _control_step(out, p, s, dt, pos, vel, q, omega, pos_sp, q_sp, vel_ff, omega
         out[_O_ACMD + i] = a_cmd[i]
     if mode < 0:
         return mode, demand, scale, 0.0
-    _post_update(p, s, dt, vel, q, omega, rate_sp, vel_sp, out[_OA_ACH:_OA_ACH + 6], mode >= 2, hold)
+    _post_update(p, s, dt, vel, q, omega, rate_sp, vel_sp, out[_OA_ACH:_OA_ACH + 6], mode >= 2, hold, clip)
     for i in range(3):
         out[_O_DF + i] = s[27 + i]
         out[_O_DM + i] = s[24 + i]
@@ -348,6 +405,9 @@ class FullPoseController:
         if lim.derivative not in ("model", "measured"):
             raise ValueError(f"derivative = {lim.derivative!r}: expected 'model' or 'measured'")
         p[35] = 1.0 if lim.derivative == "measured" else 0.0
+        p[36] = 1.0 if lim.envelope_box else 0.0
+        p[37] = cfg.envelope.force_margin_n
+        p[38] = cfg.envelope.moment_margin_nm
         self._p = p
         self._default_dt = 1.0 / c.rate_hz
         self.reset()
@@ -383,7 +443,7 @@ class FullPoseController:
         hold = bool(getattr(estimate, "on_ground", False)) and pos_sp[2] > pos[2] - 0.05
         if self._fused:
             return self._update_fused(time_us, dt, s, pos, vel, q, om, pos_sp, q_sp, np.asarray(vff, float), np.asarray(wff, float), first, hold)
-        wrench, rate_sp, vel_sp, a_cmd, e_att = _control_law(
+        wrench, rate_sp, vel_sp, a_cmd, e_att, clip = _control_law(
             self._p, s, dt, pos, vel, q, om, pos_sp, q_sp, np.asarray(vff, float), np.asarray(wff, float), first
         )
         if self._keep_ok:  # saturation priority: keep gravity compensation and the moment
@@ -394,7 +454,7 @@ class FullPoseController:
         else:
             alloc = self.allocator.allocate(wrench)
         achieved = np.asarray(getattr(alloc, "achieved_wrench", wrench), dtype=float)
-        _post_update(self._p, s, dt, vel, q, om, rate_sp, vel_sp, achieved, bool(alloc.saturated), hold)
+        _post_update(self._p, s, dt, vel, q, om, rate_sp, vel_sp, achieved, bool(alloc.saturated), hold, clip)
         ang = float(quat_angle(q, q_sp))
         return ControlOutput(
             time_us=time_us,

@@ -15,6 +15,11 @@ Semantics:
   complete at once: the attitude profile then runs alongside the following position steps
   (position and attitude are independent, the point of the vehicle).
 * ``takeoff.altitude_m`` is above the start point (the first telemetry position).
+* Attitude feed-forward: while an eq. (57) ramp runs (roll = pitch = beta s(t), s = (t - t0) /
+  duration, yaw constant) the setpoint carries ``omega_frd``, the body rates of the reference
+  from the analytic derivative (ZYX Euler-rate map with d(phi)/dt = d(theta)/dt = beta /
+  duration, d(psi)/dt = 0: ``[phi', theta' cos(phi), -theta' sin(phi)]``, which equals
+  ``2 vec(q_d^* (x) dq_d/dt)``); zero before and after the ramp and for constant references.
 """
 
 from __future__ import annotations
@@ -74,6 +79,7 @@ class _AttitudeProfile:
         self.step = step
         self.index = index
         self.t0_us: int | None = None  # ramp start
+        self.euler_rate = 0.0  # d(roll)/dt = d(pitch)/dt of the reference [rad/s] (ramps only)
         self.constant_since_us: int | None = now_us if not isinstance(step, AttitudeRamp) else None
         if isinstance(step, AttitudeStep):
             self._const = tuple(float(v) for v in np.radians([step.roll_deg, step.pitch_deg, step.yaw_deg]))
@@ -98,8 +104,10 @@ class _AttitudeProfile:
                 self.t0_us = t
                 events.append(MissionEvent(t, self.index, st.kind, "ramp_start", f"z = {z:.2f} m"))
             else:
+                self.euler_rate = 0.0
                 return (0.0, 0.0, yaw)
         s = (t - self.t0_us) / self._dur_us
+        self.euler_rate = self._beta / (self._dur_us * 1e-6) if s < 1.0 else 0.0
         if s >= 1.0:
             if self.constant_since_us is None:
                 self.constant_since_us = self.t0_us + self._dur_us
@@ -230,10 +238,16 @@ class MissionExecutor:
         if key != self._q_key:  # the quaternion of a constant reference is computed once
             self._q_key, self._q = key, euler_to_quat(*key)
         q = self._q
+        rate = self._att.euler_rate
+        if rate != 0.0:  # body rates of the ramping reference (ZYX Euler-rate map, yaw rate 0)
+            phi = key[0]
+            omega_ff = np.array([rate, rate * math.cos(phi), -rate * math.sin(phi)])
+        else:
+            omega_ff = _ZERO3
         kind = self.steps[self._index].kind if not self._done else "done"
         # (PoseSetpoint(...) and SetpointInfo(...) without the dataclass __init__: every tick)
         sp = _new(PoseSetpoint)
-        sp.__dict__.update({"position_ned": self._pos_sp.copy(), "quat": q, "velocity_ned": None, "omega_frd": None})
+        sp.__dict__.update({"position_ned": self._pos_sp.copy(), "quat": q, "velocity_ned": None, "omega_frd": omega_ff})
         info = _new(SetpointInfo)
         info.__dict__.update(
             {
@@ -250,6 +264,8 @@ class MissionExecutor:
 
 
 _new = object.__new__
+_ZERO3 = np.zeros(3)
+_ZERO3.flags.writeable = False
 
 
 def _norm(v) -> float:

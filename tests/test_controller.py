@@ -77,21 +77,24 @@ def test_position_step_with_tilted_attitude(cfg):
     assert np.linalg.norm(sim.state.position_ned - p1) < 0.1
 
 
-def test_disturbance_observer_rejects_a_constant_force(cfg):
-    """A 2 N body-frame push: the observer + integrator bring the position back."""
+@pytest.mark.parametrize("push_n, box", [(0.8, True), (2.0, False)])
+def test_disturbance_observer_rejects_a_constant_force(cfg, push_n, box):
+    """A body-frame push: the observer + integrator bring the position back. With the
+    envelope box (default) the push must be within eps = 1 N (the controller's authority is the
+    envelope's margin, eq. (14)); a 2 N push is rejected with the box off."""
     sp = PoseSetpoint(np.array([0.0, 0.0, -5.0]), np.array([1.0, 0.0, 0.0, 0.0]))
     sim = Simulator(cfg, rng=np.random.default_rng(0))
     w_hover = math.sqrt(cfg.weight_n / 4.0 / cfg.kf)
     sim.reset(position_ned=(0.0, 0.0, -5.0), rotor_speed_rad_s=(w_hover,) * 4)
-    sim.set_disturbance(force_frd_n=(2.0, 0.0, 0.0), moment_frd_nm=(0.0, 0.05, 0.0))
-    ctrl = FullPoseController(cfg)
+    sim.set_disturbance(force_frd_n=(push_n, 0.0, 0.0), moment_frd_nm=(0.0, 0.05, 0.0))
+    ctrl = FullPoseController(cfg, limits=ControllerLimits(envelope_box=box))
     for _ in range(int(25e6 / CTRL_US)):
         st = sim.state
         out = ctrl.update(st.time_us, st, sp)
         sim.command(out.motor_speed_rad_s, out.tilt_rad)
         sim.advance(CTRL_US)
     assert np.linalg.norm(sim.state.position_ned - sp.position_ned) < 0.05
-    assert abs(out.force_disturbance_ned[0] - 2.0) < 0.3  # the observer found the push
+    assert abs(out.force_disturbance_ned[0] - push_n) < 0.3  # the observer found the push
 
 
 def test_update_is_deterministic(cfg):
@@ -120,3 +123,30 @@ def test_model_and_measured_derivative_agree_on_the_simulator(cfg):
 def test_bad_derivative_mode(cfg):
     with pytest.raises(ValueError):
         FullPoseController(cfg, limits=ControllerLimits(derivative="nope"))
+
+
+def test_envelope_box_never_saturates_a_14m_move(cfg):
+    """ControllerLimits.envelope_box (eq. (14)): at roll = pitch = 45 deg, inside the PIL
+    vehicle's envelope, a 14 m diagonal position step is flown with the manoeuvring force
+    clipped to +-eps and the moment to +-gamma per body axis, so the allocator never saturates;
+    without the box the same step saturates it."""
+    from allocator.feasibility import required_chi
+
+    phi = math.radians(45.0)
+    assert float(required_chi(cfg, phi, phi)) <= cfg.max_thrust_n / cfg.weight_n  # inside the envelope
+    q_d = euler_to_quat(phi, phi, 0.0)
+    p0 = np.array([0.0, 0.0, -5.0])
+    p1 = np.array([10.0, 10.0, -5.0])  # |p1 - p0| = 14.1 m
+
+    def sp(t):
+        return PoseSetpoint(p0 if t < 2.0 else p1, q_d)
+
+    sim, log = _fly(cfg, 30.0, sp, quat=q_d)
+    eps, gam = cfg.envelope.force_margin_n, cfg.envelope.moment_margin_nm
+    assert not any(o.allocation.saturated for *_, o in log)
+    assert max(o.allocation.demand_ratio for *_, o in log) <= 1.0
+    for _, _, _, o in log:  # the demanded wrench is inside the box of eq. (14)
+        assert np.all(np.abs(o.wrench_frd[3:]) <= gam + 1e-12)
+    assert np.linalg.norm(sim.state.position_ned - p1) < 3.0  # on its way / arrived
+    _, log_off = _fly(cfg, 6.0, sp, quat=q_d, limits=ControllerLimits(envelope_box=False))
+    assert any(o.allocation.saturated for *_, o in log_off)
