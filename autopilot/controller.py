@@ -517,3 +517,22 @@ class FullPoseController:
 
 _new = object.__new__
 _ZERO3 = np.zeros(3)
+
+
+def attitude_settling_time_s(cfg: VehicleConfig) -> float:
+    """2 % settling time [s] of the attitude loop with the config's gains: 4 / |Re p|_min over
+    the roots p of each axis' closed-loop characteristic polynomial (module docstring)
+
+        (J + Kd) s^3 + (Kp + Kd Kp2) s^2 + (Kp Kp2 + Ki) s + Ki Kp2,
+
+    J the axis inertia, Kp/Ki/Kd the rate PID and Kp2 the attitude P gain. With Table II's
+    gains and the shipped inertia: ~9.1 s (roll/pitch poles -0.90, -0.44 +- 0.89j rad/s).
+    Missions use it as the default time a reference must be constant before its tracking
+    error counts (``missions.metrics``)."""
+    c = cfg.controller
+    worst = math.inf
+    for j, kp, ki, kd, kp2 in zip(cfg.airframe.inertia_kg_m2, c.rate_kp, c.rate_ki, c.rate_kd, c.attitude_kp):
+        roots = np.roots([j + kd, kp + kd * kp2, kp * kp2 + ki, ki * kp2])
+        worst = min(worst, float(np.min(np.abs(roots.real))))
+    return 4.0 / worst
+

@@ -20,6 +20,13 @@ Semantics:
   from the analytic derivative (ZYX Euler-rate map with d(phi)/dt = d(theta)/dt = beta /
   duration, d(psi)/dt = 0: ``[phi', theta' cos(phi), -theta' sin(phi)]``, which equals
   ``2 vec(q_d^* (x) dq_d/dt)``); zero before and after the ramp and for constant references.
+  It is **off by default** (``MissionExecutor(steps, rate_feedforward=True)`` turns it on):
+  measured on the paper missions it lowers the error *during* the ramp (90 deg: ~3 deg instead
+  of ~25 deg) but raises it after the ramp ends (90 deg: 8.7 deg vs 6.7 deg; 61 deg: 4.5 vs
+  3.4 deg) -- Table II's rate Kd (0.2 N m s^2/rad, 8x J_xx) acts on the rate setpoint's
+  derivative, so the feed-forward's step at the ramp's end becomes a torque kick that the slow
+  (~1 rad/s) attitude loop takes seconds to absorb. Over MAVLink only the attitude is sent, so
+  off is also what the autopilot process flies.
 """
 
 from __future__ import annotations
@@ -120,8 +127,11 @@ class _AttitudeProfile:
 class MissionExecutor:
     """Turns a step list into setpoints; call :meth:`update` once per control tick."""
 
-    def __init__(self, steps: Sequence[Step]):
+    def __init__(self, steps: Sequence[Step], rate_feedforward: bool = False):
+        """``rate_feedforward``: attach the ramp's body rates as ``omega_frd`` (off by default,
+        see the module docstring)."""
         self.steps = tuple(steps)
+        self.rate_feedforward = rate_feedforward
         self.events: list[MissionEvent] = []
         self.failures: list[str] = []
         self._index = -1
@@ -238,7 +248,7 @@ class MissionExecutor:
         if key != self._q_key:  # the quaternion of a constant reference is computed once
             self._q_key, self._q = key, euler_to_quat(*key)
         q = self._q
-        rate = self._att.euler_rate
+        rate = self._att.euler_rate if self.rate_feedforward else 0.0
         if rate != 0.0:  # body rates of the ramping reference (ZYX Euler-rate map, yaw rate 0)
             phi = key[0]
             omega_ff = np.array([rate, rate * math.cos(phi), -rate * math.sin(phi)])

@@ -8,8 +8,13 @@ Verdict rule (``verdict`` in the summary):
 2. ``max_attitude_error_deg <= verdict.attitude_tol_deg`` (default 5 deg), where the attitude
    error is the rotation angle between the vehicle's and the reference attitude, taken over
    the samples where the attitude reference has been constant for at least
-   ``verdict.settle_s`` (default 2 s) -- i.e. after a step has settled or a ramp of eq. (57)
-   has completed -- while airborne (from the end of the take-off to the first touchdown);
+   ``verdict.settle_s`` -- i.e. after a step has settled or a ramp of eq. (57) has completed --
+   while airborne (from the end of the take-off to the first touchdown). By default settle_s is
+   the attitude loop's own 2 % settling time, 4 / |Re p|_min of its closed-loop poles with the
+   vehicle's gains and inertia (``autopilot.controller.attitude_settling_time_s``; ~9.1 s for
+   Table II's gains): the error counted is tracking error, not the loop's step response. (Until
+   this revision the default was a fixed 2 s, which counted the Table II loop's own step/ramp
+   transient -- ~1 rad/s, zeta ~0.44 -- as tracking error; README gives both figures.);
 3. ``max_position_error_m <= verdict.position_tol_m`` (default 0.5 m), the distance to the
    position setpoint over the samples after each waypoint was reached (inside its tolerance)
    and until the position setpoint next changes;
@@ -133,6 +138,7 @@ class Summary:
     steps_completed: int
     steps_total: int
     failures: list
+    attitude_settle_s: float = float("nan")  # how long a reference was constant before its error counted
 
     def to_dict(self) -> dict:
         d = dict(self.__dict__)

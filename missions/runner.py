@@ -242,6 +242,16 @@ def _pose(frame: str, p, q, ts: dict) -> dict:
     }
 
 
+def effective_settle_s(mission) -> float:
+    """The verdict's settle time [s]: the mission's ``[verdict] settle_s``, or by default the
+    attitude loop's own 2 % settling time (:func:`autopilot.controller.attitude_settling_time_s`)."""
+    if mission.verdict.settle_s is not None:
+        return float(mission.verdict.settle_s)
+    from autopilot.controller import attitude_settling_time_s
+
+    return attitude_settling_time_s(mission.vehicle)
+
+
 def fly(
     mission,
     out_dir: str | Path | None = None,
@@ -281,7 +291,7 @@ def fly(
     frames = _RotorFrames(geometry_from_config(cfg))
     fmax = cfg.max_thrust_n
     kf = cfg.kf
-    settle_us = s_to_us(mission.verdict.settle_s)
+    settle_us = s_to_us(effective_settle_s(mission))
     limit_us = s_to_us(mission.duration_limit_s if stop_after_s is None else min(stop_after_s, mission.duration_limit_s))
     data = FlightData(capacity=int(limit_us // ctrl_us) + 2)
     S = SLICES
@@ -388,6 +398,7 @@ def fly(
         steps_completed=completed,
         steps_total=len(mission.steps),
         failures=failures,
+        attitude_settle_s=settle_us * 1e-6,
         **fig,
     )
     result = FlightResult(mission=mission, summary=summary, data=data, preflight=pre, events=list(exe.events))

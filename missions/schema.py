@@ -22,7 +22,7 @@ A mission names its vehicle config, the wind, the seed, the rates, and a list of
     [verdict]                                    # optional; see missions.metrics
     attitude_tol_deg = 5.0
     position_tol_m = 0.5
-    settle_s = 2.0
+    settle_s = 9.1                               # default: the attitude loop's settling time
 
     [[steps]]
     kind = "attitude_ramp"                       # eq. (57)
@@ -148,7 +148,7 @@ class Rates:
 class VerdictRule:
     attitude_tol_deg: float = 5.0
     position_tol_m: float = 0.5
-    settle_s: float = 2.0
+    settle_s: float | None = None  # None: autopilot.controller.attitude_settling_time_s(vehicle)
 
 
 @dataclass(frozen=True)

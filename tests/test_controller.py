@@ -150,3 +150,13 @@ def test_envelope_box_never_saturates_a_14m_move(cfg):
     assert np.linalg.norm(sim.state.position_ned - p1) < 3.0  # on its way / arrived
     _, log_off = _fly(cfg, 6.0, sp, quat=q_d, limits=ControllerLimits(envelope_box=False))
     assert any(o.allocation.saturated for *_, o in log_off)
+
+
+def test_attitude_settling_time_from_the_closed_loop_poles(cfg):
+    """Table II's roll loop: (J+Kd) s^3 + (Kp+Kd Kp2) s^2 + (Kp Kp2+Ki) s + Ki Kp2 with J = 0.025,
+    Kp = Ki = Kd = 0.2, Kp2 = 1 -> poles -0.90 and -0.44 +- 0.89j; 2 % settling 4/0.44 s."""
+    from autopilot.controller import attitude_settling_time_s
+
+    r = np.roots([0.225, 0.4, 0.4, 0.2])
+    assert sorted(np.round(r.real, 2)) == [-0.9, -0.44, -0.44]
+    assert attitude_settling_time_s(cfg) == pytest.approx(4.0 / np.min(np.abs(r.real)), rel=1e-9)

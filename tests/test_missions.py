@@ -31,7 +31,7 @@ def _write(tmp_path: Path, body: str, vehicle: str | None = None, name: str = "m
 SHORT = """
 name = "short"
 seed = 3
-duration_limit_s = 20
+duration_limit_s = 30
 [[steps]]
 kind = "takeoff"
 altitude_m = 2.0
@@ -41,7 +41,7 @@ roll_deg = 20
 pitch_deg = -10
 [[steps]]
 kind = "hold"
-seconds = 2.0
+seconds = 11.0   # > the attitude loop's settling time (the verdict's default settle_s, ~9.1 s)
 """
 
 
