@@ -48,20 +48,31 @@ def quat_conjugate(q):
     return np.array([q[0], -q[1], -q[2], -q[3]])
 
 
+@njit(cache=True, inline="always")
+def dcm_elements(w, x, y, z):
+    """The nine entries (r00, r01, r02, r10, ..., r22) of R(q), row by row, as scalars: the one
+    formula behind :func:`quat_to_dcm`, for compiled kernels that must not allocate."""
+    return (
+        1.0 - 2.0 * (y * y + z * z),
+        2.0 * (x * y - w * z),
+        2.0 * (x * z + w * y),
+        2.0 * (x * y + w * z),
+        1.0 - 2.0 * (x * x + z * z),
+        2.0 * (y * z - w * x),
+        2.0 * (x * z - w * y),
+        2.0 * (y * z + w * x),
+        1.0 - 2.0 * (x * x + y * y),
+    )
+
+
 @njit(cache=True)
 def quat_to_dcm(q):
     """Rotation matrix R (body FRD -> world NED) of a unit quaternion, the paper's ^I R_B."""
-    w, x, y, z = q[0], q[1], q[2], q[3]
+    e = dcm_elements(q[0], q[1], q[2], q[3])
     r = np.empty((3, 3))
-    r[0, 0] = 1.0 - 2.0 * (y * y + z * z)
-    r[0, 1] = 2.0 * (x * y - w * z)
-    r[0, 2] = 2.0 * (x * z + w * y)
-    r[1, 0] = 2.0 * (x * y + w * z)
-    r[1, 1] = 1.0 - 2.0 * (x * x + z * z)
-    r[1, 2] = 2.0 * (y * z - w * x)
-    r[2, 0] = 2.0 * (x * z - w * y)
-    r[2, 1] = 2.0 * (y * z + w * x)
-    r[2, 2] = 1.0 - 2.0 * (x * x + y * y)
+    r[0, 0], r[0, 1], r[0, 2] = e[0], e[1], e[2]
+    r[1, 0], r[1, 1], r[1, 2] = e[3], e[4], e[5]
+    r[2, 0], r[2, 1], r[2, 2] = e[6], e[7], e[8]
     return r
 
 
@@ -138,10 +149,23 @@ def rotate_world_to_body(q, v):
     return quat_to_dcm(q).T @ v
 
 
+@njit(cache=True, inline="always")
+def quat_derivative_elements(q0, q1, q2, q3, w0, w1, w2):
+    """dq/dt = 0.5 q (x) [0, omega] as four scalars (omega: body rates [rad/s], FRD); the one
+    formula behind :func:`quat_derivative`, for kernels that must not allocate."""
+    return (
+        0.5 * (-q1 * w0 - q2 * w1 - q3 * w2),
+        0.5 * (q0 * w0 + q2 * w2 - q3 * w1),
+        0.5 * (q0 * w1 - q1 * w2 + q3 * w0),
+        0.5 * (q0 * w2 + q1 * w1 - q2 * w0),
+    )
+
+
 @njit(cache=True)
 def quat_derivative(q, omega_body):
     """dq/dt for body rates omega [rad/s] in FRD: 0.5 q (x) [0, omega]."""
-    return 0.5 * quat_multiply(q, np.array([0.0, omega_body[0], omega_body[1], omega_body[2]]))
+    d = quat_derivative_elements(q[0], q[1], q[2], q[3], omega_body[0], omega_body[1], omega_body[2])
+    return np.array([d[0], d[1], d[2], d[3]])
 
 
 @njit(cache=True)

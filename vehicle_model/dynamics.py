@@ -40,7 +40,7 @@ import numpy as np
 from numba import njit
 
 from tiltsil.config import VehicleConfig
-from tiltsil.frames import euler_to_quat, quat_derivative, quat_normalize, quat_to_dcm, quat_to_euler
+from tiltsil.frames import dcm_elements, euler_to_quat, quat_derivative_elements, quat_to_dcm, quat_to_euler
 
 from .actuator_map import tilt_max_rad
 from .rotor_geometry import RotorGeometry
@@ -115,20 +115,12 @@ def _loads_core(x, u, p, lo):
     rotors (a_i = s_alpha tilt_dir_i - c_alpha e_z, f_i = F_i a_i, m_i = p_i x f_i +
     kappa_i f_i, eqs. (6)-(7)), written scalar by scalar to avoid temporaries; tests check it
     equal to ``rotor_geometry.body_wrench`` to 1e-12. No allocation (it runs 4x per RK4
-    step): R(q) is formed in scalars, with :func:`tiltsil.frames.quat_to_dcm`'s expressions."""
+    step): R(q) comes as scalars from :func:`tiltsil.frames.dcm_elements`."""
     qw = x[I_QUAT]
     qx = x[I_QUAT + 1]
     qy = x[I_QUAT + 2]
     qz = x[I_QUAT + 3]
-    r00 = 1.0 - 2.0 * (qy * qy + qz * qz)
-    r01 = 2.0 * (qx * qy - qw * qz)
-    r02 = 2.0 * (qx * qz + qw * qy)
-    r10 = 2.0 * (qx * qy + qw * qz)
-    r11 = 1.0 - 2.0 * (qx * qx + qz * qz)
-    r12 = 2.0 * (qy * qz - qw * qx)
-    r20 = 2.0 * (qx * qz - qw * qy)
-    r21 = 2.0 * (qy * qz + qw * qx)
-    r22 = 1.0 - 2.0 * (qx * qx + qy * qy)
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = dcm_elements(qw, qx, qy, qz)
     kf = p[K_KF]
     ir = p[K_IR]
     f0 = u[U_DF]
@@ -212,10 +204,8 @@ def _derivative_into(x, u, p, grounded, lo, dx):
         q1 = x[I_QUAT + 1]
         q2 = x[I_QUAT + 2]
         q3 = x[I_QUAT + 3]
-        dx[I_QUAT] = 0.5 * (q0 * 0.0 - q1 * w0 - q2 * w1 - q3 * w2)
-        dx[I_QUAT + 1] = 0.5 * (q0 * w0 + q1 * 0.0 + q2 * w2 - q3 * w1)
-        dx[I_QUAT + 2] = 0.5 * (q0 * w1 - q1 * w2 + q2 * 0.0 + q3 * w0)
-        dx[I_QUAT + 3] = 0.5 * (q0 * w2 + q1 * w1 - q2 * w0 + q3 * 0.0)
+        dq = quat_derivative_elements(q0, q1, q2, q3, w0, w1, w2)
+        dx[I_QUAT], dx[I_QUAT + 1], dx[I_QUAT + 2], dx[I_QUAT + 3] = dq[0], dq[1], dq[2], dq[3]
         jw0 = p[P_J] * w0 + p[P_J + 1] * w1 + p[P_J + 2] * w2
         jw1 = p[P_J + 3] * w0 + p[P_J + 4] * w1 + p[P_J + 5] * w2
         jw2 = p[P_J + 6] * w0 + p[P_J + 7] * w1 + p[P_J + 8] * w2
