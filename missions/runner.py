@@ -9,8 +9,8 @@ One control tick (``rates.control_hz``, default 250 Hz) is::
     sim.command(out.motor_speed_rad_s, out.tilt_rad)
     sim.advance(control period)          # rates.physics_hz RK4 steps (default 1 kHz)
 
-The controller is fed the true state (the paper's PIL flights used PX4's EKF; tiltsil's
-estimator is the colleague-owned ``autopilot.estimate``); the sensor samples are recorded so a
+The controller is fed the true state (the paper's PIL flights used PX4's EKF; the MAVLink
+autopilot's estimate is ground truth too, ``autopilot.estimate``); the sensor samples are recorded so a
 log carries what an estimator would have seen. Everything runs on the integer-µs sim clock;
 the only wall-clock reads are for the real-time factor and the progress display.
 

@@ -1,6 +1,6 @@
 """``tiltsil bridge`` + ``tiltsil autopilot`` (subprocesses, real sockets) in lockstep fly the mission
 "take off to 5 m, hold 60 s of sim time, land" through MAVSDK (``missions.mavsdk_link`` driving
-the colleague's ``MissionExecutor``), and the trajectory is compared with the in-process flight of
+the mission layer's ``MissionExecutor``), and the trajectory is compared with the in-process flight of
 the same mission (``missions.runner.fly``).
 
 Pass criteria:
