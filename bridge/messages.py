@@ -123,26 +123,41 @@ def hil_gps(enc: Encoder, gps) -> bytes:
     return enc.pack(msg)
 
 
+def _ci(v: float, lo: int, hi: int) -> int:
+    """:func:`_clamp_int` for a Python float (the per-step fields): same result, fewer calls."""
+    if v - v != 0.0:  # NaN or +-inf
+        return 0
+    r = round(v)
+    return lo if r < lo else hi if r > hi else r
+
+
+def _floats(v, n: int) -> list:
+    """``v`` as n Python floats (float64 arrays: ``tolist`` is exact and already float)."""
+    if type(v) is np.ndarray and v.dtype == np.float64 and v.shape == (n,):
+        return v.tolist()
+    return [float(x) for x in np.asarray(v, dtype=float).reshape(n)]
+
+
 def hil_state_quaternion(enc: Encoder, state, lat_deg: float, lon_deg: float, alt_m: float) -> bytes:
     m = _reusable(enc, mavlink2.MAVLink_hil_state_quaternion_message, 0, [1.0, 0.0, 0.0, 0.0],
                   0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0)
     q = state.quat
     m.attitude_quaternion = q.tolist() if type(q) is np.ndarray and q.shape == (4,) else [
         float(x) for x in np.asarray(q, dtype=float).reshape(4)]
-    m.rollspeed, m.pitchspeed, m.yawspeed = _f3(state.omega_frd)
-    vx, vy, vz = _f3(state.velocity_ned)
+    m.rollspeed, m.pitchspeed, m.yawspeed = _floats(state.omega_frd, 3)
+    vx, vy, vz = _floats(state.velocity_ned, 3)
     vx, vy, vz = vx * 100.0, vy * 100.0, vz * 100.0
-    ax, ay, az = _f3(state.specific_force_frd)
-    speed = _clamp_int(math.sqrt(vx * vx + vy * vy + vz * vz), 0, 65535)
+    ax, ay, az = _floats(state.specific_force_frd, 3)
+    speed = _ci(math.sqrt(vx * vx + vy * vy + vz * vz), 0, 65535)
     m.time_usec = int(state.time_us)
-    m.lat = _clamp_int(lat_deg * 1e7, -_INT32, _INT32)
-    m.lon = _clamp_int(lon_deg * 1e7, -_INT32, _INT32)
-    m.alt = _clamp_int(alt_m * 1000.0, -_INT32, _INT32)
-    m.vx = _clamp_int(vx, -_INT16, _INT16)
-    m.vy = _clamp_int(vy, -_INT16, _INT16)
-    m.vz = _clamp_int(vz, -_INT16, _INT16)
+    m.lat = _ci(float(lat_deg) * 1e7, -_INT32, _INT32)
+    m.lon = _ci(float(lon_deg) * 1e7, -_INT32, _INT32)
+    m.alt = _ci(float(alt_m) * 1000.0, -_INT32, _INT32)
+    m.vx = _ci(vx, -_INT16, _INT16)
+    m.vy = _ci(vy, -_INT16, _INT16)
+    m.vz = _ci(vz, -_INT16, _INT16)
     m.ind_airspeed = m.true_airspeed = speed
-    m.xacc = _clamp_int(ax / G0 * 1000.0, -_INT16, _INT16)
-    m.yacc = _clamp_int(ay / G0 * 1000.0, -_INT16, _INT16)
-    m.zacc = _clamp_int(az / G0 * 1000.0, -_INT16, _INT16)
+    m.xacc = _ci(ax / G0 * 1000.0, -_INT16, _INT16)
+    m.yacc = _ci(ay / G0 * 1000.0, -_INT16, _INT16)
+    m.zacc = _ci(az / G0 * 1000.0, -_INT16, _INT16)
     return enc.pack(m)

@@ -41,10 +41,11 @@ from collections import Counter, deque
 from dataclasses import dataclass, field
 from typing import Callable
 
+import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from tiltsil.config import VehicleConfig
-from vehicle_model.geodesy import home_from_config, ned_to_geodetic
+from vehicle_model.geodesy import _ecef_to_geodetic, _local_frame, home_from_config, ned_to_geodetic  # noqa: F401
 
 from . import messages
 from .actuators import LOCKSTEP_FLAG, ActuatorCommand, BadControls, decode_controls, idle_command
@@ -108,6 +109,8 @@ class LockstepSession:
         self.faults = faults or FaultLog(self.log)
         self.enc = Encoder()
         self._home = home_from_config(cfg)
+        # ned_to_geodetic's home frame, looked up once instead of per step (same arithmetic)
+        (self._x0, self._y0, self._z0), self._r = _local_frame(self._home)
         self.parser = Parser()
         self.gcs_parser = Parser()
         self.phase = self.HITL_WAIT if self.opt.hitl else self.FREE_RUN
@@ -161,7 +164,15 @@ class LockstepSession:
         return self.opt.speed_factor if self.opt.speed_factor > 0 else 1.0
 
     def _geodetic(self, pos_ned):
-        return ned_to_geodetic(self._home, pos_ned)
+        """``ned_to_geodetic(self._home, pos_ned)``, term for term, with the frame precomputed."""
+        if type(pos_ned) is not np.ndarray or pos_ned.dtype != np.float64:
+            return ned_to_geodetic(self._home, pos_ned)
+        n, e, d = pos_ned.tolist()
+        r = self._r
+        x = self._x0 + r[0][0] * n + r[0][1] * e + r[0][2] * d
+        y = self._y0 + r[1][0] * n + r[1][1] * e + r[1][2] * d
+        z = self._z0 + r[2][0] * n + r[2][1] * e + r[2][2] * d
+        return _ecef_to_geodetic(x, y, z)
 
     def _step(self) -> list[bytes]:
         """Advance exactly one interval with the current command; return the frames to send."""
