@@ -44,6 +44,17 @@ def decode_controls(cfg: VehicleConfig, controls, mode: int) -> ActuatorCommand:
     c = list(controls)
     if len(c) < 8:
         raise BadControls("bad_controls", f"{len(c)} controls, need 8")
+    lo, hi = -RANGE_TOLERANCE, 1.0 + RANGE_TOLERANCE
+    m0, m1, m2, m3, s0, s1, s2, s3 = c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]
+    if (type(m0) is type(m1) is type(m2) is type(m3) is type(s0) is type(s1) is type(s2) is type(s3) is float
+            and lo <= m0 <= hi and lo <= m1 <= hi and lo <= m2 <= hi and lo <= m3 <= hi
+            and -hi <= s0 <= hi and -hi <= s1 <= hi and -hi <= s2 <= hi and -hi <= s3 <= hi):
+        # the common case, all eight finite and in range (NaN fails every comparison): the
+        # checks below would all pass; anything else takes them for the exact fault
+        if not int(mode) & ARMED_FLAG:
+            return ActuatorCommand(np.zeros(4), np.zeros(4), False)
+        return ActuatorCommand(motor_speed_from_control(cfg, np.array([m0, m1, m2, m3])),
+                               tilt_from_control(cfg, np.array([s0, s1, s2, s3])), True)
     for i in MOTOR_CHANNELS + SERVO_CHANNELS:
         v = c[i]
         if not isinstance(v, (int, float)) or not math.isfinite(v):

@@ -168,6 +168,10 @@ class Parser:
                 continue
             self._fold_budget = 0
             out.append(m)
+            if not mav.buf:
+                # nothing left (parse_char empties the buffer once it is consumed): another
+                # parse_char(b"") would only return None, so skip that call
+                return out
 
     def pending_bytes(self) -> int:
         """Bytes held in the parser (an incomplete frame) -- 'truncated' if the stream ends now."""
