@@ -61,19 +61,19 @@ def hil_sensor(enc: Encoder, time_us: int, sample) -> tuple[bytes, int]:
     fields = 0
     acc = getattr(sample, "accel", None)
     if acc is not None:
-        m.xacc, m.yacc, m.zacc = _f3(acc)
+        m.xacc, m.yacc, m.zacc = _floats(acc, 3)
         fields |= ACCEL_BITS
     else:
         m.xacc = m.yacc = m.zacc = 0.0
     gyr = getattr(sample, "gyro", None)
     if gyr is not None:
-        m.xgyro, m.ygyro, m.zgyro = _f3(gyr)
+        m.xgyro, m.ygyro, m.zgyro = _floats(gyr, 3)
         fields |= GYRO_BITS
     else:
         m.xgyro = m.ygyro = m.zgyro = 0.0
     mag = getattr(sample, "mag", None)
     if mag is not None:
-        m.xmag, m.ymag, m.zmag = _f3(mag)
+        m.xmag, m.ymag, m.zmag = _floats(mag, 3)
         fields |= MAG_BITS
     else:
         m.xmag = m.ymag = m.zmag = 0.0

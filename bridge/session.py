@@ -220,8 +220,11 @@ class LockstepSession:
 
     def receive(self, data: bytes, now: float) -> Outbox:
         """Bytes from the peer."""
+        items = self.parser.feed(data)
+        if len(items) == 1 and not isinstance(items[0], BadFrame):
+            return self._handle(items[0], now)  # the common case: one answer per read
         out = Outbox()
-        for item in self.parser.feed(data):
+        for item in items:
             if isinstance(item, BadFrame):
                 self.faults.fault(item.kind, item.detail)
                 continue
@@ -310,8 +313,7 @@ class LockstepSession:
                 self._release_at = now
         else:
             self._release_at = now
-        out.extend(self.tick(now))
-        return out
+        return self.tick(now)  # out is still empty here
 
     def tick(self, now: float) -> Outbox:
         """Wall time has passed: release paced sensors, run free-run/HITL steps, time out waits."""
