@@ -111,6 +111,8 @@ class LockstepSession:
         self._home = home_from_config(cfg)
         # ned_to_geodetic's home frame, looked up once instead of per step (same arithmetic)
         (self._x0, self._y0, self._z0), self._r = _local_frame(self._home)
+        self._geo_ned: list | None = None  # the last position converted, and its result
+        self._geo = None
         self.parser = Parser()
         self.gcs_parser = Parser()
         self.phase = self.HITL_WAIT if self.opt.hitl else self.FREE_RUN
@@ -167,12 +169,16 @@ class LockstepSession:
         """``ned_to_geodetic(self._home, pos_ned)``, term for term, with the frame precomputed."""
         if type(pos_ned) is not np.ndarray or pos_ned.dtype != np.float64:
             return ned_to_geodetic(self._home, pos_ned)
-        n, e, d = pos_ned.tolist()
+        ned = pos_ned.tolist()
+        if ned == self._geo_ned:  # a pure function of the position: standing still, reuse it
+            return self._geo
+        n, e, d = ned
         r = self._r
         x = self._x0 + r[0][0] * n + r[0][1] * e + r[0][2] * d
         y = self._y0 + r[1][0] * n + r[1][1] * e + r[1][2] * d
         z = self._z0 + r[2][0] * n + r[2][1] * e + r[2][2] * d
-        return _ecef_to_geodetic(x, y, z)
+        self._geo_ned, self._geo = ned, _ecef_to_geodetic(x, y, z)
+        return self._geo
 
     def _step(self) -> list[bytes]:
         """Advance exactly one interval with the current command; return the frames to send."""
