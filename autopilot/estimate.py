@@ -100,6 +100,8 @@ class Estimator:
         self.origin: tuple[float, float, float] | None = None  # lat deg, lon deg, alt m
         self.origin_e7: tuple[int, int, int] | None = None
         self._ned: NedFrame | None = None
+        self._ned_key: tuple | None = None  # the last (lat, lon, alt) converted and its NED
+        self._ned_last: tuple[float, float, float] = (0.0, 0.0, 0.0)
         self.have_state = False
         self.gps: GpsFix | None = None
         self.sensor_time_us: int | None = None
@@ -134,7 +136,13 @@ class Estimator:
             self.origin = (lat, lon, alt)
             self.origin_e7 = (int(msg.lat), int(msg.lon), int(msg.alt))
             self._ned = NedFrame(*self.origin)
-        n, e, d = self._ned.ned(lat, lon, alt)
+            self._ned_key = None
+        key = (msg.lat, msg.lon, msg.alt)  # integers (degE7, mm): NED is a pure function of them
+        if key == self._ned_key:
+            n, e, d = self._ned_last
+        else:
+            n, e, d = self._ned_last = self._ned.ned(lat, lon, alt)
+            self._ned_key = key
         s = self.state
         s.time_us = int(msg.time_usec)
         s.position_ned = np.array((n, e, d))
