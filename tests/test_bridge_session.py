@@ -380,3 +380,59 @@ def test_reused_message_objects_carry_no_stale_fields():
     assert (m2.xmag, m2.ymag, m2.zmag, m2.abs_pressure, m2.pressure_alt, m2.temperature) == (0, 0, 0, 0, 0, 0)
     assert [m2.xacc, m2.ygyro] == [1.0, 5.0]
     assert m1.get_seq() + 1 == m2.get_seq()
+
+
+def test_fast_paths_match_their_references(cfg):
+    """The per-step shortcuts give exactly what the plain formulas give: HIL_STATE_QUATERNION
+    (one-call clamps) byte for byte against the _clamp_int construction, the session's geodesy
+    (precomputed frame, reuse while still) against ned_to_geodetic, and decode_controls' one-
+    expression check against the per-channel checks (same command, same fault kind)."""
+    from bridge import actuators, messages
+    from bridge.mavlink_io import Encoder
+    from vehicle_model.geodesy import ned_to_geodetic
+
+    rng = np.random.default_rng(7)
+    edge = [0.0, -0.0, 0.005, 0.015, 327.675, 1e9, -1e9, math.nan, math.inf, -math.inf]
+    enc_a, enc_b = Encoder(), Encoder()
+    for k in range(400):
+        v = rng.normal(0, 5, 9) if k >= 40 else np.array([edge[k % 10]] * 9)
+        st = NS(time_us=4000 * k, quat=np.array([1.0, 0.0, 0.0, 0.0]), omega_frd=v[:3], velocity_ned=v[3:6],
+                specific_force_frd=v[6:9] * 3)
+        lat, lon, alt = 47.0 + float(v[0]), 8.0 + float(v[1]), float(v[2]) * 1e3
+        ref = mavlink2.MAVLink_hil_state_quaternion_message(
+            st.time_us, [1.0, 0.0, 0.0, 0.0], *(float(x) for x in v[:3]),
+            messages._clamp_int(lat * 1e7, -2**31 + 1, 2**31 - 1), messages._clamp_int(lon * 1e7, -2**31 + 1, 2**31 - 1),
+            messages._clamp_int(alt * 1000.0, -2**31 + 1, 2**31 - 1),
+            *(messages._clamp_int(x * 100.0, -32767, 32767) for x in v[3:6]),
+            *[messages._clamp_int(math.sqrt(sum((x * 100.0) ** 2 for x in v[3:6])), 0, 65535)] * 2,
+            *(messages._clamp_int(x * 3 / messages.G0 * 1000.0, -32767, 32767) for x in v[6:9]))
+        assert messages.hil_state_quaternion(enc_a, st, lat, lon, alt) == enc_b.pack(ref)
+    sim = NS(time_us=0, period_us=1000)
+    sess = LockstepSession(cfg, sim, None, SessionOptions(), log=lambda s: None)
+    for k in range(200):
+        p = rng.normal(0, 100, 3) if k % 3 else np.array([0.0, -0.0, 0.0])
+        assert sess._geodetic(p) == ned_to_geodetic(sess._home, p)
+        assert sess._geodetic(p.copy()) == ned_to_geodetic(sess._home, p)
+
+    def slow(c, mode):  # the per-channel checks alone (a numpy float is not `float`: fast path off)
+        try:
+            return actuators.decode_controls(cfg, [np.float64(c[0]) if type(c[0]) is float else c[0]] + c[1:], mode)
+        except actuators.BadControls as e:
+            return e.kind
+
+    for k in range(2000):
+        c = rng.uniform(-1.01, 1.01, 16).tolist()
+        c[:4] = rng.uniform(-0.002, 1.002, 4).tolist()
+        if k % 7 == 0:
+            c[k % 8] = [math.nan, math.inf, 1, True][k % 4]
+        mode = [1, 129][k % 2]
+        try:
+            got = actuators.decode_controls(cfg, c, mode)
+        except actuators.BadControls as e:
+            got = e.kind
+        want = slow(c, mode)
+        if isinstance(want, str):
+            assert got == want
+        else:
+            assert got.armed == want.armed and got.motor_speed_rad_s.tobytes() == want.motor_speed_rad_s.tobytes()
+            assert got.tilt_rad.tobytes() == want.tilt_rad.tobytes()
