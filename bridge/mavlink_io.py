@@ -85,32 +85,11 @@ class Parser:
         """True if a CRC-valid frame starts somewhere after the first byte of ``data`` (what a
         truncated frame followed by the next frame looks like)."""
         rest = bytes(self.mav.buf[self.mav.buf_index :])
-        probe_src = data + rest
-        for i in range(1, len(data)):
-            if probe_src[i] in _MAGIC:
-                probe = mavlink2.MAVLink(None)
-                probe.robust_parsing = True
-                try:
-                    m = probe.parse_char(probe_src[i:])
-                except Exception:  # noqa: BLE001 - probing only
-                    continue
-                if m is not None and not isinstance(m, mavlink2.MAVLink_bad_data):
-                    return True
-        return False
+        return _valid_frame_starts(data + rest, len(data))
 
     @staticmethod
     def _valid_frame_inside_held(held: bytes) -> bool:
-        for i in range(1, len(held)):
-            if held[i] in _MAGIC:
-                probe = mavlink2.MAVLink(None)
-                probe.robust_parsing = True
-                try:
-                    m = probe.parse_char(held[i:])
-                except Exception:  # noqa: BLE001 - probing only
-                    continue
-                if m is not None and not isinstance(m, mavlink2.MAVLink_bad_data):
-                    return True
-        return False
+        return _valid_frame_starts(held, len(held))
 
     def feed(self, data: bytes) -> list:
         out: list = []
@@ -179,3 +158,20 @@ class Parser:
 
     def reset(self) -> None:
         self.__init__()
+
+
+def _valid_frame_starts(buf: bytes, stop: int) -> bool:
+    """True if a CRC-valid frame starts at some offset 1 <= i < stop of ``buf`` (probing with a
+    throw-away pymavlink parser)."""
+    for i in range(1, stop):
+        if buf[i] in _MAGIC:
+            probe = mavlink2.MAVLink(None)
+            probe.robust_parsing = True
+            try:
+                m = probe.parse_char(buf[i:])
+            except Exception:  # noqa: BLE001 - probing only
+                continue
+            if m is not None and not isinstance(m, mavlink2.MAVLink_bad_data):
+                return True
+    return False
+
