@@ -1,17 +1,10 @@
-"""Figures 1-4 (and 15-16 for the §V vehicle) and crash-safe writing of every output file.
-
-Every file is written to a temporary file in the destination directory and then renamed over the
-target (``os.replace`` is atomic on POSIX), so an interrupted run (Ctrl-C) leaves either the old
-file or the new one, never half of one.
-"""
+"""Figures 1-4 (and 15-16 for the §V vehicle) and the CSV outputs, all written crash-safely
+(:mod:`tiltsil.atomic_io`)."""
 
 from __future__ import annotations
 
-import contextlib
 import csv
 import io
-import os
-import tempfile
 from pathlib import Path
 from typing import Iterable, Sequence
 
@@ -21,47 +14,10 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from tiltsil.errors import TiltsilError  # noqa: E402
 
 
 # ---------------------------------------------------------------- atomic output
-def ensure_dir(path: str | Path) -> Path:
-    p = Path(path)
-    try:
-        p.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise TiltsilError(f"{p}: cannot create output directory ({e.strerror})") from None
-    if not p.is_dir():
-        raise TiltsilError(f"{p}: not a directory")
-    return p
-
-
-@contextlib.contextmanager
-def _atomic(path: Path, mode: str):
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, mode) as fh:
-            yield fh
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
-
-
-def atomic_write_text(path: str | Path, text: str) -> Path:
-    with _atomic(Path(path), "w") as fh:
-        fh.write(text)
-    return Path(path)
-
-
-def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
-    with _atomic(Path(path), "wb") as fh:
-        fh.write(data)
-    return Path(path)
+from tiltsil.atomic_io import atomic_write_text, save_png  # noqa: E402
 
 
 def write_csv(path: str | Path, header: Sequence[str], rows: Iterable[Sequence]) -> Path:
@@ -80,10 +36,7 @@ def _fmt(x):
 
 
 def save_figure(fig, path: str | Path, dpi: int = 130) -> Path:
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight")
-    plt.close(fig)
-    return atomic_write_bytes(path, buf.getvalue())
+    return save_png(fig, path, dpi=dpi, bbox_inches="tight")
 
 
 # ---------------------------------------------------------------- figures

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from tiltsil.atomic_io import atomic_write_text, ensure_dir
 from tiltsil.config import VehicleConfig
 
 from . import plots
@@ -57,7 +58,7 @@ def json_safe(obj):
 
 
 def _out(out) -> Path | None:
-    return plots.ensure_dir(out) if out is not None else None
+    return ensure_dir(out) if out is not None else None
 
 
 # ---------------------------------------------------------------- grid (Fig. 1)
@@ -219,7 +220,7 @@ def _f(x, nd=4):
 def build_report(cfg: VehicleConfig, out, *, vertices="paper", method="fast", d=None,
                  reading=DEFAULT_READING, progress=None) -> tuple[dict, list[Path]]:
     """Run every command for one config and write ``report.md`` + figures + CSVs into ``out``."""
-    o = plots.ensure_dir(out)
+    o = ensure_dir(out)
     g, f1, _ = run_grid(cfg, out=o, vertices=vertices, method=method, progress=progress)
     m, f2, sca = run_max_attitude(cfg, out=o, vertices=vertices, progress=progress)
     t, f3, _ = run_min_thrust(cfg, out=o, progress=progress)
@@ -308,6 +309,6 @@ def build_report(cfg: VehicleConfig, out, *, vertices="paper", method="fast", d=
     L.append("## Hover check\n")
     L.append(f"χ(0, 0) = {_f(hover['chi'])}, binding `{hover['binding_wrench']}`, rotor {hover['binding_rotor']}.\n")
     md = "\n".join(L) + "\n"
-    path = plots.atomic_write_text(o / "report.md", md)
+    path = atomic_write_text(o / "report.md", md)
     results = {"grid": g, "max_attitude": m, "min_thrust": t, "disturbance": dd, "hover": hover}
     return json_safe(results), f1 + f2 + f3 + f4 + [path]

@@ -7,7 +7,7 @@
   the envelope margin of the current attitude.
 
 Made from :class:`missions.metrics.FlightData`, so ``tiltsil replay`` draws the same plots from
-the log's ``/telemetry`` channel.
+the log's ``/telemetry`` channel. Files are written atomically (:mod:`tiltsil.atomic_io`).
 """
 
 from __future__ import annotations
@@ -15,6 +15,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+
+from tiltsil.atomic_io import save_png
 
 
 def _quat_from_euler_rows(e: np.ndarray) -> np.ndarray:
@@ -47,9 +49,7 @@ def make_plots(data, out_dir: Path, name: str, *, title: str = "", limit: float 
     ax[0].legend(ncol=3, fontsize=8)
     step = max(1, len(t) // 4000)
     tq = t[::step]
-    from tiltsil.frames import euler_to_quat  # noqa: F401
-
-    q = np.array([_q for _q in _quat_rows(data["euler"][::step])])
+    q = _quat_from_euler_rows(data["euler"][::step])
     qr = _quat_from_euler_rows(data["euler_ref"][::step])
     for i, lab in enumerate(("w", "x", "y", "z")):
         ax[1].plot(tq, q[:, i], color=f"C{i}", label=f"q{lab}")
@@ -65,10 +65,7 @@ def make_plots(data, out_dir: Path, name: str, *, title: str = "", limit: float 
     ax[2].legend(fontsize=8)
     fig.suptitle(f"{title}: attitude tracking")
     fig.tight_layout()
-    p = out_dir / f"{name}_attitude.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    paths.append(p)
+    paths.append(save_png(fig, out_dir / f"{name}_attitude.png", dpi=110))
 
     # ---- position
     pos, sp = data["pos"], data["pos_sp"]
@@ -87,10 +84,7 @@ def make_plots(data, out_dir: Path, name: str, *, title: str = "", limit: float 
     ax[1].legend(fontsize=8)
     fig.suptitle(f"{title}: position tracking")
     fig.tight_layout()
-    p = out_dir / f"{name}_position.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    paths.append(p)
+    paths.append(save_png(fig, out_dir / f"{name}_position.png", dpi=110))
 
     # ---- control inputs
     fig, ax = plt.subplots(3, 1, figsize=(9, 9), sharex=True)
@@ -120,15 +114,6 @@ def make_plots(data, out_dir: Path, name: str, *, title: str = "", limit: float 
     ax[2].legend(fontsize=8)
     fig.suptitle(f"{title}: control inputs" + (f" (F_max = {limit:g} m g)" if limit else ""))
     fig.tight_layout()
-    p = out_dir / f"{name}_inputs.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    paths.append(p)
+    paths.append(save_png(fig, out_dir / f"{name}_inputs.png", dpi=110))
     return paths
 
-
-def _quat_rows(e: np.ndarray):
-    from tiltsil.frames import euler_to_quat
-
-    for r in e:
-        yield euler_to_quat(float(r[0]), float(r[1]), float(r[2]))

@@ -10,12 +10,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 
+from .atomic_io import atomic_write_text
 from .errors import TiltsilError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -30,17 +29,6 @@ PAPER_FLIGHTS = {
     "hw_exp1_pos40": "tracked on hardware at +40 deg in ~1 m/s wind (Figs. 17-19)",
     "hw_exp2_neg40": "tracked on hardware at -40 deg in ~1 m/s wind (Figs. 20-22)",
 }
-
-
-def _atomic_write(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".part")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def _say(quiet: bool, text: str) -> None:
@@ -74,8 +62,8 @@ def run(out: Path, configs=CONFIGS, missions=MISSIONS, *, quiet: bool = False) -
         s["plots"] = [str(Path(p).relative_to(out)) for p in res.plot_paths]
         result["flights"][name] = s
     result["wall_time_s"] = time.perf_counter() - t0
-    _atomic_write(out / "summary.json", json.dumps(result, indent=2, default=str))
-    _atomic_write(out / "index.md", _index(result))
+    atomic_write_text(out / "summary.json", json.dumps(result, indent=2, default=str))
+    atomic_write_text(out / "index.md", _index(result))
     return result
 
 
