@@ -13,6 +13,15 @@ from pathlib import Path
 from .errors import TiltsilError
 
 
+def _current_umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+_UMASK = _current_umask()
+
+
 def ensure_dir(path: str | Path) -> Path:
     """Create ``path`` (and parents); a failure is one :class:`TiltsilError` line."""
     p = Path(path)
@@ -31,6 +40,7 @@ def atomic_open(path: str | Path, mode: str):
     ``path``, on any exception it is removed."""
     path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes 0600; results get the usual permissions
     try:
         with os.fdopen(fd, mode) as fh:
             yield fh
