@@ -26,8 +26,8 @@ import numpy as np
 import scipy.linalg
 
 from tiltsil.config import VehicleConfig
-from vehicle_model.dynamics import effectiveness_from_kernel
-from vehicle_model.rotor_geometry import RotorGeometry, geometry_from_config
+from tiltsil.vehicle_model.dynamics import effectiveness_from_kernel
+from tiltsil.vehicle_model.rotor_geometry import RotorGeometry, geometry_from_config
 
 
 @dataclass(frozen=True)

@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from tiltsil.config import VehicleConfig
-from vehicle_model.rotor_geometry import body_wrench
+from tiltsil.vehicle_model.rotor_geometry import body_wrench
 
 from .feasibility import model_for
 from .minmax import OUT_N, allocate_into

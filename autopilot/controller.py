@@ -106,8 +106,8 @@ from typing import Any, Protocol
 import numpy as np
 from numba import njit
 
-from allocator.minmax import OUT_ACHIEVED as _OA_ACH
-from allocator.minmax import allocate_into
+from tiltsil.allocator.minmax import OUT_ACHIEVED as _OA_ACH
+from tiltsil.allocator.minmax import allocate_into
 from tiltsil.config import VehicleConfig
 from tiltsil.frames import quat_angle, quat_error_vector, quat_to_dcm
 
@@ -371,11 +371,11 @@ class FullPoseController:
         self.cfg = cfg
         self.limits = limits or ControllerLimits()
         if allocator is None:
-            from allocator.runtime import Allocator
+            from tiltsil.allocator.runtime import Allocator
 
             allocator = Allocator(cfg)
         self.allocator = allocator
-        from allocator.runtime import MODES, Allocation, Allocator
+        from tiltsil.allocator.runtime import MODES, Allocation, Allocator
 
         # the default allocator runs inside the controller's compiled step (_control_step)
         self._fused = type(allocator) is Allocator

@@ -25,7 +25,7 @@ import numpy as np
 
 from tiltsil.clock import us_to_s
 from tiltsil.config import VehicleConfig
-from vehicle_model.actuator_map import control_from_motor_speed, control_from_tilt
+from tiltsil.vehicle_model.actuator_map import control_from_motor_speed, control_from_tilt
 
 from .commander import Commander
 from .estimate import Estimator

@@ -38,9 +38,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bridge.cli import physics_factory  # noqa: E402
-from bridge.px4peer import Px4TestPeer  # noqa: E402
-from bridge.session import LockstepSession, SessionOptions  # noqa: E402
+from tiltsil.bridge.cli import physics_factory  # noqa: E402
+from tiltsil.bridge.px4peer import Px4TestPeer  # noqa: E402
+from tiltsil.bridge.session import LockstepSession, SessionOptions  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 from tiltsil.config import load_vehicle  # noqa: E402
 
@@ -114,7 +114,7 @@ class _FakeSock:
 def autopilot_only(cfg, reps: int) -> tuple[float, float]:
     """(autopilot, bridge) seconds per step, the two state machines wired back to back in one
     process: the autopilot parses the session's frames and answers, the session steps on it."""
-    from autopilot.runner import Autopilot, Ports
+    from tiltsil.autopilot.runner import Autopilot, Ports
 
     sim, suite = physics_factory(cfg, 0)(0)
     sess = LockstepSession(cfg, sim, suite, SessionOptions(speed_factor=0, timeout_s=60), log=lambda s: None)
@@ -158,7 +158,7 @@ def _free_port() -> int:
 
 def _bridge_proc(config: str, port: int) -> subprocess.Popen:
     return subprocess.Popen(
-        [sys.executable, "-m", "tiltsil.cli", "bridge", "--config", config, "--link", f"tcp://127.0.0.1:{port}",
+        [sys.executable, "-m", "tiltsil", "bridge", "--config", config, "--link", f"tcp://127.0.0.1:{port}",
          "--speed-factor", "0", "--max-peers", "1", "--json", "--quiet"],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
@@ -172,14 +172,14 @@ def e2e_autopilot(config: str, seconds: float, pin: bool = False) -> dict:
     port = _free_port()
     pre = _pin_cpu0 if pin else None
     br = subprocess.Popen(
-        [sys.executable, "-m", "tiltsil.cli", "bridge", "--config", config, "--link", f"tcp://127.0.0.1:{port}",
+        [sys.executable, "-m", "tiltsil", "bridge", "--config", config, "--link", f"tcp://127.0.0.1:{port}",
          "--speed-factor", "0", "--max-peers", "1", "--json", "--quiet"],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=pre,
     )
     # no probe connection (it would be the bridge's one peer): give it time to load and bind
     time.sleep(3.0)
     ap = subprocess.Popen(
-        [sys.executable, "-m", "tiltsil.cli", "autopilot", "--config", config, "--sim-port", str(port),
+        [sys.executable, "-m", "tiltsil", "autopilot", "--config", config, "--sim-port", str(port),
          "--qgc-port", "0", "--mavsdk-port", str(_free_port()), "--mavsdk-local-port", str(_free_port()),
          "--speed-factor", "20", "--json"],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=pre,

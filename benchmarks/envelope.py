@@ -20,8 +20,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from allocator.envelope import compute_grid  # noqa: E402
-from allocator.feasibility import required_chi  # noqa: E402
+from tiltsil.allocator.envelope import compute_grid  # noqa: E402
+from tiltsil.allocator.feasibility import required_chi  # noqa: E402
 from tiltsil.config import load_vehicle  # noqa: E402
 
 
@@ -78,14 +78,14 @@ def main(argv=None) -> int:
     print(f"fast: {per_fast * 1e6:.1f} us per attitude; ratio cvxpy / fast = {per_cvx / per_fast:.0f}x")
 
     try:
-        from allocator.runtime import Allocator
+        from tiltsil.allocator.runtime import Allocator
     except ImportError:
         print("run-time allocation: allocator.runtime not available yet")
         return 0
     alloc = Allocator(cfg)
     w_easy = np.array([0.3, -0.2, -cfg.weight_n, 0.05, -0.05, 0.02])  # near hover: min-norm suffices
     ph, th = np.radians(55.0), np.radians(55.0)
-    from allocator.wrench_set import weight_body
+    from tiltsil.allocator.wrench_set import weight_body
 
     w_hard = np.concatenate([-weight_body(cfg, ph, th), [0.5, 0.5, 0.2]])  # tilted: null space needed
     w_sat = np.array([0.0, 0.0, -3 * cfg.weight_n, 0.0, 0.0, 0.0])  # beyond the vehicle

@@ -13,9 +13,9 @@ from pathlib import Path
 import numpy as np
 
 from tiltsil.config import load_vehicle
-from vehicle_model.sensors import SensorSuite
-from vehicle_model.simulator import Simulator
-from vehicle_model.wind import TurbulentWind
+from tiltsil.vehicle_model.sensors import SensorSuite
+from tiltsil.vehicle_model.simulator import Simulator
+from tiltsil.vehicle_model.wind import TurbulentWind
 
 
 def _best(fn, reps: int, rounds: int = 5) -> float:

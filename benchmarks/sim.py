@@ -86,12 +86,12 @@ class _Timers:
 def in_flight_costs(mission, out_dir, seconds=None) -> tuple[dict, float, object]:
     """Per-tick cost [s] of each part in one instrumented flight (recording on); returns
     (parts, ticks, FlightResult)."""
-    from autopilot.controller import FullPoseController
-    from missions import runner
-    from missions.executor import MissionExecutor
-    from missions.recorder import McapRecorder
-    from vehicle_model.sensors import SensorSuite
-    from vehicle_model.simulator import Simulator
+    from tiltsil.autopilot.controller import FullPoseController
+    from tiltsil.missions import runner
+    from tiltsil.missions.executor import MissionExecutor
+    from tiltsil.missions.recorder import McapRecorder
+    from tiltsil.vehicle_model.sensors import SensorSuite
+    from tiltsil.vehicle_model.simulator import Simulator
 
     tm = _Timers()
     tm.wrap(Simulator, "state", "physics (state, command, advance)", prop=True)
@@ -118,8 +118,8 @@ def allocator_share(mission, data, repeat: int) -> tuple[float, dict]:
     """Mean seconds per tick of Allocator.allocate over the flight's requested wrenches, with
     the controller's keep wrench [-m g R^T e_z; M_B] (R from the row's Euler angles), and the
     count of ticks per mode."""
-    from allocator.runtime import Allocator
-    from missions.metrics import SLICES
+    from tiltsil.allocator.runtime import Allocator
+    from tiltsil.missions.metrics import SLICES
     from tiltsil.frames import euler_to_quat, quat_to_dcm
 
     cfg = mission.vehicle
@@ -157,13 +157,13 @@ def main(argv=None) -> int:
 
     import tempfile
 
-    from autopilot.controller import FullPoseController
-    from allocator.runtime import Allocator
-    from missions.executor import MissionExecutor
-    from missions.runner import fly
-    from missions.schema import load_mission
-    from vehicle_model.sensors import SensorSuite
-    from vehicle_model.simulator import Simulator
+    from tiltsil.autopilot.controller import FullPoseController
+    from tiltsil.allocator.runtime import Allocator
+    from tiltsil.missions.executor import MissionExecutor
+    from tiltsil.missions.runner import fly
+    from tiltsil.missions.schema import load_mission
+    from tiltsil.vehicle_model.sensors import SensorSuite
+    from tiltsil.vehicle_model.simulator import Simulator
 
     m = load_mission(args.mission)
     ctrl_us = round(1e6 / m.rates.control_hz)
@@ -194,7 +194,7 @@ def main(argv=None) -> int:
     cfg = m.vehicle
     rows = data.array
     idx = np.linspace(0, len(rows) - 1, 200).astype(int)
-    from missions.metrics import SLICES
+    from tiltsil.missions.metrics import SLICES
 
     sim = Simulator(cfg, rng=np.random.default_rng(0), physics_rate_hz=m.rates.physics_hz)
     w_h = math.sqrt(cfg.weight_n / 4 / cfg.kf)
@@ -212,7 +212,7 @@ def main(argv=None) -> int:
     it = iter(range(10**9))
     parts["allocator"] = _best(lambda: alloc.allocate(wrenches[next(it) % len(wrenches)]), n, args.repeat)
     ctrl = FullPoseController(cfg)
-    from autopilot.controller import PoseSetpoint
+    from tiltsil.autopilot.controller import PoseSetpoint
     from tiltsil.frames import euler_to_quat
 
     st = sim.state

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from tiltsil.config import VehicleConfig
-from vehicle_model.actuator_map import MOTOR_CHANNELS, SERVO_CHANNELS, motor_speed_from_control, tilt_from_control
+from tiltsil.vehicle_model.actuator_map import MOTOR_CHANNELS, SERVO_CHANNELS, motor_speed_from_control, tilt_from_control
 
 ARMED_FLAG = 128  # MAV_MODE_FLAG_SAFETY_ARMED
 LOCKSTEP_FLAG = 1  # HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP (SITL only; HITL reuses 'flags')

@@ -18,7 +18,7 @@ config gets consistent PX4 parameters:
   (``PWM_MAIN_FUNCn`` in SITL, ``HIL_ACT_FUNCn`` in HITL); ``THR_MDL_FAC 1`` because
   thrust = F_max u^2; ``MPC_THR_HOVER`` = m g / (4 F_max).
 
-``python -m bridge.airframe --write bridge/airframes configs/*.toml`` regenerates the shipped
+``python -m tiltsil.bridge.airframe --write bridge/airframes configs/*.toml`` regenerates the shipped
 files; ``tiltsil bridge --config X.toml --print-airframe {sitl,hitl}`` prints one.
 """
 
@@ -30,7 +30,7 @@ import sys
 from pathlib import Path
 
 from tiltsil.config import VehicleConfig, load_vehicle
-from vehicle_model.rotor_geometry import geometry_from_config
+from tiltsil.vehicle_model.rotor_geometry import geometry_from_config
 
 CA_AIRFRAME_MC_TILT = 8
 PX4_TILT_ANGLE_LIMIT_DEG = 90.0
@@ -211,7 +211,7 @@ def write_airframes(cfgs: list[VehicleConfig], directory: Path) -> list[Path]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m bridge.airframe", description="Write PX4 airframe files for vehicle configs.")
+    ap = argparse.ArgumentParser(prog="python -m tiltsil.bridge.airframe", description="Write PX4 airframe files for vehicle configs.")
     ap.add_argument("configs", nargs="+", help="vehicle TOML files")
     ap.add_argument("--write", metavar="DIR", required=True, help="directory to write the files into")
     args = ap.parse_args(argv)

@@ -88,8 +88,8 @@ def parse_link(link: str | None, instance: int) -> tuple[str, dict]:
 def physics_factory(cfg, seed: int):
     """make_physics(peer_index) -> (Simulator, SensorSuite), fresh for each peer."""
     try:
-        from vehicle_model.sensors import SensorSuite
-        from vehicle_model.simulator import Simulator
+        from tiltsil.vehicle_model.sensors import SensorSuite
+        from tiltsil.vehicle_model.simulator import Simulator
     except ImportError as e:  # a checkout without the simulator
         raise TiltsilError(f"the simulator is not available ({e})") from None
 

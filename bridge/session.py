@@ -45,7 +45,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from tiltsil.config import VehicleConfig
-from vehicle_model.geodesy import _ecef_to_geodetic, _local_frame, home_from_config, ned_to_geodetic  # noqa: F401
+from tiltsil.vehicle_model.geodesy import _ecef_to_geodetic, _local_frame, home_from_config, ned_to_geodetic  # noqa: F401
 
 from . import messages
 from .actuators import LOCKSTEP_FLAG, ActuatorCommand, BadControls, decode_controls, idle_command

@@ -134,7 +134,7 @@ def _json_safe(d: dict) -> dict:
 def wind_disturbance_n(mission: Mission) -> float:
     """D = 1/2 rho A C_d v^2 for the mission's design wind speed [N]
     (:func:`allocator.disturbance.wind_to_d`, its default "axis" reading)."""
-    from allocator.disturbance import wind_to_d
+    from tiltsil.allocator.disturbance import wind_to_d
 
     return float(wind_to_d(mission.vehicle, mission.wind.design_speed_m_s))
 
@@ -152,8 +152,8 @@ def commanded_attitudes(mission: Mission) -> list[tuple[int, str, float, float]]
 
 
 def preflight_check(mission: Mission) -> PreflightResult:
-    from allocator.disturbance import d_bound_fast, d_to_wind
-    from allocator.feasibility import required_chi
+    from tiltsil.allocator.disturbance import d_bound_fast, d_to_wind
+    from tiltsil.allocator.feasibility import required_chi
 
     cfg = mission.vehicle
     eps, gamma = cfg.envelope.force_margin_n, cfg.envelope.moment_margin_nm

@@ -43,10 +43,10 @@ from typing import Any, Callable
 import numpy as np
 from numba import njit
 
-from autopilot.controller import FullPoseController
+from tiltsil.autopilot.controller import FullPoseController
 from tiltsil.clock import US_PER_S, rate_to_period_us, s_to_us
 from tiltsil.frames import quat_angle, quat_to_euler
-from vehicle_model.rotor_geometry import geometry_from_config
+from tiltsil.vehicle_model.rotor_geometry import geometry_from_config
 
 from .executor import MissionExecutor
 from .metrics import SAT_LEVEL, SLICES, FlightData, Summary, decide, flight_figures
@@ -131,7 +131,7 @@ class _MarginBatch:
     and the rows do not depend on thread timing."""
 
     def __init__(self, cfg, data: FlightData, rec, batch: int = 20):
-        from allocator.feasibility import model_for
+        from tiltsil.allocator.feasibility import model_for
 
         self.cfg = cfg
         self.model = model_for(cfg)
@@ -147,8 +147,8 @@ class _MarginBatch:
 
     def _chi(self, samples, res: dict) -> None:
         """chi of the samples' attitudes, as required_chi(cfg, roll, pitch) computes it."""
-        from allocator.minmax import solve_max_batch_serial
-        from allocator.wrench_set import attitude_wrenches
+        from tiltsil.allocator.minmax import solve_max_batch_serial
+        from tiltsil.allocator.wrench_set import attitude_wrenches
 
         try:
             p = np.array(samples)
@@ -196,7 +196,7 @@ class _MarginBatch:
 
 
 def _wind_model(mission):
-    from vehicle_model.wind import ConstantWind, TurbulentWind
+    from tiltsil.vehicle_model.wind import ConstantWind, TurbulentWind
 
     w = mission.wind
     if w.gust_std_m_s > 0:
@@ -247,7 +247,7 @@ def effective_settle_s(mission) -> float:
     attitude loop's own 2 % settling time (:func:`autopilot.controller.attitude_settling_time_s`)."""
     if mission.verdict.settle_s is not None:
         return float(mission.verdict.settle_s)
-    from autopilot.controller import attitude_settling_time_s
+    from tiltsil.autopilot.controller import attitude_settling_time_s
 
     return attitude_settling_time_s(mission.vehicle)
 
@@ -272,8 +272,8 @@ def fly(
     ``stop_event``: a ``threading.Event``; when set (by a signal handler) the loop stops at the
     next tick boundary and raises ``KeyboardInterrupt`` from Python code, so the log is
     finished cleanly (a handler raising inside a compiled kernel would corrupt the call)."""
-    from vehicle_model.sensors import SensorSuite
-    from vehicle_model.simulator import Simulator
+    from tiltsil.vehicle_model.sensors import SensorSuite
+    from tiltsil.vehicle_model.simulator import Simulator
 
     cfg = mission.vehicle
     rates = mission.rates

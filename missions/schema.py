@@ -294,7 +294,9 @@ def mission_from_dict(data: dict, source: str = "<dict>", base_dir: Path | None 
     if vehicle is None:
         p = Path(vpath)
         if not p.is_absolute():
-            p = (base_dir or Path(".")) / p
+            rel = (base_dir or Path(".")) / p
+            # a path relative to the mission file, else a shipped config's name ("paper_pil")
+            p = rel if rel.exists() else p
         try:
             vehicle = load_vehicle(p)
         except ConfigError as e:
@@ -343,8 +345,14 @@ def mission_from_dict(data: dict, source: str = "<dict>", base_dir: Path | None 
 
 
 def load_mission(path: str | Path, seed: int | None = None) -> Mission:
-    """Read and validate a mission TOML file; ``seed`` overrides the file's."""
-    p = Path(path)
+    """Read and validate a mission TOML file; ``seed`` overrides the file's.
+
+    ``path`` is a file, or a shipped mission named as in the repository
+    (``missions/paper/pil_beta61.toml``) or bare (``pil_beta61``); an existing file wins.
+    """
+    from tiltsil.resources import resolve
+
+    p = resolve(path, "mission")
     data = read_toml(p, "mission")
     m = mission_from_dict(data, source=str(p), base_dir=p.parent)
     if seed is not None:

@@ -15,9 +15,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from autopilot import commander as cm
-from autopilot.estimate import StateEstimate
-from autopilot.params import MAV_PARAM_TYPE_INT32, MAV_PARAM_TYPE_REAL32, ParamStore, float_bits_of_int
+from tiltsil.autopilot import commander as cm
+from tiltsil.autopilot.estimate import StateEstimate
+from tiltsil.autopilot.params import MAV_PARAM_TYPE_INT32, MAV_PARAM_TYPE_REAL32, ParamStore, float_bits_of_int
 from tiltsil.config import load_vehicle
 from tiltsil.frames import euler_to_quat
 
@@ -138,7 +138,7 @@ def test_unsupported_modes_denied():
 
 
 def test_cli_help_and_clean_signals(tmp_path):
-    py = [sys.executable, "-m", "tiltsil.cli", "autopilot"]
+    py = [sys.executable, "-m", "tiltsil", "autopilot"]
     out = subprocess.run(py + ["--help"], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert out.returncode == 0 and "--json" in out.stdout and "14540" in out.stdout
     for sig, code in ((signal.SIGTERM, 0), (signal.SIGINT, 130)):

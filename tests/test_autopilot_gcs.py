@@ -19,9 +19,9 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as M
 
-from autopilot import commander as cm
-from autopilot.params import float_bits_of_int, int_of_float_bits
-from autopilot.runner import Autopilot, Ports
+from tiltsil.autopilot import commander as cm
+from tiltsil.autopilot.params import float_bits_of_int, int_of_float_bits
+from tiltsil.autopilot.runner import Autopilot, Ports
 from tiltsil.config import load_vehicle
 
 CFG = load_vehicle(Path(__file__).resolve().parent.parent / "configs" / "paper_pil.toml")
@@ -352,7 +352,7 @@ def test_ned_frame_equals_pymap3d():
     pymap3d.geodetic2ned to float rounding, over +-1 km and -50..+500 m about the origin."""
     import pymap3d
 
-    from autopilot.estimate import NedFrame
+    from tiltsil.autopilot.estimate import NedFrame
 
     rng = np.random.default_rng(7)
     frame = NedFrame(*HOME)

@@ -14,18 +14,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bridge.airframe import (
+from tiltsil.bridge.airframe import (
     airframe_filename,
     geometry_params,
     hitl_airframe,
     parse_airframe,
     sitl_airframe,
 )
-from bridge.cli import parse_link
-from bridge.px4peer import Px4TestPeer
+from tiltsil.bridge.cli import parse_link
+from tiltsil.bridge.px4peer import Px4TestPeer
 from tiltsil.config import load_vehicle
 from tiltsil.errors import TiltsilError
-from vehicle_model.rotor_geometry import geometry_from_config, rotor_wrenches, thrust_directions
+from tiltsil.vehicle_model.rotor_geometry import geometry_from_config, rotor_wrenches, thrust_directions
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG_FILES = sorted((ROOT / "configs").glob("*.toml"))
@@ -89,7 +89,7 @@ def test_shipped_airframes_are_up_to_date(path):
     cfg = load_vehicle(path)
     for kind, text in (("sitl", sitl_airframe(cfg)), ("hitl", hitl_airframe(cfg))):
         shipped = ROOT / "bridge" / "airframes" / airframe_filename(cfg, kind)
-        assert shipped.read_text() == text, f"regenerate: python -m bridge.airframe --write bridge/airframes configs/*.toml"
+        assert shipped.read_text() == text, f"regenerate: python -m tiltsil.bridge.airframe --write bridge/airframes configs/*.toml"
     assert airframe_filename(cfg, "sitl").split("_", 1)[1] == f"tiltsil_{cfg.name}"  # PX4_SIM_MODEL
 
 
@@ -107,7 +107,7 @@ def test_parse_link():
 
 
 def _cli(*args, **kw):
-    return subprocess.run([sys.executable, "-m", "tiltsil.cli", "bridge", *args], cwd=ROOT, capture_output=True, text=True, timeout=120, **kw)
+    return subprocess.run([sys.executable, "-m", "tiltsil", "bridge", *args], cwd=ROOT, capture_output=True, text=True, timeout=120, **kw)
 
 
 def test_cli_help_and_print_airframe():
@@ -131,7 +131,7 @@ def _free_port() -> int:
 def test_cli_serves_one_peer_and_prints_json():
     port = _free_port()
     proc = subprocess.Popen(
-        [sys.executable, "-m", "tiltsil.cli", "bridge", "--config", "configs/paper_pil.toml",
+        [sys.executable, "-m", "tiltsil", "bridge", "--config", "configs/paper_pil.toml",
          "--link", f"tcp://127.0.0.1:{port}", "--speed-factor", "0", "--max-peers", "1", "--json"],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
@@ -154,7 +154,7 @@ def test_cli_serves_one_peer_and_prints_json():
 def test_cli_sigterm_clean_shutdown():
     port = _free_port()
     proc = subprocess.Popen(
-        [sys.executable, "-m", "tiltsil.cli", "bridge", "--config", "configs/paper_pil.toml",
+        [sys.executable, "-m", "tiltsil", "bridge", "--config", "configs/paper_pil.toml",
          "--link", f"tcp://127.0.0.1:{port}", "--json"],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )

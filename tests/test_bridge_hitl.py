@@ -14,9 +14,9 @@ from pathlib import Path
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
-from bridge.cli import physics_factory
-from bridge.hitl import HitlBridge
-from bridge.mavlink_io import Parser
+from tiltsil.bridge.cli import physics_factory
+from tiltsil.bridge.hitl import HitlBridge
+from tiltsil.bridge.mavlink_io import Parser
 from tiltsil.config import load_vehicle
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"

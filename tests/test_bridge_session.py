@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
-from bridge.faults import FaultLog
-from bridge.mavlink_io import Parser
-from bridge.messages import ACCEL_BITS, BARO_BITS, GYRO_BITS, MAG_BITS
-from bridge.session import LockstepSession, SessionOptions
+from tiltsil.bridge.faults import FaultLog
+from tiltsil.bridge.mavlink_io import Parser
+from tiltsil.bridge.messages import ACCEL_BITS, BARO_BITS, GYRO_BITS, MAG_BITS
+from tiltsil.bridge.session import LockstepSession, SessionOptions
 from tiltsil.config import load_vehicle
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
@@ -363,8 +363,8 @@ def test_non_lockstep_peer_stays_free_running(make, cfg):
 def test_reused_message_objects_carry_no_stale_fields():
     """messages.py re-fills one pymavlink message object per encoder: a sample without a group
     must not inherit the previous sample's values, and the frames decode to what was given."""
-    from bridge import messages
-    from bridge.mavlink_io import Encoder
+    from tiltsil.bridge import messages
+    from tiltsil.bridge.mavlink_io import Encoder
 
     enc = Encoder()
     full = NS(accel=np.array([0.1, 0.2, -9.8]), gyro=np.array([0.01, 0.02, 0.03]), mag=np.array([0.2, 0.0, 0.4]),
@@ -387,9 +387,9 @@ def test_fast_paths_match_their_references(cfg):
     (one-call clamps) byte for byte against the _clamp_int construction, the session's geodesy
     (precomputed frame, reuse while still) against ned_to_geodetic, and decode_controls' one-
     expression check against the per-channel checks (same command, same fault kind)."""
-    from bridge import actuators, messages
-    from bridge.mavlink_io import Encoder
-    from vehicle_model.geodesy import ned_to_geodetic
+    from tiltsil.bridge import actuators, messages
+    from tiltsil.bridge.mavlink_io import Encoder
+    from tiltsil.vehicle_model.geodesy import ned_to_geodetic
 
     rng = np.random.default_rng(7)
     edge = [0.0, -0.0, 0.005, 0.015, 327.675, 1e9, -1e9, math.nan, math.inf, -math.inf]

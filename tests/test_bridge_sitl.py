@@ -13,11 +13,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bridge.cli import physics_factory
-from bridge.messages import ACCEL_BITS, BARO_BITS, GYRO_BITS, MAG_BITS
-from bridge.px4peer import Px4TestPeer
-from bridge.session import SessionOptions
-from bridge.sitl import SitlServer
+from tiltsil.bridge.cli import physics_factory
+from tiltsil.bridge.messages import ACCEL_BITS, BARO_BITS, GYRO_BITS, MAG_BITS
+from tiltsil.bridge.px4peer import Px4TestPeer
+from tiltsil.bridge.session import SessionOptions
+from tiltsil.bridge.sitl import SitlServer
 from tiltsil.config import load_vehicle
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
@@ -264,7 +264,7 @@ def test_lockstep_with_tiltsil_autopilot_process(bridge):
     root = Path(__file__).resolve().parents[1]
     srv = bridge(timeout_s=5.0)
     ap = subprocess.Popen(
-        [sys.executable, "-m", "tiltsil.cli", "autopilot", "--config", str(CONFIGS / "paper_pil.toml"),
+        [sys.executable, "-m", "tiltsil", "autopilot", "--config", str(CONFIGS / "paper_pil.toml"),
          "--sim-port", str(srv.port), "--qgc-port", "0", "--mavsdk-port", str(_free_port()),
          "--mavsdk-local-port", str(_free_port()), "--quiet"],
         cwd=root, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,

@@ -80,7 +80,7 @@ def test_unknown_section_and_bad_toml(tmp_path):
 def test_cli_prints_one_line_not_a_traceback(tmp_path):
     p = _write(tmp_path, GOOD.replace("mass_kg = 2.1 ", "mass_kg = -1 ", 1))
     r = subprocess.run(
-        [sys.executable, "-m", "tiltsil.cli", "envelope", "check", "--config", str(p), "--phi", "10", "--theta", "10"],
+        [sys.executable, "-m", "tiltsil", "envelope", "check", "--config", str(p), "--phi", "10", "--theta", "10"],
         capture_output=True, text=True, cwd=ROOT,
     )
     assert r.returncode == 2

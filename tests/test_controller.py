@@ -8,10 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from autopilot.controller import ControllerLimits, FullPoseController, PoseSetpoint
+from tiltsil.autopilot.controller import ControllerLimits, FullPoseController, PoseSetpoint
 from tiltsil.config import load_vehicle
 from tiltsil.frames import euler_to_quat, quat_angle
-from vehicle_model.simulator import Simulator
+from tiltsil.vehicle_model.simulator import Simulator
 
 ROOT = Path(__file__).resolve().parents[1]
 PIL = ROOT / "configs" / "paper_pil.toml"
@@ -130,7 +130,7 @@ def test_envelope_box_never_saturates_a_14m_move(cfg):
     vehicle's envelope, a 14 m diagonal position step is flown with the manoeuvring force
     clipped to +-eps and the moment to +-gamma per body axis, so the allocator never saturates;
     without the box the same step saturates it."""
-    from allocator.feasibility import required_chi
+    from tiltsil.allocator.feasibility import required_chi
 
     phi = math.radians(45.0)
     assert float(required_chi(cfg, phi, phi)) <= cfg.max_thrust_n / cfg.weight_n  # inside the envelope
@@ -155,7 +155,7 @@ def test_envelope_box_never_saturates_a_14m_move(cfg):
 def test_attitude_settling_time_from_the_closed_loop_poles(cfg):
     """Table II's roll loop: (J+Kd) s^3 + (Kp+Kd Kp2) s^2 + (Kp Kp2+Ki) s + Ki Kp2 with J = 0.025,
     Kp = Ki = Kd = 0.2, Kp2 = 1 -> poles -0.90 and -0.44 +- 0.89j; 2 % settling 4/0.44 s."""
-    from autopilot.controller import attitude_settling_time_s
+    from tiltsil.autopilot.controller import attitude_settling_time_s
 
     r = np.roots([0.225, 0.4, 0.4, 0.2])
     assert sorted(np.round(r.real, 2)) == [-0.9, -0.44, -0.44]

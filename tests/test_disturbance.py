@@ -8,13 +8,13 @@ import math
 import numpy as np
 import pytest
 
-from allocator.disturbance import (
+from tiltsil.allocator.disturbance import (
     WIND_READINGS, angle_at_d, d_bound_cvx, d_bound_fast, d_to_wind, disturbance_curves, wind_to_d,
 )
-from allocator.envelope import diagonal_limit_deg
-from allocator.feasibility import required_chi
-from allocator.min_thrust import r1_wrench_index
-from allocator.wrench_set import attitude_wrenches
+from tiltsil.allocator.envelope import diagonal_limit_deg
+from tiltsil.allocator.feasibility import required_chi
+from tiltsil.allocator.min_thrust import r1_wrench_index
+from tiltsil.allocator.wrench_set import attitude_wrenches
 from tiltsil.config import load_vehicle
 from tiltsil.errors import TiltsilError
 
@@ -40,7 +40,7 @@ def test_bound_is_the_exact_margin_root(pil):
     e, g = pil.envelope.force_margin_n, pil.envelope.moment_margin_nm
     for p, dd in zip(phi, d):
         u = attitude_wrenches(pil, p, p, e + dd, g + dd)[r1_wrench_index(pil)]
-        from allocator.feasibility import max_thrust_over_wrenches, model_for
+        from tiltsil.allocator.feasibility import max_thrust_over_wrenches, model_for
 
         chi = max_thrust_over_wrenches(model_for(pil), u[None])[0] / pil.weight_n
         assert chi == pytest.approx(lim, abs=1e-9)

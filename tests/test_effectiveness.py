@@ -5,9 +5,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from allocator.model import build_model
+from tiltsil.allocator.model import build_model
 from tiltsil.config import load_vehicle
-from vehicle_model.rotor_geometry import effectiveness_matrix
+from tiltsil.vehicle_model.rotor_geometry import effectiveness_matrix
 
 ROOT = Path(__file__).resolve().parents[1]
 

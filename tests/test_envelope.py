@@ -11,9 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from allocator import envelope as env
-from allocator.feasibility import required_chi
-from tiltsil.cli import main
+from tiltsil.allocator import envelope as env
+from tiltsil.allocator.feasibility import required_chi
+from tiltsil.app.cli import main
 from tiltsil.config import load_vehicle
 
 
@@ -163,7 +163,7 @@ def test_bad_config_file(capsys, tmp_path):
 
 
 def test_atomic_write_survives_interrupt(tmp_path, monkeypatch):
-    from allocator import plots
+    from tiltsil.allocator import plots
 
     target = tmp_path / "x.csv"
     plots.write_csv(target, ["a"], [[1.0]])

@@ -19,9 +19,9 @@ import os
 import numpy as np
 import pytest
 
-from allocator.feasibility import check_attitude, min_max_thrust, model_for, required_chi
-from allocator.wrench_set import attitude_wrenches
-from vehicle_model.rotor_geometry import body_wrench, geometry_from_config, thrust_and_tilt
+from tiltsil.allocator.feasibility import check_attitude, min_max_thrust, model_for, required_chi
+from tiltsil.allocator.wrench_set import attitude_wrenches
+from tiltsil.vehicle_model.rotor_geometry import body_wrench, geometry_from_config, thrust_and_tilt
 
 REL_TOL = 1e-6
 
@@ -149,7 +149,7 @@ def _tilt_boundary_closed_form(cfg, family):
 
 
 def test_upward_only_tilt_boundary_closed_form(hw):
-    from allocator.envelope import diagonal_limit_deg
+    from tiltsil.allocator.envelope import diagonal_limit_deg
 
     x2 = _tilt_boundary_closed_form(hw, -1)  # eq. (59)'s family binds first
     x1 = _tilt_boundary_closed_form(hw, +1)

@@ -35,9 +35,9 @@ import pytest
 
 pytest.importorskip("mavsdk")
 
-from missions.mavsdk_link import MavsdkLink, fly_mission  # noqa: E402
-from missions.runner import fly  # noqa: E402
-from missions.schema import load_mission  # noqa: E402
+from tiltsil.missions.mavsdk_link import MavsdkLink, fly_mission  # noqa: E402
+from tiltsil.missions.runner import fly  # noqa: E402
+from tiltsil.missions.schema import load_mission  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from test_mavsdk_flight import SPEED, VEHICLE, Stack  # noqa: E402

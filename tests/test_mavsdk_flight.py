@@ -22,8 +22,8 @@ import pytest
 
 mavsdk = pytest.importorskip("mavsdk")
 
-from autopilot.controller import PoseSetpoint  # noqa: E402
-from missions.mavsdk_link import MavsdkLink  # noqa: E402
+from tiltsil.autopilot.controller import PoseSetpoint  # noqa: E402
+from tiltsil.missions.mavsdk_link import MavsdkLink  # noqa: E402
 from tiltsil.frames import euler_to_quat, quat_to_euler  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -72,7 +72,7 @@ class Stack:
         self.api_port = free_port()
         loss = self.OFFBOARD_LOSS_T_S if offboard_loss_s is None else offboard_loss_s
         env = dict(os.environ, PYTHONUNBUFFERED="1")
-        py = [sys.executable, "-m", "tiltsil.cli"]
+        py = [sys.executable, "-m", "tiltsil"]
         self.bridge = subprocess.Popen(
             py + ["bridge", "--config", str(VEHICLE), "--link", f"tcp://127.0.0.1:{self.sim_port}",
                   "--speed-factor", str(speed_factor), "--max-peers", "1", "--json",

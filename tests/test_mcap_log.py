@@ -15,8 +15,8 @@ from mcap.reader import make_reader
 from mcap.records import Footer, Header, Statistics
 from mcap.stream_reader import StreamReader
 
-from missions.recorder import McapRecorder
-from missions.replay import LogError, replay
+from tiltsil.missions.recorder import McapRecorder
+from tiltsil.missions.replay import LogError, replay
 
 ROOT = Path(__file__).resolve().parents[1]
 PIL = ROOT / "configs" / "paper_pil.toml"
@@ -41,8 +41,8 @@ seconds = {{hold}}
 
 @pytest.fixture(scope="module")
 def flown(tmp_path_factory):
-    from missions.runner import fly
-    from missions.schema import load_mission
+    from tiltsil.missions.runner import fly
+    from tiltsil.missions.schema import load_mission
 
     d = tmp_path_factory.mktemp("log")
     p = d / "logtest.toml"
@@ -133,7 +133,7 @@ def test_interrupted_flight_leaves_a_valid_log(tmp_path, sig):
     p = tmp_path / "long.toml"
     p.write_text(MISSION.replace("{hold}", "600.0").replace("duration_limit_s = 30", "duration_limit_s = 700"))
     out = tmp_path / "out"
-    proc = subprocess.Popen([sys.executable, "-m", "tiltsil.cli", "fly", str(p), "--out", str(out), "--json"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc = subprocess.Popen([sys.executable, "-m", "tiltsil", "fly", str(p), "--out", str(out), "--json"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     part = out / "logtest.mcap.part"
     t0 = time.monotonic()
     while not part.exists() and time.monotonic() - t0 < 120:

@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from allocator.feasibility import required_chi
-from allocator.min_thrust import min_thrust_curves
+from tiltsil.allocator.feasibility import required_chi
+from tiltsil.allocator.min_thrust import min_thrust_curves
 from tiltsil.config import load_vehicle
 
 

@@ -12,8 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from missions.executor import MissionExecutor
-from missions.schema import AttitudeRamp, Goto, Hold, Land, Takeoff, load_mission
+from tiltsil.missions.executor import MissionExecutor
+from tiltsil.missions.schema import AttitudeRamp, Goto, Hold, Land, Takeoff, load_mission
 from tiltsil.errors import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -104,7 +104,7 @@ def test_missing_mission_file(tmp_path):
 
 def test_cli_bad_mission_is_one_line_exit_2(tmp_path):
     p = _write(tmp_path, '[[steps]]\nkind = "jump"\n')
-    r = subprocess.run([sys.executable, "-m", "tiltsil.cli", "fly", str(p), "--json"], capture_output=True, text=True, cwd=ROOT)
+    r = subprocess.run([sys.executable, "-m", "tiltsil", "fly", str(p), "--json"], capture_output=True, text=True, cwd=ROOT)
     assert r.returncode == 2
     assert r.stderr.strip().count("\n") == 0 and "unknown step kind" in r.stderr and "Traceback" not in r.stderr
 
@@ -169,7 +169,7 @@ def test_goto_with_speed_moves_the_setpoint():
 
 # ------------------------------------------------------------------------------ flights
 def test_short_flight_and_determinism(tmp_path):
-    from missions.runner import fly
+    from tiltsil.missions.runner import fly
 
     p = _write(tmp_path, SHORT)
     a = fly(load_mission(p), tmp_path / "a", plots=False)
@@ -191,7 +191,7 @@ def test_cli_fly_json(tmp_path):
     p = _write(tmp_path, SHORT)
     out = tmp_path / "out"
     r = subprocess.run(
-        [sys.executable, "-m", "tiltsil.cli", "fly", str(p), "--out", str(out), "--json"], capture_output=True, text=True, cwd=ROOT, timeout=300
+        [sys.executable, "-m", "tiltsil", "fly", str(p), "--out", str(out), "--json"], capture_output=True, text=True, cwd=ROOT, timeout=300
     )
     assert r.returncode == 0, r.stderr
     s = json.loads(r.stdout)

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from missions.precheck import preflight_check
-from missions.schema import load_mission
+from tiltsil.missions.precheck import preflight_check
+from tiltsil.missions.schema import load_mission
 
 PAPER = Path(__file__).resolve().parents[1] / "missions" / "paper"
 
@@ -31,7 +31,7 @@ def test_preflight_hw_reports_wind_disturbance():
 
 
 def test_pil_beta61_flight_tracks_with_rotors_at_the_limit(tmp_path):
-    from missions.runner import fly
+    from tiltsil.missions.runner import fly
 
     res = fly(load_mission(PAPER / "pil_beta61.toml"), tmp_path, plots=False, record=False)
     s = res.summary

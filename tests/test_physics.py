@@ -9,10 +9,10 @@ import pytest
 
 from tiltsil.config import load_vehicle
 from tiltsil.frames import euler_to_quat, quat_to_dcm
-from vehicle_model import dynamics as dyn
-from vehicle_model.rotor_geometry import body_wrench, geometry_from_config, rotor_wrenches, thrust_directions
-from vehicle_model.simulator import Simulator
-from vehicle_model.state import OMEGA, QUAT, VEL, make_state_vector
+from tiltsil.vehicle_model import dynamics as dyn
+from tiltsil.vehicle_model.rotor_geometry import body_wrench, geometry_from_config, rotor_wrenches, thrust_directions
+from tiltsil.vehicle_model.simulator import Simulator
+from tiltsil.vehicle_model.state import OMEGA, QUAT, VEL, make_state_vector
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
@@ -363,7 +363,7 @@ def test_state_is_a_copy(cfg):
 
 
 def test_same_seed_same_trajectory(cfg):
-    from vehicle_model.wind import TurbulentWind
+    from tiltsil.vehicle_model.wind import TurbulentWind
 
     def run(seed):
         rng = np.random.default_rng(seed)

@@ -10,7 +10,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def test_reproduce_one_config_one_flight(tmp_path):
     r = subprocess.run(
-        [sys.executable, "-m", "tiltsil.cli", "reproduce", "--out", str(tmp_path), "--configs", "paper_pil",
+        [sys.executable, "-m", "tiltsil", "reproduce", "--out", str(tmp_path), "--configs", "paper_pil",
          "--missions", "pil_beta61", "--json"],
         capture_output=True, text=True, cwd=ROOT, timeout=600,
     )
@@ -25,7 +25,7 @@ def test_reproduce_one_config_one_flight(tmp_path):
 
 def test_reproduce_rejects_unknown_mission(tmp_path):
     r = subprocess.run(
-        [sys.executable, "-m", "tiltsil.cli", "reproduce", "--out", str(tmp_path), "--missions", "nope"],
+        [sys.executable, "-m", "tiltsil", "reproduce", "--out", str(tmp_path), "--missions", "nope"],
         capture_output=True, text=True, cwd=ROOT,
     )
     assert r.returncode == 2 and "nope" in r.stderr and "Traceback" not in r.stderr

@@ -5,11 +5,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from allocator.feasibility_cvx import min_max_thrust_cvx
-from allocator.runtime import Allocator
+from tiltsil.allocator.feasibility_cvx import min_max_thrust_cvx
+from tiltsil.allocator.runtime import Allocator
 from tiltsil.config import load_vehicle
 from tiltsil.frames import weight_in_body
-from vehicle_model.rotor_geometry import body_wrench
+from tiltsil.vehicle_model.rotor_geometry import body_wrench
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -103,8 +103,8 @@ def test_bad_wrench_is_refused():
 def test_early_exit_decision_equals_the_full_solve(name):
     """minmax.solve_le (the saturation search's feasibility test) answers exactly as comparing
     solve_one's T* with F_max, also for limits at T* itself and a hair either side."""
-    from allocator.feasibility import model_for
-    from allocator.minmax import _pq, solve_le, solve_one
+    from tiltsil.allocator.feasibility import model_for
+    from tiltsil.allocator.minmax import _pq, solve_le, solve_one
 
     cfg = load_vehicle(ROOT / "configs" / f"{name}.toml")
     m = model_for(cfg)

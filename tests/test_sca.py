@@ -8,9 +8,9 @@ import math
 import numpy as np
 import pytest
 
-from allocator.envelope import diagonal_limit_deg
-from allocator.sca import run_one, run_sca, wrench_and_slope
-from allocator.wrench_set import attitude_wrenches
+from tiltsil.allocator.envelope import diagonal_limit_deg
+from tiltsil.allocator.sca import run_one, run_sca, wrench_and_slope
+from tiltsil.allocator.wrench_set import attitude_wrenches
 from tiltsil.config import load_vehicle
 
 

@@ -9,7 +9,7 @@ import pytest
 
 from tiltsil.config import load_vehicle
 from tiltsil.frames import euler_to_quat
-from vehicle_model.geodesy import (
+from tiltsil.vehicle_model.geodesy import (
     Home,
     decimal_year,
     geodetic_to_ned,
@@ -18,9 +18,9 @@ from vehicle_model.geodesy import (
     ned_to_geodetic,
     ned_to_geodetic_pymap3d,
 )
-from vehicle_model.sensors import DEFAULT_UTC_EPOCH_US, SensorSuite, isa_altitude_m, isa_pressure_pa
-from vehicle_model.simulator import Simulator
-from vehicle_model.state import VehicleState
+from tiltsil.vehicle_model.sensors import DEFAULT_UTC_EPOCH_US, SensorSuite, isa_altitude_m, isa_pressure_pa
+from tiltsil.vehicle_model.simulator import Simulator
+from tiltsil.vehicle_model.state import VehicleState
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 

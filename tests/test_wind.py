@@ -9,9 +9,9 @@ import pytest
 
 from tiltsil.config import load_vehicle
 from tiltsil.frames import euler_to_quat
-from vehicle_model.simulator import Simulator
-from vehicle_model.state import VEL
-from vehicle_model.wind import ConstantWind, GustWind, TurbulentWind, as_wind
+from tiltsil.vehicle_model.simulator import Simulator
+from tiltsil.vehicle_model.state import VEL
+from tiltsil.vehicle_model.wind import ConstantWind, GustWind, TurbulentWind, as_wind
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 

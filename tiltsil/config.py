@@ -291,5 +291,12 @@ def read_toml(path: str | Path, what: str) -> dict:
 
 
 def load_vehicle(path: str | Path) -> VehicleConfig:
-    """Read and validate a vehicle TOML file (see ``configs/*.toml``)."""
-    return vehicle_from_dict(read_toml(path, "vehicle config"), source=str(Path(path)))
+    """Read and validate a vehicle TOML file (see docs/configuration.md).
+
+    ``path`` is a file, or a shipped config named as in the repository (``configs/paper_pil.toml``)
+    or bare (``paper_pil``); an existing file wins (:func:`tiltsil.resources.resolve`).
+    """
+    from tiltsil.resources import resolve
+
+    p = resolve(path, "vehicle config")
+    return vehicle_from_dict(read_toml(p, "vehicle config"), source=str(Path(path)))

@@ -12,10 +12,10 @@ import argparse
 import importlib
 import sys
 
-from .errors import TiltsilError
+from tiltsil.errors import TiltsilError
 
 # Packages whose ``cli`` module registers subcommands, in help order.
-_COMMAND_MODULES = ("tiltsil.reproduce", "allocator.cli", "missions.cli", "bridge.cli", "autopilot.cli")
+_COMMAND_MODULES = ("tiltsil.app.reproduce", "tiltsil.allocator.cli", "tiltsil.missions.cli", "tiltsil.bridge.cli", "tiltsil.autopilot.cli")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -14,10 +14,9 @@ import sys
 import time
 from pathlib import Path
 
-from .atomic_io import atomic_write_text
-from .errors import TiltsilError
+from tiltsil.atomic_io import atomic_write_text
+from tiltsil.errors import TiltsilError
 
-ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ("paper_pil", "paper_min_thrust", "inhouse_hw")
 MISSIONS = ("pil_beta61", "pil_beta63", "min_thrust_beta90", "hw_exp1_pos40", "hw_exp2_neg40")
 
@@ -38,23 +37,23 @@ def _say(quiet: bool, text: str) -> None:
 
 def run(out: Path, configs=CONFIGS, missions=MISSIONS, *, quiet: bool = False) -> dict:
     """Run the envelope reports and flights; return the combined summary (also written)."""
-    from allocator.report import build_report
-    from missions.runner import fly
-    from missions.schema import load_mission
+    from tiltsil.allocator.report import build_report
+    from tiltsil.missions.runner import fly
+    from tiltsil.missions.schema import load_mission
 
-    from .config import load_vehicle
+    from tiltsil.config import load_vehicle
 
     out.mkdir(parents=True, exist_ok=True)
     result: dict = {"envelope": {}, "flights": {}}
     t0 = time.perf_counter()
     for i, name in enumerate(configs, 1):
         _say(quiet, f"[{i}/{len(configs)}] envelope report: {name}")
-        cfg = load_vehicle(ROOT / "configs" / f"{name}.toml")
+        cfg = load_vehicle(name)
         summary, _files = build_report(cfg, out / "envelope" / name)
         result["envelope"][name] = summary
     for i, name in enumerate(missions, 1):
         _say(quiet, f"[{i}/{len(missions)}] flight: {name}")
-        mission = load_mission(ROOT / "missions" / "paper" / f"{name}.toml")
+        mission = load_mission(name)
         res = fly(mission, out / "flights" / name)
         s = res.summary.to_dict()
         s["preflight_feasible"] = res.preflight.to_dict().get("feasible")
@@ -97,12 +96,13 @@ def _index(r: dict) -> str:
 def _cmd(args) -> int:
     configs = tuple(args.configs.split(",")) if args.configs else CONFIGS
     missions = () if args.no_flights else (tuple(args.missions.split(",")) if args.missions else MISSIONS)
-    for c in configs:
-        if not (ROOT / "configs" / f"{c}.toml").exists():
-            raise TiltsilError(f"--configs: no configs/{c}.toml")
-    for m in missions:
-        if not (ROOT / "missions" / "paper" / f"{m}.toml").exists():
-            raise TiltsilError(f"--missions: no missions/paper/{m}.toml")
+    from tiltsil.resources import shipped_names
+
+    for flag, kind, names in (("--configs", "vehicle config", configs), ("--missions", "mission", missions)):
+        known = shipped_names(kind)
+        for n in names:
+            if n not in known:
+                raise TiltsilError(f"{flag}: {n!r} is not a shipped {kind} (shipped: {', '.join(known)})")
     out = Path(args.out)
     r = run(out, configs, missions, quiet=args.json)
     if args.json:

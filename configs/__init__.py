@@ -1,0 +1,1 @@
+"""Shipped vehicle configs (package data, ``tiltsil.configs``); see docs/configuration.md."""
