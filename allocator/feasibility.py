@@ -21,7 +21,7 @@ import numpy as np
 
 from tiltsil.config import VehicleConfig
 
-from .minmax import solve_batch, solve_max_batch
+from .minmax import solve_batch, solve_max_batch, solve_max_batch_serial
 from .model import AllocationModel, build_model
 from .wrench_set import attitude_wrenches, wrench_labels
 
@@ -106,11 +106,14 @@ def required_chi(
     gamma=None,
     vertices: str = "paper",
     method: str = "fast",
+    serial: bool = False,
 ) -> np.ndarray:
-    """chi for every attitude (any broadcastable shapes, radians)."""
+    """chi for every attitude (any broadcastable shapes, radians). ``serial``: solve on the
+    calling thread only (:func:`allocator.minmax.solve_max_batch_serial`, which releases the
+    GIL: for a worker thread beside a flight); the same values."""
     u = attitude_wrenches(cfg, phi, theta, eps, gamma, vertices)
     if method == "fast":
-        return max_thrust_over_wrenches(model_for(cfg), u) / cfg.weight_n
+        return max_thrust_over_wrenches(model_for(cfg), u, serial=serial) / cfg.weight_n
     if method == "cvxpy":
         from .feasibility_cvx import min_max_thrust_cvx
 
@@ -118,7 +121,7 @@ def required_chi(
     raise ValueError(f"method must be one of {METHODS}, not {method!r}")
 
 
-def max_thrust_over_wrenches(model: AllocationModel, wrenches: np.ndarray, coarse_iters: int = 10) -> np.ndarray:
+def max_thrust_over_wrenches(model: AllocationModel, wrenches: np.ndarray, coarse_iters: int = 10, serial: bool = False) -> np.ndarray:
     """max_k T*(u_k) [N] over the second-to-last axis of ``wrenches`` (..., K, 6), exact.
 
     Uses :func:`allocator.minmax.solve_max_batch`, which prunes wrenches that provably cannot be
@@ -128,7 +131,8 @@ def max_thrust_over_wrenches(model: AllocationModel, wrenches: np.ndarray, coars
     f0 = u.reshape(-1, k, 6) @ model.M_pinv.T
     P = np.ascontiguousarray(f0[..., 0::2])
     Q = np.ascontiguousarray(f0[..., 1::2])
-    t, _, _, _, _ = solve_max_batch(P, Q, model.coeff_A, model.coeff_B, model.coeff_C, model.tilt_cone, coarse_iters)
+    solve = solve_max_batch_serial if serial else solve_max_batch
+    t, _, _, _, _ = solve(P, Q, model.coeff_A, model.coeff_B, model.coeff_C, model.tilt_cone, coarse_iters)
     return t.reshape(shape)
 
 

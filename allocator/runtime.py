@@ -90,6 +90,14 @@ class Allocator:
         self._kf = cfg.kf
         self._fmax = m.max_thrust_n
 
+    @property
+    def kernel_args(self) -> tuple:
+        """The arguments of the compiled :func:`allocator.minmax.allocate_into` after
+        ``(out, wrench, keep, has_keep)``: ``(M_pinv, n_a, n_b, A, B, C, cone, F_max, M,
+        weights, lipschitz, k_f)``, for compiled loops that allocate in-kernel (the controller's
+        fused step)."""
+        return (*self._args, self._kf)
+
     def allocate(self, wrench_frd: np.ndarray, keep: np.ndarray | None = None) -> Allocation:
         """Allocate body wrench [F_B (N); M_B (N m)] (6,), FRD. ``keep``: the part of the wrench
         to preserve when saturated (default: the moment)."""

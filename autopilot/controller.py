@@ -106,8 +106,7 @@ from typing import Any, Protocol
 import numpy as np
 from numba import njit
 
-from tiltsil.allocator.minmax import OUT_ACHIEVED as _OA_ACH
-from tiltsil.allocator.minmax import allocate_into
+from tiltsil.allocator.minmax import OUT_ACHIEVED, OUT_F, OUT_RATIO, OUT_SPEED, OUT_THRUST, OUT_TILT, allocate_into
 from tiltsil.config import VehicleConfig
 from tiltsil.frames import quat_angle, quat_error_vector, quat_to_dcm
 
@@ -163,26 +162,42 @@ class _AllocatorLike(Protocol):
 # Compiled kernels (pure functions of arrays; the object below keeps the state)
 # ---------------------------------------------------------------------------------------------
 
-# state vector layout
-_S_RATE_I = slice(0, 3)  # rate integrator (N m)
-_S_VEL_I = slice(3, 6)  # velocity integrator (m/s^2)
-_S_ZM = slice(6, 9)  # rotation observer z (N m)
-_S_ZF = slice(9, 12)  # translation observer z (N)
-_S_DOMEGA = slice(12, 15)  # filtered dOmega/dt
-_S_DV = slice(15, 18)  # filtered dv/dt
-_S_OMEGA_PREV = slice(18, 21)
-_S_V_PREV = slice(21, 24)
-_S_DM = slice(24, 27)  # d_m_hat (N m, body)
-_S_DF = slice(27, 30)  # d_f_hat (N, world)
-# 30:33 previous rate_sp, 33:36 filtered d(rate_sp)/dt, 36:39 previous v_sp, 39:42 d(v_sp)/dt
-_N_STATE = 42
+# state vector s (N_STATE,): offsets of its 3-vectors
+S_RATE_I = 0  # rate integrator [N m]
+S_VEL_I = 3  # velocity integrator [m/s^2]
+S_ZM = 6  # rotation observer z [N m]
+S_ZF = 9  # translation observer z [N]
+S_DOMEGA = 12  # filtered dOmega/dt [rad/s^2] (derivative="measured")
+S_DV = 15  # filtered dv/dt [m/s^2] (derivative="measured")
+S_OMEGA_PREV = 18  # previous Omega [rad/s]
+S_V_PREV = 21  # previous v [m/s]
+S_DM = 24  # d_m_hat [N m, body]
+S_DF = 27  # d_f_hat [N, world]
+S_RATE_SP_PREV = 30  # previous rate setpoint [rad/s]
+S_DRATE_SP = 33  # filtered d(rate_sp)/dt [rad/s^2]
+S_VSP_PREV = 36  # previous velocity setpoint [m/s]
+S_DVSP = 39  # filtered d(v_sp)/dt [m/s^2]
+N_STATE = 42
 
-# parameter vector layout
-# 0:3 rate_kp, 3:6 rate_ki, 6:9 rate_kd, 9:12 att_kp, 12:15 vel_kp, 15:18 vel_ki, 18:21 vel_kd,
-# 21:24 pos_kp, 24:27 J, 27 mass, 28 g, 29 tau, 30 vmax, 31 ratemax, 32 lpf_hz, 33 i_rate_lim,
-# 34 i_vel_lim, 35 derivative mode (0 model, 1 measured), 36 envelope box (0 off, 1 on),
-# 37 eps (N), 38 gamma (N m)
-_N_PARAM = 39
+# parameter vector p (N_PARAM,): 3-vector blocks (P_*), then scalars (K_*)
+P_RATE_KP, P_RATE_KI, P_RATE_KD = 0, 3, 6  # rate PID [N m per rad/s, per rad, per rad/s^2]
+P_ATT_KP = 9  # attitude P [1/s]
+P_VEL_KP, P_VEL_KI, P_VEL_KD = 12, 15, 18  # velocity PID [1/s, 1/s^2, -]
+P_POS_KP = 21  # position P [1/s]
+P_J = 24  # principal inertias [kg m^2]
+K_MASS = 27  # [kg]
+K_G = 28  # [m/s^2]
+K_TAU = 29  # observer time constant tau_d [s]
+K_VMAX = 30  # velocity setpoint limit [m/s]
+K_RATEMAX = 31  # body-rate setpoint limit [rad/s]
+K_LPF_HZ = 32  # derivative low-pass cutoff [Hz]
+K_I_RATE_LIM = 33  # rate integrator clamp [N m]
+K_I_VEL_LIM = 34  # velocity integrator clamp [m/s^2]
+K_MEASURED = 35  # derivative mode: 0 "model", 1 "measured"
+K_BOX = 36  # envelope box: 0 off, 1 on
+K_EPS = 37  # eq. (14) force margin eps [N]
+K_GAMMA = 38  # eq. (14) moment margin gamma [N m]
+N_PARAM = 39
 
 
 @njit(cache=True)
@@ -191,57 +206,58 @@ def _control_law(p, s, dt, pos, vel, q, omega, pos_sp, q_sp, vel_ff, omega_ff, f
     clip(4)): ``clip[0]`` 1 if a force component was clipped by the envelope box, ``clip[1:4]``
     1 per clipped moment axis; ``a_cmd`` is the (clipped) commanded acceleration. Updates the
     derivative filters in ``s`` (integrators/observers: :func:`_post_update`)."""
-    J = p[24:27]
-    m = p[27]
-    g = p[28]
-    measured = p[35] > 0.5
+    J = p[P_J : P_J + 3]
+    m = p[K_MASS]
+    g = p[K_G]
+    measured = p[K_MEASURED] > 0.5
     # ---- attitude outer loop ----
     e_att = quat_error_vector(q, q_sp)
     rate_sp = np.empty(3)
-    rmax = p[31]
+    rmax = p[K_RATEMAX]
     for i in range(3):
-        r = p[9 + i] * e_att[i] + omega_ff[i]
+        r = p[P_ATT_KP + i] * e_att[i] + omega_ff[i]
         rate_sp[i] = min(rmax, max(-rmax, r))
     # ---- position outer loop ----
     vel_sp = np.empty(3)
     for i in range(3):
-        vel_sp[i] = p[21 + i] * (pos_sp[i] - pos[i]) + vel_ff[i]
+        vel_sp[i] = p[P_POS_KP + i] * (pos_sp[i] - pos[i]) + vel_ff[i]
     vn = math.sqrt(vel_sp[0] ** 2 + vel_sp[1] ** 2 + vel_sp[2] ** 2)
-    if vn > p[30]:
-        vel_sp *= p[30] / vn
+    if vn > p[K_VMAX]:
+        vel_sp *= p[K_VMAX] / vn
     if first:
         for i in range(3):
-            s[18 + i] = omega[i]
-            s[21 + i] = vel[i]
-            s[30 + i] = rate_sp[i]
-            s[36 + i] = vel_sp[i]
+            s[S_OMEGA_PREV + i] = omega[i]
+            s[S_V_PREV + i] = vel[i]
+            s[S_RATE_SP_PREV + i] = rate_sp[i]
+            s[S_VSP_PREV + i] = vel_sp[i]
     # ---- derivatives (first-order low-pass of finite differences) ----
-    a_lpf = dt / (dt + 1.0 / (2.0 * math.pi * p[32]))
+    a_lpf = dt / (dt + 1.0 / (2.0 * math.pi * p[K_LPF_HZ]))
     for i in range(3):
-        s[12 + i] += a_lpf * ((omega[i] - s[18 + i]) / dt - s[12 + i])
-        s[15 + i] += a_lpf * ((vel[i] - s[21 + i]) / dt - s[15 + i])
-        s[33 + i] += a_lpf * ((rate_sp[i] - s[30 + i]) / dt - s[33 + i])
-        s[39 + i] += a_lpf * ((vel_sp[i] - s[36 + i]) / dt - s[39 + i])
-        s[18 + i] = omega[i]
-        s[21 + i] = vel[i]
-        s[30 + i] = rate_sp[i]
-        s[36 + i] = vel_sp[i]
+        s[S_DOMEGA + i] += a_lpf * ((omega[i] - s[S_OMEGA_PREV + i]) / dt - s[S_DOMEGA + i])
+        s[S_DV + i] += a_lpf * ((vel[i] - s[S_V_PREV + i]) / dt - s[S_DV + i])
+        s[S_DRATE_SP + i] += a_lpf * ((rate_sp[i] - s[S_RATE_SP_PREV + i]) / dt - s[S_DRATE_SP + i])
+        s[S_DVSP + i] += a_lpf * ((vel_sp[i] - s[S_VSP_PREV + i]) / dt - s[S_DVSP + i])
+        s[S_OMEGA_PREV + i] = omega[i]
+        s[S_V_PREV + i] = vel[i]
+        s[S_RATE_SP_PREV + i] = rate_sp[i]
+        s[S_VSP_PREV + i] = vel_sp[i]
     # ---- rate inner loop: PID on e = Omega_sp - Omega ----
     Jw = np.array([J[0] * omega[0], J[1] * omega[1], J[2] * omega[2]])
     gyro = np.array([Jw[1] * omega[2] - Jw[2] * omega[1], Jw[2] * omega[0] - Jw[0] * omega[2], Jw[0] * omega[1] - Jw[1] * omega[0]])
     moment = np.empty(3)
     for i in range(3):
         e = rate_sp[i] - omega[i]
-        kd = p[6 + i]
+        kd = p[P_RATE_KD + i]
+        kp = p[P_RATE_KP + i]
         if measured:  # de/dt from the differentiated (filtered) measurement
-            m_pid = p[i] * e + s[i] + kd * (s[33 + i] - s[12 + i])
+            m_pid = kp * e + s[S_RATE_I + i] + kd * (s[S_DRATE_SP + i] - s[S_DOMEGA + i])
         else:  # de/dt = dOmega_sp/dt - m_pid / J  (model), solved for m_pid
-            m_pid = (p[i] * e + s[i] + kd * s[33 + i]) * J[i] / (J[i] + kd)
-        moment[i] = m_pid - gyro[i] - s[24 + i]
-    box = p[36] > 0.5
+            m_pid = (kp * e + s[S_RATE_I + i] + kd * s[S_DRATE_SP + i]) * J[i] / (J[i] + kd)
+        moment[i] = m_pid - gyro[i] - s[S_DM + i]
+    box = p[K_BOX] > 0.5
     clip = np.zeros(4)
     if box:  # eq. (14): |M_Bj| <= gamma
-        gam = p[38]
+        gam = p[K_GAMMA]
         for i in range(3):
             if moment[i] > gam:
                 moment[i] = gam
@@ -253,15 +269,16 @@ def _control_law(p, s, dt, pos, vel, q, omega, pos_sp, q_sp, vel_ff, omega_ff, f
     a_cmd = np.empty(3)
     for i in range(3):
         e = vel_sp[i] - vel[i]
-        kd = p[18 + i]
+        kd = p[P_VEL_KD + i]
+        kp = p[P_VEL_KP + i]
         if measured:
-            a_pid = p[12 + i] * e + s[3 + i] + kd * (s[39 + i] - s[15 + i])
+            a_pid = kp * e + s[S_VEL_I + i] + kd * (s[S_DVSP + i] - s[S_DV + i])
         else:  # de_v/dt = dv_sp/dt - a_pid
-            a_pid = (p[12 + i] * e + s[3 + i] + kd * s[39 + i]) / (1.0 + kd)
-        a_cmd[i] = a_pid - s[27 + i] / m
+            a_pid = (kp * e + s[S_VEL_I + i] + kd * s[S_DVSP + i]) / (1.0 + kd)
+        a_cmd[i] = a_pid - s[S_DF + i] / m
     R = quat_to_dcm(q)
     if box:  # eq. (14): |F_Bj + W_Bj| <= eps, i.e. the manoeuvring part m R^T a_cmd clipped
-        eps = p[37]
+        eps = p[K_EPS]
         dfb = R.T @ (m * a_cmd)
         clipped = False
         for i in range(3):
@@ -290,18 +307,18 @@ def _control_law(p, s, dt, pos, vel, q, omega, pos_sp, q_sp, vel_ff, omega_ff, f
 def _post_update(p, s, dt, vel, q, omega, rate_sp, vel_sp, achieved, saturated, hold, clip):
     """Integrators and observers, driven by the achieved wrench (see module docstring);
     ``clip`` from :func:`_control_law` conditions the integrators like saturation does."""
-    J = p[24:27]
-    m = p[27]
-    g = p[28]
-    tau = p[29]
+    J = p[P_J : P_J + 3]
+    m = p[K_MASS]
+    g = p[K_G]
+    tau = p[K_TAU]
     if hold:
         for i in range(3):
-            s[i] = 0.0
-            s[3 + i] = 0.0
-            s[24 + i] = 0.0
-            s[27 + i] = 0.0
-            s[6 + i] = -J[i] * omega[i] / tau
-            s[9 + i] = -m * vel[i] / tau
+            s[S_RATE_I + i] = 0.0
+            s[S_VEL_I + i] = 0.0
+            s[S_DM + i] = 0.0
+            s[S_DF + i] = 0.0
+            s[S_ZM + i] = -J[i] * omega[i] / tau
+            s[S_ZF + i] = -m * vel[i] / tau
         return
     Jw = np.array([J[0] * omega[0], J[1] * omega[1], J[2] * omega[2]])
     gyro = np.array([Jw[1] * omega[2] - Jw[2] * omega[1], Jw[2] * omega[0] - Jw[0] * omega[2], Jw[0] * omega[1] - Jw[1] * omega[0]])
@@ -309,24 +326,26 @@ def _post_update(p, s, dt, vel, q, omega, rate_sp, vel_sp, achieved, saturated, 
     f_world = R @ achieved[0:3]
     for i in range(3):
         # rotation observer: dz = -(M + gyro + d_hat)/tau ; d_hat = z + J omega / tau
-        s[6 + i] += -dt * (achieved[3 + i] + gyro[i] + s[24 + i]) / tau
-        s[24 + i] = s[6 + i] + J[i] * omega[i] / tau
+        s[S_ZM + i] += -dt * (achieved[3 + i] + gyro[i] + s[S_DM + i]) / tau
+        s[S_DM + i] = s[S_ZM + i] + J[i] * omega[i] / tau
         # translation observer (world frame): m dv/dt = F_world + m g e_z + d
         gz = m * g if i == 2 else 0.0
-        s[9 + i] += -dt * (f_world[i] + gz + s[27 + i]) / tau
-        s[27 + i] = s[9 + i] + m * vel[i] / tau
+        s[S_ZF + i] += -dt * (f_world[i] + gz + s[S_DF + i]) / tau
+        s[S_DF + i] = s[S_ZF + i] + m * vel[i] / tau
         if not saturated:
             if clip[1 + i] < 0.5:
-                li = p[33]
-                s[i] = min(li, max(-li, s[i] + p[3 + i] * (rate_sp[i] - omega[i]) * dt))
+                li = p[K_I_RATE_LIM]
+                s[S_RATE_I + i] = min(li, max(-li, s[S_RATE_I + i] + p[P_RATE_KI + i] * (rate_sp[i] - omega[i]) * dt))
             if clip[0] < 0.5:
-                lv = p[34]
-                s[3 + i] = min(lv, max(-lv, s[3 + i] + p[15 + i] * (vel_sp[i] - vel[i]) * dt))
+                lv = p[K_I_VEL_LIM]
+                s[S_VEL_I + i] = min(lv, max(-lv, s[S_VEL_I + i] + p[P_VEL_KI + i] * (vel_sp[i] - vel[i]) * dt))
 
 
-# output vector of _control_step: the allocator's block (allocator.minmax.OUT_*) first, then
-_O_WRENCH, _O_RATE_SP, _O_VEL_SP, _O_ACMD, _O_DF, _O_DM = 30, 36, 39, 42, 45, 48
-_N_OUT = 51
+# output vector of _control_step: the allocator's block (allocator.minmax.OUT_*, OUT_N = 30)
+# first, then these 3-/6-vectors
+O_WRENCH, O_RATE_SP, O_VEL_SP, O_ACMD, O_DF, O_DM = 30, 36, 39, 42, 45, 48
+N_OUT = 51
+
 
 
 @njit(cache=True)
@@ -335,28 +354,28 @@ def _control_step(out, p, s, dt, pos, vel, q, omega, pos_sp, q_sp, vel_ff, omega
     """One whole control step with the default allocator, in one compiled call: exactly
     :func:`_control_law`, the ``keep`` wrench, :func:`allocator.minmax.allocate_into` and
     :func:`_post_update` as :meth:`FullPoseController.update` calls them one by one.
-    Writes ``out`` (see the ``_O_*`` offsets); returns (mode, demand, scale, attitude angle);
+    Writes ``out`` (see the ``O_*`` offsets); returns (mode, demand, scale, attitude angle);
     mode -1: the wrench was not finite (integrators and observers not updated)."""
     wrench, rate_sp, vel_sp, a_cmd, _, clip = _control_law(p, s, dt, pos, vel, q, omega, pos_sp, q_sp, vel_ff, omega_ff, first)
     R = quat_to_dcm(q)
     keep = np.empty(6)
-    c = -p[27] * p[28]
+    c = -p[K_MASS] * p[K_G]
     for i in range(3):
         keep[i] = c * R[2, i]
         keep[3 + i] = wrench[3 + i]
     mode, demand, scale = allocate_into(out, wrench, keep, True, m_pinv, n_a, n_b, A, B, C, cone, fmax, m, weights, lipschitz, kf)
     for i in range(6):
-        out[_O_WRENCH + i] = wrench[i]
+        out[O_WRENCH + i] = wrench[i]
     for i in range(3):
-        out[_O_RATE_SP + i] = rate_sp[i]
-        out[_O_VEL_SP + i] = vel_sp[i]
-        out[_O_ACMD + i] = a_cmd[i]
+        out[O_RATE_SP + i] = rate_sp[i]
+        out[O_VEL_SP + i] = vel_sp[i]
+        out[O_ACMD + i] = a_cmd[i]
     if mode < 0:
         return mode, demand, scale, 0.0
-    _post_update(p, s, dt, vel, q, omega, rate_sp, vel_sp, out[_OA_ACH:_OA_ACH + 6], mode >= 2, hold, clip)
+    _post_update(p, s, dt, vel, q, omega, rate_sp, vel_sp, out[OUT_ACHIEVED : OUT_ACHIEVED + 6], mode >= 2, hold, clip)
     for i in range(3):
-        out[_O_DF + i] = s[27 + i]
-        out[_O_DM + i] = s[24 + i]
+        out[O_DF + i] = s[S_DF + i]
+        out[O_DM + i] = s[S_DM + i]
     return mode, demand, scale, quat_angle(q, q_sp)
 
 
@@ -388,38 +407,61 @@ class FullPoseController:
             self._keep_ok = False
         c = cfg.controller
         lim = self.limits
-        p = np.zeros(_N_PARAM)
-        p[0:3], p[3:6], p[6:9] = c.rate_kp, c.rate_ki, c.rate_kd
-        p[9:12] = c.attitude_kp
-        p[12:15], p[15:18], p[18:21] = c.velocity_kp, c.velocity_ki, c.velocity_kd
-        p[21:24] = c.position_kp
-        p[24:27] = cfg.airframe.inertia_kg_m2
-        p[27] = cfg.airframe.mass_kg
-        p[28] = cfg.environment.gravity_m_s2
-        p[29] = c.observer_tau_s
-        p[30] = lim.velocity_limit_m_s if lim.velocity_limit_m_s is not None else cfg.airframe.max_speed_m_s
-        p[31] = lim.body_rate_limit_rad_s if lim.body_rate_limit_rad_s is not None else cfg.airframe.max_body_rate_rad_s
-        p[32] = lim.derivative_cutoff_hz
-        p[33] = lim.rate_integrator_limit_nm
-        p[34] = lim.velocity_integrator_limit_m_s2
+        p = np.zeros(N_PARAM)
+        for off, v in ((P_RATE_KP, c.rate_kp), (P_RATE_KI, c.rate_ki), (P_RATE_KD, c.rate_kd), (P_ATT_KP, c.attitude_kp),
+                       (P_VEL_KP, c.velocity_kp), (P_VEL_KI, c.velocity_ki), (P_VEL_KD, c.velocity_kd), (P_POS_KP, c.position_kp),
+                       (P_J, cfg.airframe.inertia_kg_m2)):
+            p[off : off + 3] = v
+        p[K_MASS] = cfg.airframe.mass_kg
+        p[K_G] = cfg.environment.gravity_m_s2
+        p[K_TAU] = c.observer_tau_s
+        p[K_VMAX] = lim.velocity_limit_m_s if lim.velocity_limit_m_s is not None else cfg.airframe.max_speed_m_s
+        p[K_RATEMAX] = lim.body_rate_limit_rad_s if lim.body_rate_limit_rad_s is not None else cfg.airframe.max_body_rate_rad_s
+        p[K_LPF_HZ] = lim.derivative_cutoff_hz
+        p[K_I_RATE_LIM] = lim.rate_integrator_limit_nm
+        p[K_I_VEL_LIM] = lim.velocity_integrator_limit_m_s2
         if lim.derivative not in ("model", "measured"):
             raise ValueError(f"derivative = {lim.derivative!r}: expected 'model' or 'measured'")
-        p[35] = 1.0 if lim.derivative == "measured" else 0.0
-        p[36] = 1.0 if lim.envelope_box else 0.0
-        p[37] = cfg.envelope.force_margin_n
-        p[38] = cfg.envelope.moment_margin_nm
+        p[K_MEASURED] = 1.0 if lim.derivative == "measured" else 0.0
+        p[K_BOX] = 1.0 if lim.envelope_box else 0.0
+        p[K_EPS] = cfg.envelope.force_margin_n
+        p[K_GAMMA] = cfg.envelope.moment_margin_nm
         self._p = p
         self._default_dt = 1.0 / c.rate_hz
         self.reset()
 
     def reset(self) -> None:
-        self._s = np.zeros(_N_STATE)
+        self._s = np.zeros(N_STATE)
         self._last_us: int | None = None
         self._initialised = False
 
     @property
     def params(self) -> np.ndarray:
         return self._p.copy()
+
+    @property
+    def compiled(self) -> bool:
+        """True when the allocator runs inside the compiled step (:func:`_control_step`): the
+        default ``allocator.runtime.Allocator``. Then :meth:`loop_handle` may be used."""
+        return self._fused
+
+    def loop_handle(self) -> tuple:
+        """``(p, s, allocator_args)`` for a compiled loop that calls :func:`_control_step` itself
+        (``missions.fast_loop``): the parameter vector, the live state vector (mutated in place)
+        and the allocator's compiled arguments. The loop reports the last tick's time back with
+        :meth:`set_last_time` (the controller's only other state)."""
+        if not self._fused:
+            raise RuntimeError("loop_handle needs the default compiled allocator")
+        return self._p, self._s, self.allocator.kernel_args
+
+    @property
+    def last_time_us(self) -> int | None:
+        return self._last_us
+
+    def set_last_time(self, time_us: int) -> None:
+        """Record ``time_us`` as the last control step (after a compiled loop ran ticks)."""
+        self._last_us = int(time_us)
+        self._initialised = True
 
     def update(self, time_us: int, estimate: Any, setpoint: PoseSetpoint) -> ControlOutput:
         """One control step. ``estimate`` has ``position_ned``, ``velocity_ned``, ``quat``,
@@ -448,7 +490,7 @@ class FullPoseController:
         )
         if self._keep_ok:  # saturation priority: keep gravity compensation and the moment
             keep = np.empty(6)
-            keep[0:3] = -self._p[27] * self._p[28] * quat_to_dcm(q)[2, :]
+            keep[0:3] = -self._p[K_MASS] * self._p[K_G] * quat_to_dcm(q)[2, :]
             keep[3:6] = wrench[3:6]
             alloc = self.allocator.allocate(wrench, keep=keep)
         else:
@@ -465,8 +507,8 @@ class FullPoseController:
             rate_setpoint_frd=rate_sp,
             velocity_setpoint_ned=vel_sp,
             accel_command_ned=a_cmd,
-            force_disturbance_ned=s[27:30].copy(),
-            moment_disturbance_frd=s[24:27].copy(),
+            force_disturbance_ned=s[S_DF : S_DF + 3].copy(),
+            moment_disturbance_frd=s[S_DM : S_DM + 3].copy(),
             attitude_error_rad=ang,
         )
 
@@ -475,25 +517,25 @@ class FullPoseController:
         """:meth:`update` with the default ``Allocator``: the same computations in one compiled
         call (:func:`_control_step`), the same outputs."""
         al = self.allocator
-        out = np.empty(_N_OUT)
-        mode, demand, scale, ang = _control_step(out, self._p, s, dt, pos, vel, q, om, pos_sp, q_sp, vff, wff, first, hold, *al._args, al._kf)
-        wrench = out[30:36]
+        out = np.empty(N_OUT)
+        mode, demand, scale, ang = _control_step(out, self._p, s, dt, pos, vel, q, om, pos_sp, q_sp, vff, wff, first, hold, *al.kernel_args)
+        wrench = out[O_WRENCH : O_WRENCH + 6]
         if mode < 0:
             raise ValueError(f"wrench must be 6 finite numbers, got {wrench.copy()!r}")
-        speed = out[16:20]
-        tilt = out[12:16]
+        speed = out[OUT_SPEED : OUT_SPEED + 4]
+        tilt = out[OUT_TILT : OUT_TILT + 4]
         alloc = self._make_allocation(
             {
-                "f": out[0:8],
-                "thrust_n": out[8:12],
+                "f": out[OUT_F : OUT_F + 8],
+                "thrust_n": out[OUT_THRUST : OUT_THRUST + 4],
                 "tilt_rad": tilt,
                 "rotor_speed_rad_s": speed,
                 "requested_wrench": wrench,
-                "achieved_wrench": out[20:26],
+                "achieved_wrench": out[OUT_ACHIEVED : OUT_ACHIEVED + 6],
                 "mode": self._modes[mode],
                 "demand_ratio": float(demand),
                 "scale": float(scale),
-                "thrust_ratio": out[26:30],
+                "thrust_ratio": out[OUT_RATIO : OUT_RATIO + 4],
             }
         )
         o = _new(ControlOutput)
@@ -504,11 +546,11 @@ class FullPoseController:
                 "allocation": alloc,
                 "motor_speed_rad_s": speed,
                 "tilt_rad": tilt,
-                "rate_setpoint_frd": out[36:39],
-                "velocity_setpoint_ned": out[39:42],
-                "accel_command_ned": out[42:45],
-                "force_disturbance_ned": out[45:48],
-                "moment_disturbance_frd": out[48:51],
+                "rate_setpoint_frd": out[O_RATE_SP : O_RATE_SP + 3],
+                "velocity_setpoint_ned": out[O_VEL_SP : O_VEL_SP + 3],
+                "accel_command_ned": out[O_ACMD : O_ACMD + 3],
+                "force_disturbance_ned": out[O_DF : O_DF + 3],
+                "moment_disturbance_frd": out[O_DM : O_DM + 3],
                 "attitude_error_rad": float(ang),
             }
         )

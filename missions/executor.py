@@ -273,6 +273,84 @@ class MissionExecutor:
         return info
 
 
+    # ------------------------------------------------------------------ compiled stretches
+    def quiet_segment(self) -> tuple[np.ndarray, np.ndarray, str] | None:
+        """The current step and attitude profile as numbers, for a compiled loop that computes
+        this executor's setpoints itself on *quiet* ticks (``missions.fast_loop``): ticks on
+        which no step can complete or time out and no ramp can start or end. ``(seg_f, seg_i,
+        step_kind)`` in the layout of :mod:`missions.fast_loop` (``SF_*``/``SI_*``), or None
+        when the executor is not in a state the loop models (before the first update, a step
+        whose target is not set yet): the caller then calls :meth:`update`. The loop reports
+        the setpoint state back with :meth:`apply_quiet`."""
+        from .fast_loop import (AT_CONST, AT_RAMP, AT_WAIT, NSF, NSI, PM_FIXED, PM_GOTO, PM_LAND, PR_HOLD, PR_LAND, PR_NONE, PR_REACH,
+                                SF_BETA, SF_D, SF_DESCENT, SF_DIST, SF_FROM, SF_KEY, SF_POS_SP, SF_QSP, SF_SPEED, SF_STOL, SF_TARGET,
+                                SF_TOL, SF_TRIGGER_Z, SI_ATT, SI_ATT_DUR, SI_ATT_T0, SI_CONST_SINCE, SI_PM, SI_PRED, SI_RATE_FF,
+                                SI_REACHED, SI_STEP, SI_STEP_T0, SI_TIMEOUT)
+
+        if self._index < 0 or self._att is None or self._pos_sp is None:
+            return None
+        f = np.zeros(NSF)
+        i = np.zeros(NSI, dtype=np.int64)
+        f[SF_POS_SP : SF_POS_SP + 3] = self._pos_sp
+        i[SI_STEP] = self._index
+        i[SI_STEP_T0] = self._step_t0
+        i[SI_REACHED] = -1 if self._reached_since is None else self._reached_since
+        i[SI_RATE_FF] = 1 if self.rate_feedforward else 0
+        i[SI_PM], i[SI_PRED] = PM_FIXED, PR_NONE
+        if not self._done:
+            st = self.steps[self._index]
+            if isinstance(st, (Takeoff, Goto)):
+                if self._tgt_index != self._index:
+                    return None
+                i[SI_PRED] = PR_REACH
+                f[SF_TARGET : SF_TARGET + 3] = self._tgt
+                f[SF_TOL], f[SF_STOL] = st.tolerance_m, st.speed_tolerance_m_s
+                i[SI_TIMEOUT] = self._tgt_timeout_us
+                if isinstance(st, Goto) and st.speed_m_s is not None:
+                    d = self._tgt - self._goto_from
+                    i[SI_PM] = PM_GOTO
+                    f[SF_FROM : SF_FROM + 3] = self._goto_from
+                    f[SF_D : SF_D + 3] = d
+                    f[SF_DIST] = float(np.linalg.norm(d))
+                    f[SF_SPEED] = st.speed_m_s
+            elif isinstance(st, Hold):
+                i[SI_PRED] = PR_HOLD
+                i[SI_TIMEOUT] = s_to_us(st.seconds)
+            elif isinstance(st, Land):
+                i[SI_PM], i[SI_PRED] = PM_LAND, PR_LAND
+                f[SF_FROM : SF_FROM + 3] = self._goto_from
+                f[SF_DESCENT] = st.descent_speed_m_s
+                i[SI_TIMEOUT] = s_to_us(st.timeout_s)
+            else:
+                return None
+        att = self._att
+        i[SI_CONST_SINCE] = -1 if att.constant_since_us is None else att.constant_since_us
+        if att._const is not None:
+            i[SI_ATT] = AT_CONST
+            f[SF_KEY : SF_KEY + 3] = att._const
+            f[SF_QSP : SF_QSP + 4] = euler_to_quat(*att._const)
+        else:
+            f[SF_KEY + 2] = att._yaw
+            f[SF_BETA] = att._beta
+            i[SI_ATT_DUR] = att._dur_us
+            if att.t0_us is None:
+                i[SI_ATT] = AT_WAIT
+                f[SF_TRIGGER_Z] = att.step.trigger_z_m
+            else:
+                i[SI_ATT] = AT_RAMP
+                i[SI_ATT_T0] = att.t0_us
+        kind = self.steps[self._index].kind if not self._done else "done"
+        return f, i, kind
+
+    def apply_quiet(self, seg_f: np.ndarray, seg_i: np.ndarray) -> None:
+        """Take back the setpoint state a compiled loop advanced (see :meth:`quiet_segment`)."""
+        from .fast_loop import SF_POS_SP, SI_REACHED
+
+        self._pos_sp = np.array(seg_f[SF_POS_SP : SF_POS_SP + 3])
+        r = int(seg_i[SI_REACHED])
+        self._reached_since = None if r < 0 else r
+
+
 _new = object.__new__
 _ZERO3 = np.zeros(3)
 _ZERO3.flags.writeable = False

@@ -94,6 +94,13 @@ class FlightData:
         self.n += 1
         return r
 
+    def reserve(self, n: int) -> int:
+        """Room for ``n`` more rows (the buffer doubles as needed); returns the index of the
+        first. Rows are taken by setting :attr:`n` (compiled loops write :attr:`raw`)."""
+        while self.n + n > len(self._a):
+            self._a = np.concatenate([self._a, np.full_like(self._a, np.nan)])
+        return self.n
+
     def __getitem__(self, name: str) -> np.ndarray:
         a = self._a[: self.n, SLICES[name]]
         return a[:, 0] if FIELDS[name] == 1 else a

@@ -41,13 +41,12 @@ from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
-from numba import njit
 
 from tiltsil.autopilot.controller import FullPoseController
 from tiltsil.clock import US_PER_S, rate_to_period_us, s_to_us
-from tiltsil.frames import quat_angle, quat_to_euler
 from tiltsil.vehicle_model.rotor_geometry import geometry_from_config
 
+from . import fast_loop as fl
 from .executor import MissionExecutor
 from .metrics import SAT_LEVEL, SLICES, FlightData, Summary, decide, flight_figures
 from .precheck import PreflightResult, preflight_check
@@ -58,6 +57,8 @@ MARGIN_RATE_HZ = 10.0
 TELEMETRY_FIELDS = ("t", "pos", "pos_sp", "euler", "euler_ref", "att_err", "pos_err", "thrust_ratio", "cmd_ratio", "tilt", "demand", "saturated", "att_window", "pos_window", "airborne", "step")
 _TELEMETRY_COLS = np.concatenate([np.arange(SLICES[f].start, SLICES[f].stop) for f in TELEMETRY_FIELDS])
 TAIL_S = 1.0  # keep flying this long after the last step
+_O_EUL = SLICES["euler"].start
+_C_AIRBORNE = SLICES["airborne"].start
 
 
 @dataclass
@@ -69,53 +70,6 @@ class FlightResult:
     events: list
     mcap_path: Path | None = None
     plot_paths: list = field(default_factory=list)
-
-
-_OFF = np.array([SLICES[f].start for f in ("t", "pos", "pos_sp", "vel", "euler", "euler_ref", "att_err", "pos_err", "thrust_ratio", "cmd_ratio", "tilt", "tilt_cmd", "speed", "wrench", "achieved", "d_force", "d_moment",
-                                            "demand", "saturated", "att_window", "pos_window", "airborne", "step")])
-_O_EUL = SLICES["euler"].start
-
-
-@njit(cache=True)
-def _fill_row(r, o, t_s, pos, pos_sp, vel, q, q_sp, eul_ref, speed, kf, thrust_cmd, fmax, tilt, tilt_cmd, wrench, achieved, d_f, d_m,
-              sat_level, demand, alloc_saturated, att_window, pos_window, airborne, step):
-    """Write one control-rate row (the columns of missions.metrics.FIELDS): thrust ratio
-    k_f omega_i^2 / F_max from the actual rotor speeds, commanded ratio F_i / F_max; "saturated"
-    is the allocator's flag or any commanded ratio at ``sat_level``."""
-    r[o[0]] = t_s
-    eul = quat_to_euler(q)
-    pe = 0.0
-    for i in range(3):
-        r[o[1] + i] = pos[i]
-        r[o[2] + i] = pos_sp[i]
-        r[o[3] + i] = vel[i]
-        r[o[4] + i] = eul[i]
-        r[o[5] + i] = eul_ref[i]
-        r[o[15] + i] = d_f[i]
-        r[o[16] + i] = d_m[i]
-        pe += (pos_sp[i] - pos[i]) ** 2
-    r[o[6]] = math.degrees(quat_angle(q, q_sp))
-    r[o[7]] = math.sqrt(pe)
-    sat = alloc_saturated
-    for i in range(4):
-        w = speed[i]
-        cmd = thrust_cmd[i] / fmax
-        r[o[8] + i] = kf * w * w / fmax  # == Simulator.rotor_thrust_n / F_max
-        r[o[9] + i] = cmd
-        r[o[10] + i] = math.degrees(tilt[i])
-        r[o[11] + i] = math.degrees(tilt_cmd[i])
-        r[o[12] + i] = w
-        if cmd >= sat_level:
-            sat = True
-    for i in range(6):
-        r[o[13] + i] = wrench[i]
-        r[o[14] + i] = achieved[i]
-    r[o[17]] = demand
-    r[o[18]] = 1.0 if sat else 0.0
-    r[o[19]] = 1.0 if att_window else 0.0
-    r[o[20]] = 1.0 if pos_window else 0.0
-    r[o[21]] = 1.0 if airborne else 0.0
-    r[o[22]] = step
 
 
 class _MarginBatch:
@@ -131,10 +85,7 @@ class _MarginBatch:
     and the rows do not depend on thread timing."""
 
     def __init__(self, cfg, data: FlightData, rec, batch: int = 20):
-        from tiltsil.allocator.feasibility import model_for
-
         self.cfg = cfg
-        self.model = model_for(cfg)
         self.limit = cfg.rotor.max_thrust_to_weight
         self.data, self.rec, self.batch = data, rec, batch
         self._pending: list[tuple[int, int, float, float]] = []  # (row, time_us, roll, pitch)
@@ -146,20 +97,13 @@ class _MarginBatch:
             self._submit()
 
     def _chi(self, samples, res: dict) -> None:
-        """chi of the samples' attitudes, as required_chi(cfg, roll, pitch) computes it."""
-        from tiltsil.allocator.minmax import solve_max_batch_serial
-        from tiltsil.allocator.wrench_set import attitude_wrenches
+        """chi of the samples' attitudes: :func:`allocator.feasibility.required_chi` on this
+        (worker) thread only."""
+        from tiltsil.allocator.feasibility import required_chi
 
         try:
             p = np.array(samples)
-            m = self.model
-            u = attitude_wrenches(self.cfg, p[:, 2], p[:, 3], None, None, "paper")
-            k = u.shape[-2]
-            f0 = u.reshape(-1, k, 6) @ m.M_pinv.T
-            P = np.ascontiguousarray(f0[..., 0::2])
-            Q = np.ascontiguousarray(f0[..., 1::2])
-            t, _, _, _, _ = solve_max_batch_serial(P, Q, m.coeff_A, m.coeff_B, m.coeff_C, m.tilt_cone, 10)
-            res["chi"] = t.reshape(u.shape[:-2]) / self.cfg.weight_n
+            res["chi"] = required_chi(self.cfg, p[:, 2], p[:, 3], serial=True)
         except BaseException as e:  # re-raised by the flight's thread in _finish
             res["error"] = e
 
@@ -216,7 +160,7 @@ class _RotorFrames:
 
     def __call__(self, tilt, ts: dict) -> list[dict]:
         out = []
-        for i, a in enumerate(tilt.tolist()):
+        for i, a in enumerate(tilt):  # (a list of 4 tilts [rad])
             ax = self.axes[i]
             h = 0.5 * a
             s = math.sin(h)
@@ -232,16 +176,6 @@ class _RotorFrames:
         return out
 
 
-def _pose(frame: str, p, q, ts: dict) -> dict:
-    p = p.tolist()
-    q = q.tolist()
-    return {
-        "timestamp": ts,
-        "frame_id": frame,
-        "pose": {"position": {"x": p[0], "y": p[1], "z": p[2]}, "orientation": {"x": q[1], "y": q[2], "z": q[3], "w": q[0]}},
-    }
-
-
 def effective_settle_s(mission) -> float:
     """The verdict's settle time [s]: the mission's ``[verdict] settle_s``, or by default the
     attitude loop's own 2 % settling time (:func:`autopilot.controller.attitude_settling_time_s`)."""
@@ -250,6 +184,228 @@ def effective_settle_s(mission) -> float:
     from tiltsil.autopilot.controller import attitude_settling_time_s
 
     return attitude_settling_time_s(mission.vehicle)
+
+
+#: the flight's verdict when the physics left finite numbers (see :class:`_Flight`)
+DIVERGED = "diverged"
+#: FlightData rows allocated up front (the buffer grows as the flight goes; memory follows
+#: the flight's length, not ``duration_limit_s``)
+_INITIAL_ROWS = 4096
+
+
+class _Flight:
+    """One in-process flight, in the order a reader follows it: :meth:`__init__` sets up the
+    simulator, sensors, controller, executor and log; :meth:`run` is the loop (compiled
+    stretches of ticks via :mod:`missions.fast_loop` where nothing can happen, one Python
+    tick where the mission may change); :meth:`_book` keeps the per-tick books (mission phase,
+    margins, log messages, progress); :meth:`result` decides the verdict and builds the
+    summary."""
+
+    def __init__(self, mission, out_dir, *, allocator, record: bool, stop_after_s, fast: bool):
+        from tiltsil.vehicle_model.sensors import SensorSuite
+        from tiltsil.vehicle_model.simulator import Simulator
+
+        self.mission = mission
+        cfg = self.cfg = mission.vehicle
+        rates = mission.rates
+        self.ctrl_us = rate_to_period_us(rates.control_hz)
+        self.rec_every = max(1, rate_to_period_us(rates.record_hz) // self.ctrl_us)
+        self.sens_every = max(1, rate_to_period_us(rates.sensor_hz) // self.ctrl_us)
+        self.margin_every = max(1, int(round(rates.control_hz / MARGIN_RATE_HZ)))
+        rng_sim, rng_sens = (np.random.default_rng(s) for s in np.random.SeedSequence(mission.seed).spawn(2))
+        self.pre = preflight_check(mission)
+        self.sim = Simulator(cfg, rng=rng_sim, wind=_wind_model(mission), physics_rate_hz=rates.physics_hz)
+        self.sensors = SensorSuite(cfg, rng_sens)
+        self.ctrl = FullPoseController(cfg, allocator=allocator)
+        self.exe = MissionExecutor(mission.steps)
+        self.frames = _RotorFrames(geometry_from_config(cfg))
+        self.fmax, self.kf = cfg.max_thrust_n, cfg.kf
+        self.settle_us = s_to_us(effective_settle_s(mission))
+        limit_s = mission.duration_limit_s if stop_after_s is None else min(stop_after_s, mission.duration_limit_s)
+        self.limit_us = s_to_us(limit_s)
+        self.data = FlightData(capacity=int(min(self.limit_us // self.ctrl_us + 2, _INITIAL_ROWS)))
+        self.rec = McapRecorder(Path(out_dir) / f"{mission.name}.mcap") if record and out_dir is not None else None
+        self.margins = _MarginBatch(cfg, self.data, self.rec)
+        self.fast = bool(fast) and self.ctrl.compiled and self.sim.wind_position_free
+        self.phase = "pre"  # pre -> air (after the first take-off completes) -> landing
+        self.crashed = False
+        self.diverged_at_us: int | None = None
+        self.n_events = 0
+        self.done_at_us: int | None = None
+        self.k = 0  # control ticks run
+        self.next_progress = 0
+        self.aux = np.empty((max(self.sens_every, 1), fl.NAUX))
+        self.wall_s = 0.0
+
+    # ------------------------------------------------------------------ the loop
+    def _end_us(self) -> int:
+        """Sim time at which the loop stops (the limit, or the tail after the last step)."""
+        end = self.limit_us
+        if self.done_at_us is not None:
+            end = min(end, self.done_at_us + s_to_us(TAIL_S))
+        return end
+
+    def run(self, progress, stop_event) -> None:
+        sim = self.sim
+        seg = None  # the executor's segment while compiled stretches run (None: re-read)
+        while True:
+            if stop_event is not None and stop_event.is_set():
+                raise KeyboardInterrupt
+            t = sim.time_us
+            end = self._end_us()
+            if t >= end:
+                break
+            smp = self.sensors.sample(sim.state) if self.k % self.sens_every == 0 else None
+            if self.fast and self.k > 0:
+                if seg is None:
+                    seg = self.exe.quiet_segment()
+                if seg is not None:
+                    n = min(self.sens_every - self.k % self.sens_every, -(-(end - t) // self.ctrl_us))
+                    ran, reason = self._compiled_ticks(n, seg, smp, progress)
+                    if reason == fl.REASON_DIVERGED:
+                        break
+                    if reason == fl.REASON_N:
+                        continue
+                    smp = smp if ran == 0 else None  # the event tick runs in Python below
+                    self.exe.apply_quiet(seg[0], seg[1])
+                    seg = None
+            self._python_tick(smp, progress)
+            seg = None
+            if self.diverged_at_us is not None:
+                break
+        self.margins.flush()
+
+    def _python_tick(self, smp, progress) -> None:
+        """One tick as the executor, controller and simulator objects compute it."""
+        sim, exe = self.sim, self.exe
+        st = sim.state
+        t = st.time_us
+        info = exe.update(st)
+        out = self.ctrl.update(t, st, info.setpoint)
+        sim.command(out.motor_speed_rad_s, out.tilt_rad)
+        if len(exe.events) > self.n_events:
+            self._on_events(exe.events[self.n_events :])
+            self.n_events = len(exe.events)
+        on_ground = st.on_ground
+        if self.phase == "air" and on_ground:
+            self.crashed = True
+        if self.done_at_us is None and exe.done:
+            self.done_at_us = t
+        airborne = self.phase != "pre" and not on_ground
+        a = out.allocation
+        sp = info.setpoint
+        since = info.attitude_constant_since_us
+        row = self.data.row()
+        fl.fill_row(
+            row, fl.ROW_OFFSETS, t * 1e-6, st.position_ned, sp.position_ned, st.velocity_ned, st.quat, sp.quat, info.euler_ref_rad,
+            st.rotor_speed_rad_s, self.kf, a.thrust_n, self.fmax, st.tilt_rad, out.tilt_rad, out.wrench_frd, a.achieved_wrench,
+            out.force_disturbance_ned, out.moment_disturbance_frd, SAT_LEVEL, a.demand_ratio, a.saturated,
+            airborne and since is not None and t >= since + self.settle_us, airborne and info.waypoint_reached_since_us is not None,
+            airborne, info.step_index,
+        )
+        aux = self.aux[0]
+        aux[fl.AUX_QUAT : fl.AUX_QUAT + 4] = st.quat
+        aux[fl.AUX_QSP : fl.AUX_QSP + 4] = sp.quat
+        aux[fl.AUX_TILT : fl.AUX_TILT + 4] = st.tilt_rad
+        aux[fl.AUX_SPEED_CMD : fl.AUX_SPEED_CMD + 4] = out.motor_speed_rad_s
+        self._book(t, self.data.n - 1, row, aux, smp, info.step_index, info.step_kind, progress)
+        sim.advance(self.ctrl_us)
+        self.k += 1
+        if not sim.state_finite:
+            self.diverged_at_us = t
+
+    def _compiled_ticks(self, n: int, seg, smp, progress) -> tuple[int, int]:
+        """Up to ``n`` quiet ticks in one :func:`missions.fast_loop.run_ticks` call; returns
+        (ticks run, reason)."""
+        sim, data = self.sim, self.data
+        sf, si, kind = seg
+        t0 = sim.time_us
+        x, u, prm, dt, ground, grounded, wconst, wsteps, wmax, amax, wrap = sim.loop_handle()
+        wind, per_tick = sim.wind_samples(t0, n, self.ctrl_us)
+        cp, cs, al = self.ctrl.loop_handle()
+        rp = np.array([self.ctrl_us, self.ctrl_us // sim.period_us, wsteps, per_tick, 1 if wconst else 0, 1 if ground else 0,
+                       _PHASES[self.phase], self.settle_us, 1 if wrap else 0], dtype=np.int64)
+        row0 = data.reserve(n)
+        res = np.zeros(6, dtype=np.int64)
+        sfo = np.empty(3)
+        td, last = fl.run_ticks(n, t0, x, u, prm, dt, grounded, sfo, wind, rp, cp, cs, self.ctrl.last_time_us, *al, wmax, amax, sf, si,
+                                data.raw, row0, fl.ROW_OFFSETS, self.fmax, SAT_LEVEL, self.aux, res)
+        ran, reason = int(res[fl.R_TICKS]), int(res[fl.R_REASON])
+        sim.wind_used(ran)
+        data.n = row0 + ran
+        if ran:
+            self.ctrl.set_last_time(last)
+            sim.loop_done(t0 + ran * self.ctrl_us, bool(res[fl.R_GROUNDED]), sfo, td if res[fl.R_TOUCHDOWN] else None, int(res[fl.R_BAD]))
+        if res[fl.R_CRASHED]:
+            self.crashed = True
+        step, raw = int(si[fl.SI_STEP]), data.raw
+        for j in range(ran):
+            self._book(t0 + j * self.ctrl_us, row0 + j, raw[row0 + j], self.aux[j], smp if j == 0 else None, step, kind, progress)
+            self.k += 1
+        if reason == fl.REASON_DIVERGED:
+            self.diverged_at_us = t0 + max(ran - 1, 0) * self.ctrl_us
+        return ran, reason
+
+    # ------------------------------------------------------------------ bookkeeping
+    def _on_events(self, events) -> None:
+        for ev in events:
+            if ev.event == "done" and ev.kind == "takeoff" and self.phase == "pre":
+                self.phase = "air"
+            if ev.event == "start" and ev.kind == "land":
+                self.phase = "landing"
+            if self.rec is not None:
+                self.rec.write("/mission/events", ev.time_us, ev.as_dict())
+
+    def _book(self, t: int, ri: int, row, aux, smp, step_index: int, step_kind: str, progress) -> None:
+        """After tick ``t``'s row (index ``ri``) is written: margin sample, log messages,
+        progress."""
+        if row[_C_AIRBORNE] > 0.5 and self.k % self.margin_every == 0:
+            self.margins.add(ri, t, float(row[_O_EUL]), float(row[_O_EUL + 1]))
+        rec = self.rec
+        if rec is not None:
+            if smp is not None:
+                _record_sensors(rec, t, smp)
+            if self.k % self.rec_every == 0:
+                _record_tick(rec, t, row, aux, step_index, step_kind, self.frames, self.fmax)
+        if progress is not None and t >= self.next_progress:
+            progress(t * 1e-6, self.limit_us * 1e-6, step_kind)
+            self.next_progress = t + US_PER_S
+
+    # ------------------------------------------------------------------ verdict
+    def result(self) -> FlightResult:
+        mission, cfg, exe, sim = self.mission, self.cfg, self.exe, self.sim
+        flight_s = sim.time_us * 1e-6
+        fig = flight_figures(self.data, self.ctrl_us * 1e-6)
+        failures = list(exe.failures)
+        if self.diverged_at_us is None and not exe.done:
+            failures.append(f"mission not finished within {self.limit_us * 1e-6:g} s (at steps[{exe.step_index}])")
+        verdict, reasons = decide(fig, mission.verdict, failures, self.crashed)
+        if self.diverged_at_us is not None:
+            verdict = DIVERGED
+            reasons = [f"physics diverged (state not finite) at t = {self.diverged_at_us * 1e-6:.3f} s"] + reasons
+        summary = Summary(
+            mission=mission.name,
+            vehicle=cfg.name,
+            seed=mission.seed,
+            verdict=verdict,
+            verdict_reasons=reasons,
+            preflight_feasible=self.pre.feasible,
+            preflight_feasible_in_wind=self.pre.feasible_in_wind,
+            preflight_margin_min=self.pre.margin_min,
+            preflight_margin_wind_min=self.pre.margin_wind_min,
+            flight_time_s=flight_s,
+            wall_time_s=self.wall_s,
+            realtime_factor=flight_s / self.wall_s if self.wall_s > 0 else float("inf"),
+            steps_completed=sum(1 for e in exe.events if e.event == "done"),
+            steps_total=len(mission.steps),
+            failures=failures,
+            attitude_settle_s=self.settle_us * 1e-6,
+            **fig,
+        )
+        return FlightResult(mission=mission, summary=summary, data=self.data, preflight=self.pre, events=list(exe.events))
+
+
+_PHASES = {"pre": fl.PHASE_PRE, "air": fl.PHASE_AIR, "landing": fl.PHASE_LANDING}
 
 
 def fly(
@@ -262,155 +418,48 @@ def fly(
     record: bool = True,
     stop_after_s: float | None = None,
     stop_event=None,
+    fast: bool = True,
 ) -> FlightResult:
     """Fly ``mission`` (a :class:`missions.schema.Mission`) in-process and return the result.
 
     ``out_dir``: where ``<name>.mcap`` and the PNGs go (None: nothing is written).
-    ``allocator``: injected into the controller (default ``allocator.runtime.Allocator``).
+    ``allocator``: injected into the controller (default ``allocator.runtime.Allocator``; an
+    injected one runs every tick in Python).
     ``progress(sim_s, limit_s, step_kind)`` is called about once per simulated second.
     ``stop_after_s``: end the flight at this sim time (tests, benchmarks).
     ``stop_event``: a ``threading.Event``; when set (by a signal handler) the loop stops at the
     next tick boundary and raises ``KeyboardInterrupt`` from Python code, so the log is
-    finished cleanly (a handler raising inside a compiled kernel would corrupt the call)."""
-    from tiltsil.vehicle_model.sensors import SensorSuite
-    from tiltsil.vehicle_model.simulator import Simulator
-
-    cfg = mission.vehicle
-    rates = mission.rates
-    ctrl_us = rate_to_period_us(rates.control_hz)
-    rec_every = rate_to_period_us(rates.record_hz) // ctrl_us
-    margin_every = max(1, int(round(rates.control_hz / MARGIN_RATE_HZ)))
-    ss = np.random.SeedSequence(mission.seed)
-    rng_sim, rng_sens = (np.random.default_rng(s) for s in ss.spawn(2))
-    pre = preflight_check(mission)
-
-    sim = Simulator(cfg, rng=rng_sim, wind=_wind_model(mission), physics_rate_hz=rates.physics_hz)
-    sensors = SensorSuite(cfg, rng_sens)
-    ctrl = FullPoseController(cfg, allocator=allocator)
-    exe = MissionExecutor(mission.steps)
-    frames = _RotorFrames(geometry_from_config(cfg))
-    fmax = cfg.max_thrust_n
-    kf = cfg.kf
-    settle_us = s_to_us(effective_settle_s(mission))
-    limit_us = s_to_us(mission.duration_limit_s if stop_after_s is None else min(stop_after_s, mission.duration_limit_s))
-    data = FlightData(capacity=int(limit_us // ctrl_us) + 2)
-    S = SLICES
-
-    rec = None
-    if record and out_dir is not None:
-        rec = McapRecorder(Path(out_dir) / f"{mission.name}.mcap")
-    margins = _MarginBatch(cfg, data, rec)
-    sens_every = rate_to_period_us(mission.rates.sensor_hz) // ctrl_us
+    finished cleanly (a handler raising inside a compiled kernel would corrupt the call).
+    ``fast``: run the quiet stretches compiled (:mod:`missions.fast_loop`; the same flight
+    bit for bit); False runs every tick in Python (the reference the tests compare with).
+    A flight whose physics leaves finite numbers ends with verdict ``"diverged"``."""
+    f = _Flight(mission, out_dir, allocator=allocator, record=record, stop_after_s=stop_after_s, fast=fast)
+    rec = f.rec
     wall0 = time.perf_counter()
-    phase = "pre"  # pre -> air (after the first take-off completes) -> landing
-    crashed = False
-    n_events = 0
-    done_at_us: int | None = None
-    k = 0
-    next_progress = 0
-    status = "finished"
     try:
         if rec is not None:
             rec.write("/mission", 0, _mission_msg(mission))
-            rec.write("/preflight", 0, pre.to_dict())
-        while True:
-            if stop_event is not None and stop_event.is_set():
-                raise KeyboardInterrupt
-            st = sim.state
-            t = st.time_us
-            if t >= limit_us or (done_at_us is not None and t >= done_at_us + s_to_us(TAIL_S)):
-                break
-            smp = sensors.sample(st) if k % sens_every == 0 else None
-            info = exe.update(st)
-            out = ctrl.update(t, st, info.setpoint)
-            sim.command(out.motor_speed_rad_s, out.tilt_rad)
-            # ---- mission phase bookkeeping
-            if len(exe.events) > n_events:
-                for ev in exe.events[n_events:]:
-                    if ev.event == "done" and ev.kind == "takeoff" and phase == "pre":
-                        phase = "air"
-                    if ev.event == "start" and ev.kind == "land":
-                        phase = "landing"
-                    if rec is not None:
-                        rec.write("/mission/events", ev.time_us, ev.as_dict())
-                n_events = len(exe.events)
-            on_ground = st.on_ground
-            if phase == "air" and on_ground:
-                crashed = True
-            if done_at_us is None and exe.done:
-                done_at_us = t
-            airborne = phase != "pre" and not on_ground
-            # ---- record row
-            a = out.allocation
-            r = data.row()
-            sp = info.setpoint
-            since = info.attitude_constant_since_us
-            _fill_row(
-                r, _OFF, t * 1e-6, st.position_ned, sp.position_ned, st.velocity_ned, st.quat, sp.quat, info.euler_ref_rad,
-                st.rotor_speed_rad_s, kf, a.thrust_n, fmax, st.tilt_rad, out.tilt_rad, out.wrench_frd, a.achieved_wrench,
-                out.force_disturbance_ned, out.moment_disturbance_frd, SAT_LEVEL, a.demand_ratio, a.saturated,
-                airborne and since is not None and t >= since + settle_us, airborne and info.waypoint_reached_since_us is not None,
-                airborne, info.step_index,
-            )
-            if airborne and k % margin_every == 0:
-                margins.add(data.n - 1, t, float(r[_O_EUL]), float(r[_O_EUL + 1]))
-            if rec is not None:
-                if smp is not None:
-                    _record_sensors(rec, t, smp)
-                if k % rec_every == 0:
-                    _record_tick(rec, t, st, info, out, a, r, frames, fmax)
-            if progress is not None and t >= next_progress:
-                progress(t * 1e-6, limit_us * 1e-6, info.step_kind)
-                next_progress = t + US_PER_S
-            sim.advance(ctrl_us)
-            k += 1
-        margins.flush()
+            rec.write("/preflight", 0, f.pre.to_dict())
+        f.run(progress, stop_event)
     except KeyboardInterrupt:
-        status = "interrupted"
         if rec is not None:
-            rec.close("interrupted", f"KeyboardInterrupt at sim t = {sim.time_us * 1e-6:.3f} s")
+            rec.close("interrupted", f"KeyboardInterrupt at sim t = {f.sim.time_us * 1e-6:.3f} s")
         raise
     except BaseException as e:
         if rec is not None:
             rec.close("error", f"{type(e).__name__}: {e}")
         raise
-    wall = time.perf_counter() - wall0
-    flight_s = sim.time_us * 1e-6
-    fig = flight_figures(data, ctrl_us * 1e-6)
-    failures = list(exe.failures)
-    if not exe.done:
-        failures.append(f"mission not finished within {limit_us * 1e-6:g} s (at steps[{exe.step_index}])")
-    verdict, reasons = decide(fig, mission.verdict, failures, crashed)
-    completed = sum(1 for e in exe.events if e.event == "done")
-    summary = Summary(
-        mission=mission.name,
-        vehicle=cfg.name,
-        seed=mission.seed,
-        verdict=verdict,
-        verdict_reasons=reasons,
-        preflight_feasible=pre.feasible,
-        preflight_feasible_in_wind=pre.feasible_in_wind,
-        preflight_margin_min=pre.margin_min,
-        preflight_margin_wind_min=pre.margin_wind_min,
-        flight_time_s=flight_s,
-        wall_time_s=wall,
-        realtime_factor=flight_s / wall if wall > 0 else float("inf"),
-        steps_completed=completed,
-        steps_total=len(mission.steps),
-        failures=failures,
-        attitude_settle_s=settle_us * 1e-6,
-        **fig,
-    )
-    result = FlightResult(mission=mission, summary=summary, data=data, preflight=pre, events=list(exe.events))
+    f.wall_s = time.perf_counter() - wall0
+    result = f.result()
     if rec is not None:
-        rec.write("/summary", sim.time_us, summary.to_dict())
-        result.mcap_path = rec.close(status)
+        rec.write("/summary", f.sim.time_us, result.summary.to_dict())
+        status = "finished" if f.diverged_at_us is None else DIVERGED
+        result.mcap_path = rec.close(status, result.summary.verdict_reasons[0] if f.diverged_at_us is not None else "")
     if plots and out_dir is not None:
         from .plots import make_plots
 
-        result.plot_paths = make_plots(data, Path(out_dir), mission.name, title=f"{mission.name} ({cfg.name})", limit=cfg.rotor.max_thrust_to_weight)
+        result.plot_paths = make_plots(f.data, Path(out_dir), mission.name, title=f"{mission.name} ({f.cfg.name})", limit=f.cfg.rotor.max_thrust_to_weight)
     return result
-
 
 def _mission_msg(mission) -> dict:
     from .metrics import FIELDS
@@ -458,22 +507,25 @@ def _record_sensors(rec: McapRecorder, t: int, smp) -> None:
         )
 
 
-_C_POS_SP, _C_EUL_REF, _C_THR, _C_CMD, _C_TILT, _C_TILT_CMD, _C_SPEED, _C_WRENCH, _C_ACH, _C_DF, _C_DM = (
-    SLICES[f] for f in ("pos_sp", "euler_ref", "thrust_ratio", "cmd_ratio", "tilt", "tilt_cmd", "speed", "wrench", "achieved", "d_force", "d_moment")
+_C_POS, _C_POS_SP, _C_EUL_REF, _C_THR, _C_CMD, _C_TILT, _C_TILT_CMD, _C_SPEED, _C_WRENCH, _C_ACH, _C_DF, _C_DM = (
+    SLICES[f] for f in ("pos", "pos_sp", "euler_ref", "thrust_ratio", "cmd_ratio", "tilt", "tilt_cmd", "speed", "wrench", "achieved", "d_force", "d_moment")
 )
 _C_DEMAND = SLICES["demand"].start
 #: the /telemetry row as one %-template ("%.7g" per column; NaN -> null below)
 _TELEMETRY_FMT = '{"timestamp":{"sec":%d,"nsec":%d},"row":[' + ",".join(["%.7g"] * len(_TELEMETRY_COLS)) + "]}"
 
 
-def _record_tick(rec, t, st, info, out, a, row, frames, fmax) -> None:
-    """The 50 Hz messages (``record_hz``): /tf, /pose, /setpoint/pose, /setpoint, /rotors,
-    /wrench, /telemetry. The numbers come from the tick's row (one ``tolist``; the row holds
-    them exactly: the same float64 values, degrees by the same x * 180/pi)."""
+def _record_tick(rec, t, row, aux, step_index: int, step_kind: str, frames, fmax) -> None:
+    """The 50 Hz messages (``record_hz``) of tick ``t`` from plain arrays: ``row`` (the tick's
+    FlightData row) and ``aux`` (:data:`missions.fast_loop.NAUX` numbers: attitude, setpoint
+    attitude, tilts [rad], commanded rotor speeds). /tf, /pose, /setpoint/pose, /setpoint,
+    /rotors, /wrench, /telemetry; the row holds its numbers exactly (the same float64 values,
+    degrees by the same x * 180/pi)."""
     ts = stamp(t)
     R = row.tolist()
-    q = st.quat.tolist()
-    p = st.position_ned.tolist()
+    A = aux.tolist()
+    q = A[fl.AUX_QUAT : fl.AUX_QUAT + 4]
+    p = R[_C_POS]
     pose = {"position": {"x": p[0], "y": p[1], "z": p[2]}, "orientation": {"x": q[1], "y": q[2], "z": q[3], "w": q[0]}}
     tf = [
         {
@@ -483,12 +535,11 @@ def _record_tick(rec, t, st, info, out, a, row, frames, fmax) -> None:
             "translation": {"x": p[0], "y": p[1], "z": p[2]},
             "rotation": {"x": q[1], "y": q[2], "z": q[3], "w": q[0]},
         }
-    ] + frames(st.tilt_rad, ts)
+    ] + frames(A[fl.AUX_TILT : fl.AUX_TILT + 4], ts)
     rec.write("/tf", t, {"timestamp": ts, "transforms": tf})
     rec.write("/pose", t, {"timestamp": ts, "frame_id": "world", "pose": pose})
-    sp = info.setpoint
     psp = R[_C_POS_SP]
-    qsp = sp.quat.tolist()
+    qsp = A[fl.AUX_QSP : fl.AUX_QSP + 4]
     rec.write(
         "/setpoint/pose",
         t,
@@ -506,8 +557,8 @@ def _record_tick(rec, t, st, info, out, a, row, frames, fmax) -> None:
             "position_ned_m": psp,
             "quat_wxyz": qsp,
             "euler_ref_deg": [math.degrees(x) for x in R[_C_EUL_REF]],
-            "step_index": info.step_index,
-            "step_kind": info.step_kind,
+            "step_index": step_index,
+            "step_kind": step_kind,
         },
     )
     thr = R[_C_THR]
@@ -521,7 +572,7 @@ def _record_tick(rec, t, st, info, out, a, row, frames, fmax) -> None:
             "thrust_ratio": thr,
             "thrust_cmd_ratio": cmd,
             "speed_rad_s": R[_C_SPEED],
-            "speed_cmd_rad_s": out.motor_speed_rad_s.tolist(),
+            "speed_cmd_rad_s": A[fl.AUX_SPEED_CMD : fl.AUX_SPEED_CMD + 4],
             "tilt_deg": R[_C_TILT],
             "tilt_cmd_deg": R[_C_TILT_CMD],
             "saturated": [1.0 if c >= SAT_LEVEL else 0.0 for c in cmd],

@@ -26,7 +26,7 @@ from .actuators import sanitize_into
 from .actuator_map import tilt_max_rad
 from .rotor_geometry import geometry_from_config
 from .state import NX, OMEGA, POS, QUAT, ROTOR, TILT, VEL, VehicleState, make_state_vector
-from .wind import ConstantWind, as_wind
+from .wind import ConstantWind, GustWind, TurbulentWind, as_wind
 
 
 class Simulator:
@@ -176,6 +176,80 @@ class Simulator:
             self._time_us += n * self.period_us
             steps -= n
 
+    # ---------------------------------------------------------------- compiled loops
+    @property
+    def state_finite(self) -> bool:
+        """False once the integration has left finite numbers (a diverged flight)."""
+        return bool(np.isfinite(self._x).all())
+
+    @property
+    def wind_position_free(self) -> bool:
+        """True if the wind model ignores the position (None, constant, gust, turbulent), so
+        :meth:`wind_samples` can draw it ahead of the physics."""
+        return self._wind is None or isinstance(self._wind, (ConstantWind, GustWind, TurbulentWind))
+
+    def loop_handle(self) -> tuple:
+        """``(x, u, params, dt_s, ground, grounded, wind_const, wind_steps, omega_max, tilt_max,
+        wrap)`` for a compiled loop that runs :func:`dynamics.simulate` itself
+        (``missions.fast_loop``): the live state and input vectors (advanced in place) and the
+        constants :meth:`command`/:meth:`advance` use. The loop reports back with
+        :meth:`loop_done`."""
+        return (self._x, self._u, self._params, self._dt, self._ground, self._grounded, self._wind_const, self._wind_steps, self._wmax,
+                self._amax, self._wrap)
+
+    def wind_samples(self, t0_us: int, ticks: int, tick_us: int) -> tuple[np.ndarray, int]:
+        """The wind [m/s, NED] :meth:`advance` would apply over ``ticks`` calls of
+        ``advance(tick_us)`` from ``t0_us``: ``(table (ticks * per_tick, 3), per_tick)``, row
+        ``j * per_tick + m`` for the m-th wind period of tick j (same model calls, same order).
+        Only for :attr:`wind_position_free` models."""
+        steps = int(tick_us) // self.period_us
+        per = -(-steps // self._wind_steps)
+        if self._wind_const:
+            return _NO_WIND_TABLE, per
+        import copy
+
+        self._wind_snapshot = (copy.deepcopy(self._wind), int(t0_us), int(tick_us), ticks)
+        tab = self._sample_wind(t0_us, ticks, tick_us, steps, per)
+        return tab, per
+
+    def wind_used(self, ticks_run: int) -> None:
+        """After :meth:`wind_samples`: the loop ran only ``ticks_run`` of the ticks sampled, so
+        put the wind model back where ``ticks_run`` calls of :meth:`advance` leave it."""
+        snap = getattr(self, "_wind_snapshot", None)
+        self._wind_snapshot = None
+        if snap is None or ticks_run >= snap[3]:
+            return
+        self._wind, t0, tick_us, _ = snap
+        steps = tick_us // self.period_us
+        self._sample_wind(t0, ticks_run, tick_us, steps, -(-steps // self._wind_steps))
+
+    def _sample_wind(self, t0_us, ticks, tick_us, steps, per) -> np.ndarray:
+        tab = np.empty((ticks * per, 3))
+        r = 0
+        for j in range(ticks):
+            t = int(t0_us) + j * int(tick_us)
+            left = steps
+            while left > 0:
+                w = np.asarray(self._wind.velocity_ned(t, None), dtype=float).reshape(3)
+                if not np.all(np.isfinite(w)):
+                    raise ValueError(f"wind model returned a non-finite velocity {w}")
+                tab[r] = w
+                r += 1
+                n = min(left, self._wind_steps)
+                t += n * self.period_us
+                left -= n
+        return tab
+
+    def loop_done(self, time_us: int, grounded: bool, specific_force_frd: np.ndarray, touchdown_speed_m_s: float | None, nonfinite: int) -> None:
+        """Take back the clock and flags after a compiled loop advanced ``x`` (see
+        :meth:`loop_handle`)."""
+        self._time_us = int(time_us)
+        self._grounded = bool(grounded)
+        self._sf = np.array(specific_force_frd, dtype=float)
+        if touchdown_speed_m_s is not None:
+            self.last_touchdown_speed_m_s = float(touchdown_speed_m_s)
+        self.nonfinite_commands += int(nonfinite)
+
     def derivative(self) -> np.ndarray:
         """dx/dt (NX,) at the current state and inputs (layout of :mod:`vehicle_model.state`)."""
         return dyn.derivative(self._x, self._u, self._params, self._grounded)
@@ -187,5 +261,7 @@ class Simulator:
                 raise ValueError(f"wind model returned a non-finite velocity {w}")
             self._u[dyn.U_WIND : dyn.U_WIND + 3] = w
 
+
+_NO_WIND_TABLE = np.zeros((0, 3))
 
 __all__ = ["Simulator", "NX", "POS", "VEL", "QUAT", "OMEGA", "ROTOR", "TILT"]
