@@ -21,6 +21,7 @@ from tiltsil.errors import ConfigError
 _SHIPPED = {
     "vehicle config": ("tiltsil.configs", "", ("configs/",)),
     "mission": ("tiltsil.missions", "paper", ("missions/paper/", "paper/", "missions/")),
+    "campaign": ("tiltsil.campaigns", "paper", ("campaigns/paper/", "paper/", "campaigns/")),
 }
 
 

@@ -1,0 +1,153 @@
+"""One campaign case, run on a worker: a payload (plain data) in, a flat result row out.
+
+* ``flight``: the mission with the case's overrides flown in-process
+  (:func:`missions.runner.fly`, no log, no plots); the row carries every key of the flight's
+  summary (the keys ``tiltsil fly --json`` prints; lists as JSON text).
+* ``envelope``: for the case's vehicle, ``max_attitude_deg`` (the largest roll = pitch on the
+  diagonal, eq. (50), :func:`allocator.envelope.diagonal_limit_deg`), ``chi1`` (the required
+  per-rotor thrust-to-weight chi at roll = pitch = ``beta_deg``, eqs. (20)-(22); 0 deg if the
+  campaign has no beta axis), ``chi_limit`` (F_max / (m g)) and ``disturbance_bound_n`` (the
+  largest extra margin D [N, N m] at that attitude, eq. (54)).
+
+Nothing raises out of :func:`run_case`: a failing case returns ``status = "error"`` with the
+error text, a flight stopped by the wall-clock timeout ``status = "timeout"``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import socket
+import threading
+import time
+import traceback
+
+from .spec import apply_point
+
+STATUSES = ("ok", "error", "timeout")
+
+
+def build_inputs(payload) -> tuple:
+    """(mission or None, vehicle config, policy, beta_deg) of a case payload (or Case)."""
+    from tiltsil.config import vehicle_from_dict
+
+    p = payload.payload() if hasattr(payload, "payload") else payload
+    m, v, policy, beta = apply_point(p["kind"], p["mission"], p["vehicle"], p["point"])
+    cfg = vehicle_from_dict(v, source=f"case {p['key']} vehicle")
+    mission = None
+    if m is not None:
+        from pathlib import Path
+
+        from tiltsil.missions.schema import mission_from_dict
+
+        base = Path(p["mission_base"]) if p.get("mission_base") else None
+        mission = mission_from_dict(m, source=f"case {p['key']} mission", base_dir=base, vehicle=cfg)
+    from tiltsil.allocator import runtime
+
+    policies = getattr(runtime, "POLICIES", ("prioritized",))
+    if policy not in policies:
+        from tiltsil.errors import ConfigError
+
+        raise ConfigError(f"axes.policy = {policy!r}: unknown allocation policy (known: {', '.join(policies)})")
+    return mission, cfg, policy, beta
+
+
+def _allocator(cfg, policy: str):
+    if policy == "prioritized":
+        return None  # the default compiled allocator
+    from tiltsil.allocator.runtime import Allocator
+
+    return Allocator(cfg, policy=policy)
+
+
+def _worker_name() -> str:
+    try:
+        from distributed import get_worker
+
+        return str(get_worker().name)
+    except Exception:
+        return f"{socket.gethostname()}:{os.getpid()}"
+
+
+def _flat(v):
+    if isinstance(v, (list, tuple, dict)):
+        return json.dumps(v)
+    if isinstance(v, float) and not math.isfinite(v):
+        return float(v)
+    return v
+
+
+def run_case(payload: dict) -> dict:
+    """Run one case; never raises. Returns the row (key, index, the point's axes, status,
+    error, wall_s, worker, and the kind's result keys)."""
+    t0 = time.perf_counter()
+    row = {"key": payload["key"], "case": payload["index"], **{f"axis.{k}": v for k, v in payload["point"].items()}}
+    try:
+        mission, cfg, policy, beta = build_inputs(payload)
+        if payload.get("crash"):  # tests: a case that fails inside the worker
+            raise RuntimeError(str(payload["crash"]))
+        if payload["kind"] == "flight":
+            status, res = _flight(mission, cfg, policy, payload["timeout_s"])
+        else:
+            status, res = "ok", _envelope(cfg, beta)
+        row.update({"status": status, "error": "" if status == "ok" else res.pop("_error", "")})
+        row.update({k: _flat(v) for k, v in res.items()})
+    except BaseException as e:  # recorded, not fatal (KeyboardInterrupt on a worker included)
+        row.update({"status": "error", "error": f"{type(e).__name__}: {e}", "traceback": traceback.format_exc(limit=5)})
+        if isinstance(e, (SystemExit,)):
+            raise
+    row["wall_s"] = time.perf_counter() - t0
+    row["worker"] = _worker_name()
+    return row
+
+
+def _flight(mission, cfg, policy: str, timeout_s: float) -> tuple[str, dict]:
+    from tiltsil.missions.runner import fly
+
+    stop = threading.Event()
+    timer = threading.Timer(timeout_s, stop.set)
+    timer.daemon = True
+    timer.start()
+    try:
+        res = fly(mission, None, allocator=_allocator(cfg, policy), plots=False, record=False, stop_event=stop)
+    except KeyboardInterrupt:
+        if stop.is_set():
+            return "timeout", {"_error": f"flight not finished within timeout_s = {timeout_s:g} s of wall time"}
+        raise
+    finally:
+        timer.cancel()
+    s = res.summary.to_dict()
+    s["tracked"] = 1.0 if s["verdict"] == "tracked" else 0.0
+    return "ok", s
+
+
+def _envelope(cfg, beta_deg: float) -> dict:
+    import numpy as np
+
+    from tiltsil.allocator.disturbance import d_bound_fast
+    from tiltsil.allocator.envelope import diagonal_limit_deg
+    from tiltsil.allocator.feasibility import required_chi
+
+    b = math.radians(beta_deg)
+    return {
+        "vehicle": cfg.name,
+        "max_attitude_deg": float(diagonal_limit_deg(cfg)),
+        "chi1": float(np.asarray(required_chi(cfg, np.array([b]), np.array([b])))[0]),
+        "chi_limit": float(cfg.rotor.max_thrust_to_weight),
+        "disturbance_bound_n": float(np.asarray(d_bound_fast(cfg, np.array([b]), np.array([b])))[0]),
+    }
+
+
+def warm_up() -> float:
+    """Import tiltsil and load/compile its flight and envelope kernels in this process (a
+    worker's start-up, once per process); returns the seconds it took."""
+    t0 = time.perf_counter()
+    from tiltsil.config import load_vehicle
+    from tiltsil.missions.runner import fly
+    from tiltsil.missions.schema import load_mission
+
+    m = load_mission("pil_beta61")
+    fly(m, None, plots=False, record=False, stop_after_s=0.2)
+    _envelope(load_vehicle("paper_pil"), 0.0)
+    return time.perf_counter() - t0
