@@ -1,20 +1,20 @@
-"""In-process flight speed: real-time factor of ``tiltsil fly`` and the cost of each part.
+"""In-process flight speed: real-time factor of ``tiltsil fly`` against RotorPy in the same run.
 
-    python benchmarks/sim.py [MISSION.toml] [--seconds S] [--repeat N] [--json]
+    python benchmarks/sim.py [MISSION.toml] [--seconds S] [--repeat N] [--no-rotorpy] [--json]
 
-Default mission: missions/paper/pil_beta61.toml (1 kHz physics, 250 Hz control). After a
-numba warm-up flight it prints
+Default mission: missions/paper/pil_beta61.toml (1 kHz physics, 250 Hz control, MCAP at
+50 Hz). After a numba warm-up flight it prints the machine line, then
 
-* the real-time factor of a full in-process flight (sim seconds per wall second), with the
-  MCAP recording on and off (plots excluded);
-* the cost per control tick (4 ms of sim time) of each part *in the flight* (recording on):
-  one instrumented flight times every call of the physics (``Simulator.state``, ``command``,
-  ``advance``), the controller (``FullPoseController.update``, which includes the allocator),
-  the mission executor, the sensor suite and the logging (message building, JSON, MCAP), and
-  reports the rest of the tick loop as "runner loop"; the allocator share is measured by
-  replaying the flight's wrenches (with the controller's keep wrench) through
-  ``Allocator.allocate``; the timers add ~0.3 us per timed call;
-* the same parts in isolation (best of ``--repeat``) on a hover state.
+* the real-time factor and the wall time per 250 Hz control tick of a full in-process flight
+  with the compiled loop (``fly(..., fast=True)``, the default: :mod:`missions.fast_loop`),
+  MCAP recording on and off (plots excluded); the goal is <= 75 us per tick with recording;
+* the same for the per-tick Python path (``fast=False``; bit-identical flights) and the
+  speed-up between the two;
+* RotorPy (``pip install '.[bench]'``) flying its Hummingbird with SE3Control on a circular
+  trajectory at 250 Hz for the same sim time, in the same run, and tiltsil's real-time factor
+  as a multiple of RotorPy's (goal >= 150x);
+* the cost per tick of each part of the per-tick path in one instrumented flight (the physics,
+  controller incl. allocator, executor, sensors, logging, the rest) and the parts in isolation.
 
 Timings are the best of ``--repeat`` runs (the machine may be shared).
 """
@@ -84,8 +84,8 @@ class _Timers:
 
 
 def in_flight_costs(mission, out_dir, seconds=None) -> tuple[dict, float, object]:
-    """Per-tick cost [s] of each part in one instrumented flight (recording on); returns
-    (parts, ticks, FlightResult)."""
+    """Per-tick cost [s] of each part in one instrumented flight on the per-tick path
+    (``fast=False``, recording on); returns (parts, ticks, FlightResult)."""
     from tiltsil.autopilot.controller import FullPoseController
     from tiltsil.missions import runner
     from tiltsil.missions.executor import MissionExecutor
@@ -105,7 +105,7 @@ def in_flight_costs(mission, out_dir, seconds=None) -> tuple[dict, float, object
     tm.wrap(McapRecorder, "write", "logging (build + JSON + MCAP)")
     tm.wrap(runner._MarginBatch, "flush", "envelope margin (10 Hz, batched)")
     try:
-        r = runner.fly(mission, out_dir, plots=False, record=True, stop_after_s=seconds)
+        r = runner.fly(mission, out_dir, plots=False, record=True, stop_after_s=seconds, fast=False)
     finally:
         tm.restore()
     ticks = r.summary.flight_time_s * mission.rates.control_hz
@@ -147,43 +147,89 @@ def allocator_share(mission, data, repeat: int) -> tuple[float, dict]:
     return best, modes
 
 
+def rotorpy_rtf(seconds: float, repeat: int) -> dict:
+    """RotorPy's real-time factor at 250 Hz (Hummingbird, SE3Control, circular trajectory),
+    best of ``repeat``; {"error": ...} if RotorPy is not installed."""
+    try:
+        from rotorpy.controllers.quadrotor_control import SE3Control
+        from rotorpy.environments import Environment
+        from rotorpy.trajectories.circular_traj import ThreeDCircularTraj
+        from rotorpy.vehicles.hummingbird_params import quad_params
+        from rotorpy.vehicles.multirotor import Multirotor
+    except ImportError as e:
+        return {"error": f"RotorPy not installed ({e.name}); pip install '.[bench]'"}
+    import rotorpy
+
+    best = math.inf
+    for _ in range(repeat):
+        env = Environment(vehicle=Multirotor(quad_params), controller=SE3Control(quad_params), trajectory=ThreeDCircularTraj(),
+                          sim_rate=250)
+        t0 = time.perf_counter()
+        env.run(t_final=seconds, plot=False, animate_bool=False, verbose=False)
+        best = min(best, time.perf_counter() - t0)
+    return {"version": getattr(rotorpy, "__version__", "?"), "sim_s": seconds, "wall_s": best, "rtf": seconds / best,
+            "us_per_tick": best / (seconds * 250) * 1e6}
+
+
+def _flight_figures(m, d, ctrl_us, seconds, repeat, fast: bool) -> tuple[dict, object]:
+    out: dict = {}
+    data = None
+    for rec in (True, False):
+        best = None
+        for _ in range(repeat):
+            r = fly(m, d, plots=False, record=rec, stop_after_s=seconds, fast=fast)
+            if best is None or r.summary.realtime_factor > best.summary.realtime_factor:
+                best = r
+        key = "recording" if rec else "no_recording"
+        out[f"rtf_{key}"] = best.summary.realtime_factor
+        out[f"wall_s_{key}"] = best.summary.wall_time_s
+        out["flight_s"] = best.summary.flight_time_s
+        out[f"us_per_tick_{key}"] = best.summary.wall_time_s / (best.summary.flight_time_s * 1e6 / ctrl_us) * 1e6
+        if rec:
+            data = best.data
+    return out, data
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("mission", nargs="?", default=str(ROOT / "missions" / "paper" / "pil_beta61.toml"))
     ap.add_argument("--seconds", type=float, default=None, help="fly only this much sim time")
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--rotorpy-seconds", type=float, default=5.0, help="sim seconds RotorPy flies (default 5)")
+    ap.add_argument("--no-rotorpy", action="store_true")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
 
     import tempfile
 
+    from _machine import machine, machine_line
+
     from tiltsil.autopilot.controller import FullPoseController
     from tiltsil.allocator.runtime import Allocator
     from tiltsil.missions.executor import MissionExecutor
-    from tiltsil.missions.runner import fly
     from tiltsil.missions.schema import load_mission
     from tiltsil.vehicle_model.sensors import SensorSuite
     from tiltsil.vehicle_model.simulator import Simulator
 
+    global fly
+    from tiltsil.missions.runner import fly
+
     m = load_mission(args.mission)
     ctrl_us = round(1e6 / m.rates.control_hz)
-    out: dict = {"mission": m.name, "physics_hz": m.rates.physics_hz, "control_hz": m.rates.control_hz, "record_hz": m.rates.record_hz}
+    out: dict = {"machine": machine(), "mission": m.name, "physics_hz": m.rates.physics_hz, "control_hz": m.rates.control_hz,
+                 "record_hz": m.rates.record_hz}
     with tempfile.TemporaryDirectory() as d:
         fly(m, d, plots=False, stop_after_s=1.0)  # JIT warm-up (numba caches, first calls)
-        for rec in (True, False):
-            best = None
-            for _ in range(args.repeat):
-                r = fly(m, d, plots=False, record=rec, stop_after_s=args.seconds)
-                if best is None or r.summary.realtime_factor > best.summary.realtime_factor:
-                    best = r
-            key = "recording" if rec else "no_recording"
-            out[f"rtf_{key}"] = best.summary.realtime_factor
-            out[f"wall_s_{key}"] = best.summary.wall_time_s
-            out["flight_s"] = best.summary.flight_time_s
-            out[f"us_per_tick_{key}"] = best.summary.wall_time_s / (best.summary.flight_time_s * 1e6 / ctrl_us) * 1e6
-            if rec:
-                data = best.data
+        fly(m, d, plots=False, stop_after_s=1.0, fast=False)
+        fast_fig, data = _flight_figures(m, d, ctrl_us, args.seconds, args.repeat, True)
+        slow_fig, _ = _flight_figures(m, d, ctrl_us, args.seconds, args.repeat, False)
+        out.update(fast_fig)
+        out["per_tick_path"] = slow_fig
+        out["speedup_recording"] = slow_fig["us_per_tick_recording"] / fast_fig["us_per_tick_recording"]
         flight_parts, _, inst = in_flight_costs(m, d, args.seconds)
+    out["rotorpy"] = {"skipped": True} if args.no_rotorpy else rotorpy_rtf(args.rotorpy_seconds, args.repeat)
+    if "rtf" in out["rotorpy"]:
+        out["rtf_vs_rotorpy"] = out["rtf_recording"] / out["rotorpy"]["rtf"]
     alloc_s, modes = allocator_share(m, data, args.repeat)
     out["in_flight_us_per_tick"] = {k: v * 1e6 for k, v in flight_parts.items()}
     out["in_flight_instrumented_us_per_tick"] = inst.summary.wall_time_s / (inst.summary.flight_time_s * 1e6 / ctrl_us) * 1e6
@@ -216,7 +262,7 @@ def main(argv=None) -> int:
     from tiltsil.frames import euler_to_quat
 
     st = sim.state
-    sp = PoseSetpoint(np.array([1.0, 1.0, -5.0]), euler_to_quat(0.5, 0.5, 0.0))
+    sp = PoseSetpoint(np.array([0.2, 0.2, -5.0]), euler_to_quat(0.2, 0.2, 0.0))  # a feasible (unsaturated) demand
     tk = iter(range(1, 10**9))
     parts["controller_incl_allocator"] = _best(lambda: ctrl.update(next(tk) * ctrl_us, st, sp), n, args.repeat)
     exe = MissionExecutor(m.steps)
@@ -233,11 +279,23 @@ def main(argv=None) -> int:
     if args.json:
         print(json.dumps(out))
         return 0
+    print(machine_line(out["machine"]))
     print(f"mission {m.name}: physics {m.rates.physics_hz:g} Hz, control {m.rates.control_hz:g} Hz, record {m.rates.record_hz:g} Hz, {out['flight_s']:.1f} s of flight")
-    print(f"  real-time factor, MCAP recording on : {out['rtf_recording']:7.1f} x  ({out['us_per_tick_recording']:6.0f} us per control tick)")
-    print(f"  real-time factor, recording off     : {out['rtf_no_recording']:7.1f} x  ({out['us_per_tick_no_recording']:6.0f} us per control tick)")
-    print(f"  budget for 50 x: {ctrl_us / 50:.0f} us per control tick")
-    print(f"  cost per control tick in the flight (recording on, instrumented: {out['in_flight_instrumented_us_per_tick']:.0f} us per tick):")
+    print("  compiled loop (fly, the default):")
+    print(f"    real-time factor, MCAP recording on : {out['rtf_recording']:7.1f} x  ({out['us_per_tick_recording']:6.1f} us per control tick; goal <= 75)")
+    print(f"    real-time factor, recording off     : {out['rtf_no_recording']:7.1f} x  ({out['us_per_tick_no_recording']:6.1f} us per control tick)")
+    sl = out["per_tick_path"]
+    print("  per-tick Python path (fast=False, the same flight bit for bit):")
+    print(f"    real-time factor, MCAP recording on : {sl['rtf_recording']:7.1f} x  ({sl['us_per_tick_recording']:6.1f} us per control tick)")
+    print(f"    real-time factor, recording off     : {sl['rtf_no_recording']:7.1f} x  ({sl['us_per_tick_no_recording']:6.1f} us per control tick)")
+    print(f"    compiled loop speed-up (recording on): {out['speedup_recording']:.2f} x")
+    rp = out["rotorpy"]
+    if "rtf" in rp:
+        print(f"  RotorPy {rp['version']} (Hummingbird, SE3Control, circle, 250 Hz, {rp['sim_s']:g} s): {rp['rtf']:.2f} x real time "
+              f"({rp['us_per_tick']:.0f} us per tick); tiltsil with recording = {out['rtf_vs_rotorpy']:.0f} x RotorPy (goal >= 150)")
+    else:
+        print(f"  RotorPy: {rp.get('error', 'skipped')}")
+    print(f"  cost per control tick on the per-tick path (recording on, instrumented: {out['in_flight_instrumented_us_per_tick']:.0f} us per tick):")
     for k, v in out["in_flight_us_per_tick"].items():
         print(f"    {k:36s} {v:8.1f} us")
         if k.startswith("controller"):

@@ -28,6 +28,17 @@ from .spec import apply_point
 STATUSES = ("ok", "error", "timeout")
 
 
+def _preflight_key(m: dict, v: dict) -> str:
+    """What the pre-flight check depends on: the mission without its seeds, and the vehicle."""
+    mm = {k: val for k, val in m.items() if k != "seed"}
+    if isinstance(mm.get("wind"), dict):
+        mm["wind"] = {k: val for k, val in mm["wind"].items() if k != "seed"}
+    return json.dumps([mm, v], sort_keys=True, default=str)
+
+
+_PREFLIGHT: dict[str, object] = {}  # per worker process: the check is the same for every seed
+
+
 def build_inputs(payload) -> tuple:
     """(mission or None, vehicle config, policy, beta_deg) of a case payload (or Case)."""
     from tiltsil.config import vehicle_from_dict
@@ -88,7 +99,8 @@ def run_case(payload: dict) -> dict:
         if payload.get("crash"):  # tests: a case that fails inside the worker
             raise RuntimeError(str(payload["crash"]))
         if payload["kind"] == "flight":
-            status, res = _flight(mission, cfg, policy, payload["timeout_s"])
+            m, v, _, _ = apply_point(payload["kind"], payload["mission"], payload["vehicle"], payload["point"])
+            status, res = _flight(mission, cfg, policy, payload["timeout_s"], _preflight_key(m, v))
         else:
             status, res = "ok", _envelope(cfg, beta)
         row.update({"status": status, "error": "" if status == "ok" else res.pop("_error", "")})
@@ -102,15 +114,22 @@ def run_case(payload: dict) -> dict:
     return row
 
 
-def _flight(mission, cfg, policy: str, timeout_s: float) -> tuple[str, dict]:
+def _flight(mission, cfg, policy: str, timeout_s: float, pre_key: str) -> tuple[str, dict]:
+    from tiltsil.missions.precheck import preflight_check
     from tiltsil.missions.runner import fly
+
+    pre = _PREFLIGHT.get(pre_key)
+    if pre is None:
+        if len(_PREFLIGHT) > 256:
+            _PREFLIGHT.clear()
+        pre = _PREFLIGHT[pre_key] = preflight_check(mission)
 
     stop = threading.Event()
     timer = threading.Timer(timeout_s, stop.set)
     timer.daemon = True
     timer.start()
     try:
-        res = fly(mission, None, allocator=_allocator(cfg, policy), plots=False, record=False, stop_event=stop)
+        res = fly(mission, None, allocator=_allocator(cfg, policy), plots=False, record=False, stop_event=stop, preflight=pre)
     except KeyboardInterrupt:
         if stop.is_set():
             return "timeout", {"_error": f"flight not finished within timeout_s = {timeout_s:g} s of wall time"}

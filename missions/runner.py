@@ -190,7 +190,7 @@ def effective_settle_s(mission) -> float:
 DIVERGED = "diverged"
 #: FlightData rows allocated up front (the buffer grows as the flight goes; memory follows
 #: the flight's length, not ``duration_limit_s``)
-_INITIAL_ROWS = 4096
+_INITIAL_ROWS = 15_000  # 60 s at 250 Hz, 7.6 MB
 
 
 class _Flight:
@@ -201,7 +201,7 @@ class _Flight:
     margins, log messages, progress); :meth:`result` decides the verdict and builds the
     summary."""
 
-    def __init__(self, mission, out_dir, *, allocator, record: bool, stop_after_s, fast: bool):
+    def __init__(self, mission, out_dir, *, allocator, record: bool, stop_after_s, fast: bool, preflight=None):
         from tiltsil.vehicle_model.sensors import SensorSuite
         from tiltsil.vehicle_model.simulator import Simulator
 
@@ -213,7 +213,7 @@ class _Flight:
         self.sens_every = max(1, rate_to_period_us(rates.sensor_hz) // self.ctrl_us)
         self.margin_every = max(1, int(round(rates.control_hz / MARGIN_RATE_HZ)))
         rng_sim, rng_sens = (np.random.default_rng(s) for s in np.random.SeedSequence(mission.seed).spawn(2))
-        self.pre = preflight_check(mission)
+        self.pre = preflight if preflight is not None else preflight_check(mission)
         self.sim = Simulator(cfg, rng=rng_sim, wind=_wind_model(mission), physics_rate_hz=rates.physics_hz)
         self.sensors = SensorSuite(cfg, rng_sens)
         self.ctrl = FullPoseController(cfg, allocator=allocator)
@@ -236,6 +236,16 @@ class _Flight:
         self.next_progress = 0
         self.aux = np.empty((max(self.sens_every, 1), fl.NAUX))
         self.wall_s = 0.0
+        # the compiled loop's fixed arguments, made once
+        x, u, prm, dt, ground, _, wconst, wsteps, wmax, amax, wrap = self.sim.loop_handle()
+        steps = self.ctrl_us // self.sim.period_us
+        self._rp = np.array([self.ctrl_us, steps, wsteps, -(-steps // wsteps), 1 if wconst else 0, 1 if ground else 0, fl.PHASE_PRE,
+                             self.settle_us, 1 if wrap else 0], dtype=np.int64)
+        self._wind_const = wconst
+        self._sim_args = (x, u, prm, dt)
+        self._lim = (wmax, amax)
+        self._res = np.zeros(6, dtype=np.int64)
+        self._sfo = np.empty(3)
 
     # ------------------------------------------------------------------ the loop
     def _end_us(self) -> int:
@@ -320,18 +330,17 @@ class _Flight:
         sim, data = self.sim, self.data
         sf, si, kind = seg
         t0 = sim.time_us
-        x, u, prm, dt, ground, grounded, wconst, wsteps, wmax, amax, wrap = sim.loop_handle()
-        wind, per_tick = sim.wind_samples(t0, n, self.ctrl_us)
+        x, u, prm, dt = self._sim_args
+        wind = _NO_WIND if self._wind_const else sim.wind_samples(t0, n, self.ctrl_us)[0]
         cp, cs, al = self.ctrl.loop_handle()
-        rp = np.array([self.ctrl_us, self.ctrl_us // sim.period_us, wsteps, per_tick, 1 if wconst else 0, 1 if ground else 0,
-                       _PHASES[self.phase], self.settle_us, 1 if wrap else 0], dtype=np.int64)
+        rp, res, sfo = self._rp, self._res, self._sfo
+        rp[fl.RP_PHASE] = _PHASES[self.phase]
         row0 = data.reserve(n)
-        res = np.zeros(6, dtype=np.int64)
-        sfo = np.empty(3)
-        td, last = fl.run_ticks(n, t0, x, u, prm, dt, grounded, sfo, wind, rp, cp, cs, self.ctrl.last_time_us, *al, wmax, amax, sf, si,
+        td, last = fl.run_ticks(n, t0, x, u, prm, dt, sim.on_ground, sfo, wind, rp, cp, cs, self.ctrl.last_time_us, *al, *self._lim, sf, si,
                                 data.raw, row0, fl.ROW_OFFSETS, self.fmax, SAT_LEVEL, self.aux, res)
         ran, reason = int(res[fl.R_TICKS]), int(res[fl.R_REASON])
-        sim.wind_used(ran)
+        if not self._wind_const:
+            sim.wind_used(ran)
         data.n = row0 + ran
         if ran:
             self.ctrl.set_last_time(last)
@@ -406,6 +415,7 @@ class _Flight:
 
 
 _PHASES = {"pre": fl.PHASE_PRE, "air": fl.PHASE_AIR, "landing": fl.PHASE_LANDING}
+_NO_WIND = np.zeros((0, 3))
 
 
 def fly(
@@ -419,6 +429,7 @@ def fly(
     stop_after_s: float | None = None,
     stop_event=None,
     fast: bool = True,
+    preflight: PreflightResult | None = None,
 ) -> FlightResult:
     """Fly ``mission`` (a :class:`missions.schema.Mission`) in-process and return the result.
 
@@ -432,8 +443,10 @@ def fly(
     finished cleanly (a handler raising inside a compiled kernel would corrupt the call).
     ``fast``: run the quiet stretches compiled (:mod:`missions.fast_loop`; the same flight
     bit for bit); False runs every tick in Python (the reference the tests compare with).
+    ``preflight``: this mission's :func:`missions.precheck.preflight_check` result if the caller
+    has it already (campaigns: the same for every seed), else it is computed.
     A flight whose physics leaves finite numbers ends with verdict ``"diverged"``."""
-    f = _Flight(mission, out_dir, allocator=allocator, record=record, stop_after_s=stop_after_s, fast=fast)
+    f = _Flight(mission, out_dir, allocator=allocator, record=record, stop_after_s=stop_after_s, fast=fast, preflight=preflight)
     rec = f.rec
     wall0 = time.perf_counter()
     try:

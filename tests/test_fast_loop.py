@@ -138,8 +138,9 @@ def test_buffers_follow_the_flight_not_the_limit(tmp_path, limit):
     res = fly(load_mission(_short(tmp_path, limit)), None, plots=False, record=False)
     assert res.summary.steps_completed == 2
     assert res.summary.flight_time_s < 30
-    # rows for the flight (a few seconds at 250 Hz), not for the limit: a few MB at most
-    assert res.data.raw.nbytes < 8e6
+    # rows for the flight (a few seconds at 250 Hz; the first 60 s are allocated up front), not
+    # for the limit (36000 s would be 4.5 GB)
+    assert res.data.raw.nbytes < 16e6
     assert res.data.n == pytest.approx(res.summary.flight_time_s * 250, abs=2)
 
 
