@@ -106,6 +106,7 @@ from typing import Any, Protocol
 import numpy as np
 from numba import njit
 
+from tiltsil.allocator import runtime as _runtime
 from tiltsil.allocator.minmax import OUT_ACHIEVED, OUT_F, OUT_RATIO, OUT_SPEED, OUT_THRUST, OUT_TILT, allocate_into
 from tiltsil.config import VehicleConfig
 from tiltsil.frames import quat_angle, quat_error_vector, quat_to_dcm
@@ -348,8 +349,22 @@ N_OUT = 51
 
 
 
+# the allocation-policy selection point: the runtime's (``clip`` and ``prioritized``) where it
+# has several policies, else the one prioritized allocator (policy code 0)
+if hasattr(_runtime, "allocate_policy_into"):
+    _allocate_policy_into = _runtime.allocate_policy_into
+    _POLICY_CODES = {name: i for i, name in enumerate(_runtime.POLICIES)}
+else:
+
+    @njit(cache=True)
+    def _allocate_policy_into(policy, out, wrench, keep, has_keep, m_pinv, n_a, n_b, A, B, C, cone, fmax, m, weights, lipschitz, kf):
+        return allocate_into(out, wrench, keep, has_keep, m_pinv, n_a, n_b, A, B, C, cone, fmax, m, weights, lipschitz, kf)
+
+    _POLICY_CODES = {"prioritized": 0}
+
+
 @njit(cache=True)
-def _control_step(out, p, s, dt, pos, vel, q, omega, pos_sp, q_sp, vel_ff, omega_ff, first, hold,
+def _control_step(out, p, s, dt, pos, vel, q, omega, pos_sp, q_sp, vel_ff, omega_ff, first, hold, policy,
                   m_pinv, n_a, n_b, A, B, C, cone, fmax, m, weights, lipschitz, kf):
     """One whole control step with the default allocator, in one compiled call: exactly
     :func:`_control_law`, the ``keep`` wrench, :func:`allocator.minmax.allocate_into` and
@@ -363,7 +378,8 @@ def _control_step(out, p, s, dt, pos, vel, q, omega, pos_sp, q_sp, vel_ff, omega
     for i in range(3):
         keep[i] = c * R[2, i]
         keep[3 + i] = wrench[3 + i]
-    mode, demand, scale = allocate_into(out, wrench, keep, True, m_pinv, n_a, n_b, A, B, C, cone, fmax, m, weights, lipschitz, kf)
+    mode, demand, scale = _allocate_policy_into(policy, out, wrench, keep, True, m_pinv, n_a, n_b, A, B, C, cone, fmax, m, weights,
+                                                lipschitz, kf)
     for i in range(6):
         out[O_WRENCH + i] = wrench[i]
     for i in range(3):
@@ -389,15 +405,17 @@ class FullPoseController:
     def __init__(self, cfg: VehicleConfig, allocator: _AllocatorLike | None = None, limits: ControllerLimits | None = None):
         self.cfg = cfg
         self.limits = limits or ControllerLimits()
-        if allocator is None:
-            from tiltsil.allocator.runtime import Allocator
-
-            allocator = Allocator(cfg)
+        if allocator is None:  # the config's allocation policy where the allocator has several
+            allocator = _runtime.allocator_for(cfg) if hasattr(_runtime, "allocator_for") else _runtime.Allocator(cfg)
         self.allocator = allocator
         from tiltsil.allocator.runtime import MODES, Allocation, Allocator
 
-        # the default allocator runs inside the controller's compiled step (_control_step)
-        self._fused = type(allocator) is Allocator
+        # the runtime's own allocators run inside the controller's compiled step (_control_step),
+        # the policy chosen there by its code (allocator.runtime.allocate_policy_into)
+        pol = getattr(type(allocator), "policy", "prioritized")
+        own = isinstance(allocator, Allocator) and type(allocator).__module__ == _runtime.__name__
+        self._policy = _POLICY_CODES.get(pol) if own else None
+        self._fused = self._policy is not None
         self._make_allocation, self._modes = Allocation._make, MODES
         import inspect
 
@@ -452,7 +470,7 @@ class FullPoseController:
         :meth:`set_last_time` (the controller's only other state)."""
         if not self._fused:
             raise RuntimeError("loop_handle needs the default compiled allocator")
-        return self._p, self._s, self.allocator.kernel_args
+        return self._p, self._s, (self._policy, *self.allocator.kernel_args)
 
     @property
     def last_time_us(self) -> int | None:
@@ -518,7 +536,8 @@ class FullPoseController:
         call (:func:`_control_step`), the same outputs."""
         al = self.allocator
         out = np.empty(N_OUT)
-        mode, demand, scale, ang = _control_step(out, self._p, s, dt, pos, vel, q, om, pos_sp, q_sp, vff, wff, first, hold, *al.kernel_args)
+        mode, demand, scale, ang = _control_step(out, self._p, s, dt, pos, vel, q, om, pos_sp, q_sp, vff, wff, first, hold, self._policy,
+                                                 *al.kernel_args)
         wrench = out[O_WRENCH : O_WRENCH + 6]
         if mode < 0:
             raise ValueError(f"wrench must be 6 finite numbers, got {wrench.copy()!r}")

@@ -64,14 +64,6 @@ def build_inputs(payload) -> tuple:
     return mission, cfg, policy, beta
 
 
-def _allocator(cfg, policy: str):
-    if policy == "prioritized":
-        return None  # the default compiled allocator
-    from tiltsil.allocator.runtime import Allocator
-
-    return Allocator(cfg, policy=policy)
-
-
 def _worker_name() -> str:
     try:
         from distributed import get_worker
@@ -129,7 +121,7 @@ def _flight(mission, cfg, policy: str, timeout_s: float, pre_key: str) -> tuple[
     timer.daemon = True
     timer.start()
     try:
-        res = fly(mission, None, allocator=_allocator(cfg, policy), plots=False, record=False, stop_event=stop, preflight=pre)
+        res = fly(mission, None, plots=False, record=False, stop_event=stop, preflight=pre)  # the config's allocation policy
     except KeyboardInterrupt:
         if stop.is_set():
             return "timeout", {"_error": f"flight not finished within timeout_s = {timeout_s:g} s of wall time"}

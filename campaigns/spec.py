@@ -35,7 +35,8 @@ Named axes (all map onto the mission / vehicle TOML tables the case is built fro
 * ``thrust_limit``: the per-rotor thrust limit F_max / (m g) (``rotor.max_thrust_to_weight``,
   eq. (11)), with ``rotor.max_speed_rad_s`` scaled by sqrt(new / old) so that k_f (the
   propeller) stays the same;
-* ``policy``: the allocation policy (``allocator.runtime``);
+* ``policy``: the allocation policy (``allocator.runtime.POLICIES``; the vehicle's
+  ``[controller] allocation``, left unset for the default ``prioritized``);
 * ``mission.KEY.SUB`` / ``vehicle.SECTION.KEY``: any mission or vehicle key by dotted name.
 
 Each case is keyed by a hash of its full inputs (the mission and vehicle tables after the
@@ -264,8 +265,10 @@ def apply_point(kind: str, mission: dict | None, vehicle: dict, point: dict) -> 
     v = copy.deepcopy(vehicle)
     policy, beta = "prioritized", 0.0
     for name, val in point.items():
-        if name == "policy":
+        if name == "policy":  # the vehicle's [controller] allocation (default: prioritized)
             policy = str(val)
+            if policy != "prioritized":
+                v.setdefault("controller", {})["allocation"] = policy
         elif name == "seed":
             _need_mission(m, name)
             m["seed"] = int(val)

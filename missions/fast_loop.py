@@ -186,7 +186,7 @@ def _event_possible(t, x, grounded, sf, si):
 
 
 @njit(cache=True)
-def run_ticks(n, t0, x, u, prm, dt_phys, grounded, sf_out, wind_tab, rp, cp, cs, last_us, m_pinv, n_a, n_b, A, B, C, cone, afmax, M, weights,
+def run_ticks(n, t0, x, u, prm, dt_phys, grounded, sf_out, wind_tab, rp, cp, cs, last_us, policy, m_pinv, n_a, n_b, A, B, C, cone, afmax, M, weights,
               lipschitz, kf, wmax, amax, sf, si, rows, row0, off, fmax, sat_level, aux, res):
     """Run up to ``n`` control ticks from sim time ``t0`` [us] (see the module docstring).
 
@@ -289,8 +289,8 @@ def run_ticks(n, t0, x, u, prm, dt_phys, grounded, sf_out, wind_tab, rp, cp, cs,
         # ---- controller + allocator (the controller's own compiled step)
         dt = (t - last) * 1e-6 if t > last else 1e-6 * ctrl_us
         hold = grounded and pos_sp[2] > pos[2] - 0.05
-        mode, demand, _, _ = _control_step(out, cp, cs, dt, pos, vel, q, om, pos_sp, q_sp, zero3, omega_ff, False, hold, m_pinv, n_a, n_b, A, B,
-                                           C, cone, afmax, M, weights, lipschitz, kf)
+        mode, demand, _, _ = _control_step(out, cp, cs, dt, pos, vel, q, om, pos_sp, q_sp, zero3, omega_ff, False, hold, policy, m_pinv, n_a,
+                                           n_b, A, B, C, cone, afmax, M, weights, lipschitz, kf)
         if mode < 0:  # a non-finite wrench: only from a non-finite state (caught below)
             res[R_REASON] = REASON_DIVERGED
             break
