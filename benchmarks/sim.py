@@ -1,6 +1,6 @@
 """In-process flight speed: real-time factor of ``tiltsil fly`` against RotorPy in the same run.
 
-    python benchmarks/sim.py [MISSION.toml] [--seconds S] [--repeat N] [--no-rotorpy] [--json]
+    python benchmarks/sim.py [MISSION.toml] [--seconds S] [--repeat N] [--no-rotorpy] [--smoke] [--json]
 
 Default mission: missions/paper/pil_beta61.toml (1 kHz physics, 250 Hz control, MCAP at
 50 Hz). After a numba warm-up flight it prints the machine line, then
@@ -197,8 +197,11 @@ def main(argv=None) -> int:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--rotorpy-seconds", type=float, default=5.0, help="sim seconds RotorPy flies (default 5)")
     ap.add_argument("--no-rotorpy", action="store_true")
+    ap.add_argument("--smoke", action="store_true", help="tiny sizes (CI): 2 s flights, one repeat, 0.5 s of RotorPy")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
+    if args.smoke:
+        args.seconds, args.repeat, args.rotorpy_seconds = 2.0, 1, 0.5
 
     import tempfile
 

@@ -45,6 +45,13 @@ class WarmUp:
         pass
 
 
+def _warmed() -> bool:
+    """Run on every worker after the plugin's registration: the warm-up happened there."""
+    from .cases import warm_up  # noqa: F401  (imported: the plugin's setup has run)
+
+    return True
+
+
 def _plugin():
     from distributed import WorkerPlugin
 
@@ -147,7 +154,9 @@ def run_cases(cases, out: Path, *, client, retry_failed: bool = False, on_row: C
     keep = {k for k, r in have.items() if r.get("status") == "ok" or not retry_failed}
     todo = [c for c in cases if c.key not in keep]
     stats = RunStats(total=len(cases), skipped=len(cases) - len(todo))
+    client.wait_for_workers(1, timeout=600)
     client.register_plugin(_plugin(), name=WarmUp.name)
+    client.run(_warmed)  # returns once every worker has finished its warm-up (not campaign time)
     stats.workers = len(client.scheduler_info().get("workers", {}))
     t0 = time.perf_counter()
     seq = len(list((out / PARTS).glob("part-*.parquet"))) if (out / PARTS).is_dir() else 0
