@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import signal
 import sys
 import time
 from pathlib import Path
@@ -66,9 +67,15 @@ def _run(args) -> int:
     except OSError as e:
         raise TiltsilError(f"--scheduler {args.scheduler}: cannot connect ({e})") from None
     cb, stop = _progress(not args.json and err.isatty(), len(c.cases), 0)
+
+    def _term(signum, frame):  # SIGTERM as Ctrl-C: finished cases are kept (run_cases writes them)
+        raise KeyboardInterrupt
+
+    old = signal.signal(signal.SIGTERM, _term)
     try:
         stats = run_cases(c.cases, out, client=client, retry_failed=args.retry_failed, on_row=cb)
     finally:
+        signal.signal(signal.SIGTERM, old)
         stop()
         client.close()
         if cluster is not None:

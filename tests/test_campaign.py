@@ -173,3 +173,25 @@ def test_bad_campaign_is_one_line_exit_2(tmp_path):
     p.write_text('kind = "flight"\nmission = "pil_beta61"\n[axes]\nwingspan = { values = [1] }\n')
     r = subprocess.run([sys.executable, "-m", "tiltsil", "campaign", "run", str(p), "--json"], capture_output=True, text=True, timeout=300)
     assert r.returncode == 2 and "axes.wingspan" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_sigterm_keeps_finished_cases_and_a_rerun_completes(tmp_path):
+    """Ctrl-C / SIGTERM mid-campaign: the finished cases are on disk (an atomic Parquet part);
+    the re-run flies only the rest."""
+    import time
+
+    c = _campaign(tmp_path, "seed = { values = [1, 2, 3, 4, 5, 6] }", hold_s=8.0)
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "tiltsil", "campaign", "run", str(c), "--out", str(out), "--workers", "1", "--json"]
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    t0 = time.monotonic()
+    while not list((out / "parts").glob("part-*.parquet")) if (out / "parts").is_dir() else True:  # the first rows are written
+        assert p.poll() is None and time.monotonic() - t0 < 600, "no results written"
+        time.sleep(0.05)  # polling the observable condition (a results file), not synchronising
+    p.send_signal(signal.SIGTERM)
+    _, err = p.communicate(timeout=300)
+    kept = finished_rows(out)
+    assert 1 <= len(kept) <= 6 and all(r["status"] == "ok" for r in kept), err[-500:]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    res = json.loads(r.stdout)
+    assert r.returncode == 0 and res["finished"] == 6 and res["skipped"] == len(kept) and res["ran"] == 6 - len(kept)
