@@ -63,7 +63,7 @@ def heatmap(rows, ax1, ax2, value, path: Path, title: str) -> Path:
     import numpy as np
 
     a1, a2, mean, _ = cell_table(rows, ax1, ax2, value)
-    fig, ax = plt.subplots(figsize=(max(6, 0.28 * len(a1) + 2), max(2.5, 0.45 * len(a2) + 1.5)))
+    fig, ax = plt.subplots(figsize=(min(12, max(6, 0.28 * len(a1) + 2)), min(6, max(2.5, 0.3 * len(a2) + 1.5))))
     m = np.array(mean, dtype=float)
     im = ax.imshow(m, aspect="auto", origin="lower", cmap="viridis", vmin=0.0 if value == "tracked" else None,
                    vmax=1.0 if value == "tracked" else None)
