@@ -158,8 +158,6 @@ def rotorpy_rtf(seconds: float, repeat: int) -> dict:
         from rotorpy.vehicles.multirotor import Multirotor
     except ImportError as e:
         return {"error": f"RotorPy not installed ({e.name}); pip install '.[bench]'"}
-    import rotorpy
-
     best = math.inf
     for _ in range(repeat):
         env = Environment(vehicle=Multirotor(quad_params), controller=SE3Control(quad_params), trajectory=ThreeDCircularTraj(),
@@ -167,27 +165,40 @@ def rotorpy_rtf(seconds: float, repeat: int) -> dict:
         t0 = time.perf_counter()
         env.run(t_final=seconds, plot=False, animate_bool=False, verbose=False)
         best = min(best, time.perf_counter() - t0)
-    return {"version": getattr(rotorpy, "__version__", "?"), "sim_s": seconds, "wall_s": best, "rtf": seconds / best,
+    from importlib.metadata import version
+
+    return {"version": version("rotorpy"), "sim_s": seconds, "wall_s": best, "rtf": seconds / best,
             "us_per_tick": best / (seconds * 250) * 1e6}
 
 
-def _flight_figures(m, d, ctrl_us, seconds, repeat, fast: bool) -> tuple[dict, object]:
-    out: dict = {}
-    data = None
-    for rec in (True, False):
-        best = None
-        for _ in range(repeat):
-            r = fly(m, d, plots=False, record=rec, stop_after_s=seconds, fast=fast)
-            if best is None or r.summary.realtime_factor > best.summary.realtime_factor:
-                best = r
-        key = "recording" if rec else "no_recording"
-        out[f"rtf_{key}"] = best.summary.realtime_factor
-        out[f"wall_s_{key}"] = best.summary.wall_time_s
-        out["flight_s"] = best.summary.flight_time_s
-        out[f"us_per_tick_{key}"] = best.summary.wall_time_s / (best.summary.flight_time_s * 1e6 / ctrl_us) * 1e6
-        if rec:
-            data = best.data
-    return out, data
+def _interleaved(m, d, ctrl_us, seconds, repeat, rotorpy_s) -> tuple[dict, dict, dict, object]:
+    """Best of ``repeat`` rounds; each round flies compiled/per-tick x recording on/off and
+    RotorPy one after another, so a burst of other load on a shared machine hits all alike."""
+    best: dict = {}
+    rp: dict = {"skipped": True}
+    for _ in range(repeat):
+        for fast in (True, False):
+            for rec in (True, False):
+                r = fly(m, d, plots=False, record=rec, stop_after_s=seconds, fast=fast)
+                k = (fast, rec)
+                if k not in best or r.summary.realtime_factor > best[k].summary.realtime_factor:
+                    best[k] = r
+        if rotorpy_s:
+            one = rotorpy_rtf(rotorpy_s, 1)
+            if "rtf" not in one or "rtf" not in rp or one["rtf"] > rp["rtf"]:
+                rp = one
+    figs = []
+    for fast in (True, False):
+        out: dict = {}
+        for rec in (True, False):
+            b = best[(fast, rec)].summary
+            key = "recording" if rec else "no_recording"
+            out[f"rtf_{key}"] = b.realtime_factor
+            out[f"wall_s_{key}"] = b.wall_time_s
+            out["flight_s"] = b.flight_time_s
+            out[f"us_per_tick_{key}"] = b.wall_time_s / (b.flight_time_s * 1e6 / ctrl_us) * 1e6
+        figs.append(out)
+    return figs[0], figs[1], rp, best[(True, True)].data
 
 
 def main(argv=None) -> int:
@@ -224,13 +235,12 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as d:
         fly(m, d, plots=False, stop_after_s=1.0)  # JIT warm-up (numba caches, first calls)
         fly(m, d, plots=False, stop_after_s=1.0, fast=False)
-        fast_fig, data = _flight_figures(m, d, ctrl_us, args.seconds, args.repeat, True)
-        slow_fig, _ = _flight_figures(m, d, ctrl_us, args.seconds, args.repeat, False)
+        fast_fig, slow_fig, rp, data = _interleaved(m, d, ctrl_us, args.seconds, args.repeat, None if args.no_rotorpy else args.rotorpy_seconds)
         out.update(fast_fig)
         out["per_tick_path"] = slow_fig
         out["speedup_recording"] = slow_fig["us_per_tick_recording"] / fast_fig["us_per_tick_recording"]
         flight_parts, _, inst = in_flight_costs(m, d, args.seconds)
-    out["rotorpy"] = {"skipped": True} if args.no_rotorpy else rotorpy_rtf(args.rotorpy_seconds, args.repeat)
+    out["rotorpy"] = rp
     if "rtf" in out["rotorpy"]:
         out["rtf_vs_rotorpy"] = out["rtf_recording"] / out["rotorpy"]["rtf"]
     alloc_s, modes = allocator_share(m, data, args.repeat)
