@@ -1,6 +1,6 @@
 """In-process flight: simulator + sensors + controller + mission executor, faster than real time.
 
-One control tick (``rates.control_hz``, default 250 Hz) is::
+One control tick (``rates.control_hz``, default 250 Hz) is, in effect::
 
     state = sim.state                    # truth (an ideal estimator, see below)
     sample = sensors.sample(state)       # every 1/rates.sensor_hz (default 50 Hz), recorded
@@ -27,8 +27,13 @@ Logging rates (MCAP, :mod:`missions.recorder`): ``/tf``, ``/pose``, ``/setpoint/
 50 Hz: Foxglove's 3D panel and plots need no more, and every control-rate row is kept in
 ``FlightData`` anyway); ``/sensors/*`` at the sensor sampling (``sensor_hz``, each sensor only
 when it has a new reading, e.g. GPS at 10 Hz); ``/envelope`` at 10 Hz; events as they happen.
-Per 4 ms control tick the flight costs ~60-80 us on the shared 2-core machine with the log on
-(``python benchmarks/sim.py`` prints the parts).
+Where nothing can happen in the mission (no step can complete or time out, no ramp start or
+end), the ticks up to the next sensor sample run compiled in one call
+(:mod:`missions.fast_loop`: the same numbers, bit for bit); the objects above then compute one
+tick in Python only where the mission may change. :class:`_Flight` holds the flight's steps
+in reading order: setup, loop, bookkeeping, verdict. Per 4 ms control tick the flight costs
+~30 us with the log on, on the 2-core machine with light other load (``python
+benchmarks/sim.py`` prints it beside the per-tick path and RotorPy).
 """
 
 from __future__ import annotations
