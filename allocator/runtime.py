@@ -20,23 +20,40 @@ Called by the controller every control step. For a wrench w = [F_B; M_B] (body F
    manoeuvre before it gives up attitude or altitude. ``demand_ratio = T*(w) / F_max`` says by
    how much the request exceeded the vehicle (> 1 when saturated).
 
+Allocation policies (``[controller] allocation`` of the vehicle config, :data:`POLICIES`):
+
+* ``"prioritized"`` (default): steps 1-3 above.
+* ``"clip"``: what simple firmware does -- step 1 only, then each rotor is clipped on its own:
+  thrust F_i to [0, F_max] and tilt alpha_i to the servo range, keeping the other of the two
+  (:func:`clip_allocate_into`). No null-space use, no priority: when the wrench is beyond the
+  vehicle the produced wrench is whatever the clipped rotors give (moment included), reported as
+  ``mode == "clipped"``.
+
 Cost: ~10 us per call unsaturated (numba kernel), ~0.1-0.3 ms when the null space or the
 saturation search is needed (benchmarks/envelope.py prints the figures).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
-from tiltsil.config import VehicleConfig
+from tiltsil.config import ALLOCATION_POLICIES, VehicleConfig
 from tiltsil.vehicle_model.rotor_geometry import body_wrench
 
 from .feasibility import model_for
-from .minmax import OUT_N, allocate_into
+from .minmax import OUT_ACHIEVED, OUT_F, OUT_N, OUT_RATIO, OUT_SPEED, OUT_THRUST, OUT_TILT, allocate_into
 
-MODES = ("min_norm", "redistributed", "saturated", "least_squares")
+MODES = ("min_norm", "redistributed", "saturated", "least_squares", "clipped")
+#: mode index of a clip-policy allocation in which some rotor was clipped
+MODE_CLIPPED = 4
+
+#: allocation policies, by config name; the index is the policy code of :func:`allocate_policy_into`
+POLICIES = ALLOCATION_POLICIES
+POLICY_PRIORITIZED, POLICY_CLIP = 0, 1
 
 #: Weights of the least-squares fallback on [F_B (1/N); M_B (1/(N m))]: a moment error of
 #: 0.1 N m costs as much as a force error of 1 N (moment first, as the scaling priority).
@@ -60,7 +77,7 @@ class Allocation:
 
     @property
     def saturated(self) -> bool:
-        return self.mode in ("saturated", "least_squares")
+        return self.mode in ("saturated", "least_squares", "clipped")
 
     @classmethod
     def _make(cls, fields: dict) -> "Allocation":
@@ -77,7 +94,9 @@ _NO_KEEP = np.zeros(6)
 
 
 class Allocator:
-    """Run-time allocator of one vehicle (state-free; safe to share)."""
+    """Run-time allocator of one vehicle (state-free; safe to share); the ``prioritized`` policy."""
+
+    policy = "prioritized"
 
     def __init__(self, cfg: VehicleConfig):
         self.cfg = cfg
@@ -124,3 +143,130 @@ class Allocator:
     def wrench_of(self, thrust_n: np.ndarray, tilt_rad: np.ndarray) -> np.ndarray:
         """Wrench produced by given thrusts and tilts (the simulator's model)."""
         return body_wrench(self.model.geom, thrust_n, tilt_rad)
+
+
+# ---------------------------------------------------------------------------------------------
+# The clip policy (pure, compiled; the in-process kernel may call it directly)
+# ---------------------------------------------------------------------------------------------
+
+
+@njit(cache=True)
+def clip_allocation(wrench, m_pinv, fmax, cone):
+    """Pseudo-inverse, then per-rotor clipping (the ``clip`` policy).
+
+    ``f = M^+ w`` (eq. (9)); per rotor i, with (f_h, f_v) = f[2i], f[2i+1]: thrust
+    F_i = hypot(f_h, f_v) clipped to [0, ``fmax``] and tilt alpha_i = atan2(f_h, f_v) clipped to
+    the servo range (``cone`` as :class:`allocator.model.AllocationModel.tilt_cone`: nan =
+    unlimited, inf = |alpha| <= 90 deg, finite = |alpha| <= atan(cone)); the rotor then gives
+    (F_i sin alpha_i, F_i cos alpha_i). Returns (f (8,), clipped: bool, peak F_i / fmax before
+    clipping)."""
+    f = m_pinv @ wrench
+    tol = 1e-9 * fmax
+    amax = math.pi if math.isnan(cone) else math.atan(cone)
+    clipped = False
+    peak = 0.0
+    for i in range(f.shape[0] // 2):
+        fh = f[2 * i]
+        fv = f[2 * i + 1]
+        t = math.hypot(fh, fv)
+        peak = max(peak, t)
+        a = math.atan2(fh, fv)
+        changed = False
+        if t > fmax + tol:
+            t = fmax
+            changed = True
+        if a > amax:
+            a = amax
+            changed = True
+        elif a < -amax:
+            a = -amax
+            changed = True
+        if changed:
+            clipped = True
+            f[2 * i] = t * math.sin(a)
+            f[2 * i + 1] = t * math.cos(a)
+    return f, clipped, peak / fmax
+
+
+@njit(cache=True)
+def clip_allocate_into(out, wrench, m_pinv, fmax, cone, m, kf):
+    """:func:`clip_allocation` with the per-rotor outputs of :func:`allocator.minmax.allocate_into`
+    (same ``out`` layout, ``OUT_N`` long). Returns (mode, demand, scale): mode 0 (``min_norm``)
+    when nothing was clipped, ``MODE_CLIPPED`` when some rotor was, -1 when the wrench was not 6
+    finite numbers; demand = the min-norm peak F_i / F_max; scale 1."""
+    for i in range(6):
+        if not math.isfinite(wrench[i]):
+            return -1, 0.0, 0.0
+    f, clipped, demand = clip_allocation(wrench, m_pinv, fmax, cone)
+    for j in range(8):
+        out[OUT_F + j] = f[j]
+    for i in range(4):
+        fh = f[2 * i]
+        fv = f[2 * i + 1]
+        t = math.hypot(fh, fv)
+        out[OUT_THRUST + i] = t
+        out[OUT_TILT + i] = math.atan2(fh, fv)
+        out[OUT_SPEED + i] = math.sqrt(t / kf)
+        out[OUT_RATIO + i] = t / fmax
+    for r in range(6):
+        acc = 0.0
+        for j in range(8):
+            acc += m[r, j] * f[j]
+        out[OUT_ACHIEVED + r] = acc
+    return (MODE_CLIPPED if clipped else 0), demand, 1.0
+
+
+@njit(cache=True)
+def allocate_policy_into(policy, out, wrench, keep, has_keep, m_pinv, n_a, n_b, A, B, C, cone, fmax, m, weights,
+                         lipschitz, kf):
+    """The one selection point: ``policy`` (:data:`POLICY_PRIORITIZED` / :data:`POLICY_CLIP`)
+    -> :func:`allocator.minmax.allocate_into` / :func:`clip_allocate_into` (``keep`` and the
+    null-space arguments are unused by the clip policy). Same ``out`` layout and returns."""
+    if policy == POLICY_CLIP:
+        return clip_allocate_into(out, wrench, m_pinv, fmax, cone, m, kf)
+    return allocate_into(out, wrench, keep, has_keep, m_pinv, n_a, n_b, A, B, C, cone, fmax, m, weights, lipschitz, kf)
+
+
+def policy_code(name: str) -> int:
+    """Index of a policy name in :data:`POLICIES` (ValueError naming the value otherwise)."""
+    try:
+        return POLICIES.index(name)
+    except ValueError:
+        raise ValueError(f"allocation = {name!r}: expected one of {', '.join(POLICIES)}") from None
+
+
+class ClipAllocator(Allocator):
+    """The ``clip`` policy with :class:`Allocator`'s interface (``keep`` is accepted and ignored:
+    simple firmware has no saturation priority)."""
+
+    policy = "clip"
+
+    def allocate(self, wrench_frd: np.ndarray, keep: np.ndarray | None = None) -> Allocation:
+        w = np.asarray(wrench_frd, dtype=float)
+        if w.shape != (6,):
+            raise ValueError(f"wrench must be 6 finite numbers, got {w!r}")
+        out = np.empty(OUT_N)
+        a = self._args
+        mode, demand, scale = clip_allocate_into(out, w, a[0], a[7], a[6], a[8], self._kf)
+        if mode < 0:
+            raise ValueError(f"wrench must be 6 finite numbers, got {w!r}")
+        return Allocation._make(
+            {
+                "f": out[0:8],
+                "thrust_n": out[8:12],
+                "tilt_rad": out[12:16],
+                "rotor_speed_rad_s": out[16:20],
+                "requested_wrench": w,
+                "achieved_wrench": out[20:26],
+                "mode": MODES[mode],
+                "demand_ratio": float(demand),
+                "scale": float(scale),
+                "thrust_ratio": out[26:30],
+            }
+        )
+
+
+def allocator_for(cfg: VehicleConfig) -> Allocator:
+    """The run-time allocator of the config's policy (``cfg.controller.allocation``)."""
+    name = getattr(cfg.controller, "allocation", "prioritized")
+    return ClipAllocator(cfg) if policy_code(name) == POLICY_CLIP else Allocator(cfg)

@@ -109,6 +109,7 @@ class Commander:
         self._airborne = False  # has left the ground since arming (for the auto-disarm)
         self._ground_since: int | None = None
         self.offboard_setpoint_log: list[tuple[int, tuple[float, float, float]]] = []  # position changes
+        self.auto = None  # autopilot.auto_mission.AutoMission: AUTO.MISSION (None: mode refused)
 
     # ------------------------------------------------------------------ helpers
     def _event(self, text: str) -> None:
@@ -126,6 +127,8 @@ class Commander:
         if (main, sub) != (self.main, self.sub):
             if self.main == MAIN_OFFBOARD:
                 self._ob_q = None  # attitude stickiness is per offboard session
+            if self.auto is not None and (self.main, self.sub) == (MAIN_AUTO, SUB_MISSION):
+                self.auto.stop()
             self.main, self.sub = main, sub
             self._event(f"mode {mode_name(main, sub)}" + (f" ({reason})" if reason else ""))
 
@@ -157,7 +160,7 @@ class Commander:
         if not ready:
             self._event("arm denied: pre-arm checks (no estimate / GPS yet)")
             return DENIED
-        if not (self.main == MAIN_OFFBOARD or (self.main == MAIN_AUTO and self.sub in (SUB_LOITER, SUB_TAKEOFF, SUB_READY))):
+        if not (self.main == MAIN_OFFBOARD or (self.main == MAIN_AUTO and self.sub in (SUB_LOITER, SUB_TAKEOFF, SUB_READY, SUB_MISSION))):
             self._event(f"arm denied in mode {self.mode_name}")
             return DENIED
         self.armed = True
@@ -166,6 +169,8 @@ class Commander:
         self._hold_pos = np.array(est.position_ned, dtype=float)
         self._hold_yaw = float(quat_to_euler(est.quat)[2])
         self._event("armed")
+        if self.main == MAIN_AUTO and self.sub == SUB_MISSION:  # arming in Mission mode starts it
+            self.flying = self.auto.start(t, est)
         return ACCEPTED
 
     def disarm(self, t: int, est, force: bool = False) -> int:
@@ -206,6 +211,16 @@ class Commander:
         if main == MAIN_AUTO and sub == SUB_LOITER:
             if not (self.main == MAIN_AUTO and self.sub == SUB_LOITER):
                 self._enter_hold(est)
+            return ACCEPTED
+        if main == MAIN_AUTO and sub == SUB_MISSION:  # autopilot.auto_mission
+            if self.auto is None or not self.auto.store.mission:
+                self._event("mission denied: no mission uploaded")
+                return DENIED
+            if self.armed and not (self.main == MAIN_AUTO and self.sub == SUB_MISSION):
+                self.auto.start(t, est)
+                self.flying = True
+                self._landed_at = None
+            self._set_mode(MAIN_AUTO, SUB_MISSION)
             return ACCEPTED
         if main == MAIN_AUTO and sub == SUB_TAKEOFF:
             return self.takeoff(t, est)
@@ -330,6 +345,13 @@ class Commander:
                 if delay >= 0 and t - self._landed_at >= s_to_us(delay):
                     self._disarm("auto-disarm after landing")
                 return None
+        elif self.main == MAIN_AUTO and self.sub == SUB_MISSION:
+            r = self.auto.step(t, est) if self.auto.active else None
+            if r is None:  # landed by the mission (the auto-disarm follows) or not started
+                if self.auto.landed:
+                    self.flying = False
+                return None
+            sp = Setpoint(r[0], r[2], r[1])
         elif self.main == MAIN_OFFBOARD:
             last = self._ob_last_step if self._ob_last_step is not None else t
             step_dt = us_to_s(max(0, t - last))

@@ -364,16 +364,17 @@ class FullPoseController:
     """The paper's two-loop controller (see the module docstring for the laws and units).
 
     ``allocator``: anything with ``allocate(wrench_frd)`` returning the
-    ``allocator.runtime.Allocation`` fields; by default ``allocator.runtime.Allocator(cfg)``.
+    ``allocator.runtime.Allocation`` fields; by default ``allocator.runtime.allocator_for(cfg)``
+    (the config's allocation policy).
     """
 
     def __init__(self, cfg: VehicleConfig, allocator: _AllocatorLike | None = None, limits: ControllerLimits | None = None):
         self.cfg = cfg
         self.limits = limits or ControllerLimits()
-        if allocator is None:
-            from tiltsil.allocator.runtime import Allocator
+        if allocator is None:  # the config's policy (controller.allocation; default prioritized)
+            from tiltsil.allocator.runtime import allocator_for
 
-            allocator = Allocator(cfg)
+            allocator = allocator_for(cfg)
         self.allocator = allocator
         from tiltsil.allocator.runtime import MODES, Allocation, Allocator
 

@@ -31,6 +31,8 @@ from pymavlink.dialects.v20 import common as mavlink2
 from tiltsil.frames import quat_to_euler
 
 from . import commander as cm
+from . import gcs_streams
+from .mission_protocol import MissionLink, MissionStore
 from .params import MAV_PARAM_TYPE_INT32, MAV_PARAM_TYPE_REAL32
 
 M = mavlink2
@@ -48,6 +50,7 @@ CMD_REQUEST_AUTOPILOT_CAPABILITIES = 520
 CMD_NAV_LOITER_UNLIM = 17
 CMD_NAV_RETURN_TO_LAUNCH = 20
 CMD_PREFLIGHT_REBOOT_SHUTDOWN = 246
+CMD_MISSION_START = 300
 
 # default stream rates [Hz of sim time] (PX4 "onboard"-like, trimmed)
 DEFAULT_RATES_HZ = {
@@ -63,12 +66,14 @@ DEFAULT_RATES_HZ = {
     "HOME_POSITION": 0.5,
     "ACTUATOR_OUTPUT_STATUS": 10.0,
     "SYSTEM_TIME": 1.0,
+    **gcs_streams.DEFAULT_RATES_HZ,  # what PX4 streams to a GCS besides (SERVO_OUTPUT_RAW, ...)
 }
 MSG_IDS = {
     "HEARTBEAT": 0, "SYS_STATUS": 1, "SYSTEM_TIME": 2, "GPS_RAW_INT": 24, "ATTITUDE": 30,
     "ATTITUDE_QUATERNION": 31, "LOCAL_POSITION_NED": 32, "GLOBAL_POSITION_INT": 33,
     "AUTOPILOT_VERSION": 148, "BATTERY_STATUS": 147, "HOME_POSITION": 242, "EXTENDED_SYS_STATE": 245,
     "ACTUATOR_OUTPUT_STATUS": 375,
+    **gcs_streams.MSG_IDS,
 }
 NAME_OF_ID = {v: k for k, v in MSG_IDS.items()}
 
@@ -144,6 +149,11 @@ class GcsLink:
         self.commands_rx: dict[int, int] = {}
         self.acks: list[tuple[int, int]] = []  # (command, result), most recent last (bounded)
         self._param_stream: list[tuple[Endpoint | None, int]] = []
+        # mission protocol: one store, one transfer state machine per link (as PX4)
+        self.missions = MissionStore()
+        self._mission_links = {e.name: MissionLink(self.missions, sysid) for e in self.endpoints}
+        self._mission_links[None] = MissionLink(self.missions, sysid)
+        self.streams = gcs_streams.Streams(self)
 
     # ------------------------------------------------------------------ plumbing
     @property
@@ -230,6 +240,10 @@ class GcsLink:
                 if p is not None:
                     self.params.set(p.name, self.params.from_wire(p, m.param_value, m.param_type))
                     self._send_param(p, None)  # PX4 broadcasts the new value on all links
+        elif t.startswith("MISSION_"):
+            for out in self._mission_links[ep.name if ep else None].handle(m, self.now_us):
+                self.send(out, ep)
+            self.streams.after_mission_input()
         elif t == "PING":
             if m.target_system == 0 and m.target_component == 0:
                 self.send(self.mav.ping_encode(m.time_usec, m.seq, m.get_srcSystem(), m.get_srcComponent()), ep)
@@ -284,6 +298,10 @@ class GcsLink:
                 r = cm.TEMPORARILY_REJECTED
             else:
                 r, follow_up = cm.ACCEPTED, "HOME_POSITION"
+        elif c == CMD_MISSION_START:  # param1: first item (as MISSION_SET_CURRENT)
+            if 0 < int(p1) < self.missions.count(0):
+                self.missions.current_seq = int(p1)
+            r = self.cmd.set_mode(t, est, cm.MAIN_AUTO, cm.SUB_MISSION)
         elif c in (CMD_PREFLIGHT_REBOOT_SHUTDOWN, CMD_NAV_RETURN_TO_LAUNCH, CMD_DO_SET_HOME):
             r = cm.DENIED
         else:
@@ -291,7 +309,7 @@ class GcsLink:
         self._ack(m, r, ep)
         if follow_up:
             self.send_message(follow_up, ep)
-        if c in (CMD_ARM_DISARM, CMD_DO_SET_MODE, CMD_NAV_TAKEOFF, CMD_NAV_LAND) and r == cm.ACCEPTED:
+        if c in (CMD_ARM_DISARM, CMD_DO_SET_MODE, CMD_NAV_TAKEOFF, CMD_NAV_LAND, CMD_MISSION_START) and r == cm.ACCEPTED:
             self.send_message("HEARTBEAT")  # state change visible at once, as PX4 does
             self.send_message("EXTENDED_SYS_STATE")
 
@@ -349,6 +367,7 @@ class GcsLink:
         At the default rates about 0.6 messages are due per 4 ms step, so most steps send
         nothing: ``_earliest_due`` (the smallest next-due time, 0 while some stream has not
         gone out yet) lets those steps return at once instead of walking every stream."""
+        self.streams.tick(t_us)  # mission protocol retries, MISSION_ITEM_REACHED, STATUSTEXT
         if t_us < self._earliest_due and not self._param_stream:
             return
         earliest = None
@@ -444,6 +463,8 @@ class GcsLink:
                 return None
             lat, lon, alt = est.origin_e7
             return mav.home_position_encode(lat, lon, alt, 0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, t)
+        if name in gcs_streams.MSG_IDS:
+            return self.streams.build(name)
         if name == "ACTUATOR_OUTPUT_STATUS":
             o = self.outputs
             act = [float(x) for x in o.thrust_n] + [float(x) for x in o.tilt_rad] + [float(x) for x in o.controls[:8]]

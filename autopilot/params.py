@@ -18,6 +18,7 @@ import struct
 from dataclasses import dataclass
 from typing import Callable
 
+from tiltsil.config import ALLOCATION_POLICIES as ALLOC_POLICIES
 from tiltsil.config import VehicleConfig
 
 MAV_PARAM_TYPE_INT32 = 6
@@ -60,6 +61,7 @@ class Param:
     type: int  # MAV_PARAM_TYPE_INT32 or MAV_PARAM_TYPE_REAL32
     value: float | int
     doc: str = ""
+    readonly: bool = False  # a PARAM_SET is answered with the unchanged value (as PX4 for a refused set)
 
 
 class ParamStore:
@@ -76,7 +78,8 @@ class ParamStore:
         add("MPC_LAND_SPEED", f, 0.7, "landing descent rate [m/s]")
         add("COM_OF_LOSS_T", f, 1.0, "offboard setpoint loss timeout [s of sim time]")
         add("COM_DISARM_LAND", f, 2.0, "auto-disarm after landing [s], < 0 disables")
-        add("NAV_ACC_RAD", f, 0.3, "acceptance radius used to finish a take-off [m]")
+        add("NAV_ACC_RAD", f, 0.3, "acceptance radius: take-off, mission items without their own [m]")
+        add("MPC_XY_CRUISE", f, 5.0, "AUTO.MISSION speed between waypoints [m/s] (PX4 default 5)")
         add("SYS_HITL", i, 0, "HITL mode (0: SITL)")
         add("SYS_AUTOSTART", i, 10016, "airframe (none_iris class: external simulator)")
         add("MAV_SYS_ID", i, 1, "MAVLink system id")
@@ -95,11 +98,16 @@ class ParamStore:
                 add(f"{prefix}_{ax}", f, float(vec[k]), f"Table II {fld}[{k}]")
         for name, fld in GAIN_SCALARS.items():
             add(name, f, float(getattr(c, fld)), f"Table II {fld}")
+        # capability contract (docs/autopilot.md): attitude and position are held independently
+        add("TS_FULL_POSE", i, 1, "1: full-pose offboard (SET_ATTITUDE_TARGET with position); read-only",
+            readonly=True)
+        add("TS_ALLOC", i, ALLOC_POLICIES.index(c.allocation),
+            "allocation policy: 0 prioritized, 1 clip (controller.allocation; next engagement)")
 
-    def _add(self, name: str, typ: int, value, doc: str) -> None:
+    def _add(self, name: str, typ: int, value, doc: str, readonly: bool = False) -> None:
         if len(name) > 16:
             raise ValueError(f"parameter name {name!r} longer than 16 characters")
-        self._params[name] = Param(name, typ, int(value) if typ == MAV_PARAM_TYPE_INT32 else float(value), doc)
+        self._params[name] = Param(name, typ, int(value) if typ == MAV_PARAM_TYPE_INT32 else float(value), doc, readonly)
         self._order.append(name)
 
     def __len__(self) -> int:
@@ -130,6 +138,8 @@ class ParamStore:
         p = self._params.get(name)
         if p is None:
             return None
+        if p.readonly:
+            return p
         if p.type == MAV_PARAM_TYPE_INT32:
             new = int(value)
         else:
@@ -164,6 +174,8 @@ class ParamStore:
             kw[fld] = tuple(float(self[f"{prefix}_{ax}"]) for ax in _AXES)
         for name, fld in GAIN_SCALARS.items():
             kw[fld] = float(self[name])
+        a = int(self["TS_ALLOC"])
+        kw["allocation"] = ALLOC_POLICIES[a] if 0 <= a < len(ALLOC_POLICIES) else cfg.controller.allocation
         return dataclasses.replace(cfg, controller=dataclasses.replace(cfg.controller, **kw))
 
     def is_gain(self, name: str) -> bool:

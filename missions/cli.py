@@ -21,6 +21,8 @@ def register(subparsers) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON object (summary) on stdout, nothing else")
     p.add_argument("--seed", type=int, default=None, help="override the mission's seed")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.add_argument("--allocation", choices=("prioritized", "clip"), default=None,
+                   help="override the vehicle's allocation policy (controller.allocation; docs/flying.md)")
     p.set_defaults(func=_fly)
 
     r = subparsers.add_parser("replay", help="summarise a flight log (MCAP) and re-make its plots")
@@ -57,6 +59,12 @@ def _fly(args) -> int:
     from .schema import load_mission
 
     mission = load_mission(args.mission, seed=args.seed)
+    if getattr(args, "allocation", None):
+        import dataclasses
+
+        v = mission.vehicle
+        v = dataclasses.replace(v, controller=dataclasses.replace(v.controller, allocation=args.allocation))
+        mission = dataclasses.replace(mission, vehicle=v)
     out = Path(args.out) if args.out else Path("tiltsil-runs") / mission.name
     stop = _Stop()
     old = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}

@@ -92,6 +92,9 @@ class Controller:
     position_kp: tuple[float, float, float] = _f("1/s", default=(1.0, 1.0, 1.0))
     observer_tau_s: float = _f("s", default=1.0, doc="tau_d of the disturbance observers")
     rate_hz: float = _f("Hz", default=250.0, doc="control loop rate")
+    allocation: str = _f(check=None, default="prioritized",
+                         doc="allocation policy: 'prioritized' (null space, keep moment and gravity "
+                             "compensation) or 'clip' (pseudo-inverse, per-rotor clipping)")
 
 
 @dataclass(frozen=True)
@@ -186,6 +189,8 @@ _SECTIONS: dict[str, type] = {
 }
 _REQUIRED_SECTIONS = ("airframe", "rotor", "tilt")
 _LAYOUTS = ("plus",)
+#: run-time allocation policies (allocator.runtime.POLICIES; docs/flying.md)
+ALLOCATION_POLICIES = ("prioritized", "clip")
 
 
 def _coerce(src: str, key: str, value: Any, typ: Any, meta: dict) -> Any:
@@ -259,6 +264,9 @@ def _cross_check(cfg: VehicleConfig) -> None:
             f"{src}: rotor.max_thrust_to_weight = {cfg.rotor.max_thrust_to_weight!r}: four rotors give "
             f"{4 * cfg.rotor.max_thrust_to_weight:.3g} x weight, cannot lift the vehicle (need > 0.25)"
         )
+    if cfg.controller.allocation not in ALLOCATION_POLICIES:
+        raise ConfigError(f"{src}: controller.allocation = {cfg.controller.allocation!r}: "
+                          f"expected one of {', '.join(ALLOCATION_POLICIES)}")
     r = cfg.tilt.range_deg
     if not (r <= 90.0 or r >= 180.0):
         raise ConfigError(
