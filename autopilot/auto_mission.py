@@ -8,6 +8,7 @@ Items (PX4's meaning, multicopter):
   reached within ``NAV_ACC_RAD`` vertically.
 * ``NAV_WAYPOINT`` (16): straight line from where the item started to the item's point at
   ``MPC_XY_CRUISE`` (or the last ``DO_CHANGE_SPEED``), with that velocity as feed-forward;
+  speed up and down at ``MPC_ACC_HOR`` (a trapezoid; take-off climbs likewise);
   reached within the acceptance radius (param2, or ``NAV_ACC_RAD`` when 0), then held param1 s.
 * ``NAV_LOITER_TIME`` (19): as a waypoint, then held param1 s. ``NAV_LOITER_UNLIM`` (17): held
   for ever.
@@ -16,6 +17,7 @@ Items (PX4's meaning, multicopter):
   that keeps sinking, for 0.5 s) -- the commander's auto-disarm then disarms.
 * ``NAV_RETURN_TO_LAUNCH`` (20): to home (the estimator's origin) at the current altitude, then
   land as ``NAV_LAND``.
+* ``NAV_DELAY`` (93, what MAVSDK sends for a loiter time): held param1 s where the vehicle is.
 * ``DO_CHANGE_SPEED`` (178, param2 > 0 m/s) and every other ``DO_*``/``CONDITION_*``: done at once.
 
 On the ground, a first position item that is not a take-off gets an implicit one (to the item's
@@ -65,6 +67,8 @@ class AutoMission:
         self.landed = False
         self._yaw = 0.0
         self._speed: float | None = None
+        self._v = 0.0
+        self._leg_from: np.ndarray | None = None
         self._sp_pos = np.zeros(3)
         self.origin_fn = lambda: None  # -> (lat deg, lon deg, alt m AMSL) of home, set by the runner
         self._origin = None
@@ -111,9 +115,15 @@ class AutoMission:
         """Set up the current item (or an implicit take-off)."""
         self.store.current_seq = self.index
         pos = np.array(est.position_ned, dtype=float)
-        self._start = pos.copy()
-        self._sp_pos = pos.copy()
+        lf = getattr(self, "_leg_from", None)
+        self._start = lf if lf is not None and float(np.linalg.norm(lf - pos)) < 1.0 else pos.copy()
+        self._leg_from = None
+        self._sp_pos = self._start.copy()
+        if lf is not None and self.index < len(self.store.mission) and \
+                self.store.mission[self.index].command == M.MAV_CMD_NAV_DELAY:
+            self._leg_from = lf  # a delay keeps the leg's start for the item after it
         self._s = 0.0
+        self._v = 0.0
         self._hold_until = None
         self._landed_since = self._stuck_since = None
         self._t_last = t
@@ -143,8 +153,20 @@ class AutoMission:
                 self._phase = "move"
             if cmd in (M.MAV_CMD_NAV_WAYPOINT, M.MAV_CMD_NAV_LAND, M.MAV_CMD_NAV_TAKEOFF) and math.isfinite(it.param4):
                 self._yaw = math.radians(it.param4)
+        elif cmd == M.MAV_CMD_NAV_DELAY:  # wait param1 s where the last item left the vehicle
+            self._phase = "hold"
+            self._target = self._start.copy()
+            self._hold_until = t + s_to_us(max(0.0, float(it.param1)))
         else:
             self._phase = "do"
+
+    def _profile(self, v_max: float, remaining_m: float, dt: float) -> float:
+        """Speed [m/s] along the current leg: up at ``MPC_ACC_HOR`` to ``v_max``, and down so as
+        to stop at the end (a trapezoid), so the setpoint never stops abruptly."""
+        a = float(self.p["MPC_ACC_HOR"])
+        v = min(v_max, self._v + a * dt, math.sqrt(2.0 * a * max(0.0, remaining_m)))
+        self._v = max(0.0, v)
+        return self._v
 
     def _radius(self, it: Item) -> float:
         if it.command == M.MAV_CMD_NAV_WAYPOINT and it.param2 > 0:
@@ -152,6 +174,8 @@ class AutoMission:
         return float(self.p["NAV_ACC_RAD"])
 
     def _advance(self, t: int, est) -> None:
+        if self._phase in ("hold", "takeoff") and self._leg_from is None:  # the next leg starts here
+            self._leg_from = self._target.copy()
         self.reached.append(self.index)
         self.index += 1
         self._begin(t, est)
@@ -178,7 +202,7 @@ class AutoMission:
         q = euler_to_quat(0.0, 0.0, self._yaw)
         vff = None
         if self._phase in ("takeoff", "implicit_takeoff"):
-            v = float(self.p["MPC_TKO_SPEED"])
+            v = self._profile(float(self.p["MPC_TKO_SPEED"]), self._ramp_z - self._target[2], dt)
             self._ramp_z = max(self._target[2], self._ramp_z - v * dt)
             self._sp_pos = np.array([self._target[0], self._target[1], self._ramp_z])
             vff = np.array([0.0, 0.0, -v if self._ramp_z > self._target[2] else 0.0])
@@ -191,7 +215,7 @@ class AutoMission:
             it = self.store.mission[self.index]
             d = self._target - self._start
             L = float(np.linalg.norm(d))
-            v = self._speed or float(self.p["MPC_XY_CRUISE"])
+            v = self._profile(self._speed or float(self.p["MPC_XY_CRUISE"]), L - self._s, dt)
             self._s = min(L, self._s + v * dt)
             u = d / L if L > 1e-9 else np.zeros(3)
             self._sp_pos = self._start + self._s * u
@@ -237,6 +261,7 @@ class AutoMission:
             tgt[:2] = 0.0
         self._target = tgt
         self._s = 0.0
+        self._v = 0.0
         self._phase = "move"
 
     def mission_state(self) -> int:

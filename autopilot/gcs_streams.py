@@ -63,6 +63,7 @@ class Streams:
         self.link = link
         self._last_current: tuple | None = None
         self._n_events = 0
+        self.reached_log: list[int] = []  # MISSION_ITEM_REACHED sent (seq), for the status
 
     @property
     def auto(self):
@@ -93,7 +94,9 @@ class Streams:
         a = self.auto
         if a is not None:
             while a.reached:
-                link.send(M.MAVLink_mission_item_reached_message(a.reached.pop(0)))
+                seq = a.reached.pop(0)
+                self.reached_log.append(seq)
+                link.send(M.MAVLink_mission_item_reached_message(seq))
         store = link.missions
         key = (store.current_seq, store.count(0), a.mission_state() if a is not None else 0)
         if key != self._last_current:

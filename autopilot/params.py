@@ -80,6 +80,10 @@ class ParamStore:
         add("COM_DISARM_LAND", f, 2.0, "auto-disarm after landing [s], < 0 disables")
         add("NAV_ACC_RAD", f, 0.3, "acceptance radius: take-off, mission items without their own [m]")
         add("MPC_XY_CRUISE", f, 5.0, "AUTO.MISSION speed between waypoints [m/s] (PX4 default 5)")
+        # PX4's default is 3 m/s^2; the controller's envelope box gives at most eps / m of manoeuvre
+        # per body axis (autopilot.controller), so the mission setpoints accelerate at half of that
+        add("MPC_ACC_HOR", f, round(0.5 * cfg.envelope.force_margin_n / cfg.airframe.mass_kg, 4),
+            "AUTO.MISSION setpoint acceleration [m/s^2] (default eps / (2 m), envelope box)")
         add("SYS_HITL", i, 0, "HITL mode (0: SITL)")
         add("SYS_AUTOSTART", i, 10016, "airframe (none_iris class: external simulator)")
         add("MAV_SYS_ID", i, 1, "MAVLink system id")

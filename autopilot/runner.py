@@ -383,6 +383,10 @@ class Autopilot:
             "commands_received": {str(k): v for k, v in sorted(self.gcs.commands_rx.items())},
         }
         d.update(self.commander.status())
+        a, ms = self.commander.auto, self.gcs.missions
+        d["mission"] = {"items": [[it.command, it.frame] for it in ms.mission], "fence_items": ms.count(1),
+                        "rally_items": ms.count(2), "current_seq": ms.current_seq,
+                        "finished": bool(a is not None and a.finished), "reached_sent": list(self.gcs.streams.reached_log)}
         log = self.commander.offboard_setpoint_log
         d["offboard_position_setpoints"] = len(log)
         d["offboard_position_setpoint_changes"] = [
