@@ -156,3 +156,51 @@ def test_beyond_63_deg_clip_loses_attitude_prioritized_does_not(tmp_path):
     assert p["verdict"] == "tracked" and p["max_attitude_error_deg"] < 2.0
     assert c["verdict"] == "not_tracked" and c["max_attitude_error_deg"] > 5.0
     assert c["max_demand_ratio"] > 1.0 and c["saturated_s"] > 0.0
+
+
+# --------------------------------------------------------------------------- over MAVLink
+def settled_attitude_error_deg(flight, mission) -> float:
+    """Largest angle [deg] between the attitude and roll = pitch = beta once the eq. (57) ramp
+    has settled (ramp trigger at ``trigger_z_m``, + ``duration_s``, + the attitude loop's
+    settling time, as the in-process verdict counts it) until the end of the flight."""
+    from tiltsil.frames import euler_to_quat, quat_angle
+    from tiltsil.missions.runner import effective_settle_s
+
+    ramp = mission.steps[0]
+    beta = math.radians(ramp.beta_deg)
+    ref = euler_to_quat(beta, beta, 0.0)
+    s = [x for x in flight.samples if x.armed]
+    t_trig = next(x.time_us for x in s if x.position_ned[2] <= ramp.trigger_z_m)
+    t0 = t_trig + (ramp.duration_s + effective_settle_s(mission)) * 1e6
+    return max(math.degrees(float(quat_angle(np.asarray(x.quat), ref))) for x in s if x.time_us >= t0)
+
+
+@pytest.mark.parametrize("policy", ["clip"])
+async def test_pil_beta63_over_mavlink_with_the_autopilot_policy(policy, tmp_path):
+    """pil_beta63 flown through MAVSDK against ``tiltsil autopilot --param TS_ALLOC=1`` (clip):
+    the same outcome as in process (tracked: attitude within 2 deg of 63/63 deg once settled, the
+    move included; measured 0.9 deg, docs/flying.md). The prioritized run
+    is the same flight (docs/flying.md); tests/test_lockstep_flight.py covers that path."""
+    import importlib.util
+
+    from tiltsil.missions.mavsdk_link import MavsdkLink, fly_mission
+    from tiltsil.missions.schema import load_mission
+
+    spec = importlib.util.spec_from_file_location("_tmp_mission_tests", ROOT / "tests" / "test_mission_protocol.py")
+    mp = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mp)
+    mission = load_mission("pil_beta63")
+    stack = mp._Stack(tmp_path, extra_ap_args=("--param", "COM_OF_LOSS_T=30", "--param", f"TS_ALLOC={POLICIES.index(policy)}"))
+    try:
+        link = MavsdkLink(stack.url)
+        await link.connect(timeout_s=30)
+        try:
+            flight = await fly_mission(link, mission.steps, sim_timeout_s=120)
+        finally:
+            await link.close()
+    finally:
+        ap, br = stack.stop()
+    assert flight.done and not flight.failures, flight.failures
+    assert br.get("timeouts") == 0 and ap.get("offboard_losses") == 0
+    err = settled_attitude_error_deg(flight, mission)
+    assert err < 2.0, err
