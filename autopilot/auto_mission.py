@@ -44,6 +44,12 @@ _NAV_POSITION = (M.MAV_CMD_NAV_WAYPOINT, M.MAV_CMD_NAV_LOITER_TIME, M.MAV_CMD_NA
                  M.MAV_CMD_NAV_TAKEOFF)
 
 
+def _hold_us(seconds: float) -> int:
+    """A hold time [s] from an item's param1 in sim us (NaN/negative: 0; at most a day)."""
+    v = float(seconds)
+    return s_to_us(min(86400.0, v)) if math.isfinite(v) and v > 0 else 0
+
+
 class AutoMission:
     """The flight logic of AUTO.MISSION. ``params``: the autopilot's parameters (by PX4 name)."""
 
@@ -139,6 +145,7 @@ class AutoMission:
                 tgt = np.array([0.0, 0.0, pos[2]])
             else:
                 tgt = self.item_ned(it, self._origin, pos)
+            tgt = np.where(np.isfinite(tgt), tgt, pos)  # NaN (or absurd) coordinates: where it is, as PX4
             if cmd in (M.MAV_CMD_NAV_LAND, M.MAV_CMD_NAV_RETURN_TO_LAUNCH):
                 tgt[2] = pos[2]  # first across at the current altitude, then down
             self._target = tgt
@@ -156,7 +163,7 @@ class AutoMission:
         elif cmd == M.MAV_CMD_NAV_DELAY:  # wait param1 s where the last item left the vehicle
             self._phase = "hold"
             self._target = self._start.copy()
-            self._hold_until = t + s_to_us(max(0.0, float(it.param1)))
+            self._hold_until = t + _hold_us(it.param1)
         else:
             self._phase = "do"
 
@@ -227,7 +234,7 @@ class AutoMission:
                     self._phase = "loiter"
                 else:
                     self._phase = "hold"
-                    self._hold_until = t + s_to_us(max(0.0, float(it.param1)))
+                    self._hold_until = t + _hold_us(it.param1)
         elif self._phase == "hold":
             if t >= self._hold_until:
                 self._advance(t, est)
@@ -255,6 +262,7 @@ class AutoMission:
         self._start = np.array(est.position_ned, dtype=float)
         it = self.store.mission[self.index]
         tgt = self.item_ned(it, self._origin, self._start)
+        tgt = np.where(np.isfinite(tgt), tgt, self._start)
         if it.command in (M.MAV_CMD_NAV_LAND, M.MAV_CMD_NAV_RETURN_TO_LAUNCH):
             tgt[2] = self._start[2]
         if it.command == M.MAV_CMD_NAV_RETURN_TO_LAUNCH:

@@ -70,11 +70,19 @@ _F32_2PI = np.float32(2.0 * math.pi)
 
 def wrap_deg_px4(deg: float) -> float:
     """PX4's ``degrees(wrap_2pi(radians(deg)))`` in float32 (how a stored yaw comes back)."""
-    x = np.float32(deg) * _F32_DEG2RAD
-    if not (np.float32(0.0) <= x < _F32_2PI):
-        inv = np.float32(1.0) / _F32_2PI
-        x = x - _F32_2PI * np.float32(math.floor(x * inv)) if math.isfinite(x) else x
-    return float(np.float32(x * _F32_RAD2DEG))
+    with np.errstate(over="ignore", invalid="ignore"):
+        x = np.float32(deg) * _F32_DEG2RAD
+        if not (np.float32(0.0) <= x < _F32_2PI):
+            inv = np.float32(1.0) / _F32_2PI
+            x = x - _F32_2PI * np.float32(math.floor(x * inv)) if math.isfinite(x) else x
+        return float(np.float32(x * _F32_RAD2DEG))
+
+
+def _int(v: float, scale: float = 1.0) -> int:
+    """round(v * scale) as an int32 (0 for NaN, clamped for huge values: hostile input)."""
+    if not math.isfinite(v):
+        return 0
+    return int(max(-2**31, min(2**31 - 1, round(v * scale))))
 
 
 @dataclass(frozen=True)
@@ -121,7 +129,7 @@ def parse_item(m, mission_type: int, int_mode: bool) -> Item | int:
         if is_int:
             lat, lon = int(m.x), int(m.y)
         else:
-            lat, lon = int(round(float(m.x) * 1e7)), int(round(float(m.y) * 1e7))
+            lat, lon = _int(float(m.x), 1e7), _int(float(m.y), 1e7)
         relative = frame in (M.MAV_FRAME_GLOBAL_RELATIVE_ALT, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)
         if cmd == _WP:
             q = (p1, p2, 0.0, wrap_deg_px4(p4))
@@ -136,7 +144,7 @@ def parse_item(m, mission_type: int, int_mode: bool) -> Item | int:
         elif cmd == _LOITER_TO_ALT:
             q = (1.0 if p1 > 0 else 0.0, p2, 0.0, 1.0 if p4 > 0 else 0.0)
         elif cmd in (_POLY_INC, _POLY_EXC):
-            q = (float(int(p1 + 0.5) & 0xFFFF), 0.0, 0.0, 0.0)
+            q = (float(_int(p1 + 0.5 if math.isfinite(p1) else 0.0) & 0xFFFF), 0.0, 0.0, 0.0)
         elif cmd in (_CIRC_INC, _CIRC_EXC):
             q = (p1, 0.0, 0.0, 0.0)
         else:
@@ -149,14 +157,14 @@ def parse_item(m, mission_type: int, int_mode: bool) -> Item | int:
             out_frame = M.MAV_FRAME_GLOBAL_RELATIVE_ALT if relative else M.MAV_FRAME_GLOBAL
         return Item(out_frame, cmd, ac, *q, lat, lon, _f32(m.z))
     if frame == M.MAV_FRAME_MISSION:
-        if cmd not in _MISSION_FRAME_CMDS or (cmd in (80, 201) and int(p1) not in (0, 1, 2)):
+        if cmd not in _MISSION_FRAME_CMDS or (cmd in (80, 201) and _int(p1) not in (0, 1, 2)):
             return M.MAV_MISSION_INVALID_PARAM1 if cmd in (80, 201) else M.MAV_MISSION_UNSUPPORTED
-        x, y = (int(m.x), int(m.y)) if is_int else (int(round(float(m.x))), int(round(float(m.y))))
+        x, y = (int(m.x), int(m.y)) if is_int else (_int(float(m.x)), _int(float(m.y)))
         if cmd == 177:  # DO_JUMP: index and repeat count kept as integers
-            p1, p2 = float(int(p1) & 0xFFFF), float(int(p2) & 0xFFFF)
+            p1, p2 = float(_int(p1) & 0xFFFF), float(_int(p2) & 0xFFFF)
         return Item(frame, cmd, ac, p1, p2, p3, p4, x, y, _f32(m.z))
     if frame == M.MAV_FRAME_LOCAL_NED and mission_type == M.MAV_MISSION_TYPE_MISSION and cmd in _LOCAL_NAV_CMDS:
-        x, y = (int(m.x), int(m.y)) if is_int else (int(round(float(m.x) * 1e4)), int(round(float(m.y) * 1e4)))
+        x, y = (int(m.x), int(m.y)) if is_int else (_int(float(m.x), 1e4), _int(float(m.y), 1e4))
         return Item(frame, cmd, ac, p1, p2, p3, p4, x, y, _f32(m.z))  # tiltsil extension (see module doc)
     return M.MAV_MISSION_UNSUPPORTED_FRAME
 
@@ -222,7 +230,7 @@ class MissionLink:
         return M.MAVLink_mission_request_message(sys_, comp, self.seq, self.mtype)
 
     def _item_msg(self, seq: int, t: int):
-        it = self.store.lists[self.mtype][seq]
+        it = self.store.lists.get(self.mtype, [])[seq]
         self.t_sent = t
         cur = 1 if seq == self.store.current_seq else 0
         sys_, comp = self.partner

@@ -393,3 +393,43 @@ async def test_mavsdk_mission_plugin_flies_takeoff_two_waypoints_land(tmp_path):
     assert float(np.linalg.norm(pos[-1][:2] - wps[1][:2])) < 0.3 and pos[-1][2] > -0.1
     events = [e["event"] for e in ap["events"]]
     assert "mode MISSION" in events and any(e.startswith("disarmed") for e in events)
+
+
+def test_hostile_mission_messages_never_raise():
+    """Random MISSION_* messages (NaN/inf/huge values, unknown types and frames): always a list of
+    messages back, never an exception, and the store stays consistent."""
+    rng = np.random.default_rng(11)
+    store = MissionStore()
+    link = MissionLink(store, SYS)
+    vals = [math.nan, math.inf, -math.inf, 1e30, -1e30, 0.0, 3.0, -90.0, 5001.0]
+    t = 0
+    for _ in range(3000):
+        t += int(rng.integers(1, 400_000))
+        k = int(rng.integers(0, 7))
+        mtype = int(rng.choice([0, 1, 2, 7, 255]))
+        if k == 0:
+            m = _msg(M.MAVLink_mission_count_message, SYS, 1, int(rng.integers(0, 5)), mtype)
+        elif k == 1:
+            cmd = int(rng.choice([16, 17, 19, 20, 21, 22, 93, 177, 178, 80, 5001, 5003, 5100, 31000]))
+            fr = int(rng.choice([0, 1, 2, 3, 5, 6, 12]))
+            p = [float(rng.choice(vals)) for _ in range(4)]
+            if rng.random() < 0.5:
+                m = _msg(M.MAVLink_mission_item_int_message, SYS, 1, link.seq, fr, cmd, 0, 1, *p,
+                         int(rng.integers(-2**31, 2**31)), int(rng.integers(-2**31, 2**31)), float(rng.choice(vals)), mtype)
+            else:
+                m = _msg(M.MAVLink_mission_item_message, SYS, 1, link.seq, fr, cmd, 0, 1, *p,
+                         float(rng.choice(vals)), float(rng.choice(vals)), float(rng.choice(vals)), mtype)
+        elif k == 2:
+            m = _msg(M.MAVLink_mission_request_list_message, SYS, 1, mtype)
+        elif k == 3:
+            m = _msg(M.MAVLink_mission_request_int_message, SYS, 1, int(rng.integers(0, 6)), mtype)
+        elif k == 4:
+            m = _msg(M.MAVLink_mission_ack_message, SYS, 1, int(rng.integers(0, 16)), mtype)
+        elif k == 5:
+            m = _msg(M.MAVLink_mission_clear_all_message, SYS, 1, mtype)
+        else:
+            m = _msg(M.MAVLink_mission_set_current_message, SYS, 1, int(rng.integers(0, 6)))
+        out = link.handle(m, t) + link.tick(t)
+        for o in out:
+            o.pack(M.MAVLink(None, srcSystem=SYS, srcComponent=1))  # every answer is a valid frame
+        assert all(store.count(x) <= 5 for x in (0, 1, 2))
