@@ -82,6 +82,7 @@ class Commander:
         self.armed = False
         self.main, self.sub = MAIN_AUTO, SUB_LOITER
         self.flying = False  # controller engaged (take-off started / offboard while armed)
+        self.auto = None  # autopilot.auto_mission.AutoMission: AUTO.MISSION (None: mode refused)
         self.events: list[tuple[int, str]] = []
         self.time_us = 0
         # hold
@@ -109,7 +110,6 @@ class Commander:
         self._airborne = False  # has left the ground since arming (for the auto-disarm)
         self._ground_since: int | None = None
         self.offboard_setpoint_log: list[tuple[int, tuple[float, float, float]]] = []  # position changes
-        self.auto = None  # autopilot.auto_mission.AutoMission: AUTO.MISSION (None: mode refused)
 
     # ------------------------------------------------------------------ helpers
     def _event(self, text: str) -> None:

@@ -50,7 +50,6 @@ CMD_REQUEST_AUTOPILOT_CAPABILITIES = 520
 CMD_NAV_LOITER_UNLIM = 17
 CMD_NAV_RETURN_TO_LAUNCH = 20
 CMD_PREFLIGHT_REBOOT_SHUTDOWN = 246
-CMD_MISSION_START = 300
 
 # default stream rates [Hz of sim time] (PX4 "onboard"-like, trimmed)
 DEFAULT_RATES_HZ = {
@@ -73,7 +72,6 @@ MSG_IDS = {
     "ATTITUDE_QUATERNION": 31, "LOCAL_POSITION_NED": 32, "GLOBAL_POSITION_INT": 33,
     "AUTOPILOT_VERSION": 148, "BATTERY_STATUS": 147, "HOME_POSITION": 242, "EXTENDED_SYS_STATE": 245,
     "ACTUATOR_OUTPUT_STATUS": 375,
-    **gcs_streams.MSG_IDS,
 }
 NAME_OF_ID = {v: k for k, v in MSG_IDS.items()}
 
@@ -84,6 +82,9 @@ _SENSORS = (M.MAV_SYS_STATUS_SENSOR_3D_GYRO | M.MAV_SYS_STATUS_SENSOR_3D_ACCEL |
             | M.MAV_SYS_STATUS_SENSOR_YAW_POSITION | M.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
             | M.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL | M.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
             | M.MAV_SYS_STATUS_AHRS | M.MAV_SYS_STATUS_SENSOR_BATTERY)
+
+MSG_IDS.update(gcs_streams.MSG_IDS)  # what PX4 streams to a GCS besides (SERVO_OUTPUT_RAW, ...)
+NAME_OF_ID.update({v: k for k, v in gcs_streams.MSG_IDS.items()})
 
 CAPABILITIES = (M.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
                 | M.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | M.MAV_PROTOCOL_CAPABILITY_MISSION_INT  # mission_protocol
@@ -227,6 +228,10 @@ class GcsLink:
                     self.cmd.offboard_attitude(self.now_us, list(m.q))
                 else:
                     self.cmd.offboard_attitude(self.now_us, [math.nan] * 4)
+        elif t.startswith("MISSION_"):
+            for out in self._mission_links[ep.name if ep else None].handle(m, self.now_us):
+                self.send(out, ep)
+            self.streams.after_mission_input()
         elif t == "PARAM_REQUEST_LIST":
             if self._for_us(m.target_system, m.target_component):
                 self._param_stream = [(ep, i) for i in range(len(self.params))]
@@ -242,10 +247,6 @@ class GcsLink:
                 if p is not None:
                     self.params.set(p.name, self.params.from_wire(p, m.param_value, m.param_type))
                     self._send_param(p, None)  # PX4 broadcasts the new value on all links
-        elif t.startswith("MISSION_"):
-            for out in self._mission_links[ep.name if ep else None].handle(m, self.now_us):
-                self.send(out, ep)
-            self.streams.after_mission_input()
         elif t == "PING":
             if m.target_system == 0 and m.target_component == 0:
                 self.send(self.mav.ping_encode(m.time_usec, m.seq, m.get_srcSystem(), m.get_srcComponent()), ep)
@@ -300,10 +301,8 @@ class GcsLink:
                 r = cm.TEMPORARILY_REJECTED
             else:
                 r, follow_up = cm.ACCEPTED, "HOME_POSITION"
-        elif c == CMD_MISSION_START:  # param1: first item (as MISSION_SET_CURRENT)
-            if 0 < int(p1) < self.missions.count(0):
-                self.missions.current_seq = int(p1)
-            r = self.cmd.set_mode(t, est, cm.MAIN_AUTO, cm.SUB_MISSION)
+        elif c == M.MAV_CMD_MISSION_START:
+            r = self._mission_start(p1)
         elif c in (CMD_PREFLIGHT_REBOOT_SHUTDOWN, CMD_NAV_RETURN_TO_LAUNCH, CMD_DO_SET_HOME):
             r = cm.DENIED
         else:
@@ -311,9 +310,15 @@ class GcsLink:
         self._ack(m, r, ep)
         if follow_up:
             self.send_message(follow_up, ep)
-        if c in (CMD_ARM_DISARM, CMD_DO_SET_MODE, CMD_NAV_TAKEOFF, CMD_NAV_LAND, CMD_MISSION_START) and r == cm.ACCEPTED:
+        if c in (CMD_ARM_DISARM, CMD_DO_SET_MODE, CMD_NAV_TAKEOFF, CMD_NAV_LAND) and r == cm.ACCEPTED:
             self.send_message("HEARTBEAT")  # state change visible at once, as PX4 does
             self.send_message("EXTENDED_SYS_STATE")
+
+    def _mission_start(self, first: float) -> int:
+        """MAV_CMD_MISSION_START: AUTO.MISSION, from item ``first`` (param1) when it is one."""
+        if math.isfinite(first) and 0 < int(first) < self.missions.count(0):
+            self.missions.current_seq = int(first)
+        return self.cmd.set_mode(self.now_us, self.est.state, cm.MAIN_AUTO, cm.SUB_MISSION)
 
     def _set_interval(self, msg_id: int, interval: float) -> int:
         name = NAME_OF_ID.get(msg_id)

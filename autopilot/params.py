@@ -25,6 +25,8 @@ MAV_PARAM_TYPE_INT32 = 6
 MAV_PARAM_TYPE_REAL32 = 9
 
 _AXES = ("X", "Y", "Z")
+#: parameters a PARAM_SET cannot change (the capability contract, docs/autopilot.md)
+READ_ONLY = frozenset({"TS_FULL_POSE"})
 # TS_* gain parameters: name prefix -> cfg.controller field (3-vectors, one param per axis)
 GAIN_VECTORS = {
     "TS_RATE_KP": "rate_kp",
@@ -61,7 +63,6 @@ class Param:
     type: int  # MAV_PARAM_TYPE_INT32 or MAV_PARAM_TYPE_REAL32
     value: float | int
     doc: str = ""
-    readonly: bool = False  # a PARAM_SET is answered with the unchanged value (as PX4 for a refused set)
 
 
 class ParamStore:
@@ -78,12 +79,7 @@ class ParamStore:
         add("MPC_LAND_SPEED", f, 0.7, "landing descent rate [m/s]")
         add("COM_OF_LOSS_T", f, 1.0, "offboard setpoint loss timeout [s of sim time]")
         add("COM_DISARM_LAND", f, 2.0, "auto-disarm after landing [s], < 0 disables")
-        add("NAV_ACC_RAD", f, 0.3, "acceptance radius: take-off, mission items without their own [m]")
-        add("MPC_XY_CRUISE", f, 5.0, "AUTO.MISSION speed between waypoints [m/s] (PX4 default 5)")
-        # PX4's default is 3 m/s^2; the controller's envelope box gives at most eps / m of manoeuvre
-        # per body axis (autopilot.controller), so the mission setpoints accelerate at half of that
-        add("MPC_ACC_HOR", f, round(0.5 * cfg.envelope.force_margin_n / cfg.airframe.mass_kg, 4),
-            "AUTO.MISSION setpoint acceleration [m/s^2] (default eps / (2 m), envelope box)")
+        add("NAV_ACC_RAD", f, 0.3, "acceptance radius used to finish a take-off [m]")
         add("SYS_HITL", i, 0, "HITL mode (0: SITL)")
         add("SYS_AUTOSTART", i, 10016, "airframe (none_iris class: external simulator)")
         add("MAV_SYS_ID", i, 1, "MAVLink system id")
@@ -102,16 +98,22 @@ class ParamStore:
                 add(f"{prefix}_{ax}", f, float(vec[k]), f"Table II {fld}[{k}]")
         for name, fld in GAIN_SCALARS.items():
             add(name, f, float(getattr(c, fld)), f"Table II {fld}")
+
+        # AUTO.MISSION (autopilot.auto_mission); NAV_ACC_RAD is also the default acceptance radius
+        add("MPC_XY_CRUISE", f, 5.0, "AUTO.MISSION speed between waypoints [m/s] (PX4 default 5)")
+        # PX4's default is 3 m/s^2; the controller's envelope box gives at most eps / m of manoeuvre
+        # per body axis (autopilot.controller), so the mission setpoints accelerate at half of that
+        add("MPC_ACC_HOR", f, round(0.5 * cfg.envelope.force_margin_n / cfg.airframe.mass_kg, 4),
+            "AUTO.MISSION setpoint acceleration [m/s^2] (default eps / (2 m), envelope box)")
         # capability contract (docs/autopilot.md): attitude and position are held independently
-        add("TS_FULL_POSE", i, 1, "1: full-pose offboard (SET_ATTITUDE_TARGET with position); read-only",
-            readonly=True)
+        add("TS_FULL_POSE", i, 1, "1: full-pose offboard (SET_ATTITUDE_TARGET with position); read-only")
         add("TS_ALLOC", i, ALLOC_POLICIES.index(c.allocation),
             "allocation policy: 0 prioritized, 1 clip (controller.allocation; next engagement)")
 
-    def _add(self, name: str, typ: int, value, doc: str, readonly: bool = False) -> None:
+    def _add(self, name: str, typ: int, value, doc: str) -> None:
         if len(name) > 16:
             raise ValueError(f"parameter name {name!r} longer than 16 characters")
-        self._params[name] = Param(name, typ, int(value) if typ == MAV_PARAM_TYPE_INT32 else float(value), doc, readonly)
+        self._params[name] = Param(name, typ, int(value) if typ == MAV_PARAM_TYPE_INT32 else float(value), doc)
         self._order.append(name)
 
     def __len__(self) -> int:
@@ -142,7 +144,7 @@ class ParamStore:
         p = self._params.get(name)
         if p is None:
             return None
-        if p.readonly:
+        if name in READ_ONLY:  # refused: the face answers with the unchanged value, as PX4
             return p
         if p.type == MAV_PARAM_TYPE_INT32:
             new = int(value)

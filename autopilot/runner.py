@@ -126,11 +126,12 @@ class Autopilot:
         if p.qgc_port:
             eps.append(("qgc", p.bind_host, p.qgc_local_port, p.target_host, p.qgc_port))
         self.gcs = GcsLink(self.commander, self.estimator, self.params, sysid=self.sysid, endpoints=eps)
+        self.sim = SimLink(p.sim_host, p.sim_port, sysid=self.sysid)
+
         from .auto_mission import AutoMission  # AUTO.MISSION flies the uploaded mission
 
         self.commander.auto = AutoMission(self.params, self.gcs.missions)
         self.commander.auto.origin_fn = lambda: self.estimator.origin
-        self.sim = SimLink(p.sim_host, p.sim_port, sysid=self.sysid)
         self.stats = RunStats()
         self.trace: list[TracePoint] = []
         self.trace_every = trace_every
@@ -218,8 +219,9 @@ class Autopilot:
             self._answer_sent_ns = time.perf_counter_ns()
             outputs.thrust_n = np.asarray(getattr(out.allocation, "thrust_n", self.cfg.kf * out.motor_speed_rad_s ** 2), float)
             outputs.tilt_rad = np.asarray(out.tilt_rad, float)
-            outputs.rate_sp = getattr(out, "rate_setpoint_frd", None)
             outputs.controls = controls
+
+            outputs.rate_sp = getattr(out, "rate_setpoint_frd", None)  # ATTITUDE_TARGET (gcs_streams)
             self.stats.control_steps += 1
         else:
             self._answer_ready_ns = time.perf_counter_ns()
