@@ -2,14 +2,14 @@
 mission protocol's timed outputs (``../shared/reference/px4-gcs-face.md`` lists what real PX4
 SITL sends):
 
-* ``SERVO_OUTPUT_RAW`` (50 Hz): all 8 outputs as PX4's PWM outputs map them -- motors 1-4
+* ``SERVO_OUTPUT_RAW`` (20 Hz; PX4: 50): all 8 outputs as PX4's PWM outputs map them -- motors 1-4
   ``1000 + 1000 u`` us for u in [0, 1], tilt servos 5-8 ``1500 + 500 u`` for u in [-1, 1]; u are
   the HIL_ACTUATOR_CONTROLS values. Disarmed, all 16 read 900 (``PWM_MAIN_DISn``), as PX4 SITL.
   Mapped back: thrust ratio ``((pwm - 1000) / 1000)^2`` (u is omega / omega_max), tilt
   ``(pwm - 1500) / 500 * tilt_max`` (``vehicle_model.actuator_map``).
-* ``ATTITUDE_TARGET`` (50 Hz): the commander's attitude setpoint and the controller's body-rate
+* ``ATTITUDE_TARGET`` (20 Hz; PX4: 50): the commander's attitude setpoint and the controller's body-rate
   setpoint (thrust: the mean motor output).
-* ``POSITION_TARGET_LOCAL_NED`` (50 Hz): the position setpoint, its velocity feed-forward and
+* ``POSITION_TARGET_LOCAL_NED`` (20 Hz; PX4: 50): the position setpoint, its velocity feed-forward and
   yaw, ``MAV_FRAME_LOCAL_NED``.
 * ``VFR_HUD`` (4 Hz): ground speed, heading, throttle (mean motor output, %), AMSL altitude, climb.
 * ``MISSION_CURRENT`` (1 Hz, and at once when the current item changes): seq, total (65535
@@ -28,10 +28,12 @@ from pymavlink.dialects.v20 import common as M
 
 from tiltsil.frames import quat_to_euler
 
+# PX4's GCS link sends the first three at 50 Hz; trimmed to 20 Hz like ATTITUDE here (each
+# message costs the lockstep step that sends it; a client asks for more with SET_MESSAGE_INTERVAL)
 DEFAULT_RATES_HZ = {
-    "SERVO_OUTPUT_RAW": 50.0,
-    "ATTITUDE_TARGET": 50.0,
-    "POSITION_TARGET_LOCAL_NED": 50.0,
+    "SERVO_OUTPUT_RAW": 20.0,
+    "ATTITUDE_TARGET": 20.0,
+    "POSITION_TARGET_LOCAL_NED": 20.0,
     "VFR_HUD": 4.0,
     "MISSION_CURRENT": 1.0,
 }
