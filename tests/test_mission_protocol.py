@@ -433,3 +433,36 @@ def test_hostile_mission_messages_never_raise():
         for o in out:
             o.pack(M.MAVLink(None, srcSystem=SYS, srcComponent=1))  # every answer is a valid frame
         assert all(store.count(x) <= 5 for x in (0, 1, 2))
+
+
+def test_mission_mode_and_mission_start_through_the_gcs_face():
+    """DO_SET_MODE AUTO.MISSION / MAV_CMD_MISSION_START: DENIED without a mission, ACCEPTED with
+    one (MISSION_START param1 sets the first item); the HEARTBEAT then shows AUTO.MISSION."""
+    from tiltsil.autopilot.auto_mission import AutoMission
+    from tiltsil.autopilot.commander import MAIN_AUTO, SUB_MISSION, Commander, custom_mode
+    from tiltsil.autopilot.estimate import Estimator
+    from tiltsil.autopilot.gcs_link import GcsLink
+    from tiltsil.autopilot.params import ParamStore
+    from tiltsil.config import load_vehicle
+
+    params = ParamStore(load_vehicle("paper_pil"))
+    cmd, est = Commander(params), Estimator()
+    g = GcsLink(cmd, est, params, sysid=SYS, endpoints=[])
+    cmd.auto = AutoMission(params, g.missions)
+    sent = []
+    g.send = lambda msg, only=None: sent.append(msg)
+
+    def command(c, *p):
+        sent.clear()
+        g.handle(_msg(M.MAVLink_command_long_message, SYS, 1, c, 0, *(list(p) + [0.0] * 7)[:7]), None)
+        return [m.result for m in sent if m.get_type() == "COMMAND_ACK"][0]
+
+    assert command(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, MAIN_AUTO, SUB_MISSION) == M.MAV_RESULT_DENIED
+    assert command(M.MAV_CMD_MISSION_START, 0, 0) == M.MAV_RESULT_DENIED
+    _upload(MissionLink(g.missions, SYS), [_item(i, 16, 1, 2, 3.0) for i in range(3)])
+    assert g.missions.count(0) == 3
+    assert command(M.MAV_CMD_MISSION_START, 2, 0) == M.MAV_RESULT_ACCEPTED
+    assert (cmd.main, cmd.sub) == (MAIN_AUTO, SUB_MISSION) and g.missions.current_seq == 2
+    hb = [m for m in sent if m.get_type() == "HEARTBEAT"]
+    assert cmd.custom_mode == custom_mode(MAIN_AUTO, SUB_MISSION) and (not hb or hb[-1].custom_mode == cmd.custom_mode)
+    assert command(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, MAIN_AUTO, SUB_MISSION) == M.MAV_RESULT_ACCEPTED
