@@ -3,6 +3,7 @@ controller's plain-Python path against its compiled step, memory and divergence.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -10,7 +11,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from tiltsil.allocator.runtime import Allocator
+from tiltsil.allocator.runtime import POLICIES, allocator_for
 from tiltsil.autopilot.controller import FullPoseController, PoseSetpoint
 from tiltsil.frames import euler_to_quat
 from tiltsil.missions.runner import fly
@@ -90,22 +91,39 @@ descent_speed_m_s = 1.0
     assert _messages(slow.mcap_path) == _messages(quick.mcap_path)
 
 
+def test_clip_policy_flight_beyond_the_envelope_bit_identical(tmp_path):
+    """pil_beta63 at 66 deg with the clip policy: rotors clipped for seconds (the policy's
+    compiled selection inside the fast loop) -- the same flight as the per-tick path."""
+    src = (PAPER / "pil_beta63.toml").read_text().replace("beta_deg = 63", "beta_deg = 66").replace('name = "pil_beta63"', 'name = "b66"')
+    f = tmp_path / "b66.toml"
+    f.write_text(src.replace('vehicle = "paper_pil"', f'vehicle = "{PIL}"'))
+    m = load_mission(f)
+    m = dataclasses.replace(m, vehicle=dataclasses.replace(m.vehicle, controller=dataclasses.replace(m.vehicle.controller, allocation="clip")))
+    slow = fly(m, None, plots=False, record=False, fast=False)
+    quick = fly(m, None, plots=False, record=False, fast=True)
+    assert quick.summary.saturated_s > 0.0  # clipping happened
+    _same_flight(slow, quick)
+
+
 class _PlainAllocator:
     """The runtime allocator behind a wrapper: the controller then runs its plain-Python path
     (_control_law, Allocator.allocate, _post_update one by one) instead of the compiled step."""
 
     def __init__(self, cfg):
-        self.inner = Allocator(cfg)
+        self.inner = allocator_for(cfg)
 
     def allocate(self, wrench_frd, keep=None):
         return self.inner.allocate(wrench_frd, keep=keep)
 
 
-def test_controller_plain_python_path_equals_compiled_step(pil):
+@pytest.mark.parametrize("policy", POLICIES)
+def test_controller_plain_python_path_equals_compiled_step(pil, policy):
     """Two identical closed loops, one per controller path, flown 6 s through a take-off, an
-    attitude step and a move: every output of every step equal bit for bit."""
-    sims = [Simulator(pil, rng=np.random.default_rng(0)) for _ in range(2)]
-    ctrls = [FullPoseController(pil), FullPoseController(pil, allocator=_PlainAllocator(pil))]
+    attitude step and a move: every output of every step equal bit for bit (each allocation
+    policy: the compiled step selects it by code, the plain path calls the allocator object)."""
+    cfg = dataclasses.replace(pil, controller=dataclasses.replace(pil.controller, allocation=policy))
+    sims = [Simulator(cfg, rng=np.random.default_rng(0)) for _ in range(2)]
+    ctrls = [FullPoseController(cfg), FullPoseController(cfg, allocator=_PlainAllocator(cfg))]
     assert ctrls[0].compiled and not ctrls[1].compiled
     for k in range(1500):
         t = k * 4000
