@@ -210,6 +210,14 @@ def load_campaign(path: str | Path) -> Campaign:
 def _resolve_campaign(path) -> Path:
     from tiltsil.resources import resolve
 
+    p = Path(path)
+    if p.is_dir():  # e.g. a results folder named like the campaign: the shipped file is meant
+        from tiltsil.resources import shipped_dir
+
+        cand = shipped_dir("campaign") / f"{p.name}.toml"
+        if cand.is_file():
+            return cand
+        raise ConfigError(f"{path}: is a directory, expected a campaign file")
     return resolve(path, "campaign")
 
 
