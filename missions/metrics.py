@@ -149,7 +149,7 @@ class Summary:
 
 
 def _nanmax(x: np.ndarray) -> float:
-    x = x[np.isfinite(x)]
+    x = x[~np.isnan(x)]  # +inf (an unbounded demand) counts
     return float(x.max()) if x.size else float("nan")
 
 

@@ -1,30 +1,42 @@
-"""MCAP flight log (Foxglove-viewable), written crash-safely.
+"""MCAP flight log, Foxglove-native and self-contained, written crash-safely.
 
+Container
 * Written with the ``mcap`` package's :class:`mcap.writer.Writer` (ZSTD chunks, summary with
   statistics and indexes) to ``<name>.mcap.part``; :meth:`McapRecorder.close` calls
   ``finish()`` and renames to ``<name>.mcap``. Use it as a context manager (or call
-  ``close()`` in a ``finally``): an exception or Ctrl-C (``KeyboardInterrupt``; the CLI also
-  maps SIGTERM to it) still leaves a valid, finished file, with ``/mission/status`` saying
-  how the flight ended.
+  ``close()`` in a ``finally``): an exception or Ctrl-C still leaves a valid, finished file,
+  with ``/mission/status`` saying how the flight ended. A SIGKILLed ``.part`` is read back up
+  to its last complete chunk by ``tiltsil replay`` (:mod:`missions.log_reader`).
 * Messages go straight into the open chunk (``_FastMessages``: the bytes ``add_message``
-  would write, ~1 us a message) and full 1 MiB chunks are zstd-compressed in a worker thread
-  while the next one fills; ``McapRecorder(path, fast=False)`` uses ``add_message`` throughout.
-* Messages are JSON (``orjson`` when installed, else the standard ``json``; NaN -> null with
-  orjson). Log times are sim time in ns (``time_us * 1000``); ``publish_time`` = log time; every message
-  also carries ``timestamp`` ({sec, nsec}) for Foxglove's panels.
-* Foxglove well-known schemas, JSON Schema encoding: ``/tf`` (``foxglove.FrameTransforms``:
-  world -> body, body -> rotor_i, the rotor frames tilted by alpha_i about their arm) and
-  ``/pose``, ``/setpoint/pose`` (``foxglove.PoseInFrame`` in ``world``). ``world`` is NED and
-  ``body`` FRD; Foxglove only composes transforms, so the axes display as recorded.
-* tiltsil JSON-schema channels: ``/setpoint``, ``/rotors``, ``/wrench``, ``/envelope``,
-  ``/telemetry`` (the flat row replay and plots use), ``/sensors/imu|mag|baro|gps``,
-  ``/preflight``, ``/mission/events``, ``/mission/status``, ``/summary``.
+  would write) and full 1 MiB chunks are zstd-compressed in a worker thread.
+
+Time
+* Log time = ``epoch_ns + sim_time_us * 1000``: the sim clock anchored to a real UTC date
+  (the sensors' configured UTC epoch, the same one the GPS reports; default 2025-01-01), so
+  Foxglove shows a sensible clock. The epoch is in the ``tiltsil.log`` metadata record;
+  sim time is kept as a field (``/telemetry`` ``t`` and ``sim_time_us``).
+
+Encoding and schemas
+* Every message is JSON (``orjson``) with a JSON Schema. Foxglove's well-known messages
+  (``/tf``, ``/tf_static``, ``/pose``, ``/setpoint/pose``, ``/scene``, ``/gps``, ``/log``)
+  use the schemas Foxglove's own SDK defines (:mod:`missions.foxglove_schemas`); their numbers
+  are always finite (a message that would carry a non-finite number is dropped and counted).
+* tiltsil's own channels declare every number as :data:`NUMBER`: a JSON number, or for a
+  non-finite value one of the strings ``"nan"``, ``"inf"``, ``"-inf"`` -- the one
+  representation of non-finite values in a tiltsil log (JSON has none).
+
+Self-contained
+* Attachments ``mission.toml`` and ``vehicle.toml`` (the exact files flown) and the metadata
+  records ``tiltsil.log`` (epoch, seed, tiltsil version, git commit when known, numpy, numba,
+  cvxpy, pymavlink, mcap, foxglove-sdk versions): ``tiltsil fly --from LOG.mcap`` re-flies it.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
+import re
 import struct
 import threading
 import zlib
@@ -34,86 +46,121 @@ from typing import Any
 from mcap.records import Chunk, ChunkIndex, MessageIndex
 from mcap.writer import CompressionType, IndexType, Writer
 
-_VEC3 = {"type": "object", "properties": {"x": {"type": "number"}, "y": {"type": "number"}, "z": {"type": "number"}}}
-_QUAT = {
-    "type": "object",
-    "properties": {"x": {"type": "number"}, "y": {"type": "number"}, "z": {"type": "number"}, "w": {"type": "number"}},
-}
-_TIME = {
-    "type": "object",
-    "title": "time",
-    "properties": {"sec": {"type": "integer", "minimum": 0}, "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999}},
-}
-_FRAME_TRANSFORM = {
-    "title": "foxglove.FrameTransform",
-    "type": "object",
-    "properties": {
-        "timestamp": _TIME,
-        "parent_frame_id": {"type": "string"},
-        "child_frame_id": {"type": "string"},
-        "translation": _VEC3,
-        "rotation": _QUAT,
-    },
-}
-SCHEMAS: dict[str, dict] = {
-    "foxglove.FrameTransforms": {
-        "title": "foxglove.FrameTransforms",
-        "description": "An array of FrameTransform messages",
+from . import foxglove_schemas
+
+#: a number in a tiltsil channel: finite JSON number, or "nan" / "inf" / "-inf"
+NUMBER = {"anyOf": [{"type": "number"}, {"enum": ["nan", "inf", "-inf"]}]}
+_NUMS = {"type": "array", "items": NUMBER}
+_INT = {"type": "integer"}
+_STR = {"type": "string"}
+_TIME = foxglove_schemas.json_schema("Log")["properties"]["timestamp"]
+
+
+def _obj(title: str, description: str, required: tuple = (), **props) -> dict:
+    return {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "title": title,
+        "description": description,
         "type": "object",
-        "properties": {"transforms": {"type": "array", "items": _FRAME_TRANSFORM}},
-    },
-    "foxglove.PoseInFrame": {
-        "title": "foxglove.PoseInFrame",
-        "description": "A timestamped pose for an object or reference frame in 3D space",
-        "type": "object",
-        "properties": {
-            "timestamp": _TIME,
-            "frame_id": {"type": "string"},
-            "pose": {"type": "object", "properties": {"position": _VEC3, "orientation": _QUAT}},
-        },
-    },
-}
-
-_NUM = {"type": "number"}
-_NUMS = {"type": "array", "items": {"type": "number"}}
+        "properties": {"timestamp": _TIME, **props},
+        "required": ["timestamp", *required],
+    }
 
 
-def _obj(title: str, **props) -> dict:
-    return {"title": title, "type": "object", "properties": {"timestamp": _TIME, **props}}
+def _vec(unit: str) -> dict:
+    return {"type": "object", "description": unit, "properties": {k: NUMBER for k in "xyz"}, "required": ["x", "y", "z"]}
 
 
+#: tiltsil's own channels: topic -> JSON Schema
 CUSTOM = {
-    "/setpoint": _obj("tiltsil.Setpoint", position_ned_m=_NUMS, quat_wxyz=_NUMS, euler_ref_deg=_NUMS, step_index=_NUM, step_kind={"type": "string"}),
+    "/attitude": _obj(
+        "tiltsil.Attitude",
+        "Attitude in degrees (all fields): ZYX Euler angles of body FRD in world NED, the angle of the body z axis from "
+        "the vertical, and the rotation angle to the reference attitude",
+        ("roll_deg", "pitch_deg", "yaw_deg", "tilt_from_vertical_deg", "attitude_error_deg"),
+        roll_deg=NUMBER, pitch_deg=NUMBER, yaw_deg=NUMBER, tilt_from_vertical_deg=NUMBER, attitude_error_deg=NUMBER,
+        roll_ref_deg=NUMBER, pitch_ref_deg=NUMBER, yaw_ref_deg=NUMBER,
+    ),
+    "/velocity": _obj("tiltsil.Velocity", "Velocity of the centre of gravity in m/s (all fields): world NED and body FRD",
+                      ("ned", "frd"), ned=_vec("m/s, NED"), frd=_vec("m/s, FRD")),
+    "/setpoint": _obj("tiltsil.Setpoint", "Full-pose setpoint: position m NED, attitude quaternion w,x,y,z body->NED, Euler reference deg",
+                      (), position_ned_m=_NUMS, quat_wxyz=_NUMS, euler_ref_deg=_NUMS, step_index=_INT, step_kind=_STR),
     "/rotors": _obj(
         "tiltsil.Rotors",
-        thrust_n=_NUMS,
-        thrust_ratio=_NUMS,
-        thrust_cmd_ratio=_NUMS,
-        speed_rad_s=_NUMS,
-        speed_cmd_rad_s=_NUMS,
-        tilt_deg=_NUMS,
-        tilt_cmd_deg=_NUMS,
-        saturated=_NUMS,
-        demand_ratio=_NUM,
+        "Per rotor (1..4): thrust N, thrust ratios F/F_max, speeds rad/s, tilts deg, saturated 0/1, demand ratio",
+        (), thrust_n=_NUMS, thrust_ratio=_NUMS, thrust_cmd_ratio=_NUMS, speed_rad_s=_NUMS, speed_cmd_rad_s=_NUMS, tilt_deg=_NUMS,
+        tilt_cmd_deg=_NUMS, saturated=_NUMS, demand_ratio=NUMBER,
     ),
-    "/wrench": _obj("tiltsil.Wrench", requested_frd=_NUMS, achieved_frd=_NUMS, force_disturbance_ned=_NUMS, moment_disturbance_frd=_NUMS),
-    "/envelope": _obj("tiltsil.EnvelopeMargin", roll_deg=_NUM, pitch_deg=_NUM, chi=_NUM, limit=_NUM, margin=_NUM),
-    "/telemetry": _obj("tiltsil.TelemetryRow", columns={"type": "array", "items": {"type": "string"}}, row=_NUMS),
-    "/sensors/imu": _obj("tiltsil.Imu", accel_m_s2=_NUMS, gyro_rad_s=_NUMS),
-    "/sensors/mag": _obj("tiltsil.Mag", mag_gauss=_NUMS),
-    "/sensors/baro": _obj("tiltsil.Baro", abs_pressure_hpa=_NUM, pressure_alt_m=_NUM, temperature_c=_NUM),
-    "/sensors/gps": _obj("tiltsil.Gps", lat_deg_e7=_NUM, lon_deg_e7=_NUM, alt_mm=_NUM, vel_ned_cm_s=_NUMS, eph_cm=_NUM, epv_cm=_NUM, fix_type=_NUM, satellites=_NUM),
-    "/preflight": {"title": "tiltsil.Preflight", "type": "object"},
-    "/mission": {"title": "tiltsil.Mission", "type": "object"},
-    "/mission/events": {"title": "tiltsil.MissionEvent", "type": "object"},
-    "/mission/status": {"title": "tiltsil.MissionStatus", "type": "object"},
-    "/summary": {"title": "tiltsil.Summary", "type": "object"},
+    "/actuators": _obj(
+        "tiltsil.ActuatorCommands",
+        "The actuator commands of every control tick since the previous message: tick k at sim time t0_us + k dt_us; "
+        "motor speed commands rad/s and tilt commands rad, 4 per tick (the simulator's command() inputs)",
+        ("t0_us", "dt_us", "motor_speed_rad_s", "tilt_rad"), t0_us=_INT, dt_us=_INT,
+        motor_speed_rad_s={"type": "array", "items": _NUMS}, tilt_rad={"type": "array", "items": _NUMS},
+    ),
+    "/wrench": _obj("tiltsil.Wrench", "Wrenches [Fx,Fy,Fz N, Mx,My,Mz N m] FRD; force disturbance N NED; moment disturbance N m FRD",
+                    (), requested_frd=_NUMS, achieved_frd=_NUMS, force_disturbance_ned=_NUMS, moment_disturbance_frd=_NUMS),
+    "/envelope": _obj("tiltsil.EnvelopeMargin", "Envelope margin F_max/(m g) - chi(roll, pitch) at the flown attitude (deg); -inf: not holdable",
+                      ("margin",), roll_deg=NUMBER, pitch_deg=NUMBER, chi=NUMBER, limit=NUMBER, margin=NUMBER),
+    "/telemetry": _obj("tiltsil.TelemetryRow", "One control-rate row of the flight record at the record rate; columns (first message and "
+                       "/mission telemetry_fields) name the entries of row; t is sim time in s",
+                       ("row",), sim_time_us=_INT, columns={"type": "array", "items": _STR}, row=_NUMS),
+    "/sensors/imu": _obj("tiltsil.Imu", "IMU sample: specific force m/s^2 FRD, angular rate rad/s FRD", (), accel_m_s2=_NUMS, gyro_rad_s=_NUMS),
+    "/sensors/mag": _obj("tiltsil.Mag", "Magnetometer sample, gauss FRD", (), mag_gauss=_NUMS),
+    "/sensors/baro": _obj("tiltsil.Baro", "Barometer sample", (), abs_pressure_hpa=NUMBER, pressure_alt_m=NUMBER, temperature_c=NUMBER),
+    "/sensors/gps": _obj("tiltsil.Gps", "GPS sample as HIL_GPS carries it (degE7, mm, cm/s, cm)", (), lat_deg_e7=NUMBER, lon_deg_e7=NUMBER,
+                         alt_mm=NUMBER, vel_ned_cm_s=_NUMS, eph_cm=NUMBER, epv_cm=NUMBER, fix_type=NUMBER, satellites=NUMBER),
+    "/preflight": _obj("tiltsil.Preflight", "Pre-flight envelope check of the mission"),
+    "/mission": _obj("tiltsil.Mission", "The mission flown (parsed), its rates and the telemetry columns", ("name",)),
+    "/mission/events": _obj("tiltsil.MissionEvent", "A mission step event (sim time_us)", ("event",)),
+    "/mission/status": _obj("tiltsil.MissionStatus", "How the log ended: finished / interrupted / error", ("status",)),
+    "/summary": _obj("tiltsil.Summary", "The flight's summary figures and verdict"),
 }
-FOXGLOVE_TOPICS = {"/tf": "foxglove.FrameTransforms", "/pose": "foxglove.PoseInFrame", "/setpoint/pose": "foxglove.PoseInFrame"}
+#: Foxglove well-known channels: topic -> foxglove schema name
+FOXGLOVE_TOPICS = {
+    "/tf_static": "FrameTransform",
+    "/tf": "FrameTransforms",
+    "/pose": "PoseInFrame",
+    "/setpoint/pose": "PoseInFrame",
+    "/scene": "SceneUpdate",
+    "/gps": "LocationFix",
+    "/log": "Log",
+}
+LOG_LEVEL = {"debug": 1, "info": 2, "warning": 3, "error": 4, "fatal": 5}
 
 
-def stamp(time_us: int) -> dict:
-    return {"sec": int(time_us // 1_000_000), "nsec": int(time_us % 1_000_000) * 1000}
+def stamp(time_ns: int) -> dict:
+    """Foxglove ``time`` of an absolute time in ns."""
+    return {"sec": int(time_ns // 1_000_000_000), "nsec": int(time_ns % 1_000_000_000)}
+
+
+def finite_or_str(x: float):
+    """The log's representation of a float: itself if finite, else "nan"/"inf"/"-inf"."""
+    if math.isfinite(x):
+        return x
+    return "nan" if math.isnan(x) else ("inf" if x > 0 else "-inf")
+
+
+def clean(o: Any):
+    """``o`` with every non-finite float replaced by its string (recursively; numpy -> lists)."""
+    if isinstance(o, float):
+        return finite_or_str(o)
+    if isinstance(o, dict):
+        return {k: clean(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [clean(v) for v in o]
+    if hasattr(o, "tolist"):
+        return clean(o.tolist())
+    return o
+
+
+def from_log_number(x) -> float:
+    """Inverse of :func:`finite_or_str` (None -- older logs' NaN -- reads as NaN)."""
+    if x is None:
+        return math.nan
+    if isinstance(x, str):
+        return {"nan": math.nan, "inf": math.inf, "-inf": -math.inf}[x]
+    return float(x)
 
 
 def _json_default(o: Any):
@@ -126,17 +173,40 @@ def _json_default(o: Any):
     raise TypeError(f"not JSON serialisable: {type(o)}")
 
 
-_JSON_ENC = json.JSONEncoder(default=_json_default, separators=(",", ":"), check_circular=False).encode
-try:  # optional accelerator (~9x faster on the flight's messages); same JSON text otherwise
+try:  # the fast path; orjson writes NaN/inf as null, which _encode catches
     import orjson as _orjson
 
-    def _encode(msg: dict) -> bytes:
+    def _dumps(msg: dict) -> bytes:
         return _orjson.dumps(msg, option=_orjson.OPT_SERIALIZE_NUMPY)
 
-except ImportError:  # pragma: no cover - depends on the environment
+except ImportError:  # pragma: no cover - orjson is a dependency
+    _JSON_ENC = json.JSONEncoder(default=_json_default, separators=(",", ":"), check_circular=False).encode
 
-    def _encode(msg: dict) -> bytes:
-        return _JSON_ENC(msg).encode()
+    def _dumps(msg: dict) -> bytes:
+        return _JSON_ENC(msg).replace("NaN", "null").replace("-Infinity", "null").replace("Infinity", "null").encode()
+
+
+def encode(msg: dict) -> tuple[bytes, bool]:
+    """(JSON bytes, all numbers finite). A ``null`` in orjson's output may be a non-finite
+    float: then the message is re-encoded with :func:`clean` (exact, slower, rare)."""
+    data = _dumps(msg)
+    if b"null" not in data:
+        return data, True
+    c = clean(msg)
+    data2 = _dumps(c)
+    return data2, data2 == data
+
+
+_NONFINITE_TOKEN = re.compile(r"(-?inf|nan)")
+
+
+def format_row(template: str, values: tuple) -> bytes:
+    """``template % values`` with C-style "%.7g" numbers; non-finite ones become strings."""
+    s = template % values
+    if "n" in s[s.index('"row"') + 6:]:  # "%.7g" of a finite float never contains an n
+        head, _, tail = s.partition('"row":')
+        s = head + '"row":' + _NONFINITE_TOKEN.sub(r'"\1"', tail)
+    return s.encode()
 
 
 #: MCAP Message record header: opcode 0x05, record length, channel id, sequence, log and
@@ -285,18 +355,52 @@ def _zstd_compress(data: bytes) -> bytes:
     return zstandard.compress(data)
 
 
+def library_versions() -> dict[str, str]:
+    """Versions of tiltsil and the libraries a flight depends on ("" when not installed)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {}
+    for pkg in ("tiltsil", "numpy", "numba", "cvxpy", "pymavlink", "mcap", "foxglove-sdk", "scipy", "clarabel"):
+        try:
+            out[pkg] = version(pkg)
+        except PackageNotFoundError:
+            out[pkg] = ""
+    return out
+
+
+def git_commit() -> str:
+    """The source tree's git commit (+ "-dirty") when tiltsil runs from a checkout, else ""."""
+    import subprocess
+
+    here = Path(__file__).resolve().parent
+    try:
+        r = subprocess.run(["git", "-C", str(here), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5)
+        if r.returncode != 0:
+            return ""
+        commit = r.stdout.strip()
+        d = subprocess.run(["git", "-C", str(here), "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True, timeout=5)
+        return commit + ("-dirty" if d.returncode == 0 and d.stdout.strip() else "")
+    except (OSError, subprocess.SubprocessError):
+        return ""
+
+
 class McapRecorder:
     """``McapRecorder(path)`` -> ``write(topic, time_us, dict)`` ... ``close(status)``.
 
+    ``epoch_ns``: UTC time [ns] of sim time 0 (log time = epoch_ns + time_us * 1000).
+    ``attachments``: {name: bytes} written first (media type from the suffix).
+    ``metadata``: {record name: {str: str}} written first.
     ``fast=False`` writes every message through ``mcap.writer.Writer.add_message`` (the
     reference path; the default appends the same bytes directly, see ``_FastMessages``)."""
 
-    def __init__(self, path: str | Path, *, library: str = "tiltsil", fast: bool = True):
+    def __init__(self, path: str | Path, *, library: str = "tiltsil", fast: bool = True, epoch_ns: int = 0,
+                 attachments: dict[str, bytes] | None = None, metadata: dict[str, dict[str, str]] | None = None):
         self.path = Path(path)
         if self.path.suffix != ".mcap":
             self.path = self.path.with_name(self.path.name + ".mcap")
         self.part = self.path.with_name(self.path.name + ".part")
         self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.epoch_ns = int(epoch_ns)
         self._f = open(self.part, "wb")
         chunk_size = 1 << 20
         self._w = Writer(self._f, compression=CompressionType.ZSTD, chunk_size=chunk_size)
@@ -305,9 +409,23 @@ class McapRecorder:
         self._seq: dict[str, int] = {}
         self._closed = False
         self.last_time_us = 0
+        self.dropped_nonfinite = 0  # Foxglove-schema messages not written (a non-finite number)
+        md = {"tiltsil.log": {"epoch_ns": str(self.epoch_ns), "sim_time": "log_time - epoch_ns"}}
+        md.update(metadata or {})
+        for name, rec in md.items():
+            self._w.add_metadata(name=name, data={str(k): str(v) for k, v in rec.items()})
+        for name, data in (attachments or {}).items():
+            mt = "application/toml" if name.endswith(".toml") else "application/octet-stream"
+            self._w.add_attachment(create_time=self.epoch_ns, log_time=self.epoch_ns, name=name, media_type=mt, data=data)
+        self._foxglove_ch: set[int] = set()
+        sids: dict[str, int] = {}
         for topic, schema_name in FOXGLOVE_TOPICS.items():
-            sid = self._w.register_schema(name=schema_name, encoding="jsonschema", data=json.dumps(SCHEMAS[schema_name]).encode())
-            self._channels[topic] = self._w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
+            if schema_name not in sids:
+                sids[schema_name] = self._w.register_schema(name="foxglove." + schema_name, encoding="jsonschema",
+                                                            data=foxglove_schemas.json_schema_bytes(schema_name))
+            ch = self._w.register_channel(topic=topic, message_encoding="json", schema_id=sids[schema_name])
+            self._channels[topic] = ch
+            self._foxglove_ch.add(ch)
         for topic, schema in CUSTOM.items():
             sid = self._w.register_schema(name=schema["title"], encoding="jsonschema", data=json.dumps(schema).encode())
             self._channels[topic] = self._w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
@@ -317,27 +435,34 @@ class McapRecorder:
     def _add_message(self, channel_id: int, t_ns: int, data: bytes, sequence: int) -> None:
         self._w.add_message(channel_id=channel_id, log_time=t_ns, data=data, publish_time=t_ns, sequence=sequence)
 
+    def stamp(self, time_us: int) -> dict:
+        """Foxglove ``time`` of sim time ``time_us`` (epoch-anchored)."""
+        return stamp(self.epoch_ns + int(time_us) * 1000)
+
     def write(self, topic: str, time_us: int, msg: dict) -> None:
+        """Write ``msg`` (a dict; numpy values allowed) at sim time ``time_us``; adds
+        ``timestamp`` when absent."""
         if self._closed:
             return
         ch = self._channels[topic]
-        t_ns = int(time_us) * 1000
         if "timestamp" not in msg:
-            msg = {"timestamp": stamp(time_us), **msg}
-        seq = self._seq.get(topic, 0)
-        self._seq[topic] = seq + 1
-        self._add(ch, t_ns, _encode(msg), seq)
-        if time_us > self.last_time_us:
-            self.last_time_us = int(time_us)
+            msg = {"timestamp": self.stamp(time_us), **msg}
+        data, finite = encode(msg)
+        if not finite and ch in self._foxglove_ch:
+            self.dropped_nonfinite += 1
+            return
+        self._put(topic, ch, time_us, data)
 
-    def write_raw(self, topic: str, time_us: int, json_text: str) -> None:
+    def write_raw(self, topic: str, time_us: int, data: bytes) -> None:
         """Write an already-encoded JSON message (must carry its own ``timestamp``)."""
         if self._closed:
             return
-        t_ns = int(time_us) * 1000
+        self._put(topic, self._channels[topic], time_us, data if isinstance(data, bytes) else data.encode())
+
+    def _put(self, topic: str, ch: int, time_us: int, data: bytes) -> None:
         seq = self._seq.get(topic, 0)
         self._seq[topic] = seq + 1
-        self._add(self._channels[topic], t_ns, json_text.encode(), seq)
+        self._add(ch, self.epoch_ns + int(time_us) * 1000, data, seq)
         if time_us > self.last_time_us:
             self.last_time_us = int(time_us)
 
@@ -347,6 +472,9 @@ class McapRecorder:
             return self.path
         try:
             self.write("/mission/status", self.last_time_us, {"status": status, "detail": detail})
+            if status != "finished":
+                self.write("/log", self.last_time_us, log_message(self.stamp(self.last_time_us), "error" if status == "error" else "warning",
+                                                                   f"log ended: {status} {detail}".strip()))
             if self._fast is not None:
                 self._fast.drain()
             self._w.finish()
@@ -368,3 +496,8 @@ class McapRecorder:
             self.close("interrupted", "KeyboardInterrupt")
         else:
             self.close("error", f"{exc_type.__name__}: {exc}")
+
+
+def log_message(ts: dict, level: str, message: str, name: str = "tiltsil.mission") -> dict:
+    """A ``foxglove.Log`` message."""
+    return {"timestamp": ts, "level": LOG_LEVEL[level], "message": message, "name": name, "file": "", "line": 0}

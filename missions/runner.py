@@ -51,12 +51,9 @@ from tiltsil.vehicle_model.rotor_geometry import geometry_from_config
 from .executor import MissionExecutor
 from .metrics import SAT_LEVEL, SLICES, FlightData, Summary, decide, flight_figures
 from .precheck import PreflightResult, preflight_check
-from .recorder import McapRecorder, stamp
+from .flight_log import TELEMETRY_FIELDS, FlightLog  # noqa: F401 (TELEMETRY_FIELDS: the /telemetry columns)
 
 MARGIN_RATE_HZ = 10.0
-#: columns of FlightData carried by /telemetry (what plots and replay need)
-TELEMETRY_FIELDS = ("t", "pos", "pos_sp", "euler", "euler_ref", "att_err", "pos_err", "thrust_ratio", "cmd_ratio", "tilt", "demand", "saturated", "att_window", "pos_window", "airborne", "step")
-_TELEMETRY_COLS = np.concatenate([np.arange(SLICES[f].start, SLICES[f].stop) for f in TELEMETRY_FIELDS])
 TAIL_S = 1.0  # keep flying this long after the last step
 
 
@@ -207,41 +204,6 @@ def _wind_model(mission):
     return None
 
 
-class _RotorFrames:
-    """body -> rotor_i transforms: at the hub, turned by alpha_i about the tilt axis."""
-
-    def __init__(self, geom):
-        self.axes = geom.tilt_axis.tolist()  # computed once (a property that calls np.cross)
-        self.pos = [{"x": p[0], "y": p[1], "z": p[2]} for p in geom.position.tolist()]
-
-    def __call__(self, tilt, ts: dict) -> list[dict]:
-        out = []
-        for i, a in enumerate(tilt.tolist()):
-            ax = self.axes[i]
-            h = 0.5 * a
-            s = math.sin(h)
-            out.append(
-                {
-                    "timestamp": ts,
-                    "parent_frame_id": "body",
-                    "child_frame_id": f"rotor{i + 1}",
-                    "translation": self.pos[i],
-                    "rotation": {"x": s * ax[0], "y": s * ax[1], "z": s * ax[2], "w": math.cos(h)},
-                }
-            )
-        return out
-
-
-def _pose(frame: str, p, q, ts: dict) -> dict:
-    p = p.tolist()
-    q = q.tolist()
-    return {
-        "timestamp": ts,
-        "frame_id": frame,
-        "pose": {"position": {"x": p[0], "y": p[1], "z": p[2]}, "orientation": {"x": q[1], "y": q[2], "z": q[3], "w": q[0]}},
-    }
-
-
 def effective_settle_s(mission) -> float:
     """The verdict's settle time [s]: the mission's ``[verdict] settle_s``, or by default the
     attitude loop's own 2 % settling time (:func:`autopilot.controller.attitude_settling_time_s`)."""
@@ -288,7 +250,7 @@ def fly(
     sensors = SensorSuite(cfg, rng_sens)
     ctrl = FullPoseController(cfg, allocator=allocator)
     exe = MissionExecutor(mission.steps)
-    frames = _RotorFrames(geometry_from_config(cfg))
+    geom = geometry_from_config(cfg)
     fmax = cfg.max_thrust_n
     kf = cfg.kf
     settle_us = s_to_us(effective_settle_s(mission))
@@ -298,7 +260,8 @@ def fly(
 
     rec = None
     if record and out_dir is not None:
-        rec = McapRecorder(Path(out_dir) / f"{mission.name}.mcap")
+        rec = FlightLog(Path(out_dir) / f"{mission.name}.mcap", mission, geom, epoch_us=sensors.utc_epoch_us, control_period_us=ctrl_us,
+                        record_every=rec_every)
     margins = _MarginBatch(cfg, data, rec)
     sens_every = rate_to_period_us(mission.rates.sensor_hz) // ctrl_us
     wall0 = time.perf_counter()
@@ -311,7 +274,6 @@ def fly(
     status = "finished"
     try:
         if rec is not None:
-            rec.write("/mission", 0, _mission_msg(mission))
             rec.write("/preflight", 0, pre.to_dict())
         while True:
             if stop_event is not None and stop_event.is_set():
@@ -324,6 +286,8 @@ def fly(
             info = exe.update(st)
             out = ctrl.update(t, st, info.setpoint)
             sim.command(out.motor_speed_rad_s, out.tilt_rad)
+            if rec is not None:
+                rec.command(t, out.motor_speed_rad_s, out.tilt_rad)
             # ---- mission phase bookkeeping
             if len(exe.events) > n_events:
                 for ev in exe.events[n_events:]:
@@ -332,7 +296,7 @@ def fly(
                     if ev.event == "start" and ev.kind == "land":
                         phase = "landing"
                     if rec is not None:
-                        rec.write("/mission/events", ev.time_us, ev.as_dict())
+                        rec.event(ev)
                 n_events = len(exe.events)
             on_ground = st.on_ground
             if phase == "air" and on_ground:
@@ -356,9 +320,9 @@ def fly(
                 margins.add(data.n - 1, t, float(r[_O_EUL]), float(r[_O_EUL + 1]))
             if rec is not None:
                 if smp is not None:
-                    _record_sensors(rec, t, smp)
+                    rec.sensors(t, smp)
                 if k % rec_every == 0:
-                    _record_tick(rec, t, st, info, out, a, r, frames, fmax)
+                    rec.tick(t, st.position_ned, st.quat, st.velocity_ned, st.tilt_rad, sp.quat, r, out.motor_speed_rad_s, info.step_kind)
             if progress is not None and t >= next_progress:
                 progress(t * 1e-6, limit_us * 1e-6, info.step_kind)
                 next_progress = t + US_PER_S
@@ -403,140 +367,10 @@ def fly(
     )
     result = FlightResult(mission=mission, summary=summary, data=data, preflight=pre, events=list(exe.events))
     if rec is not None:
-        rec.write("/summary", sim.time_us, summary.to_dict())
+        rec.write("/summary", sim.time_us, dict(summary.__dict__))  # non-finite figures -> "nan"/"inf"/"-inf"
         result.mcap_path = rec.close(status)
     if plots and out_dir is not None:
         from .plots import make_plots
 
         result.plot_paths = make_plots(data, Path(out_dir), mission.name, title=f"{mission.name} ({cfg.name})", limit=cfg.rotor.max_thrust_to_weight)
     return result
-
-
-def _mission_msg(mission) -> dict:
-    from .metrics import FIELDS
-
-    return {
-        "name": mission.name,
-        "source": mission.source,
-        "vehicle": mission.vehicle.name,
-        "vehicle_path": mission.vehicle_path,
-        "seed": mission.seed,
-        "wind": mission.wind.__dict__,
-        "rates": mission.rates.__dict__,
-        "verdict_rule": mission.verdict.__dict__,
-        "steps": [dict(s.__dict__) for s in mission.steps],
-        "telemetry_fields": {f: FIELDS[f] for f in TELEMETRY_FIELDS},
-        "max_thrust_to_weight": mission.vehicle.rotor.max_thrust_to_weight,
-    }
-
-
-def _record_sensors(rec: McapRecorder, t: int, smp) -> None:
-    ts = stamp(t)  # (written first, as McapRecorder.write would add it)
-    if smp.gyro is not None:
-        rec.write("/sensors/imu", t, {"timestamp": ts, "accel_m_s2": smp.accel.tolist(), "gyro_rad_s": smp.gyro.tolist()})
-    if smp.mag is not None:
-        rec.write("/sensors/mag", t, {"timestamp": ts, "mag_gauss": smp.mag.tolist()})
-    if smp.baro is not None:
-        b = smp.baro
-        rec.write("/sensors/baro", t, {"timestamp": ts, "abs_pressure_hpa": b.abs_pressure_hpa, "pressure_alt_m": b.pressure_alt_m, "temperature_c": b.temperature_c})
-    if smp.gps is not None:
-        g = smp.gps
-        rec.write(
-            "/sensors/gps",
-            t,
-            {
-                "timestamp": ts,
-                "lat_deg_e7": g.lat_deg_e7,
-                "lon_deg_e7": g.lon_deg_e7,
-                "alt_mm": g.alt_mm,
-                "vel_ned_cm_s": list(g.vel_ned_cm_s),
-                "eph_cm": g.eph_cm,
-                "epv_cm": g.epv_cm,
-                "fix_type": g.fix_type,
-                "satellites": g.satellites,
-            },
-        )
-
-
-_C_POS_SP, _C_EUL_REF, _C_THR, _C_CMD, _C_TILT, _C_TILT_CMD, _C_SPEED, _C_WRENCH, _C_ACH, _C_DF, _C_DM = (
-    SLICES[f] for f in ("pos_sp", "euler_ref", "thrust_ratio", "cmd_ratio", "tilt", "tilt_cmd", "speed", "wrench", "achieved", "d_force", "d_moment")
-)
-_C_DEMAND = SLICES["demand"].start
-#: the /telemetry row as one %-template ("%.7g" per column; NaN -> null below)
-_TELEMETRY_FMT = '{"timestamp":{"sec":%d,"nsec":%d},"row":[' + ",".join(["%.7g"] * len(_TELEMETRY_COLS)) + "]}"
-
-
-def _record_tick(rec, t, st, info, out, a, row, frames, fmax) -> None:
-    """The 50 Hz messages (``record_hz``): /tf, /pose, /setpoint/pose, /setpoint, /rotors,
-    /wrench, /telemetry. The numbers come from the tick's row (one ``tolist``; the row holds
-    them exactly: the same float64 values, degrees by the same x * 180/pi)."""
-    ts = stamp(t)
-    R = row.tolist()
-    q = st.quat.tolist()
-    p = st.position_ned.tolist()
-    pose = {"position": {"x": p[0], "y": p[1], "z": p[2]}, "orientation": {"x": q[1], "y": q[2], "z": q[3], "w": q[0]}}
-    tf = [
-        {
-            "timestamp": ts,
-            "parent_frame_id": "world",
-            "child_frame_id": "body",
-            "translation": {"x": p[0], "y": p[1], "z": p[2]},
-            "rotation": {"x": q[1], "y": q[2], "z": q[3], "w": q[0]},
-        }
-    ] + frames(st.tilt_rad, ts)
-    rec.write("/tf", t, {"timestamp": ts, "transforms": tf})
-    rec.write("/pose", t, {"timestamp": ts, "frame_id": "world", "pose": pose})
-    sp = info.setpoint
-    psp = R[_C_POS_SP]
-    qsp = sp.quat.tolist()
-    rec.write(
-        "/setpoint/pose",
-        t,
-        {
-            "timestamp": ts,
-            "frame_id": "world",
-            "pose": {"position": {"x": psp[0], "y": psp[1], "z": psp[2]}, "orientation": {"x": qsp[1], "y": qsp[2], "z": qsp[3], "w": qsp[0]}},
-        },
-    )
-    rec.write(
-        "/setpoint",
-        t,
-        {
-            "timestamp": ts,
-            "position_ned_m": psp,
-            "quat_wxyz": qsp,
-            "euler_ref_deg": [math.degrees(x) for x in R[_C_EUL_REF]],
-            "step_index": info.step_index,
-            "step_kind": info.step_kind,
-        },
-    )
-    thr = R[_C_THR]
-    cmd = R[_C_CMD]
-    rec.write(
-        "/rotors",
-        t,
-        {
-            "timestamp": ts,
-            "thrust_n": [x * fmax for x in thr],
-            "thrust_ratio": thr,
-            "thrust_cmd_ratio": cmd,
-            "speed_rad_s": R[_C_SPEED],
-            "speed_cmd_rad_s": out.motor_speed_rad_s.tolist(),
-            "tilt_deg": R[_C_TILT],
-            "tilt_cmd_deg": R[_C_TILT_CMD],
-            "saturated": [1.0 if c >= SAT_LEVEL else 0.0 for c in cmd],
-            "demand_ratio": R[_C_DEMAND],
-        },
-    )
-    rec.write(
-        "/wrench",
-        t,
-        {
-            "timestamp": ts,
-            "requested_frd": R[_C_WRENCH],
-            "achieved_frd": R[_C_ACH],
-            "force_disturbance_ned": R[_C_DF],
-            "moment_disturbance_frd": R[_C_DM],
-        },
-    )
-    rec.write_raw("/telemetry", t, (_TELEMETRY_FMT % (ts["sec"], ts["nsec"], *row[_TELEMETRY_COLS].tolist())).replace("nan", "null"))

@@ -187,3 +187,9 @@ def quat_angle(q1, q2):
 def weight_in_body(roll: float, pitch: float, mass: float, g: float) -> np.ndarray:
     """W_B of eq. (12) [N]: the weight m g e_z(NED) resolved in FRD; independent of yaw."""
     return mass * g * np.array([-math.sin(pitch), math.cos(pitch) * math.sin(roll), math.cos(pitch) * math.cos(roll)])
+
+
+#: the NED world frame as seen from an ENU frame at the same origin (Foxglove's z-up ``map``):
+#: x_ned = y_enu (north), y_ned = x_enu (east), z_ned = -z_enu; a half turn about (1, 1, 0)/sqrt(2).
+#: ``v_enu = R(NED_IN_ENU_QUAT_WXYZ) @ v_ned``.
+NED_IN_ENU_QUAT_WXYZ = (0.0, math.sqrt(0.5), math.sqrt(0.5), 0.0)

@@ -1,0 +1,235 @@
+"""The flight's MCAP log: what an in-process flight records, channel by channel.
+
+:class:`FlightLog` wraps a :class:`missions.recorder.McapRecorder` for one mission; the runner
+hands it plain arrays:
+
+* :meth:`FlightLog.command` every control tick (the actuator commands given to the simulator;
+  kept in a buffer and written as ``/actuators`` once per record tick -- what
+  ``tiltsil replay --resimulate`` replays open loop);
+* :meth:`FlightLog.tick` every record tick (``rates.record_hz``, default 50 Hz): ``/tf``,
+  ``/pose``, ``/setpoint/pose``, ``/setpoint``, ``/rotors``, ``/wrench``, ``/attitude``,
+  ``/velocity``, ``/telemetry``, and every ``scene_every``-th record tick ``/scene`` (10 Hz);
+* :meth:`FlightLog.sensors` at the sensor rate (``/sensors/*``, ``/gps`` as
+  ``foxglove.LocationFix``); :meth:`FlightLog.event` for mission events (``/mission/events``
+  and ``/log``).
+
+Frames: ``map`` (ENU, Foxglove's z-up convention) -> ``world`` (NED) is one static transform on
+``/tf_static``; ``world`` -> ``body`` (FRD) and ``body`` -> ``rotor<i>`` are on ``/tf``.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from tiltsil.frames import NED_IN_ENU_QUAT_WXYZ
+
+from .foxglove_scene import VehicleScene
+from .metrics import FIELDS, SAT_LEVEL, SLICES
+from .recorder import McapRecorder, format_row, git_commit, library_versions, log_message
+
+SCENE_HZ = 10.0
+#: columns of FlightData carried by /telemetry (what plots and replay need)
+TELEMETRY_FIELDS = ("t", "pos", "pos_sp", "vel", "euler", "euler_ref", "att_err", "pos_err", "thrust_ratio", "cmd_ratio", "tilt", "tilt_cmd",
+                    "speed", "demand", "saturated", "att_window", "pos_window", "airborne", "step")
+TELEMETRY_COLS = np.concatenate([np.arange(SLICES[f].start, SLICES[f].stop) for f in TELEMETRY_FIELDS])
+TELEMETRY_COLUMN_NAMES = [f if FIELDS[f] == 1 else f"{f}[{i}]" for f in TELEMETRY_FIELDS for i in range(FIELDS[f])]
+_TELEMETRY_FMT = '{"timestamp":{"sec":%d,"nsec":%d},"sim_time_us":%d,"row":[' + ",".join(["%.7g"] * len(TELEMETRY_COLS)) + "]}"
+
+_C_POS_SP, _C_EUL, _C_EUL_REF, _C_THR, _C_CMD, _C_TILT, _C_TILT_CMD, _C_SPEED, _C_WRENCH, _C_ACH, _C_DF, _C_DM = (
+    SLICES[f] for f in ("pos_sp", "euler", "euler_ref", "thrust_ratio", "cmd_ratio", "tilt", "tilt_cmd", "speed", "wrench", "achieved", "d_force", "d_moment")
+)
+_C_DEMAND = SLICES["demand"].start
+_C_ATT_ERR = SLICES["att_err"].start
+_C_STEP = SLICES["step"].start
+_DEG = 180.0 / math.pi
+
+
+def mission_files(mission) -> dict[str, bytes]:
+    """The mission and vehicle TOML files flown, as attachments (missing files are skipped)."""
+    from tiltsil.resources import resolve
+
+    out = {}
+    src = Path(mission.source)
+    if src.is_file():
+        out["mission.toml"] = src.read_bytes()
+    try:
+        vp = Path(mission.vehicle.source)
+        vp = vp if vp.is_file() else resolve(mission.vehicle.source, "vehicle config")
+        out["vehicle.toml"] = Path(vp).read_bytes()
+    except Exception:  # noqa: BLE001 - a vehicle built in memory has no file
+        pass
+    return out
+
+
+def mission_message(mission) -> dict:
+    return {
+        "name": mission.name,
+        "source": mission.source,
+        "vehicle": mission.vehicle.name,
+        "vehicle_path": mission.vehicle_path,
+        "seed": mission.seed,
+        "wind": mission.wind.__dict__,
+        "rates": mission.rates.__dict__,
+        "verdict_rule": mission.verdict.__dict__,
+        "steps": [dict(s.__dict__) for s in mission.steps],
+        "telemetry_fields": {f: FIELDS[f] for f in TELEMETRY_FIELDS},
+        "max_thrust_to_weight": mission.vehicle.rotor.max_thrust_to_weight,
+        "duration_limit_s": mission.duration_limit_s,
+    }
+
+
+class FlightLog:
+    """The MCAP log of one in-process flight (see the module docstring)."""
+
+    def __init__(self, path: str | Path, mission, geometry, *, epoch_us: int, control_period_us: int, record_every: int, fast: bool = True):
+        cfg = mission.vehicle
+        md = {"tiltsil.flight": {"mission": mission.name, "vehicle": cfg.name, "seed": str(mission.seed), "git_commit": git_commit(),
+                                 "source": "tiltsil"},
+              "tiltsil.versions": library_versions()}
+        self.rec = McapRecorder(path, fast=fast, epoch_ns=int(epoch_us) * 1000, attachments=mission_files(mission), metadata=md)
+        self.path = self.rec.path
+        self.fmax = cfg.max_thrust_n
+        self.dt_us = int(control_period_us)
+        self.scene = VehicleScene(geometry.position, 0.0)
+        self.scene_every = max(1, int(round(1e6 / (SCENE_HZ * control_period_us * record_every))))
+        self._n_rec = 0
+        self._axes = geometry.tilt_axis.tolist()
+        self._hubs = [{"x": p[0], "y": p[1], "z": p[2]} for p in geometry.position.tolist()]
+        self._cmd = np.empty((max(1, record_every) * 2 + 8, 8))
+        self._nc = 0
+        self._t0c = 0
+        self.write = self.rec.write  # (/envelope, /summary, ...)
+        self.rec.write("/mission", 0, mission_message(mission))
+        w, x, y, z = NED_IN_ENU_QUAT_WXYZ
+        self.rec.write("/tf_static", 0, {"timestamp": self.rec.stamp(0), "parent_frame_id": "map", "child_frame_id": "world",
+                                         "translation": {"x": 0.0, "y": 0.0, "z": 0.0}, "rotation": {"x": x, "y": y, "z": z, "w": w}})
+        self.rec.write("/log", 0, log_message(self.rec.stamp(0), "info", f"mission {mission.name} on {cfg.name}, seed {mission.seed}"))
+
+    # ------------------------------------------------------------- per control tick
+    def command(self, time_us: int, motor_speed_rad_s: np.ndarray, tilt_rad: np.ndarray) -> None:
+        """The actuator command of this control tick (given to ``Simulator.command``)."""
+        n = self._nc
+        if n == 0:
+            self._t0c = time_us
+        c = self._cmd[n]
+        c[:4] = motor_speed_rad_s
+        c[4:] = tilt_rad
+        self._nc = n + 1
+        if n + 1 == len(self._cmd):
+            self.flush_commands()
+
+    def flush_commands(self) -> None:
+        n = self._nc
+        if not n:
+            return
+        c = self._cmd[:n]
+        self.rec.write("/actuators", self._t0c, {"t0_us": int(self._t0c), "dt_us": self.dt_us, "motor_speed_rad_s": c[:, :4].tolist(),
+                                                 "tilt_rad": c[:, 4:].tolist()})
+        self._nc = 0
+
+    # ------------------------------------------------------------- per record tick
+    def tick(self, t: int, position_ned, quat, velocity_ned, tilt_rad, setpoint_quat, row: np.ndarray, motor_speed_cmd, step_kind: str) -> None:
+        """The record-rate messages at sim time ``t`` [us], from the tick's state arrays, its
+        FlightData row and the motor speed command; the numbers are the row's (same float64
+        values, degrees as the row holds them)."""
+        rec = self.rec
+        self.flush_commands()
+        ts = rec.stamp(t)
+        R = row.tolist()
+        q = quat.tolist()
+        p = position_ned.tolist()
+        rot = {"x": q[1], "y": q[2], "z": q[3], "w": q[0]}
+        pos = {"x": p[0], "y": p[1], "z": p[2]}
+        tf = [{"timestamp": ts, "parent_frame_id": "world", "child_frame_id": "body", "translation": pos, "rotation": rot}]
+        axes, hubs = self._axes, self._hubs
+        for i, a in enumerate(tilt_rad.tolist()):
+            ax = axes[i]
+            s = math.sin(0.5 * a)
+            tf.append({"timestamp": ts, "parent_frame_id": "body", "child_frame_id": f"rotor{i + 1}", "translation": hubs[i],
+                       "rotation": {"x": s * ax[0], "y": s * ax[1], "z": s * ax[2], "w": math.cos(0.5 * a)}})
+        rec.write("/tf", t, {"transforms": tf})
+        rec.write("/pose", t, {"timestamp": ts, "frame_id": "world", "pose": {"position": pos, "orientation": rot}})
+        psp = R[_C_POS_SP]
+        qsp = setpoint_quat.tolist()
+        if psp[0] == psp[0]:  # (no setpoint pose before the mission sets one)
+            rec.write("/setpoint/pose", t, {"timestamp": ts, "frame_id": "world", "pose": {"position": {"x": psp[0], "y": psp[1], "z": psp[2]},
+                                                                                         "orientation": {"x": qsp[1], "y": qsp[2], "z": qsp[3], "w": qsp[0]}}})
+        eref = R[_C_EUL_REF]
+        step = R[_C_STEP]
+        rec.write("/setpoint", t, {"timestamp": ts, "position_ned_m": psp, "quat_wxyz": qsp, "euler_ref_deg": [x * _DEG for x in eref],
+                                   "step_index": int(step) if step == step else -1, "step_kind": step_kind})
+        thr = R[_C_THR]
+        cmd = R[_C_CMD]
+        sat = [1.0 if c >= SAT_LEVEL else 0.0 for c in cmd]
+        demand = R[_C_DEMAND]
+        rec.write("/rotors", t, {"timestamp": ts, "thrust_n": [x * self.fmax for x in thr], "thrust_ratio": thr, "thrust_cmd_ratio": cmd,
+                                 "speed_rad_s": R[_C_SPEED], "speed_cmd_rad_s": motor_speed_cmd.tolist(), "tilt_deg": R[_C_TILT],
+                                 "tilt_cmd_deg": R[_C_TILT_CMD], "saturated": sat, "demand_ratio": demand})
+        rec.write("/wrench", t, {"timestamp": ts, "requested_frd": R[_C_WRENCH], "achieved_frd": R[_C_ACH], "force_disturbance_ned": R[_C_DF],
+                                 "moment_disturbance_frd": R[_C_DM]})
+        eul = R[_C_EUL]
+        # angle of body z from the world's vertical: cos = R33 = 1 - 2 (x^2 + y^2)
+        c33 = 1.0 - 2.0 * (q[1] * q[1] + q[2] * q[2])
+        rec.write("/attitude", t, {"timestamp": ts, "roll_deg": eul[0], "pitch_deg": eul[1], "yaw_deg": eul[2],
+                                   "tilt_from_vertical_deg": math.degrees(math.acos(max(-1.0, min(1.0, c33)))), "attitude_error_deg": R[_C_ATT_ERR],
+                                   "roll_ref_deg": eref[0] * _DEG, "pitch_ref_deg": eref[1] * _DEG, "yaw_ref_deg": eref[2] * _DEG})
+        v = velocity_ned.tolist()
+        # v_frd = R^T v_ned
+        w_, x_, y_, z_ = q
+        vf = (
+            (1 - 2 * (y_ * y_ + z_ * z_)) * v[0] + 2 * (x_ * y_ + w_ * z_) * v[1] + 2 * (x_ * z_ - w_ * y_) * v[2],
+            2 * (x_ * y_ - w_ * z_) * v[0] + (1 - 2 * (x_ * x_ + z_ * z_)) * v[1] + 2 * (y_ * z_ + w_ * x_) * v[2],
+            2 * (x_ * z_ + w_ * y_) * v[0] + 2 * (y_ * z_ - w_ * x_) * v[1] + (1 - 2 * (x_ * x_ + y_ * y_)) * v[2],
+        )
+        rec.write("/velocity", t, {"timestamp": ts, "ned": {"x": v[0], "y": v[1], "z": v[2]}, "frd": {"x": vf[0], "y": vf[1], "z": vf[2]}})
+        if self._n_rec % self.scene_every == 0:
+            rec.write("/scene", t, self.scene.message(ts, thr, sat, demand == demand and demand > 1.0))
+        if self._n_rec == 0:
+            rec.write("/telemetry", t, {"timestamp": ts, "sim_time_us": int(t), "columns": TELEMETRY_COLUMN_NAMES,
+                                        "row": row[TELEMETRY_COLS].tolist()})
+        else:
+            rec.write_raw("/telemetry", t, format_row(_TELEMETRY_FMT, (ts["sec"], ts["nsec"], t, *row[TELEMETRY_COLS].tolist())))
+        self._n_rec += 1
+
+    # ------------------------------------------------------------- sensors, events
+    def sensors(self, t: int, smp) -> None:
+        rec = self.rec
+        ts = rec.stamp(t)
+        if smp.gyro is not None:
+            rec.write("/sensors/imu", t, {"timestamp": ts, "accel_m_s2": smp.accel.tolist(), "gyro_rad_s": smp.gyro.tolist()})
+        if smp.mag is not None:
+            rec.write("/sensors/mag", t, {"timestamp": ts, "mag_gauss": smp.mag.tolist()})
+        if smp.baro is not None:
+            b = smp.baro
+            rec.write("/sensors/baro", t, {"timestamp": ts, "abs_pressure_hpa": b.abs_pressure_hpa, "pressure_alt_m": b.pressure_alt_m,
+                                           "temperature_c": b.temperature_c})
+        if smp.gps is not None:
+            g = smp.gps
+            rec.write("/sensors/gps", t, {"timestamp": ts, "lat_deg_e7": g.lat_deg_e7, "lon_deg_e7": g.lon_deg_e7, "alt_mm": g.alt_mm,
+                                          "vel_ned_cm_s": list(g.vel_ned_cm_s), "eph_cm": g.eph_cm, "epv_cm": g.epv_cm, "fix_type": g.fix_type,
+                                          "satellites": g.satellites})
+            h = (g.eph_cm * 0.01) ** 2
+            vv = (g.epv_cm * 0.01) ** 2
+            vn, ve, vd = g.vel_ned_cm_s
+            rec.write("/gps", t, {"timestamp": ts, "frame_id": "gps", "latitude": g.lat_deg_e7 * 1e-7, "longitude": g.lon_deg_e7 * 1e-7,
+                                  "altitude": g.alt_mm * 1e-3, "position_covariance": [h, 0.0, 0.0, 0.0, h, 0.0, 0.0, 0.0, vv],
+                                  "position_covariance_type": 2,
+                                  # Foxglove's velocity is ENU (x east, y north, z up), m/s
+                                  "velocity": {"x": ve * 0.01, "y": vn * 0.01, "z": -vd * 0.01}})
+
+    def event(self, ev) -> None:
+        d = ev.as_dict()
+        self.rec.write("/mission/events", ev.time_us, d)
+        bad = any(w in str(d.get("event", "")) for w in ("fail", "timeout", "abort"))
+        self.rec.write("/log", ev.time_us, log_message(self.rec.stamp(ev.time_us), "warning" if bad else "info",
+                                                       f"steps[{d['step_index']}] {d['kind']}: {d['event']} {d.get('detail') or ''}".strip()))
+
+    def warn(self, t: int, text: str) -> None:
+        self.rec.write("/log", t, log_message(self.rec.stamp(t), "warning", text))
+
+    def close(self, status: str = "finished", detail: str = "") -> Path:
+        self.flush_commands()
+        return self.rec.close(status, detail)
