@@ -16,19 +16,37 @@ def register(subparsers) -> None:
         description="Fly MISSION.toml with the built-in simulator and the paper's controller; "
         "writes <out>/<name>.mcap (Foxglove), PNG plots and prints a summary.",
     )
-    p.add_argument("mission", help="mission TOML file (see missions/paper/*.toml)")
+    p.add_argument("mission", nargs="?", default=None, help="mission TOML file (see missions/paper/*.toml)")
+    p.add_argument("--from", dest="from_log", default=None, metavar="LOG.mcap",
+                   help="re-fly the flight of a tiltsil log from the file alone (its attached mission and vehicle, its seed)")
     p.add_argument("--out", default=None, help="output directory (default: tiltsil-runs/<mission name>)")
     p.add_argument("--json", action="store_true", help="print one JSON object (summary) on stdout, nothing else")
     p.add_argument("--seed", type=int, default=None, help="override the mission's seed")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.set_defaults(func=_fly)
 
-    r = subparsers.add_parser("replay", help="summarise a flight log (MCAP) and re-make its plots")
-    r.add_argument("log", help="<name>.mcap written by 'tiltsil fly'")
+    r = subparsers.add_parser(
+        "replay",
+        help="check a flight log (tiltsil MCAP or PX4 ULog) against a vehicle's envelope, re-simulate it",
+        description="Summarise LOG (a tiltsil .mcap, also a cut-off or .part one, or a PX4 .ulg): envelope margin of the attitude "
+        "flown, thrust ratios, tilts, saturation and the phases outside the envelope; plots; --resimulate re-runs it.",
+    )
+    r.add_argument("log", help="<name>.mcap written by 'tiltsil fly', or a PX4 ULog (.ulg)")
+    r.add_argument("--config", default=None, metavar="VEHICLE.toml",
+                   help="vehicle to check against (required for a ULog; default for an MCAP: the vehicle attached to the log)")
+    r.add_argument("--resimulate", action="store_true", help="re-simulate open loop from the logged actuator commands and report the departure")
+    r.add_argument("--closed-loop", action="store_true", help="with --resimulate: fly the logged setpoints through the controller instead")
     r.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     r.add_argument("--out", default=None, help="where to write the plots (default: next to the log)")
     r.add_argument("--no-plots", action="store_true")
     r.set_defaults(func=_replay)
+
+    u = subparsers.add_parser("ulog2mcap", help="convert a PX4 ULog into a Foxglove-native MCAP (tiltsil's channel layout)")
+    u.add_argument("ulog", help="PX4 ULog file (.ulg)")
+    u.add_argument("--config", default=None, metavar="VEHICLE.toml", help="vehicle for thrust ratios, tilts, envelope margin and the 3D model")
+    u.add_argument("--out", default=None, help="output .mcap file (default: next to the ULog)")
+    u.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    u.set_defaults(func=_ulog2mcap)
 
 
 class _Stop:
@@ -52,12 +70,54 @@ def _fmt(v) -> str:
     return str(v)
 
 
+def _check_out_dir(path: Path, flag: str = "--out") -> None:
+    """One-line error (exit 2) unless ``path`` is or can become a writable directory."""
+    from tiltsil.errors import TiltsilError
+
+    try:
+        from tiltsil.paths import check_out_dir  # the shared check, where it exists
+    except ImportError:
+        check_out_dir = None
+    if check_out_dir is not None:
+        check_out_dir(path)
+        return
+    p = Path(path)
+    q = p
+    while not q.exists():
+        if q.parent == q:
+            break
+        q = q.parent
+    if q.exists() and not q.is_dir():
+        raise TiltsilError(f"{flag} {p}: {q} is a file, not a directory")
+    if str(p.resolve()).startswith(("/proc", "/sys")):
+        raise TiltsilError(f"{flag} {p}: not a place for results")
+    import os
+
+    if q.exists() and not os.access(q, os.W_OK | os.X_OK):
+        raise TiltsilError(f"{flag} {p}: {q} is not writable")
+
+
+def _mission_from_log(path: str, seed):
+    import dataclasses
+
+    from .replay import read_log
+    from .resimulate import mission_from_log
+
+    m = mission_from_log(read_log(path))
+    return dataclasses.replace(m, seed=int(seed)) if seed is not None else m
+
+
 def _fly(args) -> int:
+    from tiltsil.errors import TiltsilError
+
     from .runner import fly
     from .schema import load_mission
 
-    mission = load_mission(args.mission, seed=args.seed)
+    if (args.mission is None) == (args.from_log is None):
+        raise TiltsilError("fly: give a MISSION.toml or --from LOG.mcap (one of them)")
+    mission = load_mission(args.mission, seed=args.seed) if args.from_log is None else _mission_from_log(args.from_log, args.seed)
     out = Path(args.out) if args.out else Path("tiltsil-runs") / mission.name
+    _check_out_dir(out)
     stop = _Stop()
     old = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
     err = sys.stderr
@@ -136,19 +196,34 @@ def _table(s: dict, res) -> None:
         c.print(f"plot: {p}")
 
 
+def _jsonable(o):
+    """JSON-safe copy: non-finite floats as the log's strings ("nan", "inf", "-inf")."""
+    from .recorder import clean
+
+    return clean(o)
+
+
 def _replay(args) -> int:
     from .replay import replay
 
-    res = replay(args.log, out_dir=args.out, plots=not args.no_plots)
+    if args.out is not None and not args.no_plots:
+        _check_out_dir(Path(args.out))
+    res = replay(args.log, out_dir=args.out, plots=not args.no_plots, config=args.config, resimulate=args.resimulate or args.closed_loop,
+                 closed_loop=args.closed_loop)
     if args.json:
         res = dict(res)
         res.pop("events", None)
-        print(json.dumps(res))
+        print(json.dumps(_jsonable(res)))
         return 0
+    if res["source"] == "px4-ulog":
+        return _print_ulog(res)
     from rich.console import Console
 
     c = Console()
     c.print(f"[bold]{res['mission']}[/] ({res['vehicle']}): log status {res['status']} {res['status_detail'] or ''}")
+    if res.get("note"):
+        c.print(f"[yellow]{res['note']}[/]")
+    _print_check(c, res)
     pre = res["preflight"] or {}
     c.print(f"pre-flight: feasible {pre.get('feasible')}, in wind {pre.get('feasible_in_wind')}, margin min {pre.get('margin_min')}")
     for k, v in (res["summary"] or {}).items():
@@ -158,4 +233,41 @@ def _replay(args) -> int:
         c.print(f"  t = {e['time_us'] * 1e-6:7.2f} s  steps[{e['step_index']}] {e['kind']}: {e['event']} {e['detail']}")
     for p in res["plots"]:
         c.print(f"plot: {p}")
+    return 0
+
+
+def _print_check(c, res: dict) -> None:
+    c.print(f"envelope check ({res.get('config') or 'the log'}):")
+    for k in ("duration_s", "envelope_margin_min", "outside_envelope_s", "saturated_s", "max_thrust_ratio"):
+        c.print(f"  {k}: {_fmt(res.get(k))}")
+    for k, v in (res.get("topics_used") or {}).items():
+        c.print(f"  {k} from: {v}")
+    if res.get("topics_absent"):
+        c.print(f"  absent: {', '.join(res['topics_absent'])}")
+    r = res.get("resimulation")
+    if r:
+        c.print(f"re-simulation ({r['mode']}): max departure {_fmt(r.get('max_departure_m'))} m over {r.get('samples')} samples")
+
+
+def _print_ulog(res: dict) -> int:
+    from rich.console import Console
+
+    c = Console()
+    c.print(f"[bold]{res['log']}[/] (PX4 ULog {res.get('px4', {}).get('ver_hw', '')}, airframe {res.get('airframe')}) vs {res['vehicle']}")
+    _print_check(c, res)
+    for p in res["plots"]:
+        c.print(f"plot: {p}")
+    return 0
+
+
+def _ulog2mcap(args) -> int:
+    from .ulog2mcap import convert
+
+    if args.out is not None:
+        _check_out_dir(Path(args.out).parent)
+    res = convert(args.ulog, args.out, config=args.config)
+    if args.json:
+        print(json.dumps(_jsonable(res)))
+    else:
+        print(f"wrote {res['mcap']} ({sum(res['channels'].values())} messages; absent: {', '.join(res['topics_absent']) or 'none'})")
     return 0

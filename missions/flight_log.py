@@ -173,7 +173,7 @@ class FlightLog:
         eul = R[_C_EUL]
         # angle of body z from the world's vertical: cos = R33 = 1 - 2 (x^2 + y^2)
         c33 = 1.0 - 2.0 * (q[1] * q[1] + q[2] * q[2])
-        rec.write("/attitude", t, {"timestamp": ts, "roll_deg": eul[0], "pitch_deg": eul[1], "yaw_deg": eul[2],
+        rec.write("/attitude", t, {"timestamp": ts, "roll_deg": eul[0] * _DEG, "pitch_deg": eul[1] * _DEG, "yaw_deg": eul[2] * _DEG,
                                    "tilt_from_vertical_deg": math.degrees(math.acos(max(-1.0, min(1.0, c33)))), "attitude_error_deg": R[_C_ATT_ERR],
                                    "roll_ref_deg": eref[0] * _DEG, "pitch_ref_deg": eref[1] * _DEG, "yaw_ref_deg": eref[2] * _DEG})
         v = velocity_ned.tolist()

@@ -1,8 +1,17 @@
-"""Read a tiltsil MCAP flight log back: summary, pre-flight check, events, plots.
+"""Replay a flight log: a tiltsil MCAP or a PX4 ULog, checked against a vehicle's envelope.
 
-Works on finished logs and on logs of interrupted flights (the recorder always finishes the
-file); a log without ``/summary`` (interrupted) gets its figures recomputed from
-``/telemetry``.
+* tiltsil MCAP (``tiltsil fly``): the log is read up to any damage (:mod:`missions.log_reader`:
+  a SIGKILLed ``.part`` or a cut-off copy gives what it holds, with "log cut off at t = ... s");
+  the live summary is taken from ``/summary``, or recomputed from ``/telemetry`` when the
+  flight did not finish; the envelope check uses the flight's own ``/envelope`` margins, or
+  re-solves them from the attitude when ``--config`` names another vehicle.
+* PX4 ULog (``.ulg``, :mod:`missions.ulog_source`): the attitude flown, the motor outputs
+  through the vehicle's thrust model and the servo outputs as tilts, against the
+  ``--config`` vehicle (required).
+
+Result keys: ``source`` (``tiltsil`` / ``px4-ulog``), ``duration_s``, ``envelope_margin_min``,
+``outside_envelope_s``, ``saturated_s``, ``max_thrust_ratio``, ``topics_used`` (which topic fed
+each figure), ``topics_absent``, ``cut_off`` / ``cut_off_at_s``, plots.
 """
 
 from __future__ import annotations
@@ -12,113 +21,323 @@ from pathlib import Path
 
 import numpy as np
 
-from tiltsil.errors import TiltsilError
+from .log_reader import LogError, read_mcap
+from .metrics import SLICES, FlightData, flight_figures
+from .recorder import from_log_number
 
-from .metrics import FIELDS, SLICES, FlightData, flight_figures
+__all__ = ["LogError", "read_log", "replay", "is_ulog"]
+
+ULOG_MAGIC = b"ULog\x01\x12\x35"
+_TILTSIL_TOPICS = ("/mission", "/preflight", "/summary", "/mission/status", "/mission/events")
 
 
-class LogError(TiltsilError):
-    pass
+def is_ulog(path: Path) -> bool:
+    try:
+        with open(path, "rb") as f:
+            return f.read(7) == ULOG_MAGIC
+    except OSError:
+        return False
+
+
+def _loads(data: bytes, where: str):
+    try:
+        return json.loads(data)
+    except ValueError as e:
+        raise LogError(f"{where}: a message is not JSON ({e})") from None
+
+
+def _row_array(rows: list) -> np.ndarray:
+    try:
+        return np.array(rows, dtype=float)
+    except (TypeError, ValueError):  # None (older logs' NaN) or "nan"/"inf"/"-inf"
+        return np.array([[from_log_number(x) for x in r] for r in rows], dtype=float)
 
 
 def read_log(path: str | Path) -> dict:
-    """Decode a log into ``{"mission", "preflight", "summary", "status", "events", "data",
-    "topics"}`` (``data``: a :class:`FlightData` rebuilt from ``/telemetry``)."""
-    from mcap.exceptions import McapError
-    from mcap.reader import make_reader
-
+    """Decode a tiltsil MCAP log into ``{"mission", "preflight", "summary", "status", "events",
+    "data", "topics", "envelope", "actuators", "attachments", "metadata", "epoch_ns",
+    "cut_off", "damage"}`` (``data``: a :class:`FlightData` rebuilt from ``/telemetry``)."""
     p = Path(path)
-    if not p.exists():
-        raise LogError(f"{p}: no such log file")
-    out: dict = {"mission": None, "preflight": None, "summary": None, "status": None, "events": [], "topics": {}}
-    rows: list = []
-    fields = None
+    c = read_mcap(p)
+    out: dict = {"mission": None, "preflight": None, "summary": None, "status": None, "events": [], "topics": c.topic_counts(),
+                 "attachments": c.attachments, "metadata": c.metadata, "damage": c.damage, "cut_off": bool(c.damage),
+                 "finished": c.finished, "salvaged_messages": c.salvaged}
     try:
-        with open(p, "rb") as f:
-            reader = make_reader(f)
-            for schema, channel, message in reader.iter_messages(log_time_order=True):
-                topic = channel.topic
-                out["topics"][topic] = out["topics"].get(topic, 0) + 1
-                if topic not in ("/mission", "/preflight", "/summary", "/mission/status", "/mission/events", "/telemetry"):
-                    continue
-                msg = json.loads(message.data)
-                if topic == "/mission":
-                    out["mission"] = msg
-                    fields = msg.get("telemetry_fields")
-                elif topic == "/preflight":
-                    out["preflight"] = msg
-                elif topic == "/summary":
-                    out["summary"] = msg
-                elif topic == "/mission/status":
-                    out["status"] = msg
-                elif topic == "/mission/events":
-                    out["events"].append(msg)
-                else:
-                    rows.append(msg["row"])
-    except (McapError, ValueError, OSError, KeyError) as e:
-        raise LogError(f"{p}: not a readable tiltsil MCAP log ({type(e).__name__}: {e})") from None
+        epoch_ns = int(c.metadata.get("tiltsil.log", {}).get("epoch_ns", 0))
+    except ValueError:
+        epoch_ns = 0
+    out["epoch_ns"] = epoch_ns
+    ids: dict[str, set] = {}
+    for cid, (topic, _, _) in c.channels.items():
+        ids.setdefault(topic, set()).add(cid)
+    rows, rows_t, env_t, env_m, act = [], [], [], [], []
+    tel = ids.get("/telemetry", set())
+    env = ids.get("/envelope", set())
+    acts = ids.get("/actuators", set())
+    sps = ids.get("/setpoint", set())
+    sp_raw = []
+    named = {cid: topic for topic in _TILTSIL_TOPICS for cid in ids.get(topic, ())}
+    for cid, t, data in c.messages:
+        if cid in tel:
+            m = _loads(data, str(p))
+            rows.append(m["row"])
+            rows_t.append(t)
+        elif cid in env:
+            m = _loads(data, str(p))
+            env_t.append((t - epoch_ns) * 1e-9)
+            env_m.append(from_log_number(m.get("margin")))
+        elif cid in acts:
+            act.append(_loads(data, str(p)))
+        elif cid in sps:
+            sp_raw.append((t, data))
+        elif cid in named:
+            topic = named[cid]
+            m = _loads(data, str(p))
+            if topic == "/mission":
+                out["mission"] = m
+            elif topic == "/preflight":
+                out["preflight"] = m
+            elif topic == "/summary":
+                out["summary"] = m
+            elif topic == "/mission/status":
+                out["status"] = m
+            else:
+                out["events"].append(m)
     if out["mission"] is None:
-        raise LogError(f"{p}: no /mission message (not a tiltsil flight log)")
+        why = f" ({c.damage})" if c.damage else ""
+        raise LogError(f"{p}: no /mission message (not a tiltsil flight log, or cut off before it){why}")
+    fields = out["mission"].get("telemetry_fields") or {}
+    order = np.argsort(np.asarray(rows_t, dtype=np.int64), kind="stable") if rows else np.zeros(0, int)
     data = FlightData(len(rows) + 1)
     if rows and fields:
-        arr = np.array([[np.nan if x is None else x for x in r] for r in rows], dtype=float)
+        arr = _row_array([rows[i] for i in order])
         cols = np.concatenate([np.arange(SLICES[f].start, SLICES[f].stop) for f in fields])
-        for r in arr:
-            row = data.row()
-            row[cols] = r
+        if arr.ndim == 2 and arr.shape[1] == len(cols):
+            data.raw[: len(arr)][:, cols] = arr
+            data.n = len(arr)
     out["data"] = data
+    out["envelope"] = (np.array(env_t, dtype=float), np.array(env_m, dtype=float))
+    act.sort(key=lambda m: m.get("t0_us", 0))
+    out["actuators"] = act
+    sp_raw.sort(key=lambda x: x[0])
+    out["setpoint_raw"] = sp_raw
     return out
 
 
-def _margins(log: dict, path: Path) -> np.ndarray:
-    from mcap.reader import make_reader
+def _tiltsil_replay(p: Path, out_dir, plots: bool, config, resim: bool, closed_loop: bool) -> dict:
+    from .envelope_check import check, plot_check
 
-    ts, ms = [], []
-    with open(path, "rb") as f:
-        for _, _, message in make_reader(f).iter_messages(topics=["/envelope"], log_time_order=True):
-            m = json.loads(message.data)
-            ts.append(message.log_time * 1e-9)
-            ms.append(m["margin"] if isinstance(m["margin"], (int, float)) else -np.inf)
-    return np.array(ts), np.array(ms, dtype=float)
-
-
-def replay(path: str | Path, out_dir: str | Path | None = None, plots: bool = True) -> dict:
-    """Summary of a log (+ plots into ``out_dir``, default next to the log)."""
-    p = Path(path)
     log = read_log(p)
     data: FlightData = log["data"]
-    # put the envelope margin back into the rows (nearest telemetry row)
-    if data.n:
-        t_m, m = _margins(log, p)
-        if len(t_m):
-            idx = np.clip(np.searchsorted(data["t"], t_m), 0, data.n - 1)
-            data.raw[idx, SLICES["margin"].start] = m
+    t_m, m = log["envelope"]
+    if data.n and len(t_m):
+        idx = np.clip(np.searchsorted(data["t"], t_m), 0, data.n - 1)
+        data.raw[idx, SLICES["margin"].start] = m
     summary = log["summary"]
     recomputed = False
+    mission = log["mission"]
+    rates = mission.get("rates", {})
+    period = 1.0 / float(rates.get("record_hz", 50.0))
     if summary is None and data.n:
-        rates = log["mission"].get("rates", {})
-        period = 1.0 / float(rates.get("record_hz", 50.0))
-        summary = {k: v for k, v in flight_figures(data, period).items()}
+        summary = dict(flight_figures(data, period))
         summary["note"] = "recomputed from /telemetry at the record rate (no /summary: flight did not finish)"
         recomputed = True
+    cfg, cfg_source = _vehicle_for(log, config)
+    t = data["t"] if data.n else np.zeros(0)
+    eul = data["euler"] if data.n else np.zeros((0, 3))
+    own_margins = config is None and len(t_m) > 0
+    res_env = None
+    if cfg is not None and data.n:
+        res_env = check(cfg, t, eul[:, 0], eul[:, 1], t, data["thrust_ratio"], tilt_t_s=t, tilt_deg=data["tilt"], saturated=data["saturated"],
+                        margin_t_s=t_m if own_margins else None, margin=m if own_margins else None)
+    elif data.n:  # no vehicle: the log's own margins only
+        res_env = check(None, t, eul[:, 0], eul[:, 1], t, data["thrust_ratio"], tilt_t_s=t, tilt_deg=data["tilt"], saturated=data["saturated"],
+                        margin_t_s=t_m, margin=m)
+    cut_at = float(t[-1]) if data.n else None
     res = {
         "log": str(p),
-        "mission": log["mission"]["name"],
-        "vehicle": log["mission"]["vehicle"],
-        "status": (log["status"] or {}).get("status"),
+        "source": "tiltsil",
+        "mission": mission.get("name"),
+        "vehicle": mission.get("vehicle"),
+        "config": cfg_source,
+        "status": (log["status"] or {}).get("status") if log["status"] else ("cut_off" if log["cut_off"] else None),
         "status_detail": (log["status"] or {}).get("detail"),
+        "cut_off": log["cut_off"],
+        "cut_off_at_s": cut_at if log["cut_off"] else None,
+        "damage": log["damage"] or None,
         "summary": summary,
         "summary_recomputed": recomputed,
         "preflight": log["preflight"],
         "events": log["events"],
         "topics": log["topics"],
         "telemetry_rows": data.n,
+        "attachments": sorted(log["attachments"]),
+        "metadata": log["metadata"],
+        "topics_used": {"attitude": "/telemetry (euler)", "margin": "/envelope" if own_margins else f"solved from /telemetry attitude with {cfg_source}",
+                        "thrust": "/telemetry (thrust_ratio)", "tilt": "/telemetry (tilt)", "saturation": "/telemetry (saturated)"},
+        "topics_absent": [x for x in ("/telemetry", "/envelope", "/summary", "/actuators") if x not in log["topics"]],
         "plots": [],
     }
+    if log["cut_off"]:
+        res["note"] = f"log cut off at t = {cut_at:.1f} s ({log['damage']})" if cut_at is not None else f"log cut off ({log['damage']})"
+    _figures_into(res, res_env)
+    if resim or closed_loop:
+        from .resimulate import public, resimulate_tiltsil
+
+        cfg_override = cfg if config is not None else None
+        r = resimulate_tiltsil(log, closed_loop=closed_loop, vehicle=cfg_override)
+        res["resimulation"] = public(r)
+        if not closed_loop and r.get("max_thrust_ratio") is not None:
+            # every control tick re-simulated: the thrust figure at the flight's own rate
+            res["max_thrust_ratio_control_rate"] = r["max_thrust_ratio"]
+        res["topics_used"]["resimulation"] = "/setpoint" if closed_loop else "/actuators"
+        if plots:
+            res["plots"] += _plot_departure(r, Path(out_dir) if out_dir is not None else p.parent, f"{res['mission']}_replay")
     if plots and data.n:
         from .plots import make_plots
 
         od = Path(out_dir) if out_dir is not None else p.parent
-        lim = log["mission"].get("max_thrust_to_weight")
-        res["plots"] = [str(x) for x in make_plots(data, od, f"{res['mission']}_replay", title=f"{res['mission']} (replay)", limit=lim)]
+        lim = mission.get("max_thrust_to_weight")
+        name = f"{res['mission']}_replay"
+        res["plots"] = [str(x) for x in make_plots(data, od, name, title=f"{res['mission']} (replay)", limit=lim)] + res["plots"]
+        if res_env is not None:
+            res["plots"] += [str(x) for x in plot_check(res_env, od, name, lim or 1.0, res["topics_used"])]
     return res
+
+
+def _figures_into(res: dict, env: dict | None) -> None:
+    keys = ("duration_s", "envelope_margin_min", "outside_envelope_s", "saturated_s", "max_thrust_ratio")
+    if env is None:
+        for k in keys:
+            res[k] = None
+        return
+    f = env["figures"]
+    for k in keys:
+        res[k] = f[k]
+    res["outside_envelope_phases_s"] = f["outside_envelope_phases_s"]
+    res["saturated_phases_s"] = f["saturated_phases_s"]
+    res["max_tilt_deg"] = f["max_tilt_deg"]
+
+
+def _vehicle_for(log: dict, config):
+    """(VehicleConfig or None, where it came from): ``--config``, else the log's attachment."""
+    from tiltsil.config import load_vehicle
+
+    if config is not None:
+        return load_vehicle(config), str(config)
+    data = log["attachments"].get("vehicle.toml")
+    if data is not None:
+        return vehicle_from_bytes(data, "vehicle.toml (attached to the log)"), "vehicle.toml (attached)"
+    return None, None
+
+
+def vehicle_from_bytes(data: bytes, source: str):
+    """A vehicle config from TOML bytes (an attachment); one-line ConfigError when bad."""
+    import tomllib
+
+    from tiltsil.config import vehicle_from_dict
+    from tiltsil.errors import ConfigError
+
+    try:
+        d = tomllib.loads(data.decode())
+    except (UnicodeDecodeError, tomllib.TOMLDecodeError) as e:
+        raise ConfigError(f"{source}: not valid TOML ({e})") from None
+    return vehicle_from_dict(d, source=source)
+
+
+def _plot_departure(r: dict, od: Path, name: str) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from tiltsil.atomic_io import save_png
+
+    fig, ax = plt.subplots(figsize=(8, 3.5))
+    t, d = r.get("_t"), r.get("_d")
+    if t is None:
+        t = [x[0] for x in r["departure_by_second_m"]]
+        d = [x[1] for x in r["departure_by_second_m"]]
+    ax.plot(t, d)
+    ax.set_xlabel("time s")
+    ax.set_ylabel("|p_resim - p_logged| m")
+    ax.set_title(f"re-simulation departure ({r['mode']})")
+    fig.tight_layout()
+    od.mkdir(parents=True, exist_ok=True)
+    path = od / f"{name}_resimulation.png"
+    save_png(fig, path)
+    return [str(path)]
+
+
+def _ulog_replay(p: Path, out_dir, plots: bool, config, resim: bool = False) -> dict:
+    from tiltsil.config import load_vehicle
+    from tiltsil.frames import quat_to_euler
+
+    from .envelope_check import check, plot_check, thrust_ratio_from_motor_outputs, tilt_deg_from_servo_outputs
+    from .ulog_source import read_ulog
+
+    if config is None:
+        raise LogError(f"{p}: a PX4 ULog needs --config VEHICLE.toml (the vehicle to check the flight against)")
+    cfg = load_vehicle(config)
+    tr = read_ulog(p)
+    q = tr.attitude.v
+    eul = np.array([quat_to_euler(np.ascontiguousarray(r)) for r in q]) if len(q) else np.zeros((0, 3))
+    t0 = tr.attitude.t_us[0] if len(tr.attitude.t_us) else 0
+    att_t = (tr.attitude.t_us - t0) * 1e-6
+    if tr.motors is not None:
+        thr_t = (tr.motors.t_us - t0) * 1e-6
+        thr = thrust_ratio_from_motor_outputs(cfg, tr.motors.v)
+    else:
+        thr_t, thr = np.zeros(0), np.zeros((0, 4))
+    tilt_t = tilt = None
+    if tr.servos is not None:
+        tilt_t = (tr.servos.t_us - t0) * 1e-6
+        tilt = tilt_deg_from_servo_outputs(cfg, tr.servos.v)
+    env = check(cfg, att_t, eul[:, 0], eul[:, 1], thr_t, thr, tilt_t_s=tilt_t, tilt_deg=tilt)
+    used = {
+        "attitude": tr.topics["attitude"],
+        "margin": f"solved from {tr.topics['attitude']} with {config}",
+        "thrust": tr.topics["motors"],
+        "tilt": tr.topics["tilts"],
+        "position": tr.topics["position"],
+        "setpoint": tr.topics["position_setpoint"] or tr.topics["attitude_setpoint"],
+    }
+    absent = [k for k, v in tr.topics.items() if v is None]
+    res = {
+        "log": str(p),
+        "source": "px4-ulog",
+        "config": str(config),
+        "vehicle": cfg.name,
+        "px4": {k: tr.info.get(k) for k in ("ver_hw", "sys_name", "ver_sw", "ver_sw_release") if k in tr.info},
+        "airframe": tr.parameters.get("SYS_AUTOSTART"),
+        "topics_used": used,
+        "topics_absent": absent,
+        "samples": {"attitude": len(att_t), "motors": len(thr_t), "tilts": 0 if tilt_t is None else len(tilt_t),
+                    "position": 0 if tr.position is None else len(tr.position.t_us)},
+        "log_messages": len(tr.messages),
+        "plots": [],
+    }
+    _figures_into(res, env)
+    od = Path(out_dir) if out_dir is not None else p.parent
+    if resim:
+        from .resimulate import resimulate_ulog
+
+        r = resimulate_ulog(tr, cfg)
+        res["resimulation"] = r
+        if plots:
+            res["plots"] += _plot_departure(r, od, p.stem)
+    if plots:
+        res["plots"] = [str(x) for x in plot_check(env, od, p.stem, cfg.rotor.max_thrust_to_weight, used)] + res["plots"]
+    return res
+
+
+def replay(path: str | Path, out_dir: str | Path | None = None, plots: bool = True, config: str | Path | None = None,
+           resimulate: bool = False, closed_loop: bool = False) -> dict:
+    """Summary and envelope check of a log (+ plots into ``out_dir``, default next to the log);
+    ``resimulate``: also re-simulate it (open loop; ``closed_loop``: through the controller)."""
+    p = Path(path)
+    if not p.exists():
+        raise LogError(f"{p}: no such log file")
+    if is_ulog(p):
+        return _ulog_replay(p, out_dir, plots, config, resimulate or closed_loop)
+    return _tiltsil_replay(p, out_dir, plots, config, resimulate, closed_loop)
