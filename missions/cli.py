@@ -97,13 +97,13 @@ def _check_out_dir(path: Path, flag: str = "--out") -> None:
         raise TiltsilError(f"{flag} {p}: {q} is not writable")
 
 
-def _mission_from_log(path: str, seed):
+def _mission_from_log(path: str, seed, extract_dir=None):
     import dataclasses
 
     from .replay import read_log
     from .resimulate import mission_from_log
 
-    m = mission_from_log(read_log(path))
+    m = mission_from_log(read_log(path), extract_dir=extract_dir)
     return dataclasses.replace(m, seed=int(seed)) if seed is not None else m
 
 
@@ -115,9 +115,16 @@ def _fly(args) -> int:
 
     if (args.mission is None) == (args.from_log is None):
         raise TiltsilError("fly: give a MISSION.toml or --from LOG.mcap (one of them)")
-    mission = load_mission(args.mission, seed=args.seed) if args.from_log is None else _mission_from_log(args.from_log, args.seed)
-    out = Path(args.out) if args.out else Path("tiltsil-runs") / mission.name
-    _check_out_dir(out)
+    if args.from_log is None:
+        mission = load_mission(args.mission, seed=args.seed)
+        out = Path(args.out) if args.out else Path("tiltsil-runs") / mission.name
+        _check_out_dir(out)
+    else:
+        name = _mission_from_log(args.from_log, args.seed).name
+        out = Path(args.out) if args.out else Path("tiltsil-runs") / name
+        _check_out_dir(out)
+        # the attached files, extracted beside the new log (which attaches them in turn)
+        mission = _mission_from_log(args.from_log, args.seed, extract_dir=out / "from-log")
     stop = _Stop()
     old = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
     err = sys.stderr

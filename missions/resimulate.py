@@ -26,10 +26,15 @@ from .log_reader import LogError
 from .metrics import FlightData
 
 
-def mission_from_log(log: dict, vehicle=None):
+def mission_from_log(log: dict, vehicle=None, extract_dir=None):
     """The :class:`missions.schema.Mission` flown, rebuilt from the log's attachments (the
-    logged seed wins; ``vehicle`` overrides the attached vehicle)."""
+    logged seed wins; ``vehicle`` overrides the attached vehicle). ``extract_dir``: write the
+    two attached files there (``mission.toml``, ``vehicle.toml``) and read them from there, so
+    a re-flown log attaches them in turn."""
     import dataclasses
+    from pathlib import Path
+
+    from tiltsil.atomic_io import atomic_write_bytes
 
     from .replay import vehicle_from_bytes
     from .schema import mission_from_dict
@@ -37,12 +42,20 @@ def mission_from_log(log: dict, vehicle=None):
     att = log["attachments"]
     if "mission.toml" not in att or (vehicle is None and "vehicle.toml" not in att):
         raise LogError("the log carries no mission.toml/vehicle.toml attachments (written by an older tiltsil): cannot re-run it")
-    cfg = vehicle if vehicle is not None else vehicle_from_bytes(att["vehicle.toml"], "vehicle.toml (attached to the log)")
+    msrc, vsrc = "mission.toml (attached to the log)", "vehicle.toml (attached to the log)"
+    if extract_dir is not None:
+        d = Path(extract_dir)
+        d.mkdir(parents=True, exist_ok=True)
+        msrc, vsrc = str(d / "mission.toml"), str(d / "vehicle.toml")
+        atomic_write_bytes(msrc, att["mission.toml"])
+        if "vehicle.toml" in att:
+            atomic_write_bytes(vsrc, att["vehicle.toml"])
+    cfg = vehicle if vehicle is not None else vehicle_from_bytes(att["vehicle.toml"], vsrc)
     try:
         data = tomllib.loads(att["mission.toml"].decode())
     except (UnicodeDecodeError, tomllib.TOMLDecodeError) as e:
         raise LogError(f"mission.toml attached to the log is not valid TOML ({e})") from None
-    m = mission_from_dict(data, source="mission.toml (attached to the log)", vehicle=cfg)
+    m = mission_from_dict(data, source=msrc, vehicle=cfg)
     seed = (log.get("mission") or {}).get("seed")
     if seed is not None and seed != m.seed:
         m = dataclasses.replace(m, seed=int(seed))

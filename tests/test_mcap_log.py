@@ -70,8 +70,11 @@ def test_log_is_a_finished_valid_mcap(flown):
     assert summary.statistics.message_count == len(msgs)
     times = [m.log_time for _, _, m in msgs]
     assert times == sorted(times)
-    # sim time in ns: the last message is at the end of the flight
-    assert abs(times[-1] * 1e-9 - flown.summary.flight_time_s) < 0.1
+    # log time = UTC epoch (metadata tiltsil.log) + sim time: the last message is at the end of the flight
+    with open(path, "rb") as f:
+        epoch = int(next(m for m in make_reader(f).iter_metadata() if m.name == "tiltsil.log").metadata["epoch_ns"])
+    assert epoch >= 1_700_000_000 * 10**9  # a real date, not 1970
+    assert abs((times[-1] - epoch) * 1e-9 - flown.summary.flight_time_s) < 0.1
 
 
 def test_foxglove_schemas_and_json_channels(flown):
@@ -103,7 +106,7 @@ def test_replay_summary_and_plots(flown, tmp_path):
     res = replay(flown.mcap_path, out_dir=tmp_path)
     assert res["summary"]["verdict"] == flown.summary.verdict
     assert res["status"] == "finished" and res["telemetry_rows"] > 10
-    assert len(res["plots"]) == 3 and all(Path(p).exists() for p in res["plots"])
+    assert len(res["plots"]) == 4 and all(Path(p).exists() for p in res["plots"])  # + the envelope check
 
 
 def test_replay_rejects_non_logs(tmp_path):
@@ -175,7 +178,10 @@ def test_log_layout_matches_the_conformance_expectation(flown):
     exp_types = [r["type"] for r in exp["records"]]
     with open(flown.mcap_path, "rb") as f:
         ours = [type(r).__name__ for r in StreamReader(f).records]
-    assert _shape(ours) == _shape(exp_types)
+    # (the log's attachments and metadata records -- and their indexes -- are the OneAttachment /
+    # OneMetadata groups' layout, tested in tests/test_replay_logs.py; left out here)
+    extra = {"Attachment", "Metadata", "AttachmentIndex", "MetadataIndex"}
+    assert _shape([t for t in ours if t not in extra]) == _shape(exp_types)
     # and the conformance file itself reads back as its JSON says (same reader we test with)
     with open(CONFORMANCE / "TenMessages" / "TenMessages-ch-chx-mx-rch-rsh-st-sum.mcap", "rb") as f:
         theirs = [type(r).__name__ for r in StreamReader(f).records]
