@@ -154,5 +154,32 @@ def _salvage_chunk(p: Path, offset: int, out: McapContents) -> int:
             cid, _seq, log_time, _pub = struct.unpack_from("<HIQQ", raw, body)
             out.messages.append((cid, log_time, bytes(raw[body + 22 : body + ln])))
             n += 1
+        elif op in (_OP_SCHEMA, _OP_CHANNEL):
+            try:
+                _schema_or_channel(op, bytes(raw[body : body + ln]), out)
+            except (struct.error, UnicodeDecodeError):
+                break
         i = body + ln
     return n
+
+
+def _string(b: bytes, k: int) -> tuple[str, int]:
+    (n,) = struct.unpack_from("<I", b, k)
+    if k + 4 + n > len(b):
+        raise struct.error("string past the record")
+    return b[k + 4 : k + 4 + n].decode(), k + 4 + n
+
+
+def _schema_or_channel(op: int, b: bytes, out: McapContents) -> None:
+    """A Schema or Channel record body (MCAP spec field order) into ``out``."""
+    if op == _OP_SCHEMA:
+        (sid,) = struct.unpack_from("<H", b, 0)
+        name, k = _string(b, 2)
+        enc, k = _string(b, k)
+        (n,) = struct.unpack_from("<I", b, k)
+        out.schemas[sid] = (name, enc, b[k + 4 : k + 4 + n])
+    else:
+        cid, sid = struct.unpack_from("<HH", b, 0)
+        topic, k = _string(b, 4)
+        enc, k = _string(b, k)
+        out.channels[cid] = (topic, sid, enc)
