@@ -28,7 +28,8 @@ import numpy as np
 from .log_reader import LogError
 
 TOPICS = ("vehicle_attitude", "vehicle_local_position", "trajectory_setpoint", "vehicle_local_position_setpoint", "vehicle_attitude_setpoint",
-          "actuator_motors", "actuator_servos", "actuator_outputs", "vehicle_global_position", "sensor_gps", "vehicle_gps_position", "vehicle_status")
+          "actuator_motors", "actuator_servos", "actuator_outputs", "vehicle_global_position", "sensor_gps", "vehicle_gps_position", "vehicle_status",
+          "event")
 
 
 @dataclass
@@ -137,9 +138,18 @@ def read_ulog(path: str | Path) -> ULogTrace:
                                             np.asarray(d.data["alt"], float) * (1e-3 if scale != 1.0 else 1.0)]), topic)
                 break
     tr.gps = g
-    levels = {0: "emergency", 1: "alert", 2: "critical", 3: "error", 4: "warning", 5: "notice", 6: "info", 7: "debug"}
-    for m in u.logged_messages:
-        tr.messages.append((int(m.timestamp), levels.get(int(m.log_level) & 7, "info"), m.message))
+    # PX4's log messages and its events (``event`` topic, decoded by pyulog's PX4Events), merged as
+    # pyulog's own ``ulog_messages`` does (a message ending in a tab duplicates an event)
+    msgs = [(int(m.timestamp), m.log_level_str().lower(), m.message) for m in u.logged_messages]
+    if u.msg_info_dict.get("sys_name", "") == "PX4" and "event" in ds:
+        try:
+            from pyulog.px4_events import PX4Events
+
+            events = [(int(t), str(lvl).lower(), msg) for t, lvl, msg in PX4Events().get_logged_events(u)]
+            msgs = sorted(events + [m for m in msgs if not m[2].endswith("\t")], key=lambda m: m[0])
+        except Exception:  # noqa: BLE001 - events are extra; the log messages stand alone
+            pass
+    tr.messages = msgs
     tr.topics = {
         "attitude": tr.attitude.topic if tr.attitude else None,
         "position": tr.position.topic if tr.position else None,
