@@ -1,9 +1,12 @@
-# tiltsil bridge beside a PX4 SITL v1.15 container.
+# tiltsil's image beside a PX4 SITL v1.15 container, and a mission flown through them.
 #   docker compose -f docker/compose.yaml up --build            (PX4 built from source)
+#   docker compose -f docker/compose.yaml run --rm mission      (fly again, results in docker/runs/)
 #   PX4_BUILD_DIR=$HOME/PX4-Autopilot/build/px4_sitl_default \
 #     docker compose -f docker/compose.yaml --profile px4-local up bridge px4-local
 #                                                               (your own `make px4_sitl` build)
-# VEHICLE selects configs/<VEHICLE>.toml and PX4_SIM_MODEL=tiltsil_<VEHICLE>.
+# VEHICLE selects the shipped vehicle config <VEHICLE> and PX4_SIM_MODEL=tiltsil_<VEHICLE>;
+# MISSION a shipped mission (missions/paper/<MISSION>.toml) or a path inside the image.
+# Every `command:` here is checked against tiltsil's own argument parser (tests/test_docker_static.py).
 name: tiltsil
 
 services:
@@ -14,7 +17,7 @@ services:
     image: tiltsil
     # inside the compose network the bridge must accept PX4 from another container
     command: >-
-      bridge --config configs/${VEHICLE:-paper_pil}.toml
+      bridge --config ${VEHICLE:-paper_pil}
       --link tcp://0.0.0.0:4560 --speed-factor ${SPEED_FACTOR:-1} --json
     stop_signal: SIGTERM
     expose: ["4560"]
@@ -29,9 +32,33 @@ services:
       PX4_SIM_MODEL: tiltsil_${VEHICLE:-paper_pil}
       PX4_SIM_HOSTNAME: bridge          # simulator_mavlink start -h bridge 4560
       PX4_SIM_SPEED_FACTOR: ${SPEED_FACTOR:-1}
-    # QGroundControl / MAVSDK: PX4 SITL sends MAVLink to 127.0.0.1 inside this container; publish
-    # its ports and set MAV_0_BROADCAST/MAV_1_BROADCAST, or run both services with network_mode: host.
+    # QGroundControl: PX4 SITL sends MAVLink to 127.0.0.1 inside this container; the mission
+    # service shares this container's network (below), or publish ports and set MAV_*_BROADCAST.
+    volumes:
+      - px4-logs:/opt/PX4-Autopilot/build/px4_sitl_default/rootfs/log   # PX4's ULogs of the flights
     tty: true
+
+  mission:
+    # one-shot: fly the mission over MAVLink against the PX4 above, write the MCAP + summary, exit
+    image: tiltsil
+    depends_on: [px4]
+    network_mode: "service:px4"         # PX4's offboard link is UDP 127.0.0.1:14540 in its container
+    restart: "no"
+    command: >-
+      mission run ${MISSION:-pil_beta61} --connect udpin://0.0.0.0:14540
+      --speed-factor ${SPEED_FACTOR:-1} --connect-timeout 120 --out /runs/${MISSION:-pil_beta61} --json
+    volumes:
+      - ./runs:/runs
+
+  replay:
+    # one-shot, after a flight: check PX4's ULog of it against the vehicle (tiltsil replay)
+    profiles: ["replay"]
+    image: tiltsil
+    restart: "no"
+    entrypoint: ["sh", "-c", "for f in /px4-logs/*/*.ulg; do tiltsil replay \"$$f\" --config ${VEHICLE:-paper_pil} --out /runs/ulog --json; done"]
+    volumes:
+      - px4-logs:/px4-logs:ro
+      - ./runs:/runs
 
   px4-local:
     profiles: ["px4-local"]
@@ -49,3 +76,6 @@ services:
       PX4_SIM_SPEED_FACTOR: ${SPEED_FACTOR:-1}
     entrypoint: ["/usr/local/bin/run-px4.sh"]
     tty: true
+
+volumes:
+  px4-logs: {}
