@@ -28,7 +28,13 @@ from .recorder import from_log_number
 __all__ = ["LogError", "read_log", "replay", "is_ulog"]
 
 ULOG_MAGIC = b"ULog\x01\x12\x35"
+try:
+    from orjson import loads as _json_loads  # (JSONDecodeError is a ValueError)
+except ImportError:  # pragma: no cover - orjson is a dependency
+    _json_loads = json.loads
 _TILTSIL_TOPICS = ("/mission", "/preflight", "/summary", "/mission/status", "/mission/events")
+#: the channels replay decodes (the others are only counted)
+_READ_TOPICS = _TILTSIL_TOPICS + ("/telemetry", "/envelope", "/actuators", "/setpoint")
 
 
 def is_ulog(path: Path) -> bool:
@@ -41,7 +47,7 @@ def is_ulog(path: Path) -> bool:
 
 def _loads(data: bytes, where: str):
     try:
-        return json.loads(data)
+        return _json_loads(data)
     except ValueError as e:
         raise LogError(f"{where}: a message is not JSON ({e})") from None
 
@@ -55,10 +61,10 @@ def _row_array(rows: list) -> np.ndarray:
 
 def read_log(path: str | Path) -> dict:
     """Decode a tiltsil MCAP log into ``{"mission", "preflight", "summary", "status", "events",
-    "data", "topics", "envelope", "actuators", "attachments", "metadata", "epoch_ns",
+    "data", "topics", "envelope", "actuators_raw", "setpoint_raw", "attachments", "metadata", "epoch_ns",
     "cut_off", "damage"}`` (``data``: a :class:`FlightData` rebuilt from ``/telemetry``)."""
     p = Path(path)
-    c = read_mcap(p)
+    c = read_mcap(p, topics=_READ_TOPICS)
     out: dict = {"mission": None, "preflight": None, "summary": None, "status": None, "events": [], "topics": c.topic_counts(),
                  "attachments": c.attachments, "metadata": c.metadata, "damage": c.damage, "cut_off": bool(c.damage),
                  "finished": c.finished, "salvaged_messages": c.salvaged}
@@ -87,7 +93,7 @@ def read_log(path: str | Path) -> dict:
             env_t.append((t - epoch_ns) * 1e-9)
             env_m.append(from_log_number(m.get("margin")))
         elif cid in acts:
-            act.append(_loads(data, str(p)))
+            act.append((t, data))  # decoded when re-simulating
         elif cid in sps:
             sp_raw.append((t, data))
         elif cid in named:
@@ -117,8 +123,8 @@ def read_log(path: str | Path) -> dict:
             data.n = len(arr)
     out["data"] = data
     out["envelope"] = (np.array(env_t, dtype=float), np.array(env_m, dtype=float))
-    act.sort(key=lambda m: m.get("t0_us", 0))
-    out["actuators"] = act
+    act.sort(key=lambda x: x[0])
+    out["actuators_raw"] = act
     sp_raw.sort(key=lambda x: x[0])
     out["setpoint_raw"] = sp_raw
     return out

@@ -93,7 +93,7 @@ def resimulate_tiltsil(log: dict, *, closed_loop: bool = False, vehicle=None) ->
 
     mission = mission_from_log(log, vehicle)
     cfg = mission.vehicle
-    acts = log["actuators"]
+    acts = [json.loads(d) for _, d in log.get("actuators_raw") or []]
     if not acts and not closed_loop:
         raise LogError("the log has no /actuators channel (written by an older tiltsil): cannot re-simulate open loop")
     ss = np.random.SeedSequence(mission.seed)
