@@ -100,8 +100,10 @@ def in_flight_costs(mission, out_dir, seconds=None) -> tuple[dict, float, object
     tm.wrap(FullPoseController, "update", "controller incl. allocator")
     tm.wrap(MissionExecutor, "update", "mission executor")
     tm.wrap(SensorSuite, "sample", "sensors (50 Hz)")
-    for f in ("_record_tick", "_record_sensors"):
-        tm.wrap(runner, f, "logging (build + JSON + MCAP)")
+    from tiltsil.missions.flight_log import FlightLog
+
+    for f in ("tick", "sensors", "command", "event"):
+        tm.wrap(FlightLog, f, "logging (build + JSON + MCAP)")
     tm.wrap(McapRecorder, "write", "logging (build + JSON + MCAP)")
     tm.wrap(runner._MarginBatch, "flush", "envelope margin (10 Hz, batched)")
     try:
@@ -147,13 +149,126 @@ def allocator_share(mission, data, repeat: int) -> tuple[float, dict]:
     return best, modes
 
 
+def _missions_at(rev: str):
+    """The ``missions`` package as it was at git revision ``rev``, importable beside today's
+    (as ``tiltsil_missions_<rev>``; its absolute ``tiltsil.*`` imports are today's)."""
+    import importlib
+    import importlib.util
+    import subprocess
+    import tempfile
+
+    name = "tiltsil_missions_" + "".join(c for c in rev if c.isalnum())
+    if name in sys.modules:
+        return sys.modules[name]
+    files = subprocess.run(["git", "-C", str(ROOT), "ls-tree", "--name-only", rev, "missions/"], capture_output=True, text=True, check=True).stdout.split()
+    d = Path(tempfile.mkdtemp(prefix="tiltsil-before-")) / name
+    d.mkdir()
+    for f in files:
+        if f.endswith(".py"):
+            src = subprocess.run(["git", "-C", str(ROOT), "show", f"{rev}:{f}"], capture_output=True, text=True, check=True).stdout
+            (d / Path(f).name).write_text(src)
+    spec = importlib.util.spec_from_file_location(name, d / "__init__.py", submodule_search_locations=[str(d)])
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _cpu_timers(targets) -> tuple[dict, list]:
+    """Wrap ``(owner, name)`` callables with a CPU-time (this thread) accumulator, outermost
+    call only; returns (totals, undo list)."""
+    tot = {"cpu_s": 0.0, "calls": 0, "depth": 0}
+    undo = []
+    tt = time.thread_time
+    for owner, name in targets:
+        orig = owner.__dict__[name] if isinstance(owner, type) else getattr(owner, name)
+
+        def timed(*a, _f=orig, **k):
+            if tot["depth"]:
+                return _f(*a, **k)
+            tot["depth"] += 1
+            t0 = tt()
+            try:
+                return _f(*a, **k)
+            finally:
+                tot["cpu_s"] += tt() - t0
+                tot["calls"] += 1
+                tot["depth"] -= 1
+
+        setattr(owner, name, timed)
+        undo.append((owner, name, orig))
+    return tot, undo
+
+
+def recording_before_after(rev: str, mission_path: str, seconds: float | None, repeat: int) -> dict:
+    """Recording cost per control tick [us] of the runner+recorder at ``rev`` and of today's, in
+    this run: the CPU time (of the flight's thread, so other processes on a shared machine count
+    less) spent in every recording call of an instrumented flight -- message building, JSON,
+    MCAP -- over the flight's control ticks; best of ``repeat`` flights each. (Today's log has
+    more channels and the control-rate actuator commands; the timer overhead, ~0.3 us a call,
+    counts against today's, which makes one more call per tick.)"""
+    import importlib
+    import tempfile
+
+    out = {}
+    old = _missions_at(rev)
+    o_run = importlib.import_module(old.__name__ + ".runner")
+    o_rec = importlib.import_module(old.__name__ + ".recorder")
+    from tiltsil.missions import flight_log, recorder, runner, schema
+
+    impls = {
+        f"before ({rev})": (o_run, importlib.import_module(old.__name__ + ".schema"),
+                            [(o_run, "_record_tick"), (o_run, "_record_sensors"), (o_rec.McapRecorder, "write"), (o_rec.McapRecorder, "close")]),
+        "after (this tree)": (runner, schema, [(flight_log.FlightLog, f) for f in ("tick", "sensors", "command", "event", "close")]
+                              + [(recorder.McapRecorder, "write")]),
+    }
+    with tempfile.TemporaryDirectory() as d:
+        for label, (run, sch, targets) in impls.items():
+            m = sch.load_mission(mission_path)
+            ctrl_us = round(1e6 / m.rates.control_hz)
+            run.fly(m, d, plots=False, stop_after_s=1.0)  # warm-up
+            best = None
+            for _ in range(repeat):
+                tot, undo = _cpu_timers(targets)
+                try:
+                    r = run.fly(m, d, plots=False, record=True, stop_after_s=seconds)
+                finally:
+                    for owner, name, orig in reversed(undo):
+                        setattr(owner, name, orig)
+                ticks = r.summary.flight_time_s * 1e6 / ctrl_us
+                c = tot["cpu_s"] / ticks * 1e6
+                if best is None or c < best[0]:
+                    best = (c, tot["calls"] / ticks, r.summary.flight_time_s)
+            out[label] = {"recording_cpu_us_per_tick": best[0], "recording_calls_per_tick": best[1], "flight_s": best[2]}
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("mission", nargs="?", default=str(ROOT / "missions" / "paper" / "pil_beta61.toml"))
     ap.add_argument("--seconds", type=float, default=None, help="fly only this much sim time")
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--before", metavar="REV", default=None,
+                    help="also time the recording of the runner+recorder at git revision REV against today's, in this run")
+    ap.add_argument("--only-before-after", action="store_true", help="with --before: print only that comparison")
     args = ap.parse_args(argv)
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from _machine import machine_line
+
+    if not args.json:
+        print(machine_line())
+    if args.before:
+        ba = recording_before_after(args.before, args.mission, args.seconds, args.repeat)
+        if args.json and args.only_before_after:
+            print(json.dumps(ba))
+            return 0
+        if not args.json:
+            print("recording cost per control tick (CPU time in the recording calls, best flight of each), same run:")
+            for k, v in ba.items():
+                print(f"  {k:28s} {v['recording_cpu_us_per_tick']:6.2f} us  ({v['recording_calls_per_tick']:.2f} timed calls per tick, {v['flight_s']:.1f} s flights)")
+        if args.only_before_after:
+            return 0
 
     import tempfile
 

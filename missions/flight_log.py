@@ -6,11 +6,12 @@ hands it plain arrays:
 * :meth:`FlightLog.command` every control tick (the actuator commands given to the simulator;
   kept in a buffer and written as ``/actuators`` once per record tick -- what
   ``tiltsil replay --resimulate`` replays open loop);
-* :meth:`FlightLog.tick` every record tick (``rates.record_hz``, default 50 Hz): ``/tf``,
-  ``/pose``, ``/setpoint/pose``, ``/setpoint``, ``/rotors``, ``/wrench``, ``/attitude``,
+* :meth:`FlightLog.tick` every record tick (``rates.record_hz``, default 50 Hz): ``/tf``
+  (world -> body is the vehicle's pose), ``/setpoint/pose`` (the full-pose setpoint), ``/rotors``, ``/wrench``, ``/attitude``
+  (with the reference attitude),
   ``/velocity``, ``/telemetry``, and every ``scene_every``-th record tick ``/scene`` (10 Hz);
-* :meth:`FlightLog.sensors` at the sensor rate (``/sensors/*``, ``/gps`` as
-  ``foxglove.LocationFix``); :meth:`FlightLog.event` for mission events (``/mission/events``
+* :meth:`FlightLog.sensors` at the sensor rate (``/sensors/imu|mag|baro``, GPS as
+  ``/gps``, ``foxglove.LocationFix``); :meth:`FlightLog.event` for mission events (``/mission/events``
   and ``/log``).
 
 Frames: ``map`` (ENU, Foxglove's z-up convention) -> ``world`` (NED) is one static transform on
@@ -28,12 +29,14 @@ from tiltsil.frames import NED_IN_ENU_QUAT_WXYZ
 
 from .foxglove_scene import VehicleScene
 from .metrics import FIELDS, SAT_LEVEL, SLICES
-from .recorder import McapRecorder, format_row, git_commit, library_versions, log_message
+from .recorder import McapRecorder, _dumps, clean, encode, format_row, git_commit, library_versions, log_message
 
 SCENE_HZ = 10.0
 #: columns of FlightData carried by /telemetry (what plots and replay need)
-TELEMETRY_FIELDS = ("t", "pos", "pos_sp", "vel", "euler", "euler_ref", "att_err", "pos_err", "thrust_ratio", "cmd_ratio", "tilt", "tilt_cmd",
-                    "speed", "demand", "saturated", "att_window", "pos_window", "airborne", "step")
+TELEMETRY_FIELDS = ("t", "pos", "pos_sp", "euler", "euler_ref", "att_err", "pos_err", "thrust_ratio", "cmd_ratio", "tilt", "demand", "saturated",
+                    "att_window", "pos_window", "airborne", "step")
+#: control ticks per /actuators message
+ACTUATOR_BLOCK = 50
 TELEMETRY_COLS = np.concatenate([np.arange(SLICES[f].start, SLICES[f].stop) for f in TELEMETRY_FIELDS])
 TELEMETRY_COLUMN_NAMES = [f if FIELDS[f] == 1 else f"{f}[{i}]" for f in TELEMETRY_FIELDS for i in range(FIELDS[f])]
 _TELEMETRY_FMT = '{"timestamp":{"sec":%d,"nsec":%d},"sim_time_us":%d,"row":[' + ",".join(["%.7g"] * len(TELEMETRY_COLS)) + "]}"
@@ -43,7 +46,6 @@ _C_POS_SP, _C_EUL, _C_EUL_REF, _C_THR, _C_CMD, _C_TILT, _C_TILT_CMD, _C_SPEED, _
 )
 _C_DEMAND = SLICES["demand"].start
 _C_ATT_ERR = SLICES["att_err"].start
-_C_STEP = SLICES["step"].start
 _DEG = 180.0 / math.pi
 
 
@@ -98,10 +100,16 @@ class FlightLog:
         self._n_rec = 0
         self._axes = geometry.tilt_axis.tolist()
         self._hubs = [{"x": p[0], "y": p[1], "z": p[2]} for p in geometry.position.tolist()]
-        self._cmd = np.empty((max(1, record_every) * 2 + 8, 8))
-        self._nc = 0
-        self._t0c = 0
+        self._cm: list = []  # motor speed commands of the ticks since the last /actuators (lists of 4)
+        self._ct: list = []  # tilt commands
+        self._t_tick = 0  # time of the latest tick() and how many commands were collected then
+        self._n_at_tick = 0
         self.write = self.rec.write  # (/envelope, /summary, ...)
+        ch = self.rec.channel
+        self._ch = {t: ch(t) for t in ("/tf", "/setpoint/pose", "/rotors", "/wrench", "/attitude", "/velocity", "/scene",
+                                       "/telemetry")}
+        self._foxglove = {self._ch[t] for t in ("/tf", "/setpoint/pose", "/scene")} | {ch("/gps")}
+        self._sch = [ch(t) for t in ("/sensors/imu", "/sensors/mag", "/sensors/baro", "/gps")]
         self.rec.write("/mission", 0, mission_message(mission))
         w, x, y, z = NED_IN_ENU_QUAT_WXYZ
         self.rec.write("/tf_static", 0, {"timestamp": self.rec.stamp(0), "parent_frame_id": "map", "child_frame_id": "world",
@@ -110,25 +118,30 @@ class FlightLog:
 
     # ------------------------------------------------------------- per control tick
     def command(self, time_us: int, motor_speed_rad_s: np.ndarray, tilt_rad: np.ndarray) -> None:
-        """The actuator command of this control tick (given to ``Simulator.command``)."""
-        n = self._nc
-        if n == 0:
-            self._t0c = time_us
-        c = self._cmd[n]
-        c[:4] = motor_speed_rad_s
-        c[4:] = tilt_rad
-        self._nc = n + 1
-        if n + 1 == len(self._cmd):
-            self.flush_commands()
+        """The actuator command of this control tick (given to ``Simulator.command``); copied.
+        Call it every control tick, before :meth:`tick` of the same tick."""
+        self._cm.append(np.array(motor_speed_rad_s, dtype=float))
+        self._ct.append(np.array(tilt_rad, dtype=float))
 
-    def flush_commands(self) -> None:
-        n = self._nc
+    def command_sinks(self):
+        """``(append_motor, append_tilt)``: the fast form of :meth:`command` for a runner whose
+        command arrays are fresh every tick (kept by reference until the next ``/actuators``)."""
+        return self._cm.append, self._ct.append
+
+    def flush_commands(self, t_last: int | None = None) -> None:
+        """Write the commands collected so far as one ``/actuators`` message; the last one is
+        the tick at ``t_last`` (default: the latest :meth:`tick`'s time)."""
+        cm, ct = self._cm, self._ct
+        n = min(len(cm), len(ct))
         if not n:
             return
-        c = self._cmd[:n]
-        self.rec.write("/actuators", self._t0c, {"t0_us": int(self._t0c), "dt_us": self.dt_us, "motor_speed_rad_s": c[:, :4].tolist(),
-                                                 "tilt_rad": c[:, 4:].tolist()})
-        self._nc = 0
+        if t_last is None:
+            t_last = self._t_tick + (n - self._n_at_tick) * self.dt_us
+        t0 = int(t_last) - (n - 1) * self.dt_us
+        self.rec.write("/actuators", t0, {"t0_us": t0, "dt_us": self.dt_us, "motor_speed_rad_s": np.array(cm[:n]).tolist(),
+                                          "tilt_rad": np.array(ct[:n]).tolist()})
+        del cm[:n], ct[:n]
+        self._n_at_tick = 0
 
     # ------------------------------------------------------------- per record tick
     def tick(self, t: int, position_ned, quat, velocity_ned, tilt_rad, setpoint_quat, row: np.ndarray, motor_speed_cmd, step_kind: str) -> None:
@@ -136,9 +149,13 @@ class FlightLog:
         FlightData row and the motor speed command; the numbers are the row's (same float64
         values, degrees as the row holds them)."""
         rec = self.rec
-        self.flush_commands()
+        if len(self._cm) >= ACTUATOR_BLOCK:
+            self.flush_commands(t)
+        self._t_tick, self._n_at_tick = t, len(self._cm)
         ts = rec.stamp(t)
         R = row.tolist()
+        C = self._ch
+        out: list = []
         q = quat.tolist()
         p = position_ned.tolist()
         rot = {"x": q[1], "y": q[2], "z": q[3], "w": q[0]}
@@ -150,75 +167,86 @@ class FlightLog:
             s = math.sin(0.5 * a)
             tf.append({"timestamp": ts, "parent_frame_id": "body", "child_frame_id": f"rotor{i + 1}", "translation": hubs[i],
                        "rotation": {"x": s * ax[0], "y": s * ax[1], "z": s * ax[2], "w": math.cos(0.5 * a)}})
-        rec.write("/tf", t, {"transforms": tf})
-        rec.write("/pose", t, {"timestamp": ts, "frame_id": "world", "pose": {"position": pos, "orientation": rot}})
+        out.append((C["/tf"], {"transforms": tf}))
         psp = R[_C_POS_SP]
         qsp = setpoint_quat.tolist()
         if psp[0] == psp[0]:  # (no setpoint pose before the mission sets one)
-            rec.write("/setpoint/pose", t, {"timestamp": ts, "frame_id": "world", "pose": {"position": {"x": psp[0], "y": psp[1], "z": psp[2]},
-                                                                                         "orientation": {"x": qsp[1], "y": qsp[2], "z": qsp[3], "w": qsp[0]}}})
+            out.append((C["/setpoint/pose"], {"timestamp": ts, "frame_id": "world", "pose": {"position": {"x": psp[0], "y": psp[1], "z": psp[2]},
+                                                                                         "orientation": {"x": qsp[1], "y": qsp[2], "z": qsp[3], "w": qsp[0]}}}))
         eref = R[_C_EUL_REF]
-        step = R[_C_STEP]
-        rec.write("/setpoint", t, {"timestamp": ts, "position_ned_m": psp, "quat_wxyz": qsp, "euler_ref_deg": [x * _DEG for x in eref],
-                                   "step_index": int(step) if step == step else -1, "step_kind": step_kind})
         thr = R[_C_THR]
         cmd = R[_C_CMD]
         sat = [1.0 if c >= SAT_LEVEL else 0.0 for c in cmd]
         demand = R[_C_DEMAND]
-        rec.write("/rotors", t, {"timestamp": ts, "thrust_n": [x * self.fmax for x in thr], "thrust_ratio": thr, "thrust_cmd_ratio": cmd,
+        out.append((C["/rotors"], {"timestamp": ts, "thrust_n": [x * self.fmax for x in thr], "thrust_ratio": thr, "thrust_cmd_ratio": cmd,
                                  "speed_rad_s": R[_C_SPEED], "speed_cmd_rad_s": motor_speed_cmd.tolist(), "tilt_deg": R[_C_TILT],
-                                 "tilt_cmd_deg": R[_C_TILT_CMD], "saturated": sat, "demand_ratio": demand})
-        rec.write("/wrench", t, {"timestamp": ts, "requested_frd": R[_C_WRENCH], "achieved_frd": R[_C_ACH], "force_disturbance_ned": R[_C_DF],
-                                 "moment_disturbance_frd": R[_C_DM]})
+                                 "tilt_cmd_deg": R[_C_TILT_CMD], "saturated": sat, "demand_ratio": demand}))
+        out.append((C["/wrench"], {"timestamp": ts, "requested_frd": R[_C_WRENCH], "achieved_frd": R[_C_ACH], "force_disturbance_ned": R[_C_DF],
+                                 "moment_disturbance_frd": R[_C_DM]}))
         eul = R[_C_EUL]
         # angle of body z from the world's vertical: cos = R33 = 1 - 2 (x^2 + y^2)
         c33 = 1.0 - 2.0 * (q[1] * q[1] + q[2] * q[2])
-        rec.write("/attitude", t, {"timestamp": ts, "roll_deg": eul[0] * _DEG, "pitch_deg": eul[1] * _DEG, "yaw_deg": eul[2] * _DEG,
+        out.append((C["/attitude"], {"timestamp": ts, "roll_deg": eul[0] * _DEG, "pitch_deg": eul[1] * _DEG, "yaw_deg": eul[2] * _DEG,
                                    "tilt_from_vertical_deg": math.degrees(math.acos(max(-1.0, min(1.0, c33)))), "attitude_error_deg": R[_C_ATT_ERR],
-                                   "roll_ref_deg": eref[0] * _DEG, "pitch_ref_deg": eref[1] * _DEG, "yaw_ref_deg": eref[2] * _DEG})
+                                   "roll_ref_deg": eref[0] * _DEG, "pitch_ref_deg": eref[1] * _DEG, "yaw_ref_deg": eref[2] * _DEG}))
         v = velocity_ned.tolist()
-        # v_frd = R^T v_ned
-        w_, x_, y_, z_ = q
-        vf = (
-            (1 - 2 * (y_ * y_ + z_ * z_)) * v[0] + 2 * (x_ * y_ + w_ * z_) * v[1] + 2 * (x_ * z_ - w_ * y_) * v[2],
-            2 * (x_ * y_ - w_ * z_) * v[0] + (1 - 2 * (x_ * x_ + z_ * z_)) * v[1] + 2 * (y_ * z_ + w_ * x_) * v[2],
-            2 * (x_ * z_ + w_ * y_) * v[0] + 2 * (y_ * z_ - w_ * x_) * v[1] + (1 - 2 * (x_ * x_ + y_ * y_)) * v[2],
-        )
-        rec.write("/velocity", t, {"timestamp": ts, "ned": {"x": v[0], "y": v[1], "z": v[2]}, "frd": {"x": vf[0], "y": vf[1], "z": vf[2]}})
+        out.append((C["/velocity"], {"timestamp": ts, "ned": {"x": v[0], "y": v[1], "z": v[2]}}))
+        items = []
         if self._n_rec % self.scene_every == 0:
-            rec.write("/scene", t, self.scene.message(ts, thr, sat, demand == demand and demand > 1.0))
+            items.append((C["/scene"], self.scene.encoded(ts, thr, sat, demand == demand and demand > 1.0)))
         if self._n_rec == 0:
-            rec.write("/telemetry", t, {"timestamp": ts, "sim_time_us": int(t), "columns": TELEMETRY_COLUMN_NAMES,
-                                        "row": row[TELEMETRY_COLS].tolist()})
+            items.append((C["/telemetry"], _dumps({"timestamp": ts, "sim_time_us": int(t), "columns": TELEMETRY_COLUMN_NAMES,
+                                                   "row": clean(row[TELEMETRY_COLS].tolist())})))
         else:
-            rec.write_raw("/telemetry", t, format_row(_TELEMETRY_FMT, (ts["sec"], ts["nsec"], t, *row[TELEMETRY_COLS].tolist())))
+            items.append((C["/telemetry"], format_row(_TELEMETRY_FMT, (ts["sec"], ts["nsec"], t, *row[TELEMETRY_COLS].tolist()))))
+        self._put_all(t, out, items)
         self._n_rec += 1
 
     # ------------------------------------------------------------- sensors, events
     def sensors(self, t: int, smp) -> None:
+        """The sensor sample of this tick: ``/sensors/imu|mag|baro`` and ``/gps``
+        (``foxglove.LocationFix``), written together."""
         rec = self.rec
         ts = rec.stamp(t)
+        out = []
+        C = self._sch
         if smp.gyro is not None:
-            rec.write("/sensors/imu", t, {"timestamp": ts, "accel_m_s2": smp.accel.tolist(), "gyro_rad_s": smp.gyro.tolist()})
+            out.append((C[0], {"timestamp": ts, "accel_m_s2": smp.accel.tolist(), "gyro_rad_s": smp.gyro.tolist()}))
         if smp.mag is not None:
-            rec.write("/sensors/mag", t, {"timestamp": ts, "mag_gauss": smp.mag.tolist()})
+            out.append((C[1], {"timestamp": ts, "mag_gauss": smp.mag.tolist()}))
         if smp.baro is not None:
             b = smp.baro
-            rec.write("/sensors/baro", t, {"timestamp": ts, "abs_pressure_hpa": b.abs_pressure_hpa, "pressure_alt_m": b.pressure_alt_m,
-                                           "temperature_c": b.temperature_c})
+            out.append((C[2], {"timestamp": ts, "abs_pressure_hpa": b.abs_pressure_hpa, "pressure_alt_m": b.pressure_alt_m, "temperature_c": b.temperature_c}))
         if smp.gps is not None:
             g = smp.gps
-            rec.write("/sensors/gps", t, {"timestamp": ts, "lat_deg_e7": g.lat_deg_e7, "lon_deg_e7": g.lon_deg_e7, "alt_mm": g.alt_mm,
-                                          "vel_ned_cm_s": list(g.vel_ned_cm_s), "eph_cm": g.eph_cm, "epv_cm": g.epv_cm, "fix_type": g.fix_type,
-                                          "satellites": g.satellites})
             h = (g.eph_cm * 0.01) ** 2
             vv = (g.epv_cm * 0.01) ** 2
             vn, ve, vd = g.vel_ned_cm_s
-            rec.write("/gps", t, {"timestamp": ts, "frame_id": "gps", "latitude": g.lat_deg_e7 * 1e-7, "longitude": g.lon_deg_e7 * 1e-7,
-                                  "altitude": g.alt_mm * 1e-3, "position_covariance": [h, 0.0, 0.0, 0.0, h, 0.0, 0.0, 0.0, vv],
-                                  "position_covariance_type": 2,
-                                  # Foxglove's velocity is ENU (x east, y north, z up), m/s
-                                  "velocity": {"x": ve * 0.01, "y": vn * 0.01, "z": -vd * 0.01}})
+            # the HIL_GPS-style sample (degE7, mm, cm/s, cm) as Foxglove's LocationFix: deg, m,
+            # covariance diag(eph^2, eph^2, epv^2) m^2, velocity m/s
+            out.append((C[3], {"timestamp": ts, "frame_id": "gps", "latitude": g.lat_deg_e7 * 1e-7, "longitude": g.lon_deg_e7 * 1e-7,
+                               "altitude": g.alt_mm * 1e-3, "position_covariance": [h, 0.0, 0.0, 0.0, h, 0.0, 0.0, 0.0, vv],
+                               "position_covariance_type": 2,
+                               # Foxglove's velocity is ENU (x east, y north, z up), m/s
+                               "velocity": {"x": ve * 0.01, "y": vn * 0.01, "z": -vd * 0.01}}))
+        self._put_all(t, out)
+
+    def _put_all(self, t: int, out: list, extra: tuple = ()) -> None:
+        """Encode ``[(channel, dict)]`` (non-finite numbers: the log's strings; a Foxglove
+        message with one is dropped and counted) and write them with ``extra`` encoded ones."""
+        rec = self.rec
+        items = []
+        fox = self._foxglove
+        for ch, msg in out:
+            data = _dumps(msg)
+            if b"null" in data:  # a non-finite number (orjson writes null): the log's representation
+                data, finite = encode(msg)
+                if not finite and ch in fox:
+                    rec.dropped_nonfinite += 1
+                    continue
+            items.append((ch, data))
+        items.extend(extra)
+        rec.write_many(t, items)
 
     def event(self, ev) -> None:
         d = ev.as_dict()

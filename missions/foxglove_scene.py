@@ -31,6 +31,17 @@ _ARROW_Q = {"x": 0.0, "y": math.sqrt(0.5), "z": 0.0, "w": math.sqrt(0.5)}
 _ZERO_LIFETIME = {"sec": 0, "nsec": 0}
 
 
+def _cj(c: dict) -> str:
+    import json
+
+    return json.dumps(c, separators=(",", ":"))
+
+
+_COL_JSON = {False: _cj(GREY), True: _cj(RED)}
+_DISC_JSON = {False: _cj(DISC), True: _cj(RED)}
+_ARROW_JSON = {False: _cj(GREEN), True: _cj(RED)}
+
+
 def _entity(ts: dict, frame: str, eid: str, **prims) -> dict:
     e = {
         "timestamp": ts,
@@ -64,6 +75,40 @@ class VehicleScene:
         self.radius = float(rotor_radius_m) if rotor_radius_m > 0 else 0.3 * arm
         self.arrow_m = float(arrow_m) if arrow_m else arm
         self.arm = arm
+        self._template: str | None = None
+
+    def encoded(self, ts: dict, thrust_ratio, saturated, outside_envelope: bool) -> bytes:
+        """:meth:`message` as JSON bytes, from a template made once (the flight's 10 Hz path;
+        tests check it equals the encoded :meth:`message`)."""
+        if self._template is None:
+            self._template = self._make_template()
+        col = _COL_JSON[bool(outside_envelope)]
+        args = [ts["sec"], ts["nsec"], col, col]  # (arms: line and cube colours)
+        for i in range(len(self.hubs)):
+            r = float(thrust_ratio[i])
+            r = r if math.isfinite(r) and r > 0.0 else 0.0
+            sat = bool(saturated[i])
+            length = max(1e-3, self.arrow_m * r)
+            args += [ts["sec"], ts["nsec"], 0.8 * length, 0.2 * length, _ARROW_JSON[sat], _DISC_JSON[sat]]  # (arrow, then disc)
+        return (self._template % tuple(args)).encode()
+
+    def _make_template(self) -> str:
+        import orjson
+
+        n = len(self.hubs)
+        m = self.message({"sec": "@S@", "nsec": "@N@"}, [1.0] * n, [False] * n, False)
+        for e in m["entities"]:
+            if e["id"] == "arms":
+                e["lines"][0]["color"] = e["cubes"][0]["color"] = "@C@"
+            else:
+                e["cylinders"][0]["color"] = "@D@"
+                a = e["arrows"][0]
+                a["shaft_length"], a["head_length"], a["color"] = "@L@", "@H@", "@A@"
+        t = orjson.dumps(m).decode().replace("%", "%%")
+        # the order of the placeholders in the text is the order of the arguments above
+        for k, spec in (('"@S@"', "%d"), ('"@N@"', "%d"), ('"@C@"', "%s"), ('"@D@"', "%s"), ('"@L@"', "%r"), ('"@H@"', "%r"), ('"@A@"', "%s")):
+            t = t.replace(k, spec)
+        return t
 
     def message(self, ts: dict, thrust_ratio, saturated, outside_envelope: bool) -> dict:
         pts = []

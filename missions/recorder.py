@@ -18,7 +18,7 @@ Time
 
 Encoding and schemas
 * Every message is JSON (``orjson``) with a JSON Schema. Foxglove's well-known messages
-  (``/tf``, ``/tf_static``, ``/pose``, ``/setpoint/pose``, ``/scene``, ``/gps``, ``/log``)
+  (``/tf``, ``/tf_static``, ``/setpoint/pose``, ``/scene``, ``/gps``, ``/log``)
   use the schemas Foxglove's own SDK defines (:mod:`missions.foxglove_schemas`); their numbers
   are always finite (a message that would carry a non-finite number is dropped and counted).
 * tiltsil's own channels declare every number as :data:`NUMBER`: a JSON number, or for a
@@ -33,6 +33,7 @@ Self-contained
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import os
@@ -81,10 +82,8 @@ CUSTOM = {
         roll_deg=NUMBER, pitch_deg=NUMBER, yaw_deg=NUMBER, tilt_from_vertical_deg=NUMBER, attitude_error_deg=NUMBER,
         roll_ref_deg=NUMBER, pitch_ref_deg=NUMBER, yaw_ref_deg=NUMBER,
     ),
-    "/velocity": _obj("tiltsil.Velocity", "Velocity of the centre of gravity in m/s (all fields): world NED and body FRD",
-                      ("ned", "frd"), ned=_vec("m/s, NED"), frd=_vec("m/s, FRD")),
-    "/setpoint": _obj("tiltsil.Setpoint", "Full-pose setpoint: position m NED, attitude quaternion w,x,y,z body->NED, Euler reference deg",
-                      (), position_ned_m=_NUMS, quat_wxyz=_NUMS, euler_ref_deg=_NUMS, step_index=_INT, step_kind=_STR),
+    "/velocity": _obj("tiltsil.Velocity", "Velocity of the centre of gravity in m/s (all fields), world NED",
+                      ("ned",), ned=_vec("m/s, NED")),
     "/rotors": _obj(
         "tiltsil.Rotors",
         "Per rotor (1..4): thrust N, thrust ratios F/F_max, speeds rad/s, tilts deg, saturated 0/1, demand ratio",
@@ -108,8 +107,6 @@ CUSTOM = {
     "/sensors/imu": _obj("tiltsil.Imu", "IMU sample: specific force m/s^2 FRD, angular rate rad/s FRD", (), accel_m_s2=_NUMS, gyro_rad_s=_NUMS),
     "/sensors/mag": _obj("tiltsil.Mag", "Magnetometer sample, gauss FRD", (), mag_gauss=_NUMS),
     "/sensors/baro": _obj("tiltsil.Baro", "Barometer sample", (), abs_pressure_hpa=NUMBER, pressure_alt_m=NUMBER, temperature_c=NUMBER),
-    "/sensors/gps": _obj("tiltsil.Gps", "GPS sample as HIL_GPS carries it (degE7, mm, cm/s, cm)", (), lat_deg_e7=NUMBER, lon_deg_e7=NUMBER,
-                         alt_mm=NUMBER, vel_ned_cm_s=_NUMS, eph_cm=NUMBER, epv_cm=NUMBER, fix_type=NUMBER, satellites=NUMBER),
     "/preflight": _obj("tiltsil.Preflight", "Pre-flight envelope check of the mission"),
     "/mission": _obj("tiltsil.Mission", "The mission flown (parsed), its rates and the telemetry columns", ("name",)),
     "/mission/events": _obj("tiltsil.MissionEvent", "A mission step event (sim time_us)", ("event",)),
@@ -120,7 +117,6 @@ CUSTOM = {
 FOXGLOVE_TOPICS = {
     "/tf_static": "FrameTransform",
     "/tf": "FrameTransforms",
-    "/pose": "PoseInFrame",
     "/setpoint/pose": "PoseInFrame",
     "/scene": "SceneUpdate",
     "/gps": "LocationFix",
@@ -285,6 +281,43 @@ class _FastMessages:
         if offset + 31 + len(data) > self._chunk_size:
             self._rotate()
 
+    def add_many(self, t_ns: int, items: list, seqs: dict) -> None:
+        """Several messages at one log time: ``items`` = [(channel_id, data)], sequence numbers
+        from (and advanced in) ``seqs`` -- the bytes ``add`` would append for each, in order."""
+        cb = self._cb
+        buf = cb.record_writer._buffer
+        if cb.num_messages == 0 or t_ns < cb.message_start_time:
+            cb.message_start_time = t_ns
+        if t_ns > cb.message_end_time:
+            cb.message_end_time = t_ns
+        st = self._stats
+        if st.message_count == 0 or t_ns < st.message_start_time:
+            st.message_start_time = t_ns
+        if t_ns > st.message_end_time:
+            st.message_end_time = t_ns
+        mi = cb.message_indices
+        counts = st.channel_message_counts
+        pack = _MSG_HDR.pack
+        write = buf.write
+        offset = buf.tell()
+        for ch, data in items:
+            idx = mi.get(ch)
+            if idx is None:
+                idx = mi[ch] = MessageIndex(channel_id=ch, records=[])
+            idx.records.append((t_ns, offset))
+            seq = seqs.get(ch, 0)
+            seqs[ch] = seq + 1
+            n = len(data)
+            write(pack(_MSG_OP, 22 + n, ch, seq, t_ns, t_ns))
+            write(data)
+            counts[ch] += 1
+            offset += 31 + n
+        k = len(items)
+        cb.num_messages += k
+        st.message_count += k
+        if offset > self._chunk_size:
+            self._rotate()
+
     # ---------------------------------------------------------------- chunks
     def _rotate(self) -> None:
         """Detach the full chunk (the Writer gets a fresh builder) and compress it in a thread."""
@@ -343,10 +376,17 @@ class _FastMessages:
         if w._Writer__index_types & IndexType.MESSAGE:
             for cid, mi in full.message_indices.items():
                 index.message_index_offsets[cid] = mi_start + rb.count
-                mi.write(rb)
+                rb.write(_message_index_bytes(cid, mi.records))  # == mi.write(rb), one pack
         index.message_index_length = rb.count
         w._Writer__flush()
         w._Writer__chunk_indices.append(index)
+
+
+def _message_index_bytes(channel_id: int, records: list) -> bytes:
+    """A MessageIndex record (opcode 0x07) as ``MessageIndex.write`` lays it out: channel id,
+    byte length of the entries, then (log time, offset) u64 pairs."""
+    n = len(records)
+    return struct.pack("<BQHI", 0x07, 6 + 16 * n, channel_id, 16 * n) + struct.pack(f"<{2 * n}Q", *itertools.chain.from_iterable(records))
 
 
 def _zstd_compress(data: bytes) -> bytes:
@@ -441,11 +481,11 @@ class McapRecorder:
 
     def write(self, topic: str, time_us: int, msg: dict) -> None:
         """Write ``msg`` (a dict; numpy values allowed) at sim time ``time_us``; adds
-        ``timestamp`` when absent."""
+        ``timestamp`` when absent (except to ``foxglove.FrameTransforms``, which has none)."""
         if self._closed:
             return
         ch = self._channels[topic]
-        if "timestamp" not in msg:
+        if "timestamp" not in msg and topic != "/tf":
             msg = {"timestamp": self.stamp(time_us), **msg}
         data, finite = encode(msg)
         if not finite and ch in self._foxglove_ch:
@@ -460,9 +500,28 @@ class McapRecorder:
         self._put(topic, self._channels[topic], time_us, data if isinstance(data, bytes) else data.encode())
 
     def _put(self, topic: str, ch: int, time_us: int, data: bytes) -> None:
-        seq = self._seq.get(topic, 0)
-        self._seq[topic] = seq + 1
+        seq = self._seq.get(ch, 0)
+        self._seq[ch] = seq + 1
         self._add(ch, self.epoch_ns + int(time_us) * 1000, data, seq)
+        if time_us > self.last_time_us:
+            self.last_time_us = int(time_us)
+
+    def channel(self, topic: str) -> int:
+        return self._channels[topic]
+
+    def write_many(self, time_us: int, items: list) -> None:
+        """Already-encoded messages at one sim time: ``items`` = [(channel id, JSON bytes)]
+        (:meth:`channel`; each message carries its own timestamp)."""
+        if self._closed:
+            return
+        t_ns = self.epoch_ns + int(time_us) * 1000
+        if self._fast is not None:
+            self._fast.add_many(t_ns, items, self._seq)
+        else:
+            for ch, data in items:
+                seq = self._seq.get(ch, 0)
+                self._seq[ch] = seq + 1
+                self._add_message(ch, t_ns, data, seq)
         if time_us > self.last_time_us:
             self.last_time_us = int(time_us)
 

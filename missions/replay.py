@@ -34,7 +34,7 @@ except ImportError:  # pragma: no cover - orjson is a dependency
     _json_loads = json.loads
 _TILTSIL_TOPICS = ("/mission", "/preflight", "/summary", "/mission/status", "/mission/events")
 #: the channels replay decodes (the others are only counted)
-_READ_TOPICS = _TILTSIL_TOPICS + ("/telemetry", "/envelope", "/actuators", "/setpoint")
+_READ_TOPICS = _TILTSIL_TOPICS + ("/telemetry", "/envelope", "/actuators", "/setpoint/pose")
 
 
 def is_ulog(path: Path) -> bool:
@@ -80,7 +80,7 @@ def read_log(path: str | Path) -> dict:
     tel = ids.get("/telemetry", set())
     env = ids.get("/envelope", set())
     acts = ids.get("/actuators", set())
-    sps = ids.get("/setpoint", set())
+    sps = ids.get("/setpoint/pose", set())
     sp_raw = []
     named = {cid: topic for topic in _TILTSIL_TOPICS for cid in ids.get(topic, ())}
     for cid, t, data in c.messages:
@@ -196,7 +196,7 @@ def _tiltsil_replay(p: Path, out_dir, plots: bool, config, resim: bool, closed_l
         if not closed_loop and r.get("max_thrust_ratio") is not None:
             # every control tick re-simulated: the thrust figure at the flight's own rate
             res["max_thrust_ratio_control_rate"] = r["max_thrust_ratio"]
-        res["topics_used"]["resimulation"] = "/setpoint" if closed_loop else "/actuators"
+        res["topics_used"]["resimulation"] = "/setpoint/pose" if closed_loop else "/actuators"
         if plots:
             res["plots"] += _plot_departure(r, Path(out_dir) if out_dir is not None else p.parent, f"{res['mission']}_replay")
     if plots and data.n:

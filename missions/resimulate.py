@@ -5,7 +5,7 @@
   (``/actuators``: motor speed and tilt commands, exactly what the flight gave
   ``Simulator.command``). For an in-process flight this reproduces the trajectory; the
   departure measures determinism and the log's fidelity.
-* Closed loop (``closed_loop=True``): the logged setpoints (``/setpoint`` at the record rate,
+* Closed loop (``closed_loop=True``): the logged setpoints (``/setpoint/pose`` at the record rate,
   each held until the next) go through a fresh :class:`autopilot.controller.FullPoseController`
   driving the simulator: how the controller flies the same references.
 * PX4 ULog (:func:`resimulate_ulog`): the simulator driven by the logged motor and servo
@@ -131,12 +131,11 @@ def resimulate_tiltsil(log: dict, *, closed_loop: bool = False, vehicle=None) ->
         epoch = log.get("epoch_ns", 0)
         sp = []
         for t_ns, raw in log.get("setpoint_raw") or []:
-            m = json.loads(raw)
-            p_sp, q_sp = m.get("position_ned_m"), m.get("quat_wxyz")
-            if p_sp and q_sp and all(isinstance(x, (int, float)) for x in p_sp + q_sp):
-                sp.append(((t_ns - epoch) // 1000, np.array(p_sp, float), np.array(q_sp, float)))
+            m = json.loads(raw)["pose"]  # foxglove.PoseInFrame
+            pp, o = m["position"], m["orientation"]
+            sp.append(((t_ns - epoch) // 1000, np.array([pp["x"], pp["y"], pp["z"]], float), np.array([o["w"], o["x"], o["y"], o["z"]], float)))
         if not sp:
-            raise LogError("the log has no /setpoint messages: cannot re-simulate closed loop")
+            raise LogError("the log has no /setpoint/pose messages: cannot re-simulate closed loop")
         ctrl = FullPoseController(cfg)
         ctrl_us = rate_to_period_us(mission.rates.control_hz)
         t_sp = np.array([s[0] for s in sp])

@@ -262,6 +262,7 @@ def fly(
     if record and out_dir is not None:
         rec = FlightLog(Path(out_dir) / f"{mission.name}.mcap", mission, geom, epoch_us=sensors.utc_epoch_us, control_period_us=ctrl_us,
                         record_every=rec_every)
+        cmd_m, cmd_t = rec.command_sinks()
     margins = _MarginBatch(cfg, data, rec)
     sens_every = rate_to_period_us(mission.rates.sensor_hz) // ctrl_us
     wall0 = time.perf_counter()
@@ -287,7 +288,8 @@ def fly(
             out = ctrl.update(t, st, info.setpoint)
             sim.command(out.motor_speed_rad_s, out.tilt_rad)
             if rec is not None:
-                rec.command(t, out.motor_speed_rad_s, out.tilt_rad)
+                cmd_m(out.motor_speed_rad_s)  # (FlightLog.command_sinks: this tick's actuator command)
+                cmd_t(out.tilt_rad)
             # ---- mission phase bookkeeping
             if len(exe.events) > n_events:
                 for ev in exe.events[n_events:]:

@@ -3,7 +3,7 @@
 Channels (same names and schemas as a ``tiltsil fly`` log, :mod:`missions.recorder`):
 ``/tf_static`` (map ENU -> world NED), ``/tf`` (world -> body from ``vehicle_attitude`` and
 ``vehicle_local_position``, body -> rotor<i> at the servo tilts when a vehicle is given),
-``/pose``, ``/attitude`` (deg), ``/velocity`` (m/s), ``/setpoint/pose``, ``/rotors`` (thrust
+``/attitude`` (deg), ``/velocity`` (m/s), ``/setpoint/pose``, ``/rotors`` (thrust
 ratios through the vehicle's thrust model, with ``--config``), ``/envelope`` (margin of the
 attitude flown, with ``--config``), ``/scene`` (with ``--config``), ``/gps``
 (``foxglove.LocationFix``), ``/log`` (PX4's logged messages as ``foxglove.Log``).
@@ -103,7 +103,6 @@ def convert(path: str | Path, out: str | Path | None = None, config: str | Path 
                 if all(math.isfinite(x) for x in pp):
                     tra = {"x": pp[0], "y": pp[1], "z": pp[2]}
                     tf.append({"timestamp": ts, "parent_frame_id": "world", "child_frame_id": "body", "translation": tra, "rotation": rot})
-                    w("/pose", t, {"timestamp": ts, "frame_id": "world", "pose": {"position": tra, "orientation": rot}})
             if geom is not None:
                 al = tilt_rad_at(t) if tilts is not None else np.zeros(4)
                 for r, a in enumerate(al.tolist()):
@@ -120,7 +119,7 @@ def convert(path: str | Path, out: str | Path | None = None, config: str | Path 
         if vel is not None:
             for i, t in enumerate(vel.t_us.tolist()):
                 v = vel.v[i].tolist()
-                w("/velocity", t, {"ned": {"x": v[0], "y": v[1], "z": v[2]}, "frd": {"x": math.nan, "y": math.nan, "z": math.nan}})
+                w("/velocity", t, {"ned": {"x": v[0], "y": v[1], "z": v[2]}})
         if tr.position_sp is not None:
             for i, t in enumerate(tr.position_sp.t_us.tolist()):
                 v = tr.position_sp.v[i].tolist()

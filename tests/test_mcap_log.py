@@ -85,16 +85,16 @@ def test_foxglove_schemas_and_json_channels(flown):
         first = {}
         for schema, channel, message in reader.iter_messages():
             first.setdefault(channel.topic, json.loads(message.data))
-    for topic, name in (("/tf", "foxglove.FrameTransforms"), ("/pose", "foxglove.PoseInFrame"), ("/setpoint/pose", "foxglove.PoseInFrame")):
+    for topic, name in (("/tf", "foxglove.FrameTransforms"), ("/setpoint/pose", "foxglove.PoseInFrame"), ("/gps", "foxglove.LocationFix")):
         ch, sc = by_topic[topic]
         assert sc.name == name and sc.encoding == "jsonschema" and ch.message_encoding == "json"
         json.loads(sc.data)
     tf = first["/tf"]["transforms"]
     assert [t["child_frame_id"] for t in tf] == ["body", "rotor1", "rotor2", "rotor3", "rotor4"]
     assert set(tf[0]["timestamp"]) == {"sec", "nsec"} and set(tf[0]["rotation"]) == {"x", "y", "z", "w"}
-    pose = first["/pose"]
+    pose = first["/setpoint/pose"]
     assert pose["frame_id"] == "world" and set(pose["pose"]) == {"position", "orientation"}
-    for topic in ("/setpoint", "/rotors", "/wrench", "/envelope", "/sensors/imu", "/sensors/baro", "/sensors/gps", "/preflight", "/summary", "/mission/status"):
+    for topic in ("/setpoint/pose", "/rotors", "/wrench", "/envelope", "/sensors/imu", "/sensors/baro", "/gps", "/preflight", "/summary", "/mission/status"):
         assert topic in first, topic
         assert by_topic[topic][1].encoding == "jsonschema"
     assert len(first["/rotors"]["thrust_ratio"]) == 4

@@ -129,7 +129,7 @@ def test_ulog2mcap_writes_the_foxglove_native_layout(tmp_path):
         md = {m.name: m.metadata for m in r.iter_metadata()}
     assert counts["/attitude"] == len(tr.attitude.t_us)
     assert counts["/rotors"] == len(tr.motors.t_us)
-    for t in ("/tf_static", "/tf", "/pose", "/gps", "/log", "/envelope", "/scene", "/velocity"):
+    for t in ("/tf_static", "/tf", "/gps", "/log", "/envelope", "/scene", "/velocity"):
         assert counts.get(t), t
     assert md["tiltsil.ulog"]["topic.attitude"] == "vehicle_attitude" and md["tiltsil.ulog"]["source"] == "px4-ulog"
     # a real clock: the log's GPS UTC time anchors it (this SITL flight's clock is UTC already: 2024-03-18)
