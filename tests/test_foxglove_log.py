@@ -269,7 +269,7 @@ def test_non_finite_values_are_valid_json_with_one_representation(tmp_path):
         rec.write_raw("/telemetry", 4000, format_row(_TELEMETRY_FMT, (ts["sec"], ts["nsec"], 4000, *row)))
         rec.write("/rotors", 4000, {"thrust_ratio": [1.0, math.inf, 0.2, 0.1], "demand_ratio": math.inf})
         rec.write("/envelope", 4000, {"margin": -math.inf, "chi": math.inf, "roll_deg": 0.0, "pitch_deg": 95.0, "limit": 1.2})
-        rec.write("/pose", 4000, {"frame_id": "world", "pose": {"position": {"x": math.nan, "y": 0.0, "z": 0.0},
+        rec.write("/setpoint/pose", 4000, {"frame_id": "world", "pose": {"position": {"x": math.nan, "y": 0.0, "z": 0.0},
                                                                "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}}})
         assert rec.dropped_nonfinite == 1
     got = {}
@@ -280,7 +280,7 @@ def test_non_finite_values_are_valid_json_with_one_representation(tmp_path):
             got[ch.topic] = m
     assert got["/telemetry"]["row"][3:6] == ["inf", "-inf", "nan"]
     assert got["/rotors"]["demand_ratio"] == "inf" and got["/envelope"]["margin"] == "-inf"
-    assert "/pose" not in got
+    assert "/setpoint/pose" not in got
     for topic, s in CUSTOM.items():  # every tiltsil number is declared the same way
         for k, v in s["properties"].items():
             if v.get("type") == "number":
