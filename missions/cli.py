@@ -79,7 +79,7 @@ def _check_out_dir(path: Path, flag: str = "--out") -> None:
     except ImportError:
         check_out_dir = None
     if check_out_dir is not None:
-        check_out_dir(path)
+        check_out_dir(path, flag)
         return
     p = Path(path)
     q = p
