@@ -37,6 +37,7 @@ Rules (PX4 v1.15 ``SimulatorMavlink``, see docs/bridge.md):
 from __future__ import annotations
 
 import math
+import os
 from collections import Counter, deque
 from dataclasses import dataclass, field
 from typing import Callable
@@ -65,6 +66,10 @@ class SessionOptions:
     speed_factor: float = 1.0  # 1 = real time, 0 = as fast as the peer answers (lockstep)
     timeout_s: float = 0.1  # bounded lockstep wait (wall)
     interval_us: int = INTERVAL_US
+    #: append every accepted HIL_ACTUATOR_CONTROLS to this CSV file (time_usec, armed, the 8
+    #: driven controls, the rotor thrust ratios F_i/F_max the command asks for) -- the bridge's
+    #: own record of a flight, to check a PX4 log against (tests/test_ulog_sitl.py)
+    record_actuators: str | None = None
 
     def __post_init__(self):
         if not (math.isfinite(self.speed_factor) and self.speed_factor >= 0):
@@ -140,6 +145,12 @@ class LockstepSession:
         self._behind_logged = False
         self._last_timeout_log = -math.inf
         self._started = False
+        self._act_rec = None
+        if self.opt.record_actuators:
+            new = not os.path.exists(self.opt.record_actuators)
+            self._act_rec = open(self.opt.record_actuators, "a", encoding="utf-8")
+            if new:
+                self._act_rec.write("time_usec,armed," + ",".join(f"c{i}" for i in range(8)) + "," + ",".join(f"thrust_ratio{i}" for i in range(4)) + "\n")
         imu_period_us = 1e6 / cfg.sensors.imu_rate_hz
         if abs(imu_period_us - self.opt.interval_us) > 1e-6 * self.opt.interval_us:
             self.log(
@@ -275,6 +286,12 @@ class LockstepSession:
                 self.log(f"tiltsil bridge: peer {'requested' if want else 'stopped'} HIL_STATE_QUATERNION (ground truth)")
             self.hil_state_requested = want
 
+    def _record(self, msg, cmd: ActuatorCommand) -> None:
+        w = cmd.motor_speed_rad_s
+        r = self.cfg.kf * w * w / self.cfg.max_thrust_n
+        self._act_rec.write(f"{int(msg.time_usec)},{int(cmd.armed)}," + ",".join(repr(float(c)) for c in msg.controls[:8]) + ","
+                            + ",".join(repr(float(x)) for x in r) + "\n")
+
     def _on_actuators(self, msg, now: float) -> Outbox:
         out = Outbox()
         try:
@@ -282,6 +299,8 @@ class LockstepSession:
         except BadControls as e:
             self.faults.fault(e.kind, e.detail)
             return out  # not an answer: no step, the bounded wait re-sends the sensor
+        if self._act_rec is not None:
+            self._record(msg, cmd)
         if self.opt.hitl or self.phase == self.FREE_RUN and not (msg.flags & LOCKSTEP_FLAG):
             self.cmd = cmd  # real-time peer: latest command holds until the next one
             return out
@@ -381,6 +400,9 @@ class LockstepSession:
 
     def close(self) -> None:
         """The peer went away: an incomplete frame left in the parser is a truncated frame."""
+        if self._act_rec is not None:
+            self._act_rec.close()
+            self._act_rec = None
         if self.parser.pending_bytes():
             self.faults.fault("truncated_frame", f"stream ended {self.parser.pending_bytes()} bytes into a frame")
             self.parser.reset()

@@ -6,7 +6,8 @@ Topics (the first instance of each; which one fed each series is recorded in ``t
 * position and velocity: ``vehicle_local_position`` (``x y z``, ``vx vy vz``, NED m, m/s);
 * setpoint: ``trajectory_setpoint`` (``position[0..2]``) or, in older logs,
   ``vehicle_local_position_setpoint``; attitude setpoint ``vehicle_attitude_setpoint`` (``q_d``);
-* motors: ``actuator_motors`` (``control[0..3]``, normalised [0, 1], PX4 v1.13+), else
+* motors: ``actuator_motors`` (``control[0..3]``, PX4's normalised thrust, v1.13+; turned into
+  the motor output u with the log's ``THR_MDL_FAC``, as PX4's output stage does), else
   ``actuator_outputs`` (``output[0..3]``, PWM us) normalised with the log's PWM parameters
   (``PWM_MAIN_MINn/MAXn``, else ``PWM_MAIN_MIN/MAX``, else ``PWM_MIN/MAX``, else 1000/2000 us);
 * tilt servos: ``actuator_servos`` (``control[0..3]``, [-1, 1]), else the ``actuator_outputs``
@@ -75,6 +76,16 @@ def _pwm_bounds(params: dict, ch: int) -> tuple[float, float]:
     return lo, hi if hi > lo else lo + 1000.0
 
 
+def motor_output_from_thrust_setpoint(c: np.ndarray, f: float) -> np.ndarray:
+    """Motor output u in [0, 1] from ``actuator_motors``' control c (PX4's normalised thrust):
+    PX4's output stage solves ``c = f u^2 + (1 - f) u`` for u with f = ``THR_MDL_FAC``
+    (PX4 ``FunctionMotors::updateValues``); f = 0: u = c."""
+    if f <= 0.0:
+        return c
+    f = min(f, 1.0)
+    return (-(1.0 - f) + np.sqrt((1.0 - f) ** 2 + 4.0 * f * c)) / (2.0 * f)
+
+
 def read_ulog(path: str | Path) -> ULogTrace:
     """Read the trace of a ULog file; one-line :class:`LogError` when pyulog cannot."""
     from pyulog import ULog
@@ -107,7 +118,8 @@ def read_ulog(path: str | Path) -> ULogTrace:
     tr.attitude_sp = ser("attitude_sp", "vehicle_attitude_setpoint", ["q_d[0]", "q_d[1]", "q_d[2]", "q_d[3]"])
     tr.motors = ser("motors", "actuator_motors", [f"control[{i}]" for i in range(4)])
     if tr.motors is not None:
-        tr.motors.v = np.nan_to_num(tr.motors.v, nan=0.0)  # NaN = disarmed / stopped
+        c = np.clip(np.nan_to_num(tr.motors.v, nan=0.0), 0.0, 1.0)  # NaN = disarmed / stopped
+        tr.motors.v = motor_output_from_thrust_setpoint(c, float(tr.parameters.get("THR_MDL_FAC", 0.0) or 0.0))
     tr.servos = ser("servos", "actuator_servos", [f"control[{i}]" for i in range(4)])
     if tr.servos is not None:
         tr.servos.v = np.nan_to_num(tr.servos.v, nan=0.0)

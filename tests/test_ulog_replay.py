@@ -78,7 +78,13 @@ def test_replay_of_each_ulog_names_its_topics(name, tmp_path):
 
 def test_motor_outputs_two_px4_topics_agree_and_thrust_model():
     """actuator_motors (normalised) and actuator_outputs (PWM 1000..2000) of the same flight
-    give the same motor output; the thrust ratio is k_f (u omega_max)^2 / F_max."""
+    give the same motor output (THR_MDL_FAC = 0 in this log); the thrust ratio is
+    k_f (u omega_max)^2 / F_max. And the THR_MDL_FAC inversion solves PX4's thrust curve."""
+    from tiltsil.missions.ulog_source import motor_output_from_thrust_setpoint
+
+    u = np.linspace(0, 1, 11)
+    for f in (0.0, 0.3, 1.0):
+        assert np.allclose(motor_output_from_thrust_setpoint(f * u * u + (1 - f) * u, f), u)
     from pyulog import ULog
 
     from tiltsil.config import load_vehicle
