@@ -37,6 +37,9 @@ TELEMETRY_FIELDS = ("t", "pos", "pos_sp", "euler", "euler_ref", "att_err", "pos_
                     "att_window", "pos_window", "airborne", "step")
 #: control ticks per /actuators message
 ACTUATOR_BLOCK = 50
+#: body -> rotor transforms are re-sent when a tilt moved by more than this [rad] (0.01 deg),
+#: and at least once a second
+TILT_RESEND_RAD = math.radians(0.01)
 TELEMETRY_COLS = np.concatenate([np.arange(SLICES[f].start, SLICES[f].stop) for f in TELEMETRY_FIELDS])
 TELEMETRY_COLUMN_NAMES = [f if FIELDS[f] == 1 else f"{f}[{i}]" for f in TELEMETRY_FIELDS for i in range(FIELDS[f])]
 _TELEMETRY_FMT = '{"timestamp":{"sec":%d,"nsec":%d},"sim_time_us":%d,"row":[' + ",".join(["%.7g"] * len(TELEMETRY_COLS)) + "]}"
@@ -102,6 +105,8 @@ class FlightLog:
         self._hubs = [{"x": p[0], "y": p[1], "z": p[2]} for p in geometry.position.tolist()]
         self._cm: list = []  # motor speed commands of the ticks since the last /actuators (lists of 4)
         self._ct: list = []  # tilt commands
+        self._tilt_sent: list | None = None  # tilts of the last body -> rotor transforms sent, and when
+        self._tilt_sent_us = 0
         self._t_tick = 0  # time of the latest tick() and how many commands were collected then
         self._n_at_tick = 0
         self.write = self.rec.write  # (/envelope, /summary, ...)
@@ -162,11 +167,17 @@ class FlightLog:
         pos = {"x": p[0], "y": p[1], "z": p[2]}
         tf = [{"timestamp": ts, "parent_frame_id": "world", "child_frame_id": "body", "translation": pos, "rotation": rot}]
         axes, hubs = self._axes, self._hubs
-        for i, a in enumerate(tilt_rad.tolist()):
-            ax = axes[i]
-            s = math.sin(0.5 * a)
-            tf.append({"timestamp": ts, "parent_frame_id": "body", "child_frame_id": f"rotor{i + 1}", "translation": hubs[i],
-                       "rotation": {"x": s * ax[0], "y": s * ax[1], "z": s * ax[2], "w": math.cos(0.5 * a)}})
+        tl = tilt_rad.tolist()
+        last = self._tilt_sent
+        # body -> rotor<i> only when a tilt moved by more than TILT_RESEND_RAD since it was last
+        # sent (Foxglove holds a frame's latest transform; the exact tilts are in /rotors)
+        if last is None or max(abs(x - y) for x, y in zip(tl, last)) > TILT_RESEND_RAD or t - self._tilt_sent_us >= 1_000_000:
+            self._tilt_sent, self._tilt_sent_us = tl, t
+            for i, a in enumerate(tl):
+                ax = axes[i]
+                s = math.sin(0.5 * a)
+                tf.append({"timestamp": ts, "parent_frame_id": "body", "child_frame_id": f"rotor{i + 1}", "translation": hubs[i],
+                           "rotation": {"x": s * ax[0], "y": s * ax[1], "z": s * ax[2], "w": math.cos(0.5 * a)}})
         out.append((C["/tf"], {"transforms": tf}))
         psp = R[_C_POS_SP]
         qsp = setpoint_quat.tolist()
