@@ -23,6 +23,8 @@ def register(subparsers) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON object (summary) on stdout, nothing else")
     p.add_argument("--seed", type=int, default=None, help="override the mission's seed")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.add_argument("--allocation", choices=("prioritized", "clip"), default=None,
+                   help="override the vehicle's allocation policy (controller.allocation; docs/flying.md)")
     p.set_defaults(func=_fly)
 
     r = subparsers.add_parser(
@@ -125,6 +127,12 @@ def _fly(args) -> int:
         _check_out_dir(out)
         # the attached files, extracted beside the new log (which attaches them in turn)
         mission = _mission_from_log(args.from_log, args.seed, extract_dir=out / "from-log")
+    if getattr(args, "allocation", None):
+        import dataclasses
+
+        v = mission.vehicle
+        v = dataclasses.replace(v, controller=dataclasses.replace(v.controller, allocation=args.allocation))
+        mission = dataclasses.replace(mission, vehicle=v)
     stop = _Stop()
     old = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
     err = sys.stderr
