@@ -87,8 +87,8 @@ PHASE_PRE, PHASE_AIR, PHASE_LANDING = 0, 1, 2
 R_TICKS, R_REASON, R_GROUNDED, R_BAD, R_CRASHED, R_TOUCHDOWN = range(6)
 REASON_N, REASON_EVENT, REASON_DIVERGED = 0, 1, 2
 # ---- aux row per tick: what a recorded tick needs beyond the FlightData row
-AUX_QUAT, AUX_QSP, AUX_TILT, AUX_SPEED_CMD = 0, 4, 8, 12
-NAUX = 16
+AUX_QUAT, AUX_QSP, AUX_TILT, AUX_SPEED_CMD, AUX_TILT_CMD = 0, 4, 8, 12, 16
+NAUX = 20
 
 #: start column of each FlightData field, in fill_row's order
 ROW_OFFSETS = np.array([SLICES[f].start for f in ("t", "pos", "pos_sp", "vel", "euler", "euler_ref", "att_err", "pos_err", "thrust_ratio",
@@ -310,6 +310,7 @@ def run_ticks(n, t0, x, u, prm, dt_phys, grounded, sf_out, wind_tab, rp, cp, cs,
             a[AUX_QSP + k] = q_sp[k]
             a[AUX_TILT + k] = tilt[k]
             a[AUX_SPEED_CMD + k] = out[OUT_SPEED + k]
+            a[AUX_TILT_CMD + k] = out[OUT_TILT + k]
         # ---- actuators and physics (Simulator.command + Simulator.advance)
         bad += sanitize_into(u[U_CMD_W:U_CMD_W + 4], u[U_CMD_T:U_CMD_T + 4], out[OUT_SPEED:OUT_SPEED + 4], out[OUT_TILT:OUT_TILT + 4], wmax,
                              amax, wrap)

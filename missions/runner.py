@@ -55,15 +55,14 @@ from . import fast_loop as fl
 from .executor import MissionExecutor
 from .metrics import SAT_LEVEL, SLICES, FlightData, Summary, decide, flight_figures
 from .precheck import PreflightResult, preflight_check
-from .recorder import McapRecorder, stamp
+from .flight_log import TELEMETRY_FIELDS, FlightLog  # noqa: F401 (TELEMETRY_FIELDS: the /telemetry columns)
 
 MARGIN_RATE_HZ = 10.0
-#: columns of FlightData carried by /telemetry (what plots and replay need)
-TELEMETRY_FIELDS = ("t", "pos", "pos_sp", "euler", "euler_ref", "att_err", "pos_err", "thrust_ratio", "cmd_ratio", "tilt", "demand", "saturated", "att_window", "pos_window", "airborne", "step")
-_TELEMETRY_COLS = np.concatenate([np.arange(SLICES[f].start, SLICES[f].stop) for f in TELEMETRY_FIELDS])
 TAIL_S = 1.0  # keep flying this long after the last step
 _O_EUL = SLICES["euler"].start
 _C_AIRBORNE = SLICES["airborne"].start
+_C_POS = SLICES["pos"].start
+_C_VEL = SLICES["vel"].start
 
 
 @dataclass
@@ -156,31 +155,6 @@ def _wind_model(mission):
     return None
 
 
-class _RotorFrames:
-    """body -> rotor_i transforms: at the hub, turned by alpha_i about the tilt axis."""
-
-    def __init__(self, geom):
-        self.axes = geom.tilt_axis.tolist()  # computed once (a property that calls np.cross)
-        self.pos = [{"x": p[0], "y": p[1], "z": p[2]} for p in geom.position.tolist()]
-
-    def __call__(self, tilt, ts: dict) -> list[dict]:
-        out = []
-        for i, a in enumerate(tilt):  # (a list of 4 tilts [rad])
-            ax = self.axes[i]
-            h = 0.5 * a
-            s = math.sin(h)
-            out.append(
-                {
-                    "timestamp": ts,
-                    "parent_frame_id": "body",
-                    "child_frame_id": f"rotor{i + 1}",
-                    "translation": self.pos[i],
-                    "rotation": {"x": s * ax[0], "y": s * ax[1], "z": s * ax[2], "w": math.cos(h)},
-                }
-            )
-        return out
-
-
 def effective_settle_s(mission) -> float:
     """The verdict's settle time [s]: the mission's ``[verdict] settle_s``, or by default the
     attitude loop's own 2 % settling time (:func:`autopilot.controller.attitude_settling_time_s`)."""
@@ -223,13 +197,17 @@ class _Flight:
         self.sensors = SensorSuite(cfg, rng_sens)
         self.ctrl = FullPoseController(cfg, allocator=allocator)
         self.exe = MissionExecutor(mission.steps)
-        self.frames = _RotorFrames(geometry_from_config(cfg))
+        self.geom = geometry_from_config(cfg)
         self.fmax, self.kf = cfg.max_thrust_n, cfg.kf
         self.settle_us = s_to_us(effective_settle_s(mission))
         limit_s = mission.duration_limit_s if stop_after_s is None else min(stop_after_s, mission.duration_limit_s)
         self.limit_us = s_to_us(limit_s)
         self.data = FlightData(capacity=int(min(self.limit_us // self.ctrl_us + 2, _INITIAL_ROWS)))
-        self.rec = McapRecorder(Path(out_dir) / f"{mission.name}.mcap") if record and out_dir is not None else None
+        self.rec = None
+        if record and out_dir is not None:
+            self.rec = FlightLog(Path(out_dir) / f"{mission.name}.mcap", mission, self.geom, epoch_us=self.sensors.utc_epoch_us,
+                                 control_period_us=self.ctrl_us, record_every=self.rec_every)
+            self._cmd_m, self._cmd_t = self.rec.command_sinks()  # this tick's actuator command, every tick
         self.margins = _MarginBatch(cfg, self.data, self.rec)
         self.fast = bool(fast) and self.ctrl.compiled and self.sim.wind_position_free
         self.phase = "pre"  # pre -> air (after the first take-off completes) -> landing
@@ -298,6 +276,9 @@ class _Flight:
         info = exe.update(st)
         out = self.ctrl.update(t, st, info.setpoint)
         sim.command(out.motor_speed_rad_s, out.tilt_rad)
+        if self.rec is not None:
+            self._cmd_m(out.motor_speed_rad_s)  # (FlightLog.command_sinks: fresh arrays every tick)
+            self._cmd_t(out.tilt_rad)
         if len(exe.events) > self.n_events:
             self._on_events(exe.events[self.n_events :])
             self.n_events = len(exe.events)
@@ -323,6 +304,7 @@ class _Flight:
         aux[fl.AUX_QSP : fl.AUX_QSP + 4] = sp.quat
         aux[fl.AUX_TILT : fl.AUX_TILT + 4] = st.tilt_rad
         aux[fl.AUX_SPEED_CMD : fl.AUX_SPEED_CMD + 4] = out.motor_speed_rad_s
+        aux[fl.AUX_TILT_CMD : fl.AUX_TILT_CMD + 4] = out.tilt_rad
         self._book(t, self.data.n - 1, row, aux, smp, info.step_index, info.step_kind, progress)
         sim.advance(self.ctrl_us)
         self.k += 1
@@ -352,8 +334,12 @@ class _Flight:
             sim.loop_done(t0 + ran * self.ctrl_us, bool(res[fl.R_GROUNDED]), sfo, td if res[fl.R_TOUCHDOWN] else None, int(res[fl.R_BAD]))
         if res[fl.R_CRASHED]:
             self.crashed = True
-        step, raw = int(si[fl.SI_STEP]), data.raw
+        step, raw, rec = int(si[fl.SI_STEP]), data.raw, self.rec
         for j in range(ran):
+            if rec is not None:  # the tick's actuator command, as the per-tick path gives it
+                a = self.aux[j]
+                self._cmd_m(a[fl.AUX_SPEED_CMD : fl.AUX_SPEED_CMD + 4].copy())
+                self._cmd_t(a[fl.AUX_TILT_CMD : fl.AUX_TILT_CMD + 4].copy())
             self._book(t0 + j * self.ctrl_us, row0 + j, raw[row0 + j], self.aux[j], smp if j == 0 else None, step, kind, progress)
             self.k += 1
         if reason == fl.REASON_DIVERGED:
@@ -368,7 +354,7 @@ class _Flight:
             if ev.event == "start" and ev.kind == "land":
                 self.phase = "landing"
             if self.rec is not None:
-                self.rec.write("/mission/events", ev.time_us, ev.as_dict())
+                self.rec.event(ev)
 
     def _book(self, t: int, ri: int, row, aux, smp, step_index: int, step_kind: str, progress) -> None:
         """After tick ``t``'s row (index ``ri``) is written: margin sample, log messages,
@@ -378,9 +364,11 @@ class _Flight:
         rec = self.rec
         if rec is not None:
             if smp is not None:
-                _record_sensors(rec, t, smp)
-            if self.k % self.rec_every == 0:
-                _record_tick(rec, t, row, aux, step_index, step_kind, self.frames, self.fmax)
+                rec.sensors(t, smp)
+            if self.k % self.rec_every == 0:  # plain arrays: the row and the aux numbers
+                rec.tick(t, row[_C_POS : _C_POS + 3], aux[fl.AUX_QUAT : fl.AUX_QUAT + 4], row[_C_VEL : _C_VEL + 3],
+                         aux[fl.AUX_TILT : fl.AUX_TILT + 4], aux[fl.AUX_QSP : fl.AUX_QSP + 4], row,
+                         aux[fl.AUX_SPEED_CMD : fl.AUX_SPEED_CMD + 4], step_kind)
         if progress is not None and t >= self.next_progress:
             progress(t * 1e-6, self.limit_us * 1e-6, step_kind)
             self.next_progress = t + US_PER_S
@@ -456,7 +444,6 @@ def fly(
     wall0 = time.perf_counter()
     try:
         if rec is not None:
-            rec.write("/mission", 0, _mission_msg(mission))
             rec.write("/preflight", 0, f.pre.to_dict())
         f.run(progress, stop_event)
     except KeyboardInterrupt:
@@ -470,7 +457,7 @@ def fly(
     f.wall_s = time.perf_counter() - wall0
     result = f.result()
     if rec is not None:
-        rec.write("/summary", f.sim.time_us, result.summary.to_dict())
+        rec.write("/summary", f.sim.time_us, dict(result.summary.__dict__))  # non-finite figures -> "nan"/"inf"/"-inf"
         status = "finished" if f.diverged_at_us is None else DIVERGED
         result.mcap_path = rec.close(status, result.summary.verdict_reasons[0] if f.diverged_at_us is not None else "")
     if plots and out_dir is not None:
@@ -478,134 +465,3 @@ def fly(
 
         result.plot_paths = make_plots(f.data, Path(out_dir), mission.name, title=f"{mission.name} ({f.cfg.name})", limit=f.cfg.rotor.max_thrust_to_weight)
     return result
-
-def _mission_msg(mission) -> dict:
-    from .metrics import FIELDS
-
-    return {
-        "name": mission.name,
-        "source": mission.source,
-        "vehicle": mission.vehicle.name,
-        "vehicle_path": mission.vehicle_path,
-        "seed": mission.seed,
-        "wind": mission.wind.__dict__,
-        "rates": mission.rates.__dict__,
-        "verdict_rule": mission.verdict.__dict__,
-        "steps": [dict(s.__dict__) for s in mission.steps],
-        "telemetry_fields": {f: FIELDS[f] for f in TELEMETRY_FIELDS},
-        "max_thrust_to_weight": mission.vehicle.rotor.max_thrust_to_weight,
-    }
-
-
-def _record_sensors(rec: McapRecorder, t: int, smp) -> None:
-    ts = stamp(t)  # (written first, as McapRecorder.write would add it)
-    if smp.gyro is not None:
-        rec.write("/sensors/imu", t, {"timestamp": ts, "accel_m_s2": smp.accel.tolist(), "gyro_rad_s": smp.gyro.tolist()})
-    if smp.mag is not None:
-        rec.write("/sensors/mag", t, {"timestamp": ts, "mag_gauss": smp.mag.tolist()})
-    if smp.baro is not None:
-        b = smp.baro
-        rec.write("/sensors/baro", t, {"timestamp": ts, "abs_pressure_hpa": b.abs_pressure_hpa, "pressure_alt_m": b.pressure_alt_m, "temperature_c": b.temperature_c})
-    if smp.gps is not None:
-        g = smp.gps
-        rec.write(
-            "/sensors/gps",
-            t,
-            {
-                "timestamp": ts,
-                "lat_deg_e7": g.lat_deg_e7,
-                "lon_deg_e7": g.lon_deg_e7,
-                "alt_mm": g.alt_mm,
-                "vel_ned_cm_s": list(g.vel_ned_cm_s),
-                "eph_cm": g.eph_cm,
-                "epv_cm": g.epv_cm,
-                "fix_type": g.fix_type,
-                "satellites": g.satellites,
-            },
-        )
-
-
-_C_POS, _C_POS_SP, _C_EUL_REF, _C_THR, _C_CMD, _C_TILT, _C_TILT_CMD, _C_SPEED, _C_WRENCH, _C_ACH, _C_DF, _C_DM = (
-    SLICES[f] for f in ("pos", "pos_sp", "euler_ref", "thrust_ratio", "cmd_ratio", "tilt", "tilt_cmd", "speed", "wrench", "achieved", "d_force", "d_moment")
-)
-_C_DEMAND = SLICES["demand"].start
-#: the /telemetry row as one %-template ("%.7g" per column; NaN -> null below)
-_TELEMETRY_FMT = '{"timestamp":{"sec":%d,"nsec":%d},"row":[' + ",".join(["%.7g"] * len(_TELEMETRY_COLS)) + "]}"
-
-
-def _record_tick(rec, t, row, aux, step_index: int, step_kind: str, frames, fmax) -> None:
-    """The 50 Hz messages (``record_hz``) of tick ``t`` from plain arrays: ``row`` (the tick's
-    FlightData row) and ``aux`` (:data:`missions.fast_loop.NAUX` numbers: attitude, setpoint
-    attitude, tilts [rad], commanded rotor speeds). /tf, /pose, /setpoint/pose, /setpoint,
-    /rotors, /wrench, /telemetry; the row holds its numbers exactly (the same float64 values,
-    degrees by the same x * 180/pi)."""
-    ts = stamp(t)
-    R = row.tolist()
-    A = aux.tolist()
-    q = A[fl.AUX_QUAT : fl.AUX_QUAT + 4]
-    p = R[_C_POS]
-    pose = {"position": {"x": p[0], "y": p[1], "z": p[2]}, "orientation": {"x": q[1], "y": q[2], "z": q[3], "w": q[0]}}
-    tf = [
-        {
-            "timestamp": ts,
-            "parent_frame_id": "world",
-            "child_frame_id": "body",
-            "translation": {"x": p[0], "y": p[1], "z": p[2]},
-            "rotation": {"x": q[1], "y": q[2], "z": q[3], "w": q[0]},
-        }
-    ] + frames(A[fl.AUX_TILT : fl.AUX_TILT + 4], ts)
-    rec.write("/tf", t, {"timestamp": ts, "transforms": tf})
-    rec.write("/pose", t, {"timestamp": ts, "frame_id": "world", "pose": pose})
-    psp = R[_C_POS_SP]
-    qsp = A[fl.AUX_QSP : fl.AUX_QSP + 4]
-    rec.write(
-        "/setpoint/pose",
-        t,
-        {
-            "timestamp": ts,
-            "frame_id": "world",
-            "pose": {"position": {"x": psp[0], "y": psp[1], "z": psp[2]}, "orientation": {"x": qsp[1], "y": qsp[2], "z": qsp[3], "w": qsp[0]}},
-        },
-    )
-    rec.write(
-        "/setpoint",
-        t,
-        {
-            "timestamp": ts,
-            "position_ned_m": psp,
-            "quat_wxyz": qsp,
-            "euler_ref_deg": [math.degrees(x) for x in R[_C_EUL_REF]],
-            "step_index": step_index,
-            "step_kind": step_kind,
-        },
-    )
-    thr = R[_C_THR]
-    cmd = R[_C_CMD]
-    rec.write(
-        "/rotors",
-        t,
-        {
-            "timestamp": ts,
-            "thrust_n": [x * fmax for x in thr],
-            "thrust_ratio": thr,
-            "thrust_cmd_ratio": cmd,
-            "speed_rad_s": R[_C_SPEED],
-            "speed_cmd_rad_s": A[fl.AUX_SPEED_CMD : fl.AUX_SPEED_CMD + 4],
-            "tilt_deg": R[_C_TILT],
-            "tilt_cmd_deg": R[_C_TILT_CMD],
-            "saturated": [1.0 if c >= SAT_LEVEL else 0.0 for c in cmd],
-            "demand_ratio": R[_C_DEMAND],
-        },
-    )
-    rec.write(
-        "/wrench",
-        t,
-        {
-            "timestamp": ts,
-            "requested_frd": R[_C_WRENCH],
-            "achieved_frd": R[_C_ACH],
-            "force_disturbance_ned": R[_C_DF],
-            "moment_disturbance_frd": R[_C_DM],
-        },
-    )
-    rec.write_raw("/telemetry", t, (_TELEMETRY_FMT % (ts["sec"], ts["nsec"], *row[_TELEMETRY_COLS].tolist())).replace("nan", "null"))
