@@ -155,8 +155,13 @@ def run_cases(cases, out: Path, *, client, retry_failed: bool = False, on_row: C
     todo = [c for c in cases if c.key not in keep]
     stats = RunStats(total=len(cases), skipped=len(cases) - len(todo))
     client.wait_for_workers(1, timeout=600)
-    client.register_plugin(_plugin(), name=WarmUp.name)
-    client.run(_warmed)  # returns once every worker has finished its warm-up (not campaign time)
+    try:
+        client.register_plugin(_plugin(), name=WarmUp.name)
+        client.run(_warmed)  # returns once every worker has finished its warm-up (not campaign time)
+    except Exception as e:  # a worker that cannot import or fly tiltsil: nothing can run there
+        from tiltsil.errors import TiltsilError
+
+        raise TiltsilError(f"worker warm-up failed ({type(e).__name__}: {e}); is tiltsil installed on every worker?") from None
     stats.workers = len(client.scheduler_info().get("workers", {}))
     t0 = time.perf_counter()
     seq = len(list((out / PARTS).glob("part-*.parquet"))) if (out / PARTS).is_dir() else 0
