@@ -38,6 +38,7 @@ import numpy as np
 
 from tiltsil.clock import s_to_us, us_to_s
 from tiltsil.frames import euler_to_quat, quat_normalize, quat_to_euler
+from tiltsil.setpoint import PoseSetpoint
 
 # PX4 custom main modes / AUTO sub modes
 MAIN_MANUAL, MAIN_ALTCTL, MAIN_POSCTL, MAIN_AUTO, MAIN_ACRO, MAIN_OFFBOARD, MAIN_STABILIZED = 1, 2, 3, 4, 5, 6, 7
@@ -63,13 +64,8 @@ def mode_name(main: int, sub: int) -> str:
             MAIN_ACRO: "ACRO", MAIN_STABILIZED: "STABILIZED"}.get(main, f"MODE.{main}")
 
 
-@dataclass
-class Setpoint:
-    """What the commander asks of the controller (mirrors ``PoseSetpoint``)."""
-
-    position_ned: np.ndarray
-    quat: np.ndarray
-    velocity_ned: np.ndarray | None = None
+#: what the commander asks of the controller: the one full-pose setpoint type
+Setpoint = PoseSetpoint
 
 
 def level_quat(yaw: float) -> np.ndarray:

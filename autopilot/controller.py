@@ -110,20 +110,9 @@ from tiltsil.allocator.minmax import OUT_ACHIEVED as _OA_ACH
 from tiltsil.allocator.minmax import allocate_into
 from tiltsil.config import VehicleConfig
 from tiltsil.frames import quat_angle, quat_error_vector, quat_to_dcm
+from tiltsil.setpoint import PoseSetpoint  # noqa: F401  (defined in the core; re-exported here)
 
 __all__ = ["PoseSetpoint", "ControlOutput", "FullPoseController", "ControllerLimits"]
-
-
-@dataclass(frozen=True)
-class PoseSetpoint:
-    """Full-pose setpoint: position [m, NED] and attitude quaternion ``[w, x, y, z]`` (body FRD ->
-    NED), independent of each other. Optional feed-forwards: ``velocity_ned`` [m/s] and
-    ``omega_frd`` [rad/s]."""
-
-    position_ned: np.ndarray
-    quat: np.ndarray
-    velocity_ned: np.ndarray | None = None
-    omega_frd: np.ndarray | None = None
 
 
 @dataclass

@@ -37,7 +37,7 @@ from typing import Protocol, Sequence
 
 import numpy as np
 
-from tiltsil.autopilot.controller import PoseSetpoint
+from tiltsil.setpoint import PoseSetpoint
 from tiltsil.clock import s_to_us
 from tiltsil.frames import euler_to_quat
 

@@ -279,7 +279,7 @@ async def fly_mission(link: MavsdkLink, steps, sim_timeout_s: float = 600.0, wal
     telemetry sample (sim time), each setpoint sent with :meth:`MavsdkLink.send_pose`; when the
     mission is done, wait for the vehicle to disarm (the autopilot auto-disarms after landing) or
     disarm it when it is on the ground."""
-    from tiltsil.autopilot.controller import PoseSetpoint
+    from tiltsil.setpoint import PoseSetpoint
 
     from .executor import MissionExecutor
 
