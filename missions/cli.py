@@ -1,4 +1,4 @@
-"""``tiltsil fly`` and ``tiltsil replay``."""
+"""``tiltsil fly``, ``tiltsil replay`` and ``tiltsil mission run``."""
 
 from __future__ import annotations
 
@@ -29,6 +29,8 @@ def register(subparsers) -> None:
     r.add_argument("--out", default=None, help="where to write the plots (default: next to the log)")
     r.add_argument("--no-plots", action="store_true")
     r.set_defaults(func=_replay)
+
+    register_mission(subparsers)
 
 
 class _Stop:
@@ -159,3 +161,94 @@ def _replay(args) -> int:
     for p in res["plots"]:
         c.print(f"plot: {p}")
     return 0
+
+
+# ---------------------------------------------------------------------------- tiltsil mission
+MISSION_EPILOG = """\
+connections (one of):
+  --connect URL    an autopilot that runs: udpin://0.0.0.0:14540 (PX4 SITL / tiltsil autopilot
+                   instance 0), serial:///dev/ttyACM0:921600 (a Pixhawk), tcpout://HOST:PORT
+  --px4 PATH       start PX4 SITL + tiltsil bridge (tiltsil sitl) for the mission; PATH may also
+                   come from TILTSIL_PX4
+  (neither)        start tiltsil bridge + tiltsil autopilot on free loopback ports
+
+capabilities: full pose iff the autopilot has the INT32 parameter TS_FULL_POSE = 1 (tiltsil
+autopilot); against stock PX4 a mission with attitude steps is refused before arming.
+exit status: 0 flown (see the verdict), 1 link lost, 2 refused / bad input, 130 Ctrl-C.
+"""
+
+
+def register_mission(subparsers) -> None:
+    import argparse
+
+    m = subparsers.add_parser("mission", help="fly mission files over MAVLink (PX4 SITL, a Pixhawk, tiltsil autopilot)",
+                              description="Missions over MAVLink with MAVSDK.")
+    msub = m.add_subparsers(dest="mission_command", metavar="SUBCOMMAND")
+    msub.required = True
+    r = msub.add_parser("run", help="fly MISSION.toml over MAVLink (the same files as 'tiltsil fly')",
+                        description="Fly MISSION.toml through MAVSDK: pre-flight envelope check, capability check, "
+                        "health, arm, offboard full-pose setpoints (or an uploaded mission), live display, MCAP, summary.",
+                        epilog=MISSION_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    r.add_argument("mission", help="mission TOML file or a shipped mission name (e.g. pil_beta61)")
+    g = r.add_mutually_exclusive_group()
+    g.add_argument("--connect", metavar="URL", help="MAVSDK URL of a running autopilot")
+    g.add_argument("--px4", metavar="PATH", nargs="?", const="", default=None,
+                   help="PX4 SITL build to start (default: $TILTSIL_PX4)")
+    r.add_argument("-i", "--instance", type=int, default=0, help="PX4 instance with --px4 (ports 4560+i, 14540+i)")
+    r.add_argument("--speed-factor", type=float, default=1.0, metavar="K",
+                   help="simulation speed x real time for the helpers it starts (PX4_SIM_SPEED_FACTOR)")
+    r.add_argument("--via", choices=("offboard", "mission"), default="offboard",
+                   help="offboard setpoints (default), or upload the waypoints and fly AUTO.MISSION")
+    r.add_argument("--allow-infeasible", action="store_true", help="fly even if the pre-flight envelope check fails")
+    r.add_argument("--full-pose", choices=("auto", "yes", "no"), default="auto",
+                   help="full-pose capability: discovered (auto, TS_FULL_POSE) or stated")
+    r.add_argument("--connect-timeout", type=float, default=30.0, metavar="S", help="wait this long for an autopilot [s]")
+    r.add_argument("--link-timeout", type=float, default=10.0, metavar="S",
+                   help="no telemetry for this long (wall) = link lost [s]")
+    r.add_argument("--out", default=None, help="output directory (default: tiltsil-runs/<mission name>)")
+    r.add_argument("--seed", type=int, default=None, help="override the mission's seed")
+    r.add_argument("--json", action="store_true", help="print one JSON object (summary) on stdout")
+    r.set_defaults(func=_mission_run)
+
+
+def _mission_run(args) -> int:
+    from .live_display import LiveDisplay
+    from .mavlink_runner import run
+    from .schema import load_mission
+
+    mission = load_mission(args.mission, seed=args.seed)
+    px4 = args.px4
+    if px4 == "":
+        import os
+
+        px4 = os.environ.get("TILTSIL_PX4") or None
+        if px4 is None:
+            from tiltsil.errors import TiltsilError
+
+            raise TiltsilError("--px4 without PATH and no TILTSIL_PX4 set: name a PX4 SITL build (bin/px4 and etc/)")
+    out = Path(args.out) if args.out else Path("tiltsil-runs") / mission.name
+    with LiveDisplay(f"{mission.name} ({mission.vehicle.name})", quiet=False, live=None if not args.json else False) as disp:
+        res = run(mission, connect=args.connect, px4=px4, instance=args.instance, speed_factor=args.speed_factor, via=args.via,
+                  allow_infeasible=args.allow_infeasible, full_pose=args.full_pose, out_dir=out,
+                  connect_timeout_s=args.connect_timeout, link_timeout_s=args.link_timeout, display=disp)
+    s = res.summary
+    if args.json:
+        print(json.dumps(s))
+        return res.exit_code
+    from rich.console import Console
+    from rich.table import Table
+
+    c = Console()
+    t = Table(title=f"{s['mission']} over MAVLink ({s['backend']}: {s['autopilot_version']}, via {s['via']})")
+    t.add_column("figure")
+    t.add_column("value", justify="right")
+    for k in ("status", "verdict", "max_attitude_error_deg", "max_position_error_m", "max_thrust_ratio", "saturated_s",
+              "saturation_events", "envelope_margin_min", "preflight_feasible", "preflight_margin_min", "flight_time_s",
+              "realtime_factor", "steps_completed", "full_pose"):
+        t.add_row(k, _fmt(s.get(k)))
+    c.print(t)
+    for r in s.get("verdict_reasons") or []:
+        c.print(f"  not tracked: {r}")
+    if s.get("mcap"):
+        c.print(f"log: {s['mcap']}")
+    return res.exit_code

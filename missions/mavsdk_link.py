@@ -78,6 +78,11 @@ class MavsdkLink:
         self._last_att_sent: tuple | None = None
         self._last_att_time = -(10**12)
         self._last_pos_sent: tuple | None = None
+        #: the newest actuator-output message: ("ACTUATOR_OUTPUT_STATUS" | "SERVO_OUTPUT_RAW", fields)
+        self.actuators: tuple[str, dict] | None = None
+        #: STATUSTEXTs received (type name, text), oldest first
+        self.status_texts: list[tuple[str, str]] = []
+        self.samples_seen = 0
 
     # ------------------------------------------------------------------ connection
     async def connect(self, timeout_s: float = 30.0) -> None:
@@ -104,6 +109,9 @@ class MavsdkLink:
             asyncio.create_task(self._watch_armed()),
             asyncio.create_task(self._watch_mode()),
             asyncio.create_task(self._watch_local_position()),
+            asyncio.create_task(self._watch_direct("SERVO_OUTPUT_RAW")),
+            asyncio.create_task(self._watch_direct("ACTUATOR_OUTPUT_STATUS")),
+            asyncio.create_task(self._watch_status_text()),
         ]
 
     def _attitude_fields(self, q, time_us: int) -> dict:
@@ -172,9 +180,63 @@ class MavsdkLink:
                 flight_mode=self._flight_mode,
             )
             self._latest = tel
+            self.samples_seen += 1
             if self._queue.full():
                 self._queue.get_nowait()
             self._queue.put_nowait(tel)
+
+    async def _watch_direct(self, name: str):
+        async for msg in self.direct.subscribe_message(name):
+            if msg.system_id == self.sysid:
+                self.actuators = (name, json.loads(msg.fields_json))
+
+    async def _watch_status_text(self):
+        async for st in self.telemetry.subscribe_status_text():
+            self.status_texts.append((getattr(st.type, "name", str(st.type)), str(st.text)))
+
+    # ------------------------------------------------------------------ capabilities
+    async def param_int(self, name: str) -> int | None:
+        """An INT32 parameter of the autopilot (None when it has no such parameter)."""
+        from mavsdk.asyncio.plugins.param import ParamAsync
+
+        try:
+            return int(await ParamAsync(self.system).get_param_int(name))
+        except Exception:  # ParamError (timeout / does not exist / wrong type)
+            return None
+
+    async def version_string(self, samples: int = 200) -> str:
+        """The autopilot's version as AUTOPILOT_VERSION gives it (``PX4 v1.15.0-dev (9ececfdd)``);
+        waits up to ``samples`` telemetry samples for MAVSDK to have received it."""
+        from mavsdk.asyncio.plugins.info import InfoAsync
+
+        info = InfoAsync(self.system)
+        ap = await self.system.autopilot_type()
+        name = getattr(ap, "name", str(ap))
+        name = {"PX4": "PX4", "ARDUPILOT": "ArduPilot"}.get(name, name)
+        for _ in range(samples):
+            try:
+                v = await info.get_version()
+            except Exception:
+                await self.next_sample(10.0)
+                continue
+            kind = getattr(v.flight_sw_version_type, "name", "").lower()
+            suffix = "" if kind in ("release", "unknown", "") else f"-{kind}"
+            git = (v.flight_sw_git_hash or "").strip().strip("0")  # (all zeros: none given)
+            git = (v.flight_sw_git_hash or "").strip() if git else ""
+            return f"{name} v{v.flight_sw_major}.{v.flight_sw_minor}.{v.flight_sw_patch}{suffix}" + (f" ({git[:8]})" if git else "")
+        return f"{name} (no AUTOPILOT_VERSION)"
+
+    async def set_message_interval(self, msg_id: int, rate_hz: float) -> None:
+        """MAV_CMD_SET_MESSAGE_INTERVAL (511) for ``msg_id`` at ``rate_hz`` (fire and forget: the
+        telemetry that arrives is what counts)."""
+        from mavsdk.asyncio.plugins.mavlink_direct import MavlinkMessage
+
+        fields = {"target_system": self.sysid, "target_component": 1, "command": 511, "confirmation": 0,
+                  "param1": float(msg_id), "param2": float(1e6 / rate_hz), "param3": 0.0, "param4": 0.0,
+                  "param5": 0.0, "param6": 0.0, "param7": 0.0}
+        msg = MavlinkMessage(message_name="COMMAND_LONG", system_id=0, component_id=0, target_system_id=self.sysid,
+                             target_component_id=1, fields_json=json.dumps(fields))
+        await _call_now(self.direct, "send_message", msg)
 
     @property
     def on_ground(self) -> bool:
@@ -246,16 +308,19 @@ class MavsdkLink:
         await _call_now(self.offboard, "set_position_ned", PositionNedYaw(*p))
         self._last_pos_sent = p
 
-    async def send_pose(self, setpoint, time_us: int = 0) -> None:
+    async def send_pose(self, setpoint, time_us: int = 0, attitude: bool = True) -> None:
         """One full-pose setpoint (``PoseSetpoint``): position via the offboard plugin, attitude via
         SET_ATTITUDE_TARGET (MavlinkDirect). The attitude goes first so that it is in place when a
-        new position arrives."""
+        new position arrives. ``attitude=False``: position (and the reference's yaw) only -- for an
+        autopilot without full pose, where a SET_ATTITUDE_TARGET would switch stock PX4's offboard
+        mode to attitude control."""
         q = np.asarray(setpoint.quat, dtype=float)
-        await self.send_attitude(q, time_us)
+        if attitude:
+            await self.send_attitude(q, time_us)
         await self.send_position(setpoint.position_ned, float(quat_to_euler(q)[2]))
 
-    async def start_offboard(self, setpoint, time_us: int = 0) -> None:
-        await self.send_pose(setpoint, time_us)
+    async def start_offboard(self, setpoint, time_us: int = 0, attitude: bool = True) -> None:
+        await self.send_pose(setpoint, time_us, attitude)
         # blocking until the DO_SET_MODE ACK (milliseconds on a live link); not through the thread
         # pool, where a stall would let the single setpoint go stale before the mode switch
         await _call_now(self.offboard, "start")
