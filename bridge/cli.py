@@ -58,6 +58,10 @@ def register(subparsers) -> None:
     p.add_argument("--quiet", action="store_true", help="only faults and errors on stderr")
     p.set_defaults(func=run)
 
+    from .sitl_cli import register as register_sitl
+
+    register_sitl(subparsers)
+
 
 def parse_link(link: str | None, instance: int) -> tuple[str, dict]:
     if instance < 0:

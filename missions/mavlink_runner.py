@@ -266,6 +266,15 @@ class ActuatorMap:
             elif SERVO_FUNCTION <= fn < SERVO_FUNCTION + 4:
                 self.outputs.append((n, "servo", fn - SERVO_FUNCTION))
 
+    def pick(self, msgs: dict, tiltsil_layout: bool):
+        """(name, fields) of the message to read: SERVO_OUTPUT_RAW when the autopilot streams it,
+        else ACTUATOR_OUTPUT_STATUS only in tiltsil autopilot's layout (PX4's carries PWM values)."""
+        if "SERVO_OUTPUT_RAW" in msgs:
+            return "SERVO_OUTPUT_RAW", msgs["SERVO_OUTPUT_RAW"]
+        if tiltsil_layout and "ACTUATOR_OUTPUT_STATUS" in msgs:
+            return "ACTUATOR_OUTPUT_STATUS", msgs["ACTUATOR_OUTPUT_STATUS"]
+        return None
+
     def decode(self, name: str, f: dict):
         """(thrust_ratio (4,), tilt_rad (4,), speed (4,)) or None."""
         thr = np.full(4, np.nan)
@@ -524,6 +533,8 @@ async def _fly(link, mission, pre, caps, via, out, display, stop_event, link_tim
     t0 = tel.time_us
     info = exe.update(tel)
     full = caps.full_pose
+    tiltsil_layout = backend == "tiltsil-autopilot"
+    px4_land = not full  # stock PX4 lands in its own Land mode (its land detector; see the land step below)
     if via == "offboard":
         await link.start_offboard(info.setpoint, tel.time_us, attitude=full)
     else:
@@ -555,7 +566,7 @@ async def _fly(link, mission, pre, caps, via, out, display, stop_event, link_tim
                 break
             t = tel.time_us
             info = exe.update(tel)
-            if via == "offboard":
+            if via == "offboard" and phase != "landing" or (via == "offboard" and not px4_land):
                 await link.send_pose(info.setpoint, t, attitude=full)
             if len(exe.events) > n_events:
                 for ev in exe.events[n_events:]:
@@ -563,6 +574,11 @@ async def _fly(link, mission, pre, caps, via, out, display, stop_event, link_tim
                         phase = "air"
                     if ev.event == "start" and ev.kind == "land":
                         phase = "landing"
+                        if px4_land and via == "offboard":
+                            # stock PX4 in offboard does not declare a landing while the setpoint
+                            # descends into the ground (observed: 30 s on the ground, never
+                            # landed); its Land mode does, and auto-disarms
+                            await link.action.land()
                     rec.event(ev)
                     display.event(ev.time_us, f"steps[{ev.step_index}] {ev.kind}: {ev.event} {ev.detail}".rstrip())
                 n_events = len(exe.events)
@@ -573,7 +589,8 @@ async def _fly(link, mission, pre, caps, via, out, display, stop_event, link_tim
             since = info.attitude_constant_since_us
             att_w = full and airborne and since is not None and t >= since + settle_us
             pos_w = airborne and info.waypoint_reached_since_us is not None
-            act = amap.decode(*link.actuators) if link.actuators is not None else None
+            picked = amap.pick(link.actuator_msgs, tiltsil_layout)
+            act = amap.decode(*picked) if picked is not None else None
             r = rec.row(tel, info, act, airborne, att_w, pos_w)
             sat = bool(r[SLICES["saturated"]][0] > 0.5)
             if sat and not was_sat:
@@ -584,7 +601,7 @@ async def _fly(link, mission, pre, caps, via, out, display, stop_event, link_tim
                            att_err_deg=float(r[SLICES["att_err"]][0]), pos_err_m=float(r[SLICES["pos_err"]][0]),
                            thrust_ratio=None if act is None else act[0].tolist(),
                            tilt_deg=None if act is None else np.degrees(act[1]).tolist(),
-                           actuator_source=link.actuators[0] if link.actuators else "no actuator telemetry yet",
+                           actuator_source=picked[0] if picked else "no actuator telemetry yet",
                            margin=rec.last_margin())
             if done_at is None and exe.done:
                 done_at = t

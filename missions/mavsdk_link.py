@@ -78,8 +78,9 @@ class MavsdkLink:
         self._last_att_sent: tuple | None = None
         self._last_att_time = -(10**12)
         self._last_pos_sent: tuple | None = None
-        #: the newest actuator-output message: ("ACTUATOR_OUTPUT_STATUS" | "SERVO_OUTPUT_RAW", fields)
-        self.actuators: tuple[str, dict] | None = None
+        #: the newest fields of each actuator-output message, by name ("SERVO_OUTPUT_RAW",
+        #: "ACTUATOR_OUTPUT_STATUS")
+        self.actuator_msgs: dict[str, dict] = {}
         #: STATUSTEXTs received (type name, text), oldest first
         self.status_texts: list[tuple[str, str]] = []
         self.samples_seen = 0
@@ -188,7 +189,7 @@ class MavsdkLink:
     async def _watch_direct(self, name: str):
         async for msg in self.direct.subscribe_message(name):
             if msg.system_id == self.sysid:
-                self.actuators = (name, json.loads(msg.fields_json))
+                self.actuator_msgs[name] = json.loads(msg.fields_json)
 
     async def _watch_status_text(self):
         async for st in self.telemetry.subscribe_status_text():

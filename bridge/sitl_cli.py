@@ -1,0 +1,88 @@
+"""``tiltsil sitl``: real PX4 SITL and ``tiltsil bridge`` in one command (:mod:`bridge.px4_sitl`)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import threading
+
+from tiltsil.errors import TiltsilError
+
+EPILOG = """\
+PATH is a PX4 SITL build: build/px4_sitl_default of a PX4-Autopilot checkout, or a folder laid out
+like it (bin/px4, etc/init.d-posix/). It is only read: PX4 runs from a private copy with the
+vehicle's airframe installed, in a fresh working directory (fresh parameters).
+
+endpoints of instance N (all 127.0.0.1):
+  simulator   tcp 4560+N   (the bridge listens, PX4 connects)
+  MAVSDK      udpin://0.0.0.0:14540+N   (PX4's API/offboard link sends there)
+  QGC         udp 14550    (PX4's GCS link, every instance)
+
+Ctrl-C / SIGTERM stops PX4 (SIGTERM to its process group) and the bridge; PX4's console
+(px4-console.log), the bridge's log and PX4's ULogs (ulog/) stay in --out.
+"""
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "sitl", help="real PX4 SITL behind tiltsil bridge, in one command",
+        description="Start tiltsil bridge and PX4 SITL instance N with the vehicle's airframe; run until Ctrl-C.",
+        epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--px4", metavar="PATH", default=None, help="PX4 SITL build (default: $TILTSIL_PX4)")
+    p.add_argument("--config", required=True, metavar="VEHICLE.toml", help="vehicle config (or a shipped name)")
+    p.add_argument("-i", "--instance", type=int, default=0, metavar="N", help="PX4 instance: ports 4560+N, 14540+N")
+    p.add_argument("--speed-factor", type=float, default=1.0, metavar="K", help="K x real time (PX4_SIM_SPEED_FACTOR and the bridge)")
+    p.add_argument("--out", default=None, metavar="DIR", help="where the console and ULogs go (default: tiltsil-runs/sitl-N)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the bridge's sensor noise")
+    p.add_argument("--json", action="store_true", help="print one JSON object (endpoints, logs, exit) on stdout at exit")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from tiltsil.config import load_vehicle
+
+    from .px4_sitl import Px4Sitl, resolve_build
+
+    build = resolve_build(args.px4)
+    cfg = load_vehicle(args.config)
+    err = sys.stderr
+    sitl = Px4Sitl(build, cfg, instance=args.instance, speed_factor=args.speed_factor, out_dir=args.out, seed=args.seed,
+                   log=lambda s: print(f"tiltsil sitl: {s}", file=err, flush=True))
+    done = threading.Event()
+    got: list[int] = []
+
+    def on_signal(signum, _frame):
+        got.append(signum)
+        done.set()
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        sitl.start()
+        ep = sitl.endpoints
+        print(f"tiltsil sitl: PX4 instance {ep.instance} (sysid {ep.sysid}), airframe {sitl.airframe.name}\n"
+              f"  simulator  tcp://127.0.0.1:{ep.sim_port}\n"
+              f"  MAVSDK     {ep.mavsdk_url}\n"
+              f"  QGC        udp://127.0.0.1:14550\n"
+              f"  logs       {sitl.out_dir}\n"
+              "  Ctrl-C stops both", file=err, flush=True)
+        threading.Thread(target=lambda: (sitl.px4.wait(), done.set()), daemon=True).start()
+        done.wait()
+        ended = "signal " + signal.Signals(got[0]).name if got else "PX4 exited"
+    finally:
+        st = sitl.stop()
+        for s, h in old.items():
+            signal.signal(s, h)
+    print(f"tiltsil sitl: stopped ({ended}); PX4 exit {st.px4_exit}, {len(st.ulogs)} ULog(s), console {st.console}",
+          file=err, flush=True)
+    if args.json:
+        d = st.to_dict()
+        d["ended"] = ended
+        print(json.dumps(d), flush=True)
+    if not got:
+        raise TiltsilError(f"PX4 exited by itself (code {st.px4_exit}); see {st.console}")
+    return 130 if got[0] == signal.SIGINT else 0
+
+
+__all__ = ["register", "run"]
