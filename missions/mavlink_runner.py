@@ -115,6 +115,7 @@ class Capabilities:
     full_pose: bool
     source: str  # how it was found out
     autopilot_version: str
+    tiltsil: bool = False  # the autopilot is tiltsil autopilot (it has tiltsil's TS_* parameters)
 
     def refusal(self, mission, via: str = "offboard") -> str | None:
         att = attitude_steps(mission)
@@ -137,7 +138,7 @@ async def discover(link, full_pose: str = "auto") -> Capabilities:
         return Capabilities(full_pose == "yes", f"--full-pose {full_pose}", version)
     v = await link.param_int(FULL_POSE_PARAM)
     if v is not None:
-        return Capabilities(v == 1, f"{FULL_POSE_PARAM} = {v}", version)
+        return Capabilities(v == 1, f"{FULL_POSE_PARAM} = {v}", version, tiltsil=True)
     from mavsdk.asyncio.plugins.param import ParamAsync
 
     try:  # a tiltsil autopilot from before TS_FULL_POSE: its REAL32 Table II gains are there
@@ -146,7 +147,7 @@ async def discover(link, full_pose: str = "auto") -> Capabilities:
     except Exception:
         legacy = False
     if legacy:
-        return Capabilities(True, f"no {FULL_POSE_PARAM}, but tiltsil's {LEGACY_TILTSIL_PARAM}", version)
+        return Capabilities(True, f"no {FULL_POSE_PARAM}, but tiltsil's {LEGACY_TILTSIL_PARAM}", version, tiltsil=True)
     return Capabilities(False, f"no {FULL_POSE_PARAM} parameter", version)
 
 
@@ -477,7 +478,8 @@ async def arun(mission, *, connect: str | None = None, px4: str | None = None, i
                                "the port it sends to? PX4 SITL instance N: udpin://0.0.0.0:14540+N)") from None
         caps = await discover(link, full_pose)
         if backend is None:
-            backend = "tiltsil-autopilot" if FULL_POSE_PARAM in caps.source or "tiltsil" in caps.source else "px4-sitl"
+            # over UDP/TCP: tiltsil autopilot if it has tiltsil's parameters, else PX4 (SITL)
+            backend = "tiltsil-autopilot" if caps.tiltsil else "px4-sitl"
         display.event(link.latest.time_us if link.latest else 0, f"connected: {caps.autopilot_version} ({backend}); full pose: "
                       f"{'yes' if caps.full_pose else 'no'} ({caps.source})")
         why = caps.refusal(mission, via)

@@ -1,0 +1,209 @@
+"""Against real PX4 SITL (``../shared/px4-sitl``, ``$TILTSIL_PX4``): ``tiltsil sitl`` and
+``tiltsil mission run`` with the real MAVSDK.
+
+* two ``tiltsil sitl`` instances at once (4560/4561, 14540/14541): both fly a waypoint mission
+  (take-off, two waypoints, land) and track; Ctrl-C stops both and keeps console and ULogs;
+* a mission with attitude steps is refused before arming with the stock-PX4 reason;
+* the same waypoints uploaded with MAVSDK's Mission plugin, flown in AUTO.MISSION;
+* PX4 killed mid-flight: link lost reported, MCAP finished, exit 1.
+
+PX4 uses fixed ports (4560+i, 14540+i, 14550): run these in a private network namespace,
+``unshare -rn bash -c 'ip link set lo up; pytest tests/test_px4_sitl.py'``. Waits are on
+printed lines / telemetry with timeouts; PX4 runs at ``PX4_SIM_SPEED_FACTOR`` = SPEED.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import pytest
+
+from tiltsil.bridge.px4_sitl import Px4Sitl, find_build
+from tiltsil.config import load_vehicle
+from tiltsil.missions.mavlink_runner import MissionRefused, arun
+from tiltsil.missions.schema import load_mission
+
+ROOT = Path(__file__).resolve().parents[1]
+BUILD = find_build(os.environ.get("TILTSIL_PX4"), search=(ROOT.parent / "shared" / "px4-sitl",))
+pytestmark = pytest.mark.skipif(BUILD is None, reason="no PX4 SITL build: set TILTSIL_PX4 or provide ../shared/px4-sitl")
+SPEED = 4.0
+
+WAYPOINTS = """
+name = "px4_waypoints"
+vehicle = "paper_pil"
+seed = 1
+duration_limit_s = 80
+
+[[steps]]
+kind = "takeoff"
+altitude_m = 3.0
+
+[[steps]]
+kind = "goto"
+position_ned_m = [3.0, 0.0, -3.0]
+timeout_s = 30
+
+[[steps]]
+kind = "goto"
+position_ned_m = [3.0, 3.0, -3.0]
+timeout_s = 30
+
+[[steps]]
+kind = "land"
+descent_speed_m_s = 1.0
+timeout_s = 30
+"""
+
+ATTITUDE = WAYPOINTS.replace('name = "px4_waypoints"', 'name = "px4_attitude"') + """
+[[steps]]
+kind = "attitude_step"
+roll_deg = 20.0
+"""
+
+
+def _ports_free(instances) -> bool:
+    for i in instances:
+        for kind, port in ((socket.SOCK_STREAM, 4560 + i), (socket.SOCK_DGRAM, 14540 + i), (socket.SOCK_DGRAM, 14580 + i),
+                           (socket.SOCK_DGRAM, 18570 + i)):
+            s = socket.socket(socket.AF_INET, kind)
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                return False
+            finally:
+                s.close()
+    return True
+
+
+@pytest.fixture
+def ports01():
+    if not _ports_free((0, 1)):
+        pytest.skip("PX4's fixed ports (4560/4561, 14540/14541) are taken: run in a private network namespace (unshare -rn)")
+
+
+def _mission(tmp_path, text, name="m.toml"):
+    p = tmp_path / name
+    p.write_text(text)
+    return load_mission(p)
+
+
+class _Lines(threading.Thread):
+    def __init__(self, stream):
+        super().__init__(daemon=True)
+        self.stream, self.lines, self.cond = stream, [], threading.Condition()
+        self.start()
+
+    def run(self):
+        for line in iter(self.stream.readline, ""):
+            with self.cond:
+                self.lines.append(line)
+                self.cond.notify_all()
+        with self.cond:
+            self.lines.append(None)
+            self.cond.notify_all()
+
+    def wait_for(self, needle, timeout=90.0):
+        import time
+
+        end = time.monotonic() + timeout
+        with self.cond:
+            while True:
+                if any(ln is not None and needle in ln for ln in self.lines):
+                    return True
+                if None in self.lines or time.monotonic() > end:
+                    return False
+                self.cond.wait(max(0.0, end - time.monotonic()))
+
+
+def _mcap_status(path) -> dict:
+    from mcap.reader import make_reader
+
+    st = None
+    with open(path, "rb") as f:
+        for _, _, msg in make_reader(f).iter_messages(topics=["/mission/status"]):
+            st = json.loads(msg.data)
+    return st
+
+
+async def test_two_sitl_instances_fly_side_by_side(tmp_path, ports01):
+    procs, logs = [], []
+    for i in (0, 1):
+        p = subprocess.Popen([sys.executable, "-m", "tiltsil", "sitl", "--px4", str(BUILD.root), "--config", "paper_pil",
+                              "-i", str(i), "--speed-factor", f"{SPEED:g}", "--out", str(tmp_path / f"sitl{i}"), "--json"],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+        procs.append(p)
+        logs.append(_Lines(p.stderr))
+    try:
+        for i, lg in enumerate(logs):
+            assert lg.wait_for(f"MAVSDK     udpin://0.0.0.0:{14540 + i}"), "".join(x for x in lg.lines if x)
+        m = _mission(tmp_path, WAYPOINTS)
+        r0, r1 = await asyncio.gather(arun(m, connect="udpin://0.0.0.0:14540", out_dir=tmp_path / "f0"),
+                                      arun(m, connect="udpin://0.0.0.0:14541", out_dir=tmp_path / "f1"))
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+        outs = [p.communicate(timeout=60)[0] for p in procs]
+    for r in (r0, r1):
+        s = r.summary
+        assert s["backend"] == "px4-sitl" and not s["full_pose"] and "PX4 v1.15" in s["autopilot_version"]
+        assert s["status"] == "finished" and s["verdict"] == "tracked", s["verdict_reasons"]
+        assert s["steps_completed"] == 4 and s["max_thrust_ratio"] < 1.0
+    for i, (p, out) in enumerate(zip(procs, outs)):
+        assert p.returncode == 130
+        st = json.loads(out)
+        assert st["endpoints"]["api_udp_port"] == 14540 + i and st["endpoints"]["simulator"] == f"tcp://127.0.0.1:{4560 + i}"
+        assert st["px4_exit"] == 0 and st["bridge"]["timeouts"] == 0 and st["bridge"]["peers"] == 1
+        assert st["ulogs"] and all(Path(u).stat().st_size > 0 for u in st["ulogs"])
+        assert "PX4 Exiting" in Path(st["console"]).read_text()
+        assert "Armed by external command" in Path(st["console"]).read_text()
+
+
+async def test_attitude_steps_refused_by_stock_px4(tmp_path, ports01):
+    m = _mission(tmp_path, ATTITUDE)
+    with pytest.raises(MissionRefused) as e:
+        await arun(m, px4=str(BUILD.root), speed_factor=SPEED, out_dir=tmp_path)
+    msg = str(e.value)
+    assert "steps[4] (attitude_step)" in msg and "PX4 v1.15" in msg and "no TS_FULL_POSE parameter" in msg
+    assert "yaw only" in msg
+    console = (tmp_path / "sitl" / "px4-console.log").read_text()
+    assert "Armed by external command" not in console  # refused before arming
+
+
+async def test_waypoints_via_mission_protocol_on_px4(tmp_path, ports01):
+    m = _mission(tmp_path, WAYPOINTS)
+    r = await arun(m, px4=str(BUILD.root), speed_factor=SPEED, via="mission", out_dir=tmp_path)
+    s = r.summary
+    assert s["via"] == "mission" and s["status"] == "finished"
+    assert s["verdict"] == "tracked", s["verdict_reasons"]
+    console = (tmp_path / "sitl" / "px4-console.log").read_text()
+    assert "Armed by external command" in console
+
+
+def test_px4_killed_mid_flight(tmp_path, ports01):
+    (tmp_path / "wp.toml").write_text(WAYPOINTS)
+    sitl = Px4Sitl(BUILD, load_vehicle("paper_pil"), instance=0, speed_factor=SPEED, out_dir=tmp_path / "sitl").start()
+    try:
+        p = subprocess.Popen([sys.executable, "-m", "tiltsil", "mission", "run", str(tmp_path / "wp.toml"), "--connect",
+                              "udpin://0.0.0.0:14540", "--link-timeout", "3", "--json", "--out", str(tmp_path / "run")],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+        lines = _Lines(p.stderr)
+        assert lines.wait_for("steps[0] takeoff: done"), "".join(x for x in lines.lines if x)
+        sitl.kill_px4()
+        out, _ = p.communicate(timeout=90)
+    finally:
+        sitl.stop()
+    assert p.returncode == 1
+    s = json.loads(out)
+    assert s["status"] == "link_lost" and s["verdict"] == "not_tracked"
+    assert any("link lost" in f for f in s["failures"])
+    assert lines.wait_for("link lost")
+    assert _mcap_status(s["mcap"])["status"] == "link_lost"  # the MCAP was finished
