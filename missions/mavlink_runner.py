@@ -310,6 +310,7 @@ def mission_items(mission, home_lat_deg: float, home_lon_deg: float, start_ned):
     from mavsdk.plugins.mission import MissionItem
 
     items: list = []
+    meta: list[tuple[int, str, np.ndarray]] = []  # per item: (step index, kind, target NED)
     start = np.asarray(start_ned, float)
     last = start.copy()
     for i, st in enumerate(mission.steps):
@@ -333,10 +334,80 @@ def mission_items(mission, home_lat_deg: float, home_lon_deg: float, start_ned):
         lat, lon, _ = pymap3d.ned2geodetic(float(last[0]), float(last[1]), 0.0, home_lat_deg, home_lon_deg, 0.0)
         rel_alt = 0.0 if action == MissionItem.VehicleAction.LAND else float(-(last[2]))
         speed = getattr(st, "speed_m_s", None)
+        meta.append((i, st.kind, np.array([last[0], last[1], start[2] if action == MissionItem.VehicleAction.LAND else last[2]])))
         items.append(MissionItem(latitude_deg=float(lat), longitude_deg=float(lon), relative_altitude_m=rel_alt,
                                  speed_m_s=float(speed) if speed else float("nan"), is_fly_through=False,
                                  acceptance_radius_m=float(acc), yaw_deg=float("nan"), vehicle_action=action))
-    return items
+    return items, meta
+
+
+class MissionObserver:
+    """The executor's part for ``--via mission``: the autopilot flies the uploaded items; this
+    follows its progress (MISSION_CURRENT, MAVSDK ``mission_progress``) and gives the setpoint
+    of the current item (level attitude) and the step events, in the executor's shape. A step
+    is done when the autopilot moves past its item; the land item when the vehicle is on the
+    ground after the last item; a step fails when its item is not passed within its timeout
+    (sim time)."""
+
+    def __init__(self, mission, meta):
+        from .executor import MissionEvent
+
+        self._Ev = MissionEvent
+        self.mission = mission
+        self.meta = meta
+        self.events: list = []
+        self.failures: list[str] = []
+        self.done = False
+        self.current = 0  # set from the progress stream
+        self._k = -1
+        self._t_item = 0
+        self._t0: int | None = None
+        self._q = np.array([1.0, 0.0, 0.0, 0.0])
+
+    @property
+    def step_index(self) -> int:
+        return self.meta[self._k][0] if 0 <= self._k < len(self.meta) else len(self.mission.steps)
+
+    def update(self, tel):
+        from .executor import SetpointInfo
+
+        from tiltsil.setpoint import PoseSetpoint
+
+        t = tel.time_us
+        if self._t0 is None:
+            self._t0 = t
+        cur = min(self.current, len(self.meta))
+        if self._k < 0:
+            self._k = 0
+            self._t_item = t
+            self.events.append(self._Ev(t, self.meta[0][0], self.meta[0][1], "start"))
+        while self._k < cur and not self.done:
+            i, kind, _ = self.meta[self._k]
+            self.events.append(self._Ev(t, i, kind, "done", f"item {self._k} passed"))
+            self._k += 1
+            self._t_item = t
+            if self._k < len(self.meta):
+                self.events.append(self._Ev(t, self.meta[self._k][0], self.meta[self._k][1], "start"))
+        if not self.done and self._k >= len(self.meta) - 1:
+            last_kind = self.meta[-1][1]
+            if (last_kind != "land" and cur >= len(self.meta)) or (last_kind == "land" and cur >= len(self.meta) - 1
+                                                                   and tel.on_ground and t > self._t_item):
+                if self._k < len(self.meta):
+                    i, kind, _ = self.meta[self._k]
+                    self.events.append(self._Ev(t, i, kind, "done", "touchdown" if kind == "land" else "last item"))
+                    self._k = len(self.meta)
+                self.done = True
+                self.events.append(self._Ev(t, len(self.mission.steps), "", "mission_done"))
+        if not self.done and self._k < len(self.meta):
+            st = self.mission.steps[self.meta[self._k][0]]
+            tmo = getattr(st, "timeout_s", None)
+            if tmo is not None and t - self._t_item > s_to_us(tmo) and not any(f.startswith(f"steps[{self.meta[self._k][0]}]") for f in self.failures):
+                self.failures.append(f"steps[{self.meta[self._k][0]}] ({st.kind}): item {self._k} not passed within {tmo:g} s")
+        k = min(self._k, len(self.meta) - 1)
+        sp = PoseSetpoint(position_ned=self.meta[k][2].copy(), quat=self._q)
+        return SetpointInfo(setpoint=sp, step_index=self.step_index, step_kind=self.meta[k][1] if not self.done else "done",
+                            euler_ref_rad=np.zeros(3), attitude_constant_since_us=self._t0, waypoint_reached_since_us=None,
+                            done=self.done)
 
 
 # ---------------------------------------------------------------------------- the run
@@ -511,6 +582,7 @@ async def _fly(link, mission, pre, caps, via, out, display, stop_event, link_tim
     exe = MissionExecutor(mission.steps)
     wall0 = time.perf_counter()
     await link.wait_ready(wall_timeout_s=120.0)
+    link.drain()
     tel = await link.next_sample(link_timeout_s)
     if via == "mission":
         from mavsdk.asyncio.plugins.mission import MissionAsync
@@ -518,9 +590,21 @@ async def _fly(link, mission, pre, caps, via, out, display, stop_event, link_tim
 
         home = await link.telemetry.home()
         mis = MissionAsync(link.system)
-        items = mission_items(mission, home.latitude_deg, home.longitude_deg, tel.position_ned)
+        items, meta = mission_items(mission, home.latitude_deg, home.longitude_deg, tel.position_ned)
+        exe = MissionObserver(mission, meta)
+
+        async def _progress():
+            async for pr in mis.subscribe_mission_progress():
+                exe.current = int(pr.current)
+
+        progress_task = asyncio.create_task(_progress())
         await mis.set_return_to_launch_after_mission(False)
-        await mis.upload_mission(MissionPlan(items))
+        try:
+            await mis.upload_mission(MissionPlan(items))
+        except Exception as e:  # MissionError: no answer to MISSION_COUNT, or a MISSION_ACK error
+            progress_task.cancel()
+            raise MissionRefused(f"the autopilot ({caps.autopilot_version}) did not accept the mission upload "
+                                 f"({getattr(e, 'result', e)}): it may not implement the MAVLink mission protocol") from None
         display.event(tel.time_us, f"uploaded {len(items)} mission items (MAVSDK Mission plugin)")
     n_text = len(link.status_texts)
     try:
@@ -623,6 +707,9 @@ async def _fly(link, mission, pre, caps, via, out, display, stop_event, link_tim
     except BaseException as e:
         rec.finish("error", f"{type(e).__name__}: {e}", None, tel.time_us)
         raise
+    finally:
+        if via == "mission":
+            progress_task.cancel()
     wall = time.perf_counter() - wall0
     data = rec.data
     try:

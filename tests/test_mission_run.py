@@ -94,3 +94,47 @@ def test_connect_timeout_is_a_clear_error(tmp_path):
     assert p.returncode == 2 and p.stdout == ""
     assert f"no autopilot answered on udpin://127.0.0.1:{port} within 2 s" in p.stderr
     assert "Traceback" not in p.stderr
+
+
+async def test_waypoints_via_mission_protocol_on_tiltsil_autopilot(tmp_path):
+    """The client side of issue 9 §3 against tiltsil autopilot: the waypoints uploaded with
+    MAVSDK's Mission plugin and flown in AUTO.MISSION (needs the autopilot's mission protocol)."""
+    (tmp_path / "wp.toml").write_text(WAYPOINTS)
+    m = load_mission(tmp_path / "wp.toml")
+    try:
+        r = await arun(m, speed_factor=SPEED, via="mission", out_dir=tmp_path / "run")
+    except MissionRefused as e:
+        if "did not accept the mission upload" in str(e):
+            pytest.skip("tiltsil autopilot does not answer the MAVLink mission protocol yet "
+                        "(MISSION_COUNT / MISSION_REQUEST_INT / AUTO.MISSION, issue 9 section 3)")
+        raise
+    s = r.summary
+    assert s["via"] == "mission" and s["status"] == "finished" and s["verdict"] == "tracked", s["verdict_reasons"]
+    assert s["steps_completed"] == 4
+
+
+WAYPOINTS = """
+name = "waypoints"
+vehicle = "paper_pil"
+seed = 1
+duration_limit_s = 80
+
+[[steps]]
+kind = "takeoff"
+altitude_m = 3.0
+
+[[steps]]
+kind = "goto"
+position_ned_m = [3.0, 0.0, -3.0]
+timeout_s = 30
+
+[[steps]]
+kind = "goto"
+position_ned_m = [3.0, 3.0, -3.0]
+timeout_s = 30
+
+[[steps]]
+kind = "land"
+descent_speed_m_s = 1.0
+timeout_s = 30
+"""

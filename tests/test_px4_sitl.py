@@ -184,6 +184,13 @@ async def test_waypoints_via_mission_protocol_on_px4(tmp_path, ports01):
     s = r.summary
     assert s["via"] == "mission" and s["status"] == "finished"
     assert s["verdict"] == "tracked", s["verdict_reasons"]
+    assert s["steps_completed"] == 4
+    # the vehicle went to both waypoints (PX4 flew the uploaded items)
+    import numpy as np
+
+    pos = r.data["pos"]
+    for wp in ([3.0, 0.0, -3.0], [3.0, 3.0, -3.0]):
+        assert np.min(np.linalg.norm(pos - wp, axis=1)) < 0.5
     console = (tmp_path / "sitl" / "px4-console.log").read_text()
     assert "Armed by external command" in console
 
