@@ -1,0 +1,67 @@
+"""pil_beta61 over MAVLink with the built-in autopilot, as a real-time factor, against
+``tiltsil fly`` of the same mission in the same run.
+
+    python benchmarks/mission.py [MISSION] [--speed-factor K ...] [--json]
+
+For each speed factor K (the bridge's pacing; 0 = as fast as the autopilot answers) it runs
+``tiltsil mission run`` in-process (:func:`missions.mavlink_runner.arun`: ``tiltsil bridge`` and
+``tiltsil autopilot`` as subprocesses, MAVSDK native in this process) and reports its
+real-time factor (sim seconds of flight / wall seconds, from arming to the end, as the summary
+gives it) and verdict; then one ``tiltsil fly`` (in-process, no recording, after a warm-up).
+The machine line comes first (benchmarks/_machine.py).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import sys
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from _machine import machine, machine_line  # noqa: E402
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("mission", nargs="?", default="pil_beta61")
+    ap.add_argument("--speed-factor", type=float, nargs="+", default=[3.0, 0.0])
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args(argv)
+    from tiltsil.missions.live_display import LiveDisplay
+    from tiltsil.missions.mavlink_runner import arun
+    from tiltsil.missions.runner import fly
+    from tiltsil.missions.schema import load_mission
+
+    m = load_mission(args.mission)
+    mach = machine()
+    if not args.json:
+        print(machine_line(mach))
+    rows = []
+    for k in args.speed_factor:
+        with tempfile.TemporaryDirectory() as d:
+            r = asyncio.run(arun(m, speed_factor=k, out_dir=d, display=LiveDisplay(m.name, quiet=True)))
+        s = r.summary
+        rows.append({"run": f"mission run (MAVLink, tiltsil autopilot, speed factor {k:g})", "realtime_factor": s["realtime_factor"],
+                     "flight_time_s": s["flight_time_s"], "wall_time_s": s["wall_time_s"], "verdict": s["verdict"],
+                     "max_attitude_error_deg": s["max_attitude_error_deg"], "max_position_error_m": s["max_position_error_m"]})
+        if not args.json:
+            print(f"{rows[-1]['run']}: x{s['realtime_factor']:.2f} real time ({s['flight_time_s']:.1f} s in {s['wall_time_s']:.1f} s), {s['verdict']}")
+    fly(m, None, plots=False, record=False, stop_after_s=2.0)  # numba warm-up
+    f = fly(m, None, plots=False, record=False).summary.to_dict()
+    rows.append({"run": "tiltsil fly (in-process)", "realtime_factor": f["realtime_factor"], "flight_time_s": f["flight_time_s"],
+                 "wall_time_s": f["wall_time_s"], "verdict": f["verdict"], "max_attitude_error_deg": f["max_attitude_error_deg"],
+                 "max_position_error_m": f["max_position_error_m"]})
+    if args.json:
+        print(json.dumps({"machine": mach, "mission": m.name, "runs": rows}))
+    else:
+        print(f"{rows[-1]['run']}: x{f['realtime_factor']:.1f} real time ({f['flight_time_s']:.1f} s in {f['wall_time_s']:.2f} s), {f['verdict']}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
