@@ -227,6 +227,9 @@ def _mission_run(args) -> int:
 
             raise TiltsilError("--px4 without PATH and no TILTSIL_PX4 set: name a PX4 SITL build (bin/px4 and etc/)")
     out = Path(args.out) if args.out else Path("tiltsil-runs") / mission.name
+    from .mavlink_runner import mavsdk_log_to
+
+    mavsdk_log_to(out / "mavsdk.log")
     with LiveDisplay(f"{mission.name} ({mission.vehicle.name})", quiet=False, live=None if not args.json else False) as disp:
         res = run(mission, connect=args.connect, px4=px4, instance=args.instance, speed_factor=args.speed_factor, via=args.via,
                   allow_infeasible=args.allow_infeasible, full_pose=args.full_pose, out_dir=out,

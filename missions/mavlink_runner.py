@@ -163,7 +163,8 @@ def _free_port(kind=socket.SOCK_DGRAM) -> int:
 class LocalStack:
     """``tiltsil bridge`` + ``tiltsil autopilot`` as subprocesses on free loopback ports.
 
-    The bridge's lockstep bound is 10 s of wall time (a loaded machine stalls a process now and
+    Both run in their own sessions, so a terminal's Ctrl-C reaches only the runner (which then
+    lands the vehicle before it stops them). The bridge's lockstep bound is 10 s of wall time (a loaded machine stalls a process now and
     then; every timeout is still counted) and the autopilot's ``COM_OF_LOSS_T`` is 10 s of sim
     time (MAVSDK's own offboard stream is paced in wall time)."""
 
@@ -184,12 +185,12 @@ class LocalStack:
         self.bridge = subprocess.Popen(
             py + ["bridge", "--config", vehicle, "--link", f"tcp://127.0.0.1:{self.sim_port}", "--speed-factor", f"{speed_factor:g}",
                   "--max-peers", "1", "--json", "--lockstep-timeout-ms", "10000", "--seed", str(seed)],
-            env=env, stdout=subprocess.PIPE, stderr=self._logs[0], stdin=subprocess.DEVNULL)
+            env=env, stdout=subprocess.PIPE, stderr=self._logs[0], stdin=subprocess.DEVNULL, start_new_session=True)
         self.autopilot = subprocess.Popen(
             py + ["autopilot", "--config", vehicle, "--speed-factor", f"{speed_factor or 1.0:g}", "--sim-port", str(self.sim_port),
                   "--mavsdk-port", str(self.api_port), "--mavsdk-local-port", str(_free_port()), "--qgc-port", "0",
                   "--param", "COM_OF_LOSS_T=10", "--json"],
-            env=env, stdout=subprocess.PIPE, stderr=self._logs[1], stdin=subprocess.DEVNULL)
+            env=env, stdout=subprocess.PIPE, stderr=self._logs[1], stdin=subprocess.DEVNULL, start_new_session=True)
 
     def alive(self) -> bool:
         return self.autopilot.poll() is None and self.bridge.poll() is None
@@ -607,6 +608,8 @@ async def _fly(link, mission, pre, caps, via, out, display, stop_event, link_tim
                                  f"({getattr(e, 'result', e)}): it may not implement the MAVLink mission protocol") from None
         display.event(tel.time_us, f"uploaded {len(items)} mission items (MAVSDK Mission plugin)")
     n_text = len(link.status_texts)
+    if stop_event.is_set():  # Ctrl-C before arming: nothing to land; the helpers stop in arun
+        raise KeyboardInterrupt
     try:
         await link.action.arm()
     except ActionError as e:
@@ -742,6 +745,26 @@ async def _fly(link, mission, pre, caps, via, out, display, stop_event, link_tim
     mcap = rec.finish(status, detail, summary, tel.time_us)
     summary["mcap"] = str(mcap) if mcap else None
     return RunResult(summary=summary, status=status, exit_code=exit_code, mcap_path=mcap, data=data, events=list(exe.events))
+
+
+def mavsdk_log_to(path: Path) -> None:
+    """MAVSDK's own log lines (its C++ core's retries, warnings) into ``path`` instead of the
+    terminal, where they would tear the live display."""
+    import threading
+
+    from mavsdk import log_subscribe
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    f = open(path, "a", encoding="utf-8")
+    lock = threading.Lock()
+
+    def handler(level, message, file, line):
+        with lock:
+            f.write(f"[{level.name}] {message}" + (f" ({file}:{line})" if file else "") + "\n")
+            f.flush()
+        return True
+
+    log_subscribe(handler)
 
 
 def run(mission, **kw) -> RunResult:

@@ -138,3 +138,34 @@ kind = "land"
 descent_speed_m_s = 1.0
 timeout_s = 30
 """
+
+
+def test_ctrl_c_lands_and_finishes_the_log(tmp_path):
+    """SIGINT (what Ctrl-C sends) after take-off: Land is commanded, the helpers are stopped
+    (the autopilot reports its status at exit), the MCAP is finished as interrupted, exit 130."""
+    import signal
+    import threading
+
+    (tmp_path / "wp.toml").write_text(WAYPOINTS)
+    p = subprocess.Popen([sys.executable, "-m", "tiltsil", "mission", "run", str(tmp_path / "wp.toml"), "--speed-factor", str(SPEED),
+                          "--json", "--out", str(tmp_path / "run")], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    seen = threading.Event()
+    lines = []
+
+    def read():
+        for line in iter(p.stderr.readline, ""):
+            lines.append(line)
+            if "steps[0] takeoff: done" in line:
+                seen.set()
+        seen.set()
+
+    threading.Thread(target=read, daemon=True).start()
+    assert seen.wait(180) and any("takeoff: done" in x for x in lines), "".join(lines)
+    p.send_signal(signal.SIGINT)
+    out, _ = p.communicate(timeout=120)
+    assert p.returncode == 130
+    s = json.loads(out)
+    assert s["status"] == "interrupted" and "interrupted" in s["failures"]
+    assert any("interrupted: Land commanded" in x for x in lines), "".join(lines)
+    assert s["helpers"]["autopilot_unanswered_steps"] == 0  # the autopilot exited cleanly (its status JSON)
+    assert _mcap_status(s["mcap"])["status"] == "interrupted"
