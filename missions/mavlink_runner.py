@@ -424,29 +424,45 @@ class RunResult:
 
 
 class _Recorder:
-    """Rows + MCAP in tiltsil fly's layout (through missions.recorder's public API and the
-    message builders missions.runner writes with)."""
+    """Rows + MCAP in tiltsil fly's layout, written the way the in-process runner writes them:
+    through ``missions.flight_log.FlightLog`` where the package has it, else through
+    :class:`missions.recorder.McapRecorder` with the runner's own message builders."""
 
     def __init__(self, mission, out_dir: Path | None, pre, record: bool = True):
         from . import runner as R
-        from .recorder import McapRecorder
 
         self.R = R
         self.mission = mission
         cfg = mission.vehicle
         self.data = FlightData(capacity=4096)
-        self.rec = McapRecorder(Path(out_dir) / f"{mission.name}.mcap") if (record and out_dir is not None) else None
-        self.margins = R._MarginBatch(cfg, self.data, self.rec)
-        from tiltsil.vehicle_model.rotor_geometry import geometry_from_config
-
-        self.frames = R._RotorFrames(geometry_from_config(cfg))
         self.fmax = cfg.max_thrust_n
         self.rec_period_us = s_to_us(1.0 / mission.rates.record_hz)
         self.next_rec = 0
         self.next_margin = 0
-        if self.rec is not None:
-            self.rec.write("/mission", 0, R._mission_msg(mission))
+        self.log = None
+        self.rec = None
+        from tiltsil.vehicle_model.rotor_geometry import geometry_from_config
+
+        geom = geometry_from_config(cfg)
+        if record and out_dir is not None:
+            path = Path(out_dir) / f"{mission.name}.mcap"
+            try:
+                from .flight_log import FlightLog
+            except ImportError:
+                FlightLog = None
+            if FlightLog is not None:
+                # the log's epoch: the wall clock at the start (the vehicle's time runs from its boot)
+                self.log = FlightLog(path, mission, geom, epoch_us=int(time.time() * 1e6), control_period_us=self.rec_period_us,
+                                     record_every=1)
+                self.rec = self.log
+            else:
+                from .recorder import McapRecorder
+
+                self.rec = McapRecorder(path)
+                self.rec.write("/mission", 0, R._mission_msg(mission))
+                self.frames = R._RotorFrames(geom)
             self.rec.write("/preflight", 0, pre.to_dict())
+        self.margins = R._MarginBatch(cfg, self.data, self.rec)
 
     def row(self, tel, info, act, airborne: bool, att_window: bool, pos_window: bool) -> np.ndarray:
         S = SLICES
@@ -475,7 +491,13 @@ class _Recorder:
         if airborne and t >= self.next_margin:
             self.next_margin = t + 100_000  # 10 Hz, as tiltsil fly
             self.margins.add(self.data.n - 1, t, float(r[S["euler"].start]), float(r[S["euler"].start + 1]))
-        if self.rec is not None and t >= self.next_rec:
+        if self.log is not None and t >= self.next_rec:
+            self.next_rec = t + self.rec_period_us
+            tl = np.nan_to_num(tilt)
+            self.log.command(t, speed, tl)
+            self.log.tick(t, np.asarray(tel.position_ned, float), np.asarray(tel.quat, float), np.asarray(tel.velocity_ned, float), tl,
+                          np.asarray(sp.quat, float), r, speed, info.step_kind)
+        elif self.rec is not None and t >= self.next_rec:
             self.next_rec = t + self.rec_period_us
             st = SimpleNamespace(quat=np.asarray(tel.quat, float), position_ned=np.asarray(tel.position_ned, float),
                                  tilt_rad=np.nan_to_num(tilt))
@@ -484,7 +506,9 @@ class _Recorder:
         return r
 
     def event(self, ev) -> None:
-        if self.rec is not None:
+        if self.log is not None:
+            self.log.event(ev)
+        elif self.rec is not None:
             self.rec.write("/mission/events", ev.time_us, ev.as_dict())
 
     def last_margin(self) -> float:
