@@ -159,11 +159,13 @@ def test_ctrl_c_lands_and_finishes_the_log(tmp_path):
                 seen.set()
         seen.set()
 
-    threading.Thread(target=read, daemon=True).start()
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
     assert seen.wait(180) and any("takeoff: done" in x for x in lines), "".join(lines)
     p.send_signal(signal.SIGINT)
-    out, _ = p.communicate(timeout=120)
-    assert p.returncode == 130
+    out = p.stdout.read()  # (stderr is the reader's alone)
+    assert p.wait(timeout=120) == 130
+    reader.join(30)
     s = json.loads(out)
     assert s["status"] == "interrupted" and "interrupted" in s["failures"]
     assert any("interrupted: Land commanded" in x for x in lines), "".join(lines)

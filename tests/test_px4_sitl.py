@@ -151,7 +151,9 @@ async def test_two_sitl_instances_fly_side_by_side(tmp_path, ports01):
         for p in procs:
             if p.poll() is None:
                 p.send_signal(signal.SIGINT)
-        outs = [p.communicate(timeout=60)[0] for p in procs]
+        outs = [p.stdout.read() for p in procs]  # (stderr is the _Lines reader's alone)
+        for p in procs:
+            p.wait(timeout=60)
     for r in (r0, r1):
         s = r.summary
         assert s["backend"] == "px4-sitl" and not s["full_pose"] and "PX4 v1.15" in s["autopilot_version"]
@@ -205,7 +207,9 @@ def test_px4_killed_mid_flight(tmp_path, ports01):
         lines = _Lines(p.stderr)
         assert lines.wait_for("steps[0] takeoff: done"), "".join(x for x in lines.lines if x)
         sitl.kill_px4()
-        out, _ = p.communicate(timeout=90)
+        out = p.stdout.read()  # (stderr is the _Lines reader's alone)
+        p.wait(timeout=90)
+        lines.join(30)
     finally:
         sitl.stop()
     assert p.returncode == 1
