@@ -181,16 +181,27 @@ class LocalStack:
         vehicle = str(src.resolve()) if src.is_file() else str(src)
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         py = [sys.executable, "-m", "tiltsil"]
-        self._logs = [open(self.dir / "bridge.log", "wb"), open(self.dir / "autopilot.log", "wb")]
+        from tiltsil.bridge.px4_sitl import _LineLog
+
         self.bridge = subprocess.Popen(
             py + ["bridge", "--config", vehicle, "--link", f"tcp://127.0.0.1:{self.sim_port}", "--speed-factor", f"{speed_factor:g}",
                   "--max-peers", "1", "--json", "--lockstep-timeout-ms", "10000", "--seed", str(seed)],
-            env=env, stdout=subprocess.PIPE, stderr=self._logs[0], stdin=subprocess.DEVNULL, start_new_session=True)
+            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL, start_new_session=True)
         self.autopilot = subprocess.Popen(
             py + ["autopilot", "--config", vehicle, "--speed-factor", f"{speed_factor or 1.0:g}", "--sim-port", str(self.sim_port),
                   "--mavsdk-port", str(self.api_port), "--mavsdk-local-port", str(_free_port()), "--qgc-port", "0",
                   "--param", "COM_OF_LOSS_T=10", "--json"],
-            env=env, stdout=subprocess.PIPE, stderr=self._logs[1], stdin=subprocess.DEVNULL, start_new_session=True)
+            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL, start_new_session=True)
+        self._bridge_log = _LineLog(self.bridge.stderr, self.dir / "bridge.log", "bridge-log")
+        self._ap_log = _LineLog(self.autopilot.stderr, self.dir / "autopilot.log", "autopilot-log")
+
+    def wait_up(self, timeout_s: float = 600.0) -> None:
+        """Until the autopilot has connected to the bridge (the bridge says ``peer 1
+        connected``). Generous: a first run compiles the numba kernels (a minute or two)."""
+        if self._bridge_log.wait_for("peer 1 connected", timeout_s) is None:
+            tail = (self._bridge_log.tail(3) + " | " + self._ap_log.tail(3)).replace("\n", " | ")
+            self.stop()
+            raise TiltsilError(f"tiltsil bridge + autopilot did not come up within {timeout_s:g} s: {tail}")
 
     def alive(self) -> bool:
         return self.autopilot.poll() is None and self.bridge.poll() is None
@@ -211,8 +222,8 @@ class LocalStack:
                 out[name] = json.loads(so) if so and so.strip() else {}
             except ValueError:
                 out[name] = {}
-        for f in self._logs:
-            f.close()
+        self._bridge_log.join(5)
+        self._ap_log.join(5)
         return {"logs": str(self.dir), "autopilot_unanswered_steps": out["autopilot"].get("unanswered_steps"),
                 "bridge_timeouts": out["bridge"].get("timeouts")}
 
@@ -628,8 +639,17 @@ async def _fly(link, mission, pre, caps, via, out, display, stop_event, link_tim
             await mis.upload_mission(MissionPlan(items))
         except Exception as e:  # MissionError: no answer to MISSION_COUNT, or a MISSION_ACK error
             progress_task.cancel()
-            raise MissionRefused(f"the autopilot ({caps.autopilot_version}) did not accept the mission upload "
-                                 f"({getattr(e, 'result', e)}): it may not implement the MAVLink mission protocol") from None
+            from mavsdk.plugins.mission import MissionResult
+
+            r = getattr(e, "result", None)
+            try:
+                r = MissionResult(int(r)).name
+            except (TypeError, ValueError):
+                r = str(r if r is not None else e)
+            hint = ("MAVSDK uploads only with MISSION_ITEM_INT, and the autopilot's AUTOPILOT_VERSION does not declare "
+                    "MAV_PROTOCOL_CAPABILITY_MISSION_INT" if r == "INT_MESSAGES_NOT_SUPPORTED"
+                    else "it may not implement the MAVLink mission protocol")
+            raise MissionRefused(f"the autopilot ({caps.autopilot_version}) did not accept the mission upload ({r}): {hint}") from None
         display.event(tel.time_us, f"uploaded {len(items)} mission items (MAVSDK Mission plugin)")
     n_text = len(link.status_texts)
     if stop_event.is_set():  # Ctrl-C before arming: nothing to land; the helpers stop in arun

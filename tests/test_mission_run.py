@@ -105,8 +105,10 @@ async def test_waypoints_via_mission_protocol_on_tiltsil_autopilot(tmp_path):
         r = await arun(m, speed_factor=SPEED, via="mission", out_dir=tmp_path / "run")
     except MissionRefused as e:
         if "did not accept the mission upload" in str(e):
-            pytest.skip("tiltsil autopilot does not answer the MAVLink mission protocol yet "
-                        "(MISSION_COUNT / MISSION_REQUEST_INT / AUTO.MISSION, issue 9 section 3)")
+            # the autopilot side of issue 9 section 3 (mission protocol, AUTO.MISSION, and
+            # MAV_PROTOCOL_CAPABILITY_MISSION_INT in AUTOPILOT_VERSION, without which MAVSDK
+            # refuses to upload) is not in this tiltsil autopilot
+            pytest.skip(f"tiltsil autopilot lacks the MAVLink mission protocol for MAVSDK's Mission plugin: {e}")
         raise
     s = r.summary
     assert s["via"] == "mission" and s["status"] == "finished" and s["verdict"] == "tracked", s["verdict_reasons"]
