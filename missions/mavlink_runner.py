@@ -316,8 +316,10 @@ class ActuatorMap:
 
 # ---------------------------------------------------------------------------- mission items
 def mission_items(mission, home_lat_deg: float, home_lon_deg: float, start_ned):
-    """The position steps as MAVSDK MissionItems (NED -> geodetic about the home position;
-    relative altitudes above home). A ``hold`` adds loiter time to the item before it."""
+    """The position steps as MAVSDK MissionItems. Goto targets are local NED (as offboard flies
+    them); the vehicle is at home at ``start_ned``, so an item is ``target - start_ned`` about the
+    home position (geodetic) with its altitude above home. A ``hold`` adds loiter time to the
+    item before it. Returns (items, per item (step index, kind, local NED target))."""
     import pymap3d
     from mavsdk.plugins.mission import MissionItem
 
@@ -343,8 +345,9 @@ def mission_items(mission, home_lat_deg: float, home_lon_deg: float, start_ned):
             action, acc = MissionItem.VehicleAction.LAND, 0.5
         else:
             continue
-        lat, lon, _ = pymap3d.ned2geodetic(float(last[0]), float(last[1]), 0.0, home_lat_deg, home_lon_deg, 0.0)
-        rel_alt = 0.0 if action == MissionItem.VehicleAction.LAND else float(-(last[2]))
+        d = last - start  # the vehicle starts at home: home's local position is the start's
+        lat, lon, _ = pymap3d.ned2geodetic(float(d[0]), float(d[1]), 0.0, home_lat_deg, home_lon_deg, 0.0)
+        rel_alt = 0.0 if action == MissionItem.VehicleAction.LAND else float(-d[2])
         speed = getattr(st, "speed_m_s", None)
         meta.append((i, st.kind, np.array([last[0], last[1], start[2] if action == MissionItem.VehicleAction.LAND else last[2]])))
         items.append(MissionItem(latitude_deg=float(lat), longitude_deg=float(lon), relative_altitude_m=rel_alt,
