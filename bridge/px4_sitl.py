@@ -226,7 +226,7 @@ class Px4Sitl:
 
     def __init__(self, build: Px4Build, cfg: VehicleConfig, *, instance: int = 0, speed_factor: float = 1.0,
                  out_dir: str | Path | None = None, seed: int = 0, lockstep_timeout_ms: float = 2000.0,
-                 extra_env: dict | None = None, log=None):
+                 extra_env: dict | None = None, params: dict | None = None, log=None):
         if instance < 0:
             raise TiltsilError(f"-i {instance}: the instance must be >= 0")
         if not speed_factor > 0:
@@ -238,6 +238,12 @@ class Px4Sitl:
         self.seed = seed
         self.lockstep_timeout_ms = lockstep_timeout_ms
         self.extra_env = dict(extra_env or {})
+        #: PX4 parameters set after the airframe's defaults (``param set NAME VALUE`` appended to the
+        #: private copy of the airframe; fresh parameters each start)
+        self.params = dict(params or {})
+        for k in self.params:
+            if not k.replace("_", "").isalnum() or not k.isupper() or len(k) > 16:
+                raise TiltsilError(f"--param {k!r}: not a PX4 parameter name (A-Z, 0-9, _; at most 16 characters)")
         self.log = log or (lambda s: None)
         self.tmp: Path | None = None
         self.bridge: subprocess.Popen | None = None
@@ -271,6 +277,9 @@ class Px4Sitl:
                     fp.chmod(fp.stat().st_mode | 0o600)
         (px4 / "bin" / "px4").chmod(0o755)
         self.autostart, self.airframe = install_airframe(self.cfg, px4 / "etc" / "init.d-posix" / "airframes")
+        if self.params:
+            with open(self.airframe, "a", encoding="utf-8") as f:
+                f.write("\n# tiltsil sitl --param\n" + "".join(f"param set {k} {v}\n" for k, v in self.params.items()))
         rootfs = self.tmp / "rootfs"
         rootfs.mkdir()
         (rootfs / "etc").symlink_to(Path("..") / "px4" / "etc")

@@ -36,6 +36,8 @@ def register(subparsers) -> None:
     p.add_argument("--speed-factor", type=float, default=1.0, metavar="K", help="K x real time (PX4_SIM_SPEED_FACTOR and the bridge)")
     p.add_argument("--out", default=None, metavar="DIR", help="where the console and ULogs go (default: tiltsil-runs/sitl-N)")
     p.add_argument("--seed", type=int, default=0, help="seed of the bridge's sensor noise")
+    p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                   help="set a PX4 parameter after the airframe's defaults (repeatable)")
     p.add_argument("--json", action="store_true", help="print one JSON object (endpoints, logs, exit) on stdout at exit")
     p.set_defaults(func=run)
 
@@ -48,7 +50,17 @@ def run(args) -> int:
     build = resolve_build(args.px4)
     cfg = load_vehicle(args.config)
     err = sys.stderr
-    sitl = Px4Sitl(build, cfg, instance=args.instance, speed_factor=args.speed_factor, out_dir=args.out, seed=args.seed,
+    params = {}
+    for item in args.param:
+        name, sep, value = item.partition("=")
+        try:
+            float(value)
+        except ValueError:
+            sep = ""
+        if not sep:
+            raise TiltsilError(f"--param {item!r}: expected NAME=VALUE with a number")
+        params[name] = value
+    sitl = Px4Sitl(build, cfg, instance=args.instance, speed_factor=args.speed_factor, out_dir=args.out, seed=args.seed, params=params,
                    log=lambda s: print(f"tiltsil sitl: {s}", file=err, flush=True))
     done = threading.Event()
     got: list[int] = []

@@ -48,7 +48,8 @@ Order of a run (:func:`arun`):
 Every wait is on telemetry time (``time_boot_ms`` of LOCAL_POSITION_NED: the vehicle's sim
 time) with a sim-time timeout; wall-clock timeouts only detect a dead link
 (``link_timeout_s``: no telemetry for that long -> ``link lost``: report, stop the helpers,
-finish the MCAP, exit status 1). Ctrl-C: Land when airborne, Hold on the ground, then the
+finish the MCAP, exit status 1; the same, status ``disarmed``, when the autopilot disarms
+before the mission's end, e.g. PX4's failsafes, with its STATUSTEXTs). Ctrl-C: Land when airborne, Hold on the ground, then the
 same (exit 130).
 """
 
@@ -545,9 +546,11 @@ class _Recorder:
 async def arun(mission, *, connect: str | None = None, px4: str | None = None, instance: int = 0,
                speed_factor: float = 1.0, via: str = "offboard", allow_infeasible: bool = False, full_pose: str = "auto",
                out_dir: str | Path | None = None, connect_timeout_s: float = 30.0, link_timeout_s: float = 10.0,
-               display=None, stop_event: asyncio.Event | None = None, record: bool = True, on_helpers=None) -> RunResult:
+               display=None, stop_event: asyncio.Event | None = None, record: bool = True, on_helpers=None,
+               ready_timeout_s: float = 60.0) -> RunResult:
     """Fly ``mission`` over MAVLink (see the module docstring). Raises :class:`MissionRefused`
-    (pre-flight, capabilities, arming) or :class:`TiltsilError` (no autopilot); a lost link or an
+    (pre-flight, capabilities, not ready to arm within ``ready_timeout_s`` of the vehicle's time,
+    arming) or :class:`TiltsilError` (no autopilot); a lost link or an
     interrupt returns a result with ``status`` ``link_lost`` / ``interrupted``."""
     from .live_display import LiveDisplay
     from .mavsdk_link import MavsdkLink
@@ -598,7 +601,8 @@ async def arun(mission, *, connect: str | None = None, px4: str | None = None, i
         for mid, hz in ((MSG_LOCAL_POSITION_NED, 50), (MSG_ATTITUDE_QUATERNION, 50), (MSG_SERVO_OUTPUT_RAW, 10),
                         (MSG_ACTUATOR_OUTPUT_STATUS, 10)):
             await link.set_message_interval(mid, hz)
-        res = await _fly(link, mission, pre, caps, via, out, display, stop_event, link_timeout_s, record, backend)
+        res = await _fly(link, mission, pre, caps, via, out, display, stop_event, link_timeout_s, record, backend,
+                         ready_timeout_s)
     finally:
         await link.close()
         if helpers is not None:
@@ -608,7 +612,44 @@ async def arun(mission, *, connect: str | None = None, px4: str | None = None, i
     return res
 
 
-async def _fly(link, mission, pre, caps, via, out, display, stop_event, link_timeout_s, record, backend) -> RunResult:
+async def _wait_ready(link, ready_sim_s: float, wall_timeout_s: float) -> None:
+    """Until MAVSDK's health says armable with home and local position, within ``ready_sim_s``
+    of the vehicle's time; else :class:`MissionRefused` with the failing health fields and the
+    autopilot's STATUSTEXTs (its pre-arm reasons)."""
+    health = {}
+
+    async def healthy():
+        async for h in link.telemetry.subscribe_health():
+            health.update({k: getattr(h, k) for k in dir(h) if k.startswith("is_")})
+            if h.is_armable and h.is_home_position_ok and h.is_local_position_ok:
+                return True
+
+    task = asyncio.create_task(healthy())
+    try:
+        first = None
+        loop = asyncio.get_running_loop()
+        end = loop.time() + wall_timeout_s
+        while not task.done():
+            try:
+                tel = await link.next_sample(min(1.0, max(0.05, end - loop.time())))
+            except (asyncio.TimeoutError, TimeoutError):
+                tel = None
+            if tel is not None:
+                first = tel.time_us if first is None else first
+            if (tel is not None and tel.time_us - first > ready_sim_s * 1e6) or loop.time() > end:
+                bad = [k.removeprefix("is_") for k, v in health.items() if v is False]
+                says = "; ".join(dict.fromkeys(t for _, t in link.status_texts[-20:])) or "(no STATUSTEXT)"
+                raise MissionRefused(f"the autopilot is not ready to arm after {ready_sim_s:g} s (health not ok: "
+                                     f"{', '.join(bad) or 'no health report'}); it says: {says}")
+        await task
+    finally:
+        task.cancel()
+    while link.latest is None:
+        await link.next_sample(wall_timeout_s)
+
+
+async def _fly(link, mission, pre, caps, via, out, display, stop_event, link_timeout_s, record, backend,
+               ready_timeout_s: float = 60.0) -> RunResult:
     from mavsdk.asyncio.plugins.action import ActionError
 
     from .executor import MissionExecutor
@@ -620,7 +661,7 @@ async def _fly(link, mission, pre, caps, via, out, display, stop_event, link_tim
     amap = ActuatorMap(cfg)
     exe = MissionExecutor(mission.steps)
     wall0 = time.perf_counter()
-    await link.wait_ready(wall_timeout_s=120.0)
+    await _wait_ready(link, ready_sim_s=ready_timeout_s, wall_timeout_s=max(120.0, 6 * link_timeout_s))
     link.drain()
     tel = await link.next_sample(link_timeout_s)
     if via == "mission":
@@ -701,6 +742,11 @@ async def _fly(link, mission, pre, caps, via, out, display, stop_event, link_tim
                 display.event(tel.time_us, f"link lost: {detail}")
                 break
             t = tel.time_us
+            if not tel.armed and not exe.done and phase != "landing":
+                says = "; ".join(dict.fromkeys(x for _, x in link.status_texts[-8:])) or "no STATUSTEXT"
+                status, exit_code, detail = "disarmed", EXIT_LINK_LOST, f"the autopilot disarmed at sim t = {t * 1e-6:.2f} s ({says})"
+                display.event(t, detail)
+                break
             info = exe.update(tel)
             if via == "offboard" and phase != "landing" or (via == "offboard" and not px4_land):
                 await link.send_pose(info.setpoint, t, attitude=full)
@@ -770,8 +816,8 @@ async def _fly(link, mission, pre, caps, via, out, display, stop_event, link_tim
     dt = (data["t"][-1] - data["t"][0]) / (n - 1) if data.n > 1 else 0.0
     fig = flight_figures(data, dt)
     failures = list(exe.failures)
-    if status == "link_lost":
-        failures.append(f"link lost: {detail}")
+    if status in ("link_lost", "disarmed"):
+        failures.append(f"link lost: {detail}" if status == "link_lost" else detail)
     elif status == "interrupted":
         failures.append("interrupted")
     elif not exe.done:
@@ -788,7 +834,7 @@ async def _fly(link, mission, pre, caps, via, out, display, stop_event, link_tim
     ).to_dict()
     summary.update(backend=backend, autopilot_version=caps.autopilot_version, via=via, full_pose=caps.full_pose,
                    full_pose_source=caps.source, status=status, saturation_events=display.saturation_events,
-                   telemetry_samples=data.n)
+                   telemetry_samples=data.n, statustexts=[f"{k}: {t}" for k, t in link.status_texts[-30:]])
     mcap = rec.finish(status, detail, summary, tel.time_us)
     summary["mcap"] = str(mcap) if mcap else None
     return RunResult(summary=summary, status=status, exit_code=exit_code, mcap_path=mcap, data=data, events=list(exe.events))

@@ -134,10 +134,12 @@ def _mcap_status(path) -> dict:
 
 
 async def test_two_sitl_instances_fly_side_by_side(tmp_path, ports01):
+    # (half speed: two PX4s, two bridges and two MAVSDK clients share the 2 cores; at SPEED
+    # PX4 was seen to report "GPS Horizontal Pos Drift too high" and auto-disarm under load)
     procs, logs = [], []
     for i in (0, 1):
         p = subprocess.Popen([sys.executable, "-m", "tiltsil", "sitl", "--px4", str(BUILD.root), "--config", "paper_pil",
-                              "-i", str(i), "--speed-factor", f"{SPEED:g}", "--out", str(tmp_path / f"sitl{i}"), "--json"],
+                              "-i", str(i), "--speed-factor", f"{SPEED / 2:g}", "--out", str(tmp_path / f"sitl{i}"), "--json"],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
         procs.append(p)
         logs.append(_Lines(p.stderr))
@@ -157,7 +159,7 @@ async def test_two_sitl_instances_fly_side_by_side(tmp_path, ports01):
     for r in (r0, r1):
         s = r.summary
         assert s["backend"] == "px4-sitl" and not s["full_pose"] and "PX4 v1.15" in s["autopilot_version"]
-        assert s["status"] == "finished" and s["verdict"] == "tracked", s["verdict_reasons"]
+        assert s["status"] == "finished" and s["verdict"] == "tracked", (s["verdict_reasons"], s["statustexts"])
         assert s["steps_completed"] == 4 and s["max_thrust_ratio"] < 1.0
     for i, (p, out) in enumerate(zip(procs, outs)):
         assert p.returncode == 130
@@ -218,3 +220,17 @@ def test_px4_killed_mid_flight(tmp_path, ports01):
     assert any("link lost" in f for f in s["failures"])
     assert lines.wait_for("link lost")
     assert _mcap_status(s["mcap"])["status"] == "link_lost"  # the MCAP was finished
+
+
+async def test_px4_refusing_to_arm_shows_its_reasons(tmp_path, ports01):
+    """PX4 with arm authorisation required (COM_ARM_AUTH_REQ 1, no authoriser on the link)
+    never becomes armable: the run is refused before arming, quoting PX4's STATUSTEXTs."""
+    m = _mission(tmp_path, WAYPOINTS)
+    with Px4Sitl(BUILD, load_vehicle("paper_pil"), instance=0, speed_factor=SPEED, out_dir=tmp_path / "sitl",
+                 params={"COM_ARM_AUTH_REQ": 1}):
+        with pytest.raises(MissionRefused) as e:
+            await arun(m, connect="udpin://0.0.0.0:14540", out_dir=tmp_path / "run", ready_timeout_s=15.0)
+    msg = str(e.value)
+    assert "not ready to arm" in msg and "Arm auth: No response" in msg, msg
+    console = (tmp_path / "sitl" / "px4-console.log").read_text()
+    assert "Armed by external command" not in console
