@@ -253,6 +253,7 @@ class Px4Sitl:
         self.autostart = 0
         self.airframe: Path | None = None
         self._stopped = False
+        self._status: SitlStatus | None = None
 
     # ---------------------------------------------------------------- set-up
     def prepare(self) -> Path:
@@ -335,8 +336,12 @@ class Px4Sitl:
             os.killpg(self.px4.pid, signal.SIGKILL)
 
     def stop(self, timeout_s: float = 20.0) -> SitlStatus:
-        """SIGTERM to PX4's process group, then the bridge; keep the console and ULogs."""
+        """SIGTERM to PX4's process group, then the bridge; keep the console and ULogs. A second
+        call returns the first call's status."""
         import json
+
+        if self._stopped:
+            return self._status
 
         px4_exit = None
         if self.px4 is not None:
@@ -381,11 +386,12 @@ class Px4Sitl:
                     ulogs.append(str(dest))
             shutil.rmtree(self.tmp, ignore_errors=True)
         self._stopped = True
-        return SitlStatus(
+        self._status = SitlStatus(
             endpoints=self.endpoints.to_dict(), out_dir=str(self.out_dir), console=str(self.out_dir / "px4-console.log"),
             bridge_log=str(self.out_dir / "bridge.log"), ulogs=ulogs, px4_exit=px4_exit, bridge=bridge_status,
             airframe=self.airframe.name if self.airframe else "", autostart=self.autostart,
         )
+        return self._status
 
 
 __all__ = ["Px4Build", "Px4Sitl", "Endpoints", "resolve_build", "find_build", "install_airframe", "ENV_VAR"]
