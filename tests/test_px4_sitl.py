@@ -234,3 +234,29 @@ async def test_px4_refusing_to_arm_shows_its_reasons(tmp_path, ports01):
     assert "not ready to arm" in msg and "Arm auth: No response" in msg, msg
     console = (tmp_path / "sitl" / "px4-console.log").read_text()
     assert "Armed by external command" not in console
+
+
+async def test_user_config_airframe_is_what_px4_runs(tmp_path, ports01):
+    """A vehicle config that is not shipped gets a generated airframe (free autostart id) in the
+    private copy, and PX4 runs it: its parameters, read back over MAVLink, are the generated ones."""
+    from mavsdk.asyncio.plugins.param import ParamAsync
+
+    from tiltsil.bridge.airframe import geometry_params
+    from tiltsil.missions.mavsdk_link import MavsdkLink
+
+    src = (ROOT / "configs" / "paper_pil.toml").read_text()
+    p = tmp_path / "heavy_quad.toml"
+    p.write_text(src.replace('name = "paper_pil"', 'name = "heavy_quad"').replace("mass_kg = 2.1 ", "mass_kg = 2.3 "))
+    cfg = load_vehicle(p)
+    want = geometry_params(cfg)
+    with Px4Sitl(BUILD, cfg, instance=0, speed_factor=SPEED, out_dir=tmp_path / "sitl") as s:
+        assert s.airframe.name.endswith("_tiltsil_heavy_quad") and s.autostart >= 22190
+        link = MavsdkLink("udpin://0.0.0.0:14540")
+        await link.connect(timeout_s=60)
+        try:
+            par = ParamAsync(link.system)
+            assert await par.get_param_int("SYS_AUTOSTART") == s.autostart
+            assert await par.get_param_float("MPC_THR_HOVER") == pytest.approx(want["MPC_THR_HOVER"], abs=1e-6)
+            assert await par.get_param_float("CA_ROTOR0_CT") == pytest.approx(want["CA_ROTOR0_CT"], abs=1e-4)
+        finally:
+            await link.close()
