@@ -12,6 +12,7 @@ import asyncio
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -20,6 +21,7 @@ from tiltsil.missions.precheck import preflight_check
 from tiltsil.missions.schema import load_mission
 
 SPEED = 3.0  # bridge pacing x real time (as tests/test_mavsdk_flight.py)
+WAYPOINTS = (Path(__file__).parent / "missions" / "waypoints_land.toml").read_text()
 
 
 def _mcap_status(path) -> dict:
@@ -114,32 +116,6 @@ async def test_waypoints_via_mission_protocol_on_tiltsil_autopilot(tmp_path):
     assert s["via"] == "mission" and s["status"] == "finished" and s["verdict"] == "tracked", s["verdict_reasons"]
     assert s["steps_completed"] == 4
 
-
-WAYPOINTS = """
-name = "waypoints"
-vehicle = "paper_pil"
-seed = 1
-duration_limit_s = 80
-
-[[steps]]
-kind = "takeoff"
-altitude_m = 3.0
-
-[[steps]]
-kind = "goto"
-position_ned_m = [3.0, 0.0, -3.0]
-timeout_s = 30
-
-[[steps]]
-kind = "goto"
-position_ned_m = [3.0, 3.0, -3.0]
-timeout_s = 30
-
-[[steps]]
-kind = "land"
-descent_speed_m_s = 1.0
-timeout_s = 30
-"""
 
 
 def test_ctrl_c_lands_and_finishes_the_log(tmp_path):

@@ -36,33 +36,9 @@ BUILD = find_build(os.environ.get("TILTSIL_PX4"), search=(ROOT.parent / "shared"
 pytestmark = pytest.mark.skipif(BUILD is None, reason="no PX4 SITL build: set TILTSIL_PX4 or provide ../shared/px4-sitl")
 SPEED = 4.0
 
-WAYPOINTS = """
-name = "px4_waypoints"
-vehicle = "paper_pil"
-seed = 1
-duration_limit_s = 80
+WAYPOINTS = (ROOT / "tests" / "missions" / "waypoints_land.toml").read_text()
 
-[[steps]]
-kind = "takeoff"
-altitude_m = 3.0
-
-[[steps]]
-kind = "goto"
-position_ned_m = [3.0, 0.0, -3.0]
-timeout_s = 30
-
-[[steps]]
-kind = "goto"
-position_ned_m = [3.0, 3.0, -3.0]
-timeout_s = 30
-
-[[steps]]
-kind = "land"
-descent_speed_m_s = 1.0
-timeout_s = 30
-"""
-
-ATTITUDE = WAYPOINTS.replace('name = "px4_waypoints"', 'name = "px4_attitude"') + """
+ATTITUDE = WAYPOINTS.replace('name = "waypoints_land"', 'name = "attitude"') + """
 [[steps]]
 kind = "attitude_step"
 roll_deg = 20.0
