@@ -18,12 +18,15 @@ import struct
 from dataclasses import dataclass
 from typing import Callable
 
+from tiltsil.config import ALLOCATION_POLICIES as ALLOC_POLICIES
 from tiltsil.config import VehicleConfig
 
 MAV_PARAM_TYPE_INT32 = 6
 MAV_PARAM_TYPE_REAL32 = 9
 
 _AXES = ("X", "Y", "Z")
+#: parameters a PARAM_SET cannot change (the capability contract, docs/autopilot.md)
+READ_ONLY = frozenset({"TS_FULL_POSE"})
 # TS_* gain parameters: name prefix -> cfg.controller field (3-vectors, one param per axis)
 GAIN_VECTORS = {
     "TS_RATE_KP": "rate_kp",
@@ -96,6 +99,17 @@ class ParamStore:
         for name, fld in GAIN_SCALARS.items():
             add(name, f, float(getattr(c, fld)), f"Table II {fld}")
 
+        # AUTO.MISSION (autopilot.auto_mission); NAV_ACC_RAD is also the default acceptance radius
+        add("MPC_XY_CRUISE", f, 5.0, "AUTO.MISSION speed between waypoints [m/s] (PX4 default 5)")
+        # PX4's default is 3 m/s^2; the controller's envelope box gives at most eps / m of manoeuvre
+        # per body axis (autopilot.controller), so the mission setpoints accelerate at half of that
+        add("MPC_ACC_HOR", f, round(0.5 * cfg.envelope.force_margin_n / cfg.airframe.mass_kg, 4),
+            "AUTO.MISSION setpoint acceleration [m/s^2] (default eps / (2 m), envelope box)")
+        # capability contract (docs/autopilot.md): attitude and position are held independently
+        add("TS_FULL_POSE", i, 1, "1: full-pose offboard (SET_ATTITUDE_TARGET with position); read-only")
+        add("TS_ALLOC", i, ALLOC_POLICIES.index(c.allocation),
+            "allocation policy: 0 prioritized, 1 clip (controller.allocation; next engagement)")
+
     def _add(self, name: str, typ: int, value, doc: str) -> None:
         if len(name) > 16:
             raise ValueError(f"parameter name {name!r} longer than 16 characters")
@@ -130,6 +144,8 @@ class ParamStore:
         p = self._params.get(name)
         if p is None:
             return None
+        if name in READ_ONLY:  # refused: the face answers with the unchanged value, as PX4
+            return p
         if p.type == MAV_PARAM_TYPE_INT32:
             new = int(value)
         else:
@@ -164,6 +180,8 @@ class ParamStore:
             kw[fld] = tuple(float(self[f"{prefix}_{ax}"]) for ax in _AXES)
         for name, fld in GAIN_SCALARS.items():
             kw[fld] = float(self[name])
+        a = int(self["TS_ALLOC"])
+        kw["allocation"] = ALLOC_POLICIES[a] if 0 <= a < len(ALLOC_POLICIES) else cfg.controller.allocation
         return dataclasses.replace(cfg, controller=dataclasses.replace(cfg.controller, **kw))
 
     def is_gain(self, name: str) -> bool:
