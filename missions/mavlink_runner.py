@@ -17,8 +17,7 @@ Order of a run (:func:`arun`):
    ``connect_timeout_s`` -> a one-line error).
 4. **Capabilities, discovered**: full pose iff the autopilot has the INT32 parameter
    ``TS_FULL_POSE`` = 1 (``tiltsil autopilot`` declares it; stock PX4 has no such parameter).
-   An autopilot of the tiltsil line without it (its ``TS_ATT_KP_X`` gain present) counts as full
-   pose too. Without full pose a mission with attitude steps is refused before arming, the
+   Without full pose a mission with attitude steps is refused before arming, the
    reason naming the step and the autopilot; waypoint-only missions fly. The version string
    comes from AUTOPILOT_VERSION (``Info.get_version``).
 5. **Telemetry rates** by SET_MESSAGE_INTERVAL: LOCAL_POSITION_NED and ATTITUDE_QUATERNION at
@@ -80,7 +79,6 @@ from .schema import AttitudeRamp, AttitudeStep, Goto, Hold, Land, Takeoff
 
 BACKENDS = ("px4-sitl", "tiltsil-autopilot", "serial")
 FULL_POSE_PARAM = "TS_FULL_POSE"
-LEGACY_TILTSIL_PARAM = "TS_ATT_KP_X"
 MSG_LOCAL_POSITION_NED, MSG_ATTITUDE_QUATERNION, MSG_SERVO_OUTPUT_RAW, MSG_ACTUATOR_OUTPUT_STATUS = 32, 31, 36, 375
 TAIL_S = 1.0  # as tiltsil fly: keep recording this long after the last step
 #: tiltsil fly's exit codes plus these
@@ -116,7 +114,7 @@ class Capabilities:
     full_pose: bool
     source: str  # how it was found out
     autopilot_version: str
-    tiltsil: bool = False  # the autopilot is tiltsil autopilot (it has tiltsil's TS_* parameters)
+    tiltsil: bool = False  # the autopilot is tiltsil autopilot (it has the TS_FULL_POSE parameter)
 
     def refusal(self, mission, via: str = "offboard") -> str | None:
         att = attitude_steps(mission)
@@ -134,21 +132,14 @@ class Capabilities:
 
 
 async def discover(link, full_pose: str = "auto") -> Capabilities:
+    """Full pose from ``TS_FULL_POSE`` (or ``full_pose`` "yes"/"no" stated by the user); its
+    presence also says the autopilot is tiltsil autopilot."""
     version = await link.version_string()
-    if full_pose in ("yes", "no"):
-        return Capabilities(full_pose == "yes", f"--full-pose {full_pose}", version)
     v = await link.param_int(FULL_POSE_PARAM)
+    if full_pose in ("yes", "no"):
+        return Capabilities(full_pose == "yes", f"--full-pose {full_pose}", version, tiltsil=v is not None)
     if v is not None:
         return Capabilities(v == 1, f"{FULL_POSE_PARAM} = {v}", version, tiltsil=True)
-    from mavsdk.asyncio.plugins.param import ParamAsync
-
-    try:  # a tiltsil autopilot from before TS_FULL_POSE: its REAL32 Table II gains are there
-        await ParamAsync(link.system).get_param_float(LEGACY_TILTSIL_PARAM)
-        legacy = True
-    except Exception:
-        legacy = False
-    if legacy:
-        return Capabilities(True, f"no {FULL_POSE_PARAM}, but tiltsil's {LEGACY_TILTSIL_PARAM}", version, tiltsil=True)
     return Capabilities(False, f"no {FULL_POSE_PARAM} parameter", version)
 
 

@@ -63,6 +63,7 @@ async def test_paper_missions_over_mavlink_match_fly(tmp_path):
     f61 = (await asyncio.to_thread(fly, m61, None, plots=False, record=False)).summary.to_dict()
     s = r61.summary
     assert s["backend"] == "tiltsil-autopilot" and s["full_pose"] and s["autopilot_version"].startswith("PX4 v")
+    assert s["full_pose_source"] == "TS_FULL_POSE = 1"
     assert s["status"] == "finished" and r61.exit_code == 0
     assert s["verdict"] == f61["verdict"] == "tracked", s["verdict_reasons"]
     assert s["steps_completed"] == s["steps_total"] == 5
@@ -100,21 +101,19 @@ def test_connect_timeout_is_a_clear_error(tmp_path):
 
 async def test_waypoints_via_mission_protocol_on_tiltsil_autopilot(tmp_path):
     """The client side of issue 9 §3 against tiltsil autopilot: the waypoints uploaded with
-    MAVSDK's Mission plugin and flown in AUTO.MISSION (needs the autopilot's mission protocol)."""
+    MAVSDK's Mission plugin and flown in AUTO.MISSION by the autopilot's mission protocol."""
     (tmp_path / "wp.toml").write_text(WAYPOINTS)
     m = load_mission(tmp_path / "wp.toml")
-    try:
-        r = await arun(m, speed_factor=SPEED, via="mission", out_dir=tmp_path / "run")
-    except MissionRefused as e:
-        if "did not accept the mission upload" in str(e):
-            # the autopilot side of issue 9 section 3 (mission protocol, AUTO.MISSION, and
-            # MAV_PROTOCOL_CAPABILITY_MISSION_INT in AUTOPILOT_VERSION, without which MAVSDK
-            # refuses to upload) is not in this tiltsil autopilot
-            pytest.skip(f"tiltsil autopilot lacks the MAVLink mission protocol for MAVSDK's Mission plugin: {e}")
-        raise
+    r = await arun(m, speed_factor=SPEED, via="mission", out_dir=tmp_path / "run")
     s = r.summary
     assert s["via"] == "mission" and s["status"] == "finished" and s["verdict"] == "tracked", s["verdict_reasons"]
-    assert s["steps_completed"] == 4
+    assert s["steps_completed"] == 4 and s["backend"] == "tiltsil-autopilot"
+    assert s["full_pose_source"] == "TS_FULL_POSE = 1"  # the autopilot's declared capability
+    import numpy as np
+
+    pos = r.data["pos"]
+    for wp in ([3.0, 0.0, -3.0], [3.0, 3.0, -3.0]):  # it flew to both uploaded waypoints
+        assert np.min(np.linalg.norm(pos - wp, axis=1)) < 0.5
 
 
 
