@@ -33,11 +33,12 @@ def main(argv=None) -> int:
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     from tiltsil.missions.live_display import LiveDisplay
-    from tiltsil.missions.mavlink_runner import arun
+    from tiltsil.missions.mavlink_runner import arun, mavsdk_log_to
     from tiltsil.missions.runner import fly
     from tiltsil.missions.schema import load_mission
 
     m = load_mission(args.mission)
+    mavsdk_log_to(Path(tempfile.gettempdir()) / "tiltsil-benchmark-mavsdk.log")  # (not the terminal)
     mach = machine()
     if not args.json:
         print(machine_line(mach))
