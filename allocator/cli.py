@@ -116,7 +116,8 @@ def cmd_grid(args) -> int:
 
     cfg = _load(args)
     with _progress(args, "grid rows") as cb:
-        res, files, _ = run_grid(cfg, out=args.out, vertices=args.vertices, method=args.method, progress=cb)
+        res, files, _ = run_grid(cfg, out=args.out, vertices=args.vertices, method=args.method, progress=cb,
+                                 figures=not args.no_plots)
     rows = [(k, _fmt(v)) for k, v in res.items()]
     return _emit(args, res, rows, f"{cfg.name}: feasible set (Algorithm 1)", files)
 
@@ -126,7 +127,8 @@ def cmd_max_attitude(args) -> int:
 
     cfg = _load(args)
     with _progress(args, "SCA runs (q, j)") as cb:
-        res, files, _ = run_max_attitude(cfg, out=args.out, vertices=args.vertices, method=args.method, progress=cb)
+        res, files, _ = run_max_attitude(cfg, out=args.out, vertices=args.vertices, method=args.method, progress=cb,
+                                         figures=not args.no_plots)
     rows = [(k, _fmt(v)) for k, v in res.items()]
     return _emit(args, res, rows, f"{cfg.name}: largest |phi| = |theta| (SCA, eqs. (25)-(30))", files)
 
@@ -136,7 +138,8 @@ def cmd_min_thrust(args) -> int:
 
     cfg = _load(args)
     with _progress(args, "min thrust") as cb:
-        res, files, _ = run_min_thrust(cfg, out=args.out, method=args.method, progress=cb)
+        res, files, _ = run_min_thrust(cfg, out=args.out, method=args.method, progress=cb,
+                                       figures=not args.no_plots)
     rows = [(k, _fmt(v, 4)) for k, v in res.items()]
     return _emit(args, res, rows, f"{cfg.name}: minimum thrust-to-weight (eqs. (51)-(52))", files)
 
@@ -151,7 +154,8 @@ def cmd_disturbance(args) -> int:
     wind = _number("--wind", args.wind, lo=0.0)
     with _progress(args, "disturbance") as cb:
         res, files, _ = run_disturbance(cfg, out=args.out, vertices=args.vertices, method=args.method, d=d,
-                                        reading=args.wind_reading, wind_m_s=wind, progress=cb)
+                                        reading=args.wind_reading, wind_m_s=wind, progress=cb,
+                                        figures=not args.no_plots)
     rows = []
     for k, v in res.items():
         if isinstance(v, dict):
@@ -211,6 +215,8 @@ def register(subparsers) -> None:
     common.add_argument("--method", default="fast", metavar="fast|cvxpy",
                         help="exact numba solver or the cvxpy/Clarabel reference (default fast)")
     common.add_argument("--json", action="store_true", help="print exactly one JSON object on stdout")
+    common.add_argument("--no-plots", action="store_true",
+                        help="with --out: write the CSV data but no PNG figures (matplotlib is not imported)")
 
     def add(name, func, help_):
         p = sub.add_parser(name, parents=[common], help=help_, description=help_)

@@ -114,6 +114,12 @@ def compute_grid(
     rows = angles[n_half:] if symmetric else angles
     cols = rows
     chunk = chunk or (len(rows) if method == "fast" else 1)
+    if method == "fast":
+        # warm up on one attitude first: loading (or, on a cold cache, compiling) the kernels is
+        # never counted in grid_seconds
+        P0 = np.zeros((1, 1))
+        max_thrust_over_wrenches(model_for(cfg), attitude_wrenches(cfg, P0, P0, eps, gamma, vertices),
+                                 GRID_COARSE_ITERS)
     t0 = time.perf_counter()
     block = np.empty((len(rows), len(cols)))
     for r0 in range(0, len(rows), chunk):

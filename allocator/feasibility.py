@@ -14,7 +14,6 @@ and ``method="cvxpy"`` (Clarabel SOCP, :mod:`allocator.feasibility_cvx`).
 
 from __future__ import annotations
 
-import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -22,16 +21,10 @@ import numpy as np
 from tiltsil.config import VehicleConfig
 
 from .minmax import solve_batch, solve_max_batch
-from .model import AllocationModel, build_model
+from .model import AllocationModel, model_for
 from .wrench_set import attitude_wrenches, wrench_labels
 
 METHODS = ("fast", "cvxpy")
-
-
-@functools.lru_cache(maxsize=32)
-def model_for(cfg: VehicleConfig) -> AllocationModel:
-    """Cached :class:`AllocationModel` per (frozen, hashable) config."""
-    return build_model(cfg)
 
 
 def min_max_thrust(model: AllocationModel, wrenches: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

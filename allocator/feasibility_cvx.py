@@ -22,7 +22,7 @@ import numpy as np
 
 from tiltsil.config import VehicleConfig
 
-from .feasibility import model_for
+from .model import model_for
 
 
 class MinMaxThrustProblem:

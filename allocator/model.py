@@ -19,11 +19,11 @@ interval in b -- the structure the exact fast solver (:mod:`allocator.minmax`) e
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
 
 from tiltsil.config import VehicleConfig
 from tiltsil.vehicle_model.dynamics import effectiveness_from_kernel
@@ -62,13 +62,22 @@ class AllocationModel:
         return self.n_b[1::2]
 
 
+def _null_space(M: np.ndarray) -> np.ndarray:
+    """Orthonormal basis of ker M from the SVD (what ``scipy.linalg.null_space`` computes, without
+    importing scipy.linalg at start-up)."""
+    _, s, vh = np.linalg.svd(M, full_matrices=True)
+    tol = np.finfo(float).eps * max(M.shape) * (s.max() if s.size else 0.0)
+    rank = int(np.sum(s > tol))
+    return vh[rank:].T.copy()
+
+
 def build_model(cfg: VehicleConfig) -> AllocationModel:
     """Build the :class:`AllocationModel` of a vehicle (cheap; cache it per config)."""
     geom = geometry_from_config(cfg)
     M = effectiveness_from_kernel(cfg, geom)  # the simulator's own force/moment code
     M.setflags(write=False)
     M_pinv = np.linalg.pinv(M)
-    N = scipy.linalg.null_space(M)  # (8, 2), orthonormal
+    N = _null_space(M)  # (8, 2), orthonormal
     if N.shape[1] != 2:
         raise ValueError(f"effectiveness matrix has a {N.shape[1]}-D null space, expected 2")
     V = N[1::2, :]  # f_v rows (4, 2)
@@ -93,3 +102,9 @@ def build_model(cfg: VehicleConfig) -> AllocationModel:
     return AllocationModel(
         cfg=cfg, geom=geom, M=M, M_pinv=M_pinv, n_a=n_a, n_b=n_b, max_thrust_n=cfg.max_thrust_n, tilt_cone=cone
     )
+
+
+@functools.lru_cache(maxsize=32)
+def model_for(cfg: VehicleConfig) -> AllocationModel:
+    """Cached :class:`AllocationModel` per (frozen, hashable) config (both solvers share it)."""
+    return build_model(cfg)

@@ -3,36 +3,23 @@
 
 from __future__ import annotations
 
-import csv
-import io
 from pathlib import Path
-from typing import Iterable, Sequence
 
 import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.colors import ListedColormap  # noqa: E402
+from matplotlib.patches import Patch  # noqa: E402
 
+from tiltsil.atomic_io import save_png  # noqa: E402
 
+from .tables import write_csv  # noqa: E402,F401  (re-exported: plots.write_csv was its old home)
 
-# ---------------------------------------------------------------- atomic output
-from tiltsil.atomic_io import atomic_write_text, save_png  # noqa: E402
-
-
-def write_csv(path: str | Path, header: Sequence[str], rows: Iterable[Sequence]) -> Path:
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(header)
-    for r in rows:
-        w.writerow([_fmt(x) for x in r])
-    return atomic_write_text(path, buf.getvalue())
-
-
-def _fmt(x):
-    if isinstance(x, (float, np.floating)):
-        return repr(float(x)) if np.isfinite(x) else ("inf" if x > 0 else ("-inf" if x < 0 else "nan"))
-    return x
+#: Fig. 1's colour for attitudes the tilt limits alone rule out (chi = inf), distinct from the
+#: chi colour map (whose low end is a light yellow, not blank).
+TILT_INFEASIBLE_COLOUR = "#d62728"
 
 
 def save_figure(fig, path: str | Path, dpi: int = 130) -> Path:
@@ -45,9 +32,15 @@ def fig_envelope(summary, title: str = ""):
     g = summary.grid
     a = g.angles_deg
     fig, ax = plt.subplots(figsize=(6.4, 5.6))
-    chi = np.where(np.isfinite(g.chi), g.chi, np.nan)
-    im = ax.pcolormesh(a, a, chi.T, shading="nearest", cmap="Greys", alpha=0.55)
-    fig.colorbar(im, ax=ax, label=r"required $\chi$ = max rotor thrust / $mg$ (blank: tilt-infeasible)")
+    finite = np.isfinite(g.chi)
+    chi = np.where(finite, g.chi, np.nan)
+    im = ax.pcolormesh(a, a, chi.T, shading="nearest", cmap="YlGnBu", alpha=0.75)
+    fig.colorbar(im, ax=ax, label=r"required $\chi$ = max rotor thrust / $mg$")
+    handles = []
+    if not finite.all():  # tilt-infeasible cells in their own colour, never confused with low chi
+        mask = np.where(~finite, 1.0, np.nan)
+        ax.pcolormesh(a, a, mask.T, shading="nearest", cmap=ListedColormap([TILT_INFEASIBLE_COLOUR]), alpha=0.45)
+        handles.append(Patch(color=TILT_INFEASIBLE_COLOUR, alpha=0.45, label=r"tilt-infeasible ($\chi = \infty$)"))
     if g.feasible.any() and not g.feasible.all():
         ax.contour(a, a, g.margin.T if np.all(np.isfinite(g.chi)) else np.where(g.feasible, 1.0, -1.0).T,
                    levels=[0.0], colors="tab:blue", linewidths=1.8)
@@ -64,7 +57,8 @@ def fig_envelope(summary, title: str = ""):
     ax.set_ylim(-90, 90)
     ax.set_aspect("equal")
     ax.set_title(title or f"Feasible set S ({g.vertices} vertices, limit {g.limit:g} mg)")
-    ax.legend(loc="lower left", fontsize=7)
+    h, _ = ax.get_legend_handles_labels()
+    ax.legend(handles=h + handles, loc="lower left", fontsize=7)
     return fig
 
 

@@ -17,14 +17,16 @@ import numpy as np
 from tiltsil.atomic_io import atomic_write_text, ensure_dir
 from tiltsil.config import VehicleConfig
 
-from . import plots
 from .disturbance import (
     DEFAULT_READING, WIND_READINGS, angle_at_d, d_bound_cvx, disturbance_curves, wind_to_d,
 )
 from .envelope import diagonal_limit_deg, summarize
 from .feasibility import check_attitude
 from .min_thrust import min_thrust_curves
-from .sca import run_sca
+from .tables import write_csv
+
+# matplotlib (``.plots``) and cvxpy (``.sca``, ``d_bound_cvx``) are imported inside the functions
+# that use them, so ``tiltsil envelope check`` starts without them (docs/ARCHITECTURE.md, start-up).
 
 #: The paper's numbers, by config name (for the report's comparison column).
 PAPER_VALUES = {
@@ -61,21 +63,28 @@ def _out(out) -> Path | None:
     return ensure_dir(out) if out is not None else None
 
 
+def _figure(name: str, path: Path, *args) -> Path:
+    """Draw ``plots.<name>(*args)`` and save it atomically (matplotlib is imported only here)."""
+    from . import plots
+
+    return plots.save_figure(getattr(plots, name)(*args), path)
+
+
 # ---------------------------------------------------------------- grid (Fig. 1)
-def run_grid(cfg: VehicleConfig, *, out=None, vertices="paper", method="fast", progress=None):
+def run_grid(cfg: VehicleConfig, *, out=None, vertices="paper", method="fast", progress=None, figures=True):
     s = summarize(cfg, vertices=vertices, method=method, progress=progress)
     res = s.to_dict()
     files = []
     if (o := _out(out)) is not None:
         g = s.grid
         P, T = np.meshgrid(g.angles_deg, g.angles_deg, indexing="ij")
-        files.append(plots.write_csv(
+        files.append(write_csv(
             o / "envelope_grid.csv", ["phi_deg", "theta_deg", "chi", "margin", "feasible"],
             zip(P.ravel(), T.ravel(), g.chi.ravel(), g.margin.ravel(), g.feasible.ravel().astype(int)),
         ))
-        files.append(plots.write_csv(o / "envelope_boundary.csv", ["phi_deg", "theta_deg"], s.boundary.tolist()))
-        files.append(plots.save_figure(plots.fig_envelope(s, f"{cfg.name}: feasible set S (Fig. 1)"),
-                                       o / "fig1_envelope.png"))
+        files.append(write_csv(o / "envelope_boundary.csv", ["phi_deg", "theta_deg"], s.boundary.tolist()))
+        if figures:
+            files.append(_figure("fig_envelope", o / "fig1_envelope.png", s, f"{cfg.name}: feasible set S (Fig. 1)"))
     return res, files, s
 
 
@@ -96,7 +105,9 @@ def binding_at_limit(cfg: VehicleConfig, limit_deg: float, vertices: str = "pape
 
 
 # ---------------------------------------------------------------- max attitude (Fig. 2)
-def run_max_attitude(cfg: VehicleConfig, *, out=None, vertices="paper", method="fast", progress=None):
+def run_max_attitude(cfg: VehicleConfig, *, out=None, vertices="paper", method="fast", progress=None, figures=True):
+    from .sca import run_sca
+
     sca = run_sca(cfg, progress=progress)
     bis = min(diagonal_limit_deg(cfg, s, vertices=vertices, method=method) for s in (1, -1))
     res = sca.to_dict()
@@ -112,17 +123,17 @@ def run_max_attitude(cfg: VehicleConfig, *, out=None, vertices="paper", method="
             for k, th in enumerate(r.theta_deg):
                 rows.append([r.label, r.family, r.q, r.j, k, th,
                              r.step_norm[k - 1] if k else math.nan, r.dtheta_rad[k - 1] if k else math.nan, r.stop])
-        files.append(plots.write_csv(
+        files.append(write_csv(
             o / "sca_history.csv",
             ["run", "family", "q", "j", "k", "theta_deg", "step_norm", "dtheta_rad", "stop"], rows))
-        files.append(plots.save_figure(plots.fig_sca(sca, bis, f"{cfg.name}: SCA (Fig. 2), "
-                                                                f"θmax = {sca.theta_max_deg:.6f}°"),
-                                       o / "fig2_sca.png"))
+        if figures:
+            files.append(_figure("fig_sca", o / "fig2_sca.png", sca, bis,
+                                 f"{cfg.name}: SCA (Fig. 2), θmax = {sca.theta_max_deg:.6f}°"))
     return res, files, sca
 
 
 # ---------------------------------------------------------------- min thrust (Fig. 3)
-def run_min_thrust(cfg: VehicleConfig, *, out=None, method="fast", progress=None):
+def run_min_thrust(cfg: VehicleConfig, *, out=None, method="fast", progress=None, figures=True):
     c = min_thrust_curves(cfg, method=method, progress=progress)
     res = c.to_dict()
     ch = c.chi
@@ -137,15 +148,16 @@ def run_min_thrust(cfg: VehicleConfig, *, out=None, method="fast", progress=None
         k = c.chi_j.shape[1]
         hdr = ["phi_deg", "chi1_theta_eq_phi", "chi1_theta_eq_minus_phi"]
         hdr += [f"a1_w{j + 1}" for j in range(k)] + [f"a2_w{j + 1}" for j in range(k)]
-        files.append(plots.write_csv(o / "min_thrust.csv", hdr, rows))
-        files.append(plots.save_figure(plots.fig_min_thrust(c, f"{cfg.name}: minimum thrust-to-weight (Fig. 3)"),
-                                       o / "fig3_min_thrust.png"))
+        files.append(write_csv(o / "min_thrust.csv", hdr, rows))
+        if figures:
+            files.append(_figure("fig_min_thrust", o / "fig3_min_thrust.png", c,
+                                 f"{cfg.name}: minimum thrust-to-weight (Fig. 3)"))
     return res, files, c
 
 
 # ---------------------------------------------------------------- disturbance (Figs. 4, 16)
 def run_disturbance(cfg: VehicleConfig, *, out=None, vertices="paper", method="fast", d=None,
-                    reading=DEFAULT_READING, wind_m_s=1.0, progress=None):
+                    reading=DEFAULT_READING, wind_m_s=1.0, progress=None, figures=True):
     c = disturbance_curves(cfg, method=method, reading=reading, progress=progress)
     d_used = float(wind_to_d(cfg, wind_m_s, reading)) if d is None else float(d)
     ang = angle_at_d(cfg, d_used, vertices=vertices)
@@ -178,13 +190,13 @@ def run_disturbance(cfg: VehicleConfig, *, out=None, vertices="paper", method="f
 
         rows = [[p, c.d[0, m], c.d[1, m], c.d_min[m], float(d_to_wind(cfg, c.d_min[m], reading)),
                  int(c.feasible[0, m]), int(c.feasible[1, m])] for m, p in enumerate(c.phi_deg)]
-        files.append(plots.write_csv(
+        files.append(write_csv(
             o / "disturbance.csv",
             ["phi_deg", "d_theta_eq_phi", "d_theta_eq_minus_phi", "d_min", f"wind_m_s_{reading}",
              "feasible_at_d0_plus", "feasible_at_d0_minus"], rows))
-        files.append(plots.save_figure(plots.fig_disturbance(c, cfg, d_used, f"{cfg.name}: disturbance bound "
-                                                                           "(Fig. 4 / 16)"),
-                                       o / "fig4_disturbance.png"))
+        if figures:
+            files.append(_figure("fig_disturbance", o / "fig4_disturbance.png", c, cfg, d_used,
+                                 f"{cfg.name}: disturbance bound (Fig. 4 / 16)"))
     return res, files, c
 
 

@@ -46,7 +46,7 @@ import numpy as np
 
 from tiltsil.config import VehicleConfig
 
-from .feasibility import model_for
+from .model import model_for
 from .wrench_set import CONFIG_SIGNS, MOMENT_VERTICES
 
 PAPER_TOL = 1e-6  # the paper's ||[f, theta]_{k+1} - [f, theta]_k|| <= 1e-6

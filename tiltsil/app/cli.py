@@ -39,6 +39,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    from tiltsil import compile_notice
+
+    compile_notice.install()  # after parsing: ``--help`` never imports numba
     try:
         return int(args.func(args) or 0)
     except TiltsilError as e:

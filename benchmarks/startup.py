@@ -1,0 +1,128 @@
+"""Whole-command start-up: what a user waits for, against the computing the command does.
+
+    python benchmarks/startup.py [--repeat 3] [--no-cold] [--smoke]
+
+Times three commands as a user runs them (a fresh ``python -m tiltsil`` process each, wall clock):
+
+* ``tiltsil envelope check --config paper_pil --phi 30 --theta 30 --json``
+* ``tiltsil envelope grid --config paper_pil --out TMP --no-plots --json``
+* ``tiltsil fly --help``
+
+warm (the numba cache filled: best of ``--repeat``) and cold (``NUMBA_CACHE_DIR`` set to an empty
+folder: every kernel the command needs is compiled; one run, as a first-time user sees it). Beside
+each the command's own computing time: the function the command runs (``run_check``, ``run_grid``
+with its CSV output), timed in this process after a warm-up; for ``--help`` zero. (``grid``'s own
+``grid_seconds`` covers the 1° grid only, not the exact edge bisections that follow.)
+
+Goals (issue 7): ``envelope check`` under 1.5 s warm; every whole command within 1.5x its own
+computing time + 1 s (warm). The cold figures show the one-off compile cost.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from _machine import machine_line  # noqa: E402
+
+CHECK = ["envelope", "check", "--config", "paper_pil", "--phi", "30", "--theta", "30", "--json"]
+HELP = ["fly", "--help"]
+
+
+def _grid(out: str) -> list[str]:
+    return ["envelope", "grid", "--config", "paper_pil", "--out", out, "--no-plots", "--json"]
+
+
+def _run(args: list[str], env: dict, cwd: str) -> tuple[float, str]:
+    t0 = time.perf_counter()
+    r = subprocess.run([sys.executable, "-m", "tiltsil", *args], env=env, cwd=cwd, capture_output=True,
+                       text=True, timeout=1800)
+    dt = time.perf_counter() - t0
+    if r.returncode != 0:
+        raise SystemExit(f"tiltsil {' '.join(args)} failed ({r.returncode}): {r.stderr.strip()[-400:]}")
+    return dt, r.stdout
+
+
+def _best(fn, repeat: int) -> float:
+    fn()  # warm-up: kernels loaded from the cache
+    best = float("inf")
+    for _ in range(max(1, repeat)):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def _compute_s(repeat: int, tmp: str) -> dict:
+    """The computing each command does, timed in this process after a warm-up [s]."""
+    from tiltsil.allocator.report import run_check, run_grid
+    from tiltsil.config import load_vehicle
+
+    cfg = load_vehicle("paper_pil")
+    return {
+        "envelope check": _best(lambda: run_check(cfg, 30.0, 30.0), repeat),
+        "envelope grid --no-plots": _best(lambda: run_grid(cfg, out=f"{tmp}/inproc", figures=False), repeat),
+        "fly --help": 0.0,
+    }
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeat", type=int, default=3, help="warm runs per command (best is reported)")
+    ap.add_argument("--no-cold", action="store_true", help="skip the cold-cache runs (they compile every kernel)")
+    ap.add_argument("--smoke", action="store_true", help="one warm run each, no cold runs (CI: the script runs)")
+    a = ap.parse_args(argv)
+    repeat = 1 if a.smoke else max(1, a.repeat)
+    cold = not (a.no_cold or a.smoke)
+    print(machine_line())
+    env = dict(os.environ)
+    env.pop("NUMBA_CACHE_DIR", None)
+    rows = []
+    grid_s = float("nan")
+    with tempfile.TemporaryDirectory(prefix="tiltsil-startup-") as tmp:
+        cwd = tmp  # an empty folder: nothing found through the working directory
+        _run(CHECK, env, cwd)  # fill the (in-tree) cache if it is empty
+        _run(_grid(tmp + "/g0"), env, cwd)
+        compute = _compute_s(repeat, tmp)
+        for name, args in (("envelope check", CHECK), ("envelope grid --no-plots", None), ("fly --help", HELP)):
+            warm = float("inf")
+            for k in range(repeat):
+                cmd = args or _grid(f"{tmp}/g{k + 1}")
+                dt, out = _run(cmd, env, cwd)
+                warm = min(warm, dt)
+                if args is None:
+                    grid_s = float(json.loads(out)["grid_seconds"])
+            comp = compute[name]
+            cold_s = None
+            if cold:
+                cenv = dict(env, NUMBA_CACHE_DIR=tempfile.mkdtemp(prefix="numba-cold-", dir=tmp))
+                cold_s, _ = _run(args or _grid(f"{tmp}/gc"), cenv, cwd)
+            rows.append((name, warm, cold_s, comp))
+    print(f"{'command':28s} {'warm [s]':>9s} {'cold [s]':>9s} {'compute [s]':>12s} {'goal [s]':>9s}  met")
+    ok = True
+    for name, warm, cold_s, comp in rows:
+        goal = 1.5 * comp + 1.0
+        if name == "envelope check":
+            goal = min(goal, 1.5)
+        met = warm <= goal
+        ok &= met
+        cs = f"{cold_s:9.2f}" if cold_s is not None else f"{'-':>9s}"
+        print(f"{name:28s} {warm:9.2f} {cs} {comp:12.3f} {goal:9.2f}  {'yes' if met else 'NO'}")
+    print(f"(the 1° grid alone, as `envelope grid` reports it: {grid_s:.2f} s)")
+    print("goals: envelope check < 1.5 s warm; whole command <= 1.5 x compute + 1 s (warm). "
+          "cold = empty NUMBA_CACHE_DIR (one-off compile, announced on stderr).")
+    print("all goals met" if ok else "some goals NOT met on this run (see the load average above)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
