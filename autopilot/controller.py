@@ -100,7 +100,7 @@ is integer microseconds, and ``dt`` is taken from successive ``time_us`` (the fi
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np

@@ -27,7 +27,6 @@ import asyncio
 import json
 import math
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 
@@ -279,7 +278,6 @@ async def fly_mission(link: MavsdkLink, steps, sim_timeout_s: float = 600.0, wal
     telemetry sample (sim time), each setpoint sent with :meth:`MavsdkLink.send_pose`; when the
     mission is done, wait for the vehicle to disarm (the autopilot auto-disarms after landing) or
     disarm it when it is on the ground."""
-    from tiltsil.autopilot.controller import PoseSetpoint
 
     from .executor import MissionExecutor
 

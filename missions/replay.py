@@ -14,7 +14,7 @@ import numpy as np
 
 from tiltsil.errors import TiltsilError
 
-from .metrics import FIELDS, SLICES, FlightData, flight_figures
+from .metrics import SLICES, FlightData, flight_figures
 
 
 class LogError(TiltsilError):

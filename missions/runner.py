@@ -294,7 +294,6 @@ def fly(
     settle_us = s_to_us(effective_settle_s(mission))
     limit_us = s_to_us(mission.duration_limit_s if stop_after_s is None else min(stop_after_s, mission.duration_limit_s))
     data = FlightData(capacity=int(limit_us // ctrl_us) + 2)
-    S = SLICES
 
     rec = None
     if record and out_dir is not None:

@@ -9,7 +9,6 @@ ones picked by the OS, and every wait is on sim-time telemetry with a wall-clock
 from __future__ import annotations
 
 import socket
-import struct
 import threading
 import time
 from pathlib import Path
@@ -19,7 +18,6 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as M
 
-from tiltsil.autopilot import commander as cm
 from tiltsil.autopilot.params import float_bits_of_int, int_of_float_bits
 from tiltsil.autopilot.runner import Autopilot, Ports
 from tiltsil.config import load_vehicle
@@ -59,7 +57,6 @@ class FakeSim(threading.Thread):
         conn.settimeout(2.0)
         mav = M.MAVLink(None, srcSystem=1, srcComponent=200)
         t = 4000
-        pending = b""
         try:
             while not self.stop_flag.is_set() and self.steps < self.max_steps:
                 frames = [M.MAVLink_hil_sensor_message(t, 0, 0, -9.8, 0, 0, 0, 0.21, 0, 0.42, 955.98, 0, 0, 25, 0x1FFF, 0).pack(mav)]

@@ -8,7 +8,6 @@ import signal
 import socket
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -89,7 +88,7 @@ def test_shipped_airframes_are_up_to_date(path):
     cfg = load_vehicle(path)
     for kind, text in (("sitl", sitl_airframe(cfg)), ("hitl", hitl_airframe(cfg))):
         shipped = ROOT / "bridge" / "airframes" / airframe_filename(cfg, kind)
-        assert shipped.read_text() == text, f"regenerate: python -m tiltsil.bridge.airframe --write bridge/airframes configs/*.toml"
+        assert shipped.read_text() == text, "regenerate: python -m tiltsil.bridge.airframe --write bridge/airframes configs/*.toml"
     assert airframe_filename(cfg, "sitl").split("_", 1)[1] == f"tiltsil_{cfg.name}"  # PX4_SIM_MODEL
 
 

@@ -178,8 +178,8 @@ def test_free_run_sensors_answered_late_are_stale(make):
 
 def test_bounded_wait_resends_without_advancing(make):
     sess, phys, w, lines = make(speed_factor=0, timeout_s=0.1)
-    msgs = w.decode(sess.start(0.0))
-    msgs = w.decode(sess.receive(w.act(4000), 0.0))
+    w.decode(sess.start(0.0))
+    w.decode(sess.receive(w.act(4000), 0.0))
     t = phys.time_us
     assert t == 8000
     assert sess.next_wakeup(0.0) == pytest.approx(0.1)

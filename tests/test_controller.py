@@ -142,7 +142,7 @@ def test_envelope_box_never_saturates_a_14m_move(cfg):
         return PoseSetpoint(p0 if t < 2.0 else p1, q_d)
 
     sim, log = _fly(cfg, 30.0, sp, quat=q_d)
-    eps, gam = cfg.envelope.force_margin_n, cfg.envelope.moment_margin_nm
+    gam = cfg.envelope.moment_margin_nm
     assert not any(o.allocation.saturated for *_, o in log)
     assert max(o.allocation.demand_ratio for *_, o in log) <= 1.0
     for _, _, _, o in log:  # the demanded wrench is inside the box of eq. (14)

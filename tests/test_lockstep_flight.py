@@ -26,7 +26,6 @@ control path (a sign, a frame, a unit, a skipped step) is far larger.
 from __future__ import annotations
 
 import json
-import subprocess
 import sys
 from pathlib import Path
 

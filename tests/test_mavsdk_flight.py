@@ -7,7 +7,6 @@ Every wait is on sim-time telemetry (with a wall-clock guard against a dead link
 
 from __future__ import annotations
 
-import asyncio
 import json
 import math
 import os
