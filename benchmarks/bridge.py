@@ -44,6 +44,9 @@ from tiltsil.bridge.session import LockstepSession, SessionOptions  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 from tiltsil.config import load_vehicle  # noqa: E402
 
+sys.path.insert(0, str(ROOT / "benchmarks"))
+from _machine import machine_line  # noqa: E402
+
 
 def _best(fn, reps: int, rounds: int = 5) -> float:
     best = math.inf
@@ -222,17 +225,23 @@ def main() -> None:
     ap.add_argument("config", nargs="?", default=str(ROOT / "configs" / "paper_pil.toml"))
     ap.add_argument("--seconds", type=float, default=8.0, help="wall seconds of each autopilot run (after it connected)")
     ap.add_argument("--steps", type=int, default=5000, help="lockstep steps of the bare-peer run")
+    ap.add_argument("--smoke", action="store_true",
+                    help="CI: the in-process parts with 100 steps each, no two-process runs (figures mean nothing)")
     args = ap.parse_args()
+    print(machine_line())
     cfg = load_vehicle(args.config)
-    print(f"bridge benchmark, vehicle {cfg.name}, {os.cpu_count()} CPUs, Python {sys.version.split()[0]}")
-    t_phys = physics_only(cfg, 2000)
-    t_sess = session_only(cfg, 2000)
+    print(f"bridge benchmark, vehicle {cfg.name}")
+    reps = 100 if args.smoke else 2000
+    t_phys = physics_only(cfg, reps)
+    t_sess = session_only(cfg, reps)
     print(f"  physics + sensors alone      : {t_phys * 1e6:8.1f} us/step")
     print(f"  LockstepSession in-process   : {t_sess * 1e6:8.1f} us/step  -> bridge overhead {max(0.0, t_sess - t_phys) * 1e6:.1f} us/step"
           f" (max {1 / t_sess:,.0f} steps/s = {4000e-6 / t_sess:.0f}x real time)")
-    t_ap, t_br = autopilot_only(cfg, 2000)
+    t_ap, t_br = autopilot_only(cfg, reps)
     print(f"  autopilot + bridge in-process: {t_ap * 1e6:8.1f} + {t_br * 1e6:.1f} us/step (no sockets: "
           f"{1 / (t_ap + t_br):,.0f} steps/s if the round trip cost nothing else)")
+    if args.smoke:
+        return
     for pin in (False, True):
         a = e2e_autopilot(args.config, args.seconds, pin=pin)
         st, apst = a["status"], a["ap"]

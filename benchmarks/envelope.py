@@ -1,7 +1,10 @@
 """Envelope benchmark: full 1-degree grid (fast, exact margins), cvxpy per attitude, their ratio, and
 the run-time allocation cost per call (if ``allocator.runtime`` exists).
 
-    python benchmarks/envelope.py [--config configs/paper_pil.toml] [--repeat 5] [--sample 60]
+    python benchmarks/envelope.py [--config configs/paper_pil.toml] [--repeat 5] [--sample 60] [--smoke]
+
+``--smoke`` (CI): a 10° grid, one repeat, three cvxpy attitudes, few allocation calls -- the
+script runs, its figures mean nothing.
 
 All timings are after warm-up (numba JIT/cache load, cvxpy compilation); the machine's core count
 and load average are printed with them because the grid kernel is parallel (numba prange).
@@ -19,6 +22,9 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from _machine import machine_line  # noqa: E402
 
 from tiltsil.allocator.envelope import compute_grid  # noqa: E402
 from tiltsil.allocator.feasibility import required_chi  # noqa: E402
@@ -39,7 +45,12 @@ def main(argv=None) -> int:
     ap.add_argument("--config", default="configs/paper_pil.toml")
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--sample", type=int, default=60, help="attitudes for the cvxpy timing")
+    ap.add_argument("--smoke", action="store_true", help="tiny sizes: check that the script runs (CI)")
     a = ap.parse_args(argv)
+    step = 10.0 if a.smoke else 1.0
+    if a.smoke:
+        a.repeat, a.sample = 1, 3
+    print(machine_line())
     cfg = load_vehicle(a.config)
     try:
         import numba
@@ -47,17 +58,16 @@ def main(argv=None) -> int:
         threads = numba.get_num_threads()
     except Exception:  # pragma: no cover
         threads = "?"
-    load = os.getloadavg() if hasattr(os, "getloadavg") else ("?",)
-    print(f"config {cfg.name}; {os.cpu_count()} cores, numba threads {threads}, "
-          f"load average {', '.join(f'{x:.2f}' for x in load)}")
+    print(f"config {cfg.name}; numba threads {threads}")
 
     # warm-up: numba (JIT or cache load) and thread pool
     compute_grid(cfg, step_deg=10.0)
-    g = compute_grid(cfg)
+    g = compute_grid(cfg, step_deg=step)
     c0 = time.process_time()
-    best, med = _best(lambda: compute_grid(cfg), a.repeat)
+    best, med = _best(lambda: compute_grid(cfg, step_deg=step), a.repeat)
     cpu = (time.process_time() - c0) / a.repeat
-    print(f"fast grid, 181 x 181 = {g.chi.size} attitudes ({g.evaluated} solved, quadrant symmetry), "
+    n = len(g.angles_deg)
+    print(f"fast grid, {n} x {n} = {g.chi.size} attitudes ({g.evaluated} solved, quadrant symmetry), "
           f"{64 if cfg.upward_only else 32} wrenches each, exact margins: "
           f"best {best * 1e3:.0f} ms, median {med * 1e3:.0f} ms wall (after warm-up; goal < 1 s); "
           f"{cpu * 1e3:.0f} ms CPU per grid, i.e. ~{cpu / max(1, os.cpu_count() or 1) * 1e3:.0f} ms wall on idle cores")
@@ -93,6 +103,7 @@ def main(argv=None) -> int:
         for _ in range(200):
             out = alloc.allocate(w)
         n = 5000 if name.startswith("unsat") else 1000
+        n = 50 if a.smoke else n
         t0 = time.perf_counter()
         for _ in range(n):
             out = alloc.allocate(w)

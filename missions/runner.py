@@ -45,6 +45,7 @@ from numba import njit
 
 from tiltsil.autopilot.controller import FullPoseController
 from tiltsil.clock import US_PER_S, rate_to_period_us, s_to_us
+from tiltsil.compile_notice import compile_seconds
 from tiltsil.frames import quat_angle, quat_to_euler
 from tiltsil.vehicle_model.rotor_geometry import geometry_from_config
 
@@ -301,6 +302,7 @@ def fly(
     margins = _MarginBatch(cfg, data, rec)
     sens_every = rate_to_period_us(mission.rates.sensor_hz) // ctrl_us
     wall0 = time.perf_counter()
+    compile0 = compile_seconds()  # a cold cache's numba compile is not flight time
     phase = "pre"  # pre -> air (after the first take-off completes) -> landing
     crashed = False
     n_events = 0
@@ -373,7 +375,7 @@ def fly(
         if rec is not None:
             rec.close("error", f"{type(e).__name__}: {e}")
         raise
-    wall = time.perf_counter() - wall0
+    wall = time.perf_counter() - wall0 - (compile_seconds() - compile0)
     flight_s = sim.time_us * 1e-6
     fig = flight_figures(data, ctrl_us * 1e-6)
     failures = list(exe.failures)
