@@ -18,7 +18,21 @@ def test_reproduce_one_config_one_flight(tmp_path):
     s = json.loads(r.stdout)
     assert s["flights"]["pil_beta61"]["verdict"] == "tracked"
     assert abs(s["envelope"]["paper_pil"]["max_attitude"]["bisection_deg"] - 61.1321) < 0.1
-    assert (tmp_path / "index.md").read_text().count("pil_beta61") >= 1
+    index = (tmp_path / "index.md").read_text()
+    assert index.count("pil_beta61") >= 1
+    # the headline table comes first, with this run's numbers beside the paper's
+    head = index.split("## Envelope")[0]
+    assert "## Paper vs tiltsil" in head and "61.1321°" in head
+    diag = s["envelope"]["paper_pil"]["grid"]["diagonal_limit_deg"]
+    assert f"**{diag:.2f}°** | agrees" in head
+    chi1 = s["envelope"]["paper_pil"]["min_thrust"]["chi1_max"]
+    assert 0.56 < chi1 <= 0.57 and f"**{chi1:.4f}** | agrees" in head
+    assert "flight `pil_beta61`" in head and "**tracked** | agrees" in head
+    assert "inhouse_hw" not in head  # not run: no row
+    # the flight table says when attitude error counts, and gives the transient peak beside it
+    f = s["flights"]["pil_beta61"]
+    assert "settling time" in index and "peak attitude error" in index
+    assert f["peak_attitude_error_deg"] >= f["max_attitude_error_deg"]
     assert json.loads((tmp_path / "summary.json").read_text())["flights"]
     assert not list(tmp_path.rglob("*.part"))
 
@@ -29,3 +43,15 @@ def test_reproduce_rejects_unknown_mission(tmp_path):
         capture_output=True, text=True, cwd=ROOT,
     )
     assert r.returncode == 2 and "nope" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_headline_marks_a_differing_verdict_and_gives_its_reason():
+    from tiltsil.app.headline import headline_markdown, headline_rows
+
+    r = {"envelope": {}, "flights": {"pil_beta63": {"verdict": "tracked"}, "pil_beta61": {"verdict": "not_tracked"}}}
+    rows = {row["quantity"]: row for row in headline_rows(r)}
+    r63 = rows["flight `pil_beta63` (Fig. 10)"]
+    assert not r63["agrees"] and "envelope" in r63["reason"]  # the paper lost 63 deg; here it tracks
+    assert not rows["flight `pil_beta61` (Figs. 7-9)"]["agrees"]
+    md = headline_markdown(r)
+    assert md.count("| differs (") == 2 and "| agrees (" not in md

@@ -17,17 +17,14 @@ from pathlib import Path
 from tiltsil.atomic_io import atomic_write_text
 from tiltsil.errors import TiltsilError
 
+from .headline import PAPER_FLIGHTS as _PAPER
+from .headline import headline_markdown, headline_rows
+
 CONFIGS = ("paper_pil", "paper_min_thrust", "inhouse_hw")
 MISSIONS = ("pil_beta61", "pil_beta63", "min_thrust_beta90", "hw_exp1_pos40", "hw_exp2_neg40")
 
-#: What the paper reports for each flight (§IV, §V).
-PAPER_FLIGHTS = {
-    "pil_beta61": "tracked (Figs. 7-9; F3, F4 reach the limit during the move)",
-    "pil_beta63": "not tracked (Fig. 10)",
-    "min_thrust_beta90": "tracked (Figs. 11-13)",
-    "hw_exp1_pos40": "tracked on hardware at +40 deg in ~1 m/s wind (Figs. 17-19)",
-    "hw_exp2_neg40": "tracked on hardware at -40 deg in ~1 m/s wind (Figs. 20-22)",
-}
+#: What the paper reports for each flight (§IV, §V), for the flight table.
+PAPER_FLIGHTS = {name: f"{note} ({where})" for name, (_t, where, note) in _PAPER.items()}
 
 
 def _say(quiet: bool, text: str) -> None:
@@ -37,11 +34,13 @@ def _say(quiet: bool, text: str) -> None:
 
 def run(out: Path, configs=CONFIGS, missions=MISSIONS, *, quiet: bool = False) -> dict:
     """Run the envelope reports and flights; return the combined summary (also written)."""
+    import numpy as np
+
     from tiltsil.allocator.report import build_report
+    from tiltsil.compile_notice import compile_seconds
+    from tiltsil.config import load_vehicle
     from tiltsil.missions.runner import fly
     from tiltsil.missions.schema import load_mission
-
-    from tiltsil.config import load_vehicle
 
     out.mkdir(parents=True, exist_ok=True)
     result: dict = {"envelope": {}, "flights": {}}
@@ -59,8 +58,15 @@ def run(out: Path, configs=CONFIGS, missions=MISSIONS, *, quiet: bool = False) -
         s["preflight_feasible"] = res.preflight.to_dict().get("feasible")
         s["mcap"] = str(res.mcap_path.relative_to(out)) if res.mcap_path else None
         s["plots"] = [str(Path(p).relative_to(out)) for p in res.plot_paths]
+        # the peak during transients: every airborne sample, not only the settled windows
+        air = res.data["airborne"] > 0.5
+        err = res.data["att_err"][air]
+        err = err[np.isfinite(err)]
+        s["peak_attitude_error_deg"] = float(err.max()) if err.size else None
         result["flights"][name] = s
     result["wall_time_s"] = time.perf_counter() - t0
+    result["compile_s"] = compile_seconds()  # included in wall_time_s; 0 on a warm numba cache
+    result["headline"] = headline_rows(result)
     atomic_write_text(out / "summary.json", json.dumps(result, indent=2, default=str))
     atomic_write_text(out / "index.md", _index(result))
     return result
@@ -74,22 +80,35 @@ def _index(r: dict) -> str:
     L = ["# tiltsil: the paper reproduced\n",
          "Seshasayanan, Chaturvedi, Sahoo, *Analysis of Independent Control in Tilt-Rotor Quadrotors*, "
          "IEEE T-ASE (DOI 10.1109/TASE.2025.3644498). Made by `tiltsil reproduce`.\n",
+         "## Paper vs tiltsil\n",
+         "The paper's printed values beside this run's; *agrees* is decided by the rule in brackets.\n",
+         headline_markdown(r),
          "## Envelope (§III, §V)\n"]
-    for name, s in r["envelope"].items():
+    for name in r["envelope"]:
         L.append(f"- [`{name}`](envelope/{name}/report.md)")
-    L.append("\n## Flights (§IV, §V)\n")
-    L.append("| mission | pre-flight in envelope | verdict | max attitude error [deg] | max position error [m] "
-             "| peak thrust / limit | time at limit [s] | paper |")
-    L.append("|---|---|---|---|---|---|---|---|")
-    for name, s in r["flights"].items():
-        L.append(
-            f"| [{name}](flights/{name}/) | {s.get('preflight_feasible')} | **{s.get('verdict')}** | "
-            f"{_num(s.get('max_attitude_error_deg'), 2)} | {_num(s.get('max_position_error_m'), 3)} | "
-            f"{_num(s.get('max_thrust_ratio'), 3)} | {_num(s.get('saturated_s'), 2)} | {PAPER_FLIGHTS.get(name, '')} |"
-        )
-    L.append("\nPlots (attitude, position, rotor thrust-to-weight and tilt) and the MCAP log of each flight are in "
-             "its folder; open the `.mcap` in Foxglove. Where a figure differs from the paper, the README's "
-             "*Paper vs tiltsil* section gives the reason.\n")
+    if r["flights"]:
+        settle = {s.get("attitude_settle_s") for s in r["flights"].values()} - {None}
+        settle_txt = ", ".join(f"{x:.1f} s" for x in sorted(settle)) or "its settling time"
+        L.append("\n## Flights (§IV, §V)\n")
+        L.append("*Attitude error (settled)* is counted only once the attitude reference has been constant for the "
+                 f"attitude loop's settling time ({settle_txt}, from Table II's gains); *peak attitude error* is the "
+                 "largest error over the whole airborne flight, transients after each step or ramp included. "
+                 "Position error is counted after each waypoint is reached.\n")
+        L.append("| mission | pre-flight in envelope | verdict | attitude error, settled [deg] | peak attitude error, "
+                 "transients [deg] | max position error [m] | peak thrust / limit | time at limit [s] | paper |")
+        L.append("|---|---|---|---|---|---|---|---|---|")
+        for name, s in r["flights"].items():
+            L.append(
+                f"| [{name}](flights/{name}/) | {s.get('preflight_feasible')} | **{s.get('verdict')}** | "
+                f"{_num(s.get('max_attitude_error_deg'), 2)} | {_num(s.get('peak_attitude_error_deg'), 2)} | "
+                f"{_num(s.get('max_position_error_m'), 3)} | {_num(s.get('max_thrust_ratio'), 3)} | "
+                f"{_num(s.get('saturated_s'), 2)} | {PAPER_FLIGHTS.get(name, '')} |"
+            )
+        L.append("\nPlots (attitude, tilt and attitude error, position, rotor thrust-to-weight and tilt) and the MCAP "
+                 "log of each flight are in its folder; open the `.mcap` in Foxglove.\n")
+    L.append(f"Wall time {r['wall_time_s']:.0f} s"
+             + (f", of which {r['compile_s']:.0f} s compiling kernels (first run only)" if r.get("compile_s") else "")
+             + ".\n")
     return "\n".join(L) + "\n"
 
 
@@ -108,7 +127,8 @@ def _cmd(args) -> int:
     if args.json:
         print(json.dumps(r, default=str))
     else:
-        print(f"wrote {out / 'index.md'} ({r['wall_time_s']:.0f} s)")
+        extra = f", {r['compile_s']:.0f} s of it compiling kernels" if r.get("compile_s") else ""
+        print(f"wrote {out / 'index.md'} ({r['wall_time_s']:.0f} s{extra})")
         for name, s in r["flights"].items():
             print(f"  {name:20s} {s.get('verdict'):12s} attitude error {_num(s.get('max_attitude_error_deg'), 2)} deg, "
                   f"peak thrust {_num(s.get('max_thrust_ratio'), 3)}")
