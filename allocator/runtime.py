@@ -20,8 +20,9 @@ Called by the controller every control step. For a wrench w = [F_B; M_B] (body F
    manoeuvre before it gives up attitude or altitude. ``demand_ratio = T*(w) / F_max`` says by
    how much the request exceeded the vehicle (> 1 when saturated).
 
-Cost: ~10 us per call unsaturated (numba kernel), ~0.1-0.3 ms when the null space or the
-saturation search is needed (benchmarks/envelope.py prints the figures).
+Cost (``benchmarks/envelope.py`` prints the figures with its machine line): ~5 us per call
+unsaturated or redistributed near hover (one numba kernel call plus the result record), ~20 us
+when the null space is needed, ~60-120 us saturated (the scaling bisection).
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from tiltsil.config import VehicleConfig
+from tiltsil.records import fast_instance
 from tiltsil.vehicle_model.rotor_geometry import body_wrench
 
 from .feasibility import model_for
@@ -64,15 +66,11 @@ class Allocation:
 
     @classmethod
     def _make(cls, fields: dict) -> "Allocation":
-        """The instance ``cls(**fields)`` without the frozen ``__init__``'s per-field
-        ``object.__setattr__`` (~2.5 us of the ~5 us an unsaturated allocation costs); every
-        field must be given. Equal, hashable, immutable and printed as a normal instance."""
-        obj = _new(cls)
-        obj.__dict__.update(fields)
-        return obj
+        """``cls(**fields)`` through :func:`tiltsil.records.fast_instance` (the frozen
+        ``__init__`` would be ~3 us of the ~5 us an unsaturated allocation costs)."""
+        return fast_instance(cls, fields)
 
 
-_new = object.__new__
 _NO_KEEP = np.zeros(6)
 
 

@@ -110,6 +110,19 @@ def main(argv=None) -> int:
         dt = (time.perf_counter() - t0) / n
         goal = " (goal < 50 us)" if name.startswith("unsat") else ""
         print(f"run-time allocation, {name}: {dt * 1e6:.1f} us per call, mode {out.mode}{goal}")
+
+    # why the hot-path records use tiltsil.records.fast_instance: the frozen __init__ vs it
+    import dataclasses
+
+    from tiltsil.allocator.runtime import Allocation
+    from tiltsil.records import fast_instance
+
+    fields = {f.name: getattr(out, f.name) for f in dataclasses.fields(out)}
+    n = 200 if a.smoke else 20000
+    t_init, _ = _best(lambda: [Allocation(**fields) for _ in range(n)], 3)
+    t_fast, _ = _best(lambda: [fast_instance(Allocation, fields) for _ in range(n)], 3)
+    print(f"Allocation record: dataclass __init__ {t_init / n * 1e6:.2f} us, fast_instance {t_fast / n * 1e6:.2f} us "
+          f"(saves {(t_init - t_fast) / n * 1e6:.2f} us per allocation)")
     return 0
 
 

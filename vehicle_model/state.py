@@ -18,6 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from tiltsil.records import fast_instance
+
 POS = slice(0, 3)
 VEL = slice(3, 6)
 QUAT = slice(6, 10)
@@ -25,8 +27,6 @@ OMEGA = slice(10, 13)
 ROTOR = slice(13, 17)
 TILT = slice(17, 21)
 NX = 21
-
-_new = object.__new__
 
 # integer offsets, for the numba kernels (module globals are compile-time constants there)
 I_POS, I_VEL, I_QUAT, I_OMEGA, I_ROTOR, I_TILT = 0, 3, 6, 10, 13, 17
@@ -75,10 +75,9 @@ class VehicleState:
     @classmethod
     def from_vector(cls, time_us: int, x: np.ndarray, on_ground: bool, specific_force_frd: np.ndarray) -> "VehicleState":
         x = np.array(x, dtype=float)  # one private copy; its disjoint slices are the fields
-        # the instance cls(...) would build, without the frozen __init__'s per-field
-        # object.__setattr__ (this runs every control tick): ~2.7 -> ~1.3 us
-        obj = _new(cls)
-        obj.__dict__.update(
+        # runs every control tick: tiltsil.records.fast_instance (~2.7 -> ~1.3 us)
+        return fast_instance(
+            cls,
             {
                 "time_us": int(time_us),
                 "position_ned": x[POS],
@@ -89,9 +88,8 @@ class VehicleState:
                 "tilt_rad": x[TILT],
                 "on_ground": bool(on_ground),
                 "specific_force_frd": np.array(specific_force_frd, dtype=float),
-            }
+            },
         )
-        return obj
 
     def to_vector(self) -> np.ndarray:
         """The flat state vector (NX,) of this snapshot."""
