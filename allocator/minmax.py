@@ -602,7 +602,7 @@ def allocate_into(out, wrench, keep, has_keep, m_pinv, n_a, n_b, A, B, C, cone, 
 
     Writes into ``out`` (``OUT_N``,): f (8), thrust F_i = hypot(f_h, f_v), tilt
     atan2(f_h, f_v), speed sqrt(F_i / k_f), achieved wrench M f (6), thrust ratio F_i / F_max.
-    ``keep`` is ignored unless ``has_keep`` (then the default [0, 0, 0, M_B] is used).
+    ``keep`` is used only when ``has_keep``; otherwise the default [0, 0, 0, M_B] is kept.
     Returns (mode, demand, scale); mode -1 means the wrench was not 6 finite numbers (nothing
     else is computed)."""
     for i in range(6):

@@ -177,9 +177,9 @@ _STEP_TYPES: dict[str, type] = {
     "land": Land,
 }
 
-# field -> (type, check) ; type in {"num", "vec3", "int", "str"}; check in {"pos", "nonneg", None}
+# field -> (type, check, required): type one of "num", "vec3", "int", "str"; check names a range
+# rule of _value below ("pos", "nonneg", "angle", ...; None: any finite value)
 _FIELDS: dict[str, dict[str, tuple[str, str | None, bool]]] = {
-    # name: (type, check, required)
     "takeoff": {
         "altitude_m": ("num", "pos", True),
         "tolerance_m": ("num", "pos", False),

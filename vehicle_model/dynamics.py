@@ -109,7 +109,8 @@ def _loads_into(x, u, p, lo):
 @njit(cache=True)
 def _loads_core(x, u, p, lo):
     """Writes lo[0:3] = total non-gravitational force [N] in NED, lo[3:6] = total moment [N m]
-    in FRD (rotors + d_m + gyroscopic, without (J Omega) x Omega); returns R(q).
+    in FRD (rotors + d_m + gyroscopic, without (J Omega) x Omega); returns nothing (R(q) as an
+    array, for the callers that need it, comes from :func:`_loads_into`).
 
     The rotor part is the compiled twin of ``rotor_geometry.rotor_wrenches`` summed over the
     rotors (a_i = s_alpha tilt_dir_i - c_alpha e_z, f_i = F_i a_i, m_i = p_i x f_i +
