@@ -69,6 +69,19 @@ def _until(pred, step, timeout=10.0):
         step()
 
 
+def _count_opens(br) -> list:
+    """Record every attempt of ``br`` to open its serial device (the list grows per attempt)."""
+    attempts: list = []
+    real = br._open
+
+    def counting():
+        attempts.append(time.monotonic())
+        return real()
+
+    br._open = counting
+    return attempts
+
+
 @pytest.fixture
 def hitl(cfg):
     master, slave = os.openpty()
@@ -131,10 +144,11 @@ def test_hitl_heartbeats_forwarding_and_device_loss(hitl):
     sdk.sendto(gcs.command_long_encode(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0).pack(gcs), bridge_api_addr)
     _until(lambda: "PARAM_REQUEST_LIST" in board.names() and "COMMAND_LONG" in board.names(), board.read)
     # 5. the device vanishes: reported, retried, the bridge stays up
+    attempts = _count_opens(br)
     os.close(state["master"])
     state["master"] = None
     _until(lambda: br.device_lost >= 1, lambda: time.sleep(0.02))
-    time.sleep(0.2)  # a few reopen attempts
+    _until(lambda: len(attempts) >= 3, lambda: time.sleep(0.02))  # a few reopen attempts, counted
     assert any("lost" in ln for ln in lines)
     assert sum("lost" in ln for ln in lines) == 1  # one line, not one per retry
     st = br.status()
@@ -145,9 +159,10 @@ def test_hitl_device_missing_at_start_is_retried(cfg):
     lines: list[str] = []
     br = HitlBridge(cfg, physics_factory(cfg, 0), "/dev/does-not-exist-tiltsil", log=lines.append, reopen_s=0.02,
                     gcs_addr=("127.0.0.1", 9), api_addr=None)
+    attempts = _count_opens(br)
     th = threading.Thread(target=br.serve, daemon=True)
     th.start()
-    time.sleep(0.2)
+    _until(lambda: len(attempts) >= 3, lambda: time.sleep(0.02))  # retried, counted
     br.stop()
     th.join(timeout=5)
     assert not th.is_alive()

@@ -32,11 +32,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-pytest.importorskip("mavsdk")
+import mavsdk  # noqa: F401  (a hard dependency: a missing one fails here, never skips)
 
-from tiltsil.missions.mavsdk_link import MavsdkLink, fly_mission  # noqa: E402
-from tiltsil.missions.runner import fly  # noqa: E402
-from tiltsil.missions.schema import load_mission  # noqa: E402
+from tiltsil.missions.mavsdk_link import MavsdkLink, fly_mission
+from tiltsil.missions.runner import fly
+from tiltsil.missions.schema import load_mission
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from test_mavsdk_flight import SPEED, VEHICLE, Stack  # noqa: E402

@@ -19,11 +19,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-mavsdk = pytest.importorskip("mavsdk")
+import mavsdk  # a hard dependency: a missing one fails here, never skips
 
-from tiltsil.autopilot.controller import PoseSetpoint  # noqa: E402
-from tiltsil.missions.mavsdk_link import MavsdkLink  # noqa: E402
-from tiltsil.frames import euler_to_quat, quat_to_euler  # noqa: E402
+from tiltsil.autopilot.controller import PoseSetpoint
+from tiltsil.missions.mavsdk_link import MavsdkLink
+from tiltsil.frames import euler_to_quat, quat_to_euler
 
 ROOT = Path(__file__).resolve().parent.parent
 VEHICLE = ROOT / "configs" / "paper_pil.toml"

@@ -19,7 +19,17 @@ from tiltsil.missions.replay import LogError, replay
 
 ROOT = Path(__file__).resolve().parents[1]
 PIL = ROOT / "configs" / "paper_pil.toml"
-CONFORMANCE = Path("/work/shared/data/mcap-conformance")
+CONFORMANCE = ROOT.parent / "shared" / "data" / "mcap-conformance"  # ../shared beside the checkout
+
+def _has_chunk(path: Path) -> bool:
+    """Whether a (possibly still growing) MCAP file already holds a complete chunk of messages
+    (the stream reader yields a chunk's messages once the whole chunk is on disk)."""
+    try:
+        with open(path, "rb") as f:
+            return any(type(r).__name__ == "Message" for r in StreamReader(f, skip_magic=False).records)
+    except Exception:  # the file ends mid-record: read what is complete
+        return False
+
 
 MISSION = f"""
 vehicle = "{PIL}"
@@ -138,7 +148,10 @@ def test_interrupted_flight_leaves_a_valid_log(tmp_path, sig):
     while not part.exists() and time.monotonic() - t0 < 120:
         time.sleep(0.05)
     assert part.exists(), proc.stderr.read().decode() if proc.poll() is not None else "no .part file"
-    time.sleep(2.0)  # some flight
+    # some flight: wait until the log holds a finished chunk of messages (not a fixed sleep)
+    while not _has_chunk(part) and time.monotonic() - t0 < 120 and proc.poll() is None:
+        time.sleep(0.05)
+    assert _has_chunk(part), "no chunk of messages written"
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err.decode()
@@ -165,7 +178,7 @@ def _shape(types: list[str]) -> list[str]:
     return [out[0], *data, *out[i1:]]
 
 
-@pytest.mark.skipif(not CONFORMANCE.exists(), reason="no conformance data")
+@pytest.mark.skipif(not CONFORMANCE.exists(), reason="MCAP conformance data absent: ../shared/data/mcap-conformance")
 def test_log_layout_matches_the_conformance_expectation(flown):
     """Our writer's options (chunked, chunk index, message index, repeated schemas and
     channels, statistics, summary offsets) are conformance variant ch-chx-mx-rch-rsh-st-sum:

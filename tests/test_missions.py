@@ -168,6 +168,15 @@ def test_goto_with_speed_moves_the_setpoint():
 
 
 # ------------------------------------------------------------------------------ flights
+def _imu_accel(mcap_path) -> np.ndarray:
+    """The recorded accelerometer samples (N, 3) of a flight log, in log order."""
+    from mcap.reader import make_reader
+
+    with open(mcap_path, "rb") as f:
+        return np.array([json.loads(m.data)["accel_m_s2"]
+                         for _, _, m in make_reader(f).iter_messages(topics=["/sensors/imu"])])
+
+
 def test_short_flight_and_determinism(tmp_path):
     from tiltsil.missions.runner import fly
 
@@ -184,7 +193,17 @@ def test_short_flight_and_determinism(tmp_path):
     assert sa["max_attitude_error_deg"] < 5.0 and sa["steps_completed"] == 3
     # a different seed changes the sensor noise (recorded), not the truth-fed flight
     c = fly(load_mission(p, seed=4), tmp_path / "c", plots=False)
-    assert c.summary.seed == 4
+    ia, ib, ic = (_imu_accel(r.mcap_path) for r in (a, b, c))
+    assert np.array_equal(ia, ib)  # same seed, same noise
+    n = min(len(ia), len(ic))
+    d = ia[:n] - ic[:n]
+    assert np.all(np.abs(d) > 0)  # every sample's noise differs
+    # and by what the config's noise model says: independent draws differ by sqrt(2) sigma
+    sn = load_mission(p).vehicle.sensors
+    sigma = sn.accel_noise_density * np.sqrt(sn.imu_rate_hz)
+    spread = (d - d.mean(axis=0)).std(axis=0)
+    assert np.all(spread > 0.7 * np.sqrt(2) * sigma) and np.all(spread < 1.5 * np.sqrt(2) * sigma), (spread, sigma)
+    assert np.array_equal(a.data["pos"], c.data["pos"])  # the flight itself is fed the truth
 
 
 def test_cli_fly_json(tmp_path):
@@ -197,6 +216,6 @@ def test_cli_fly_json(tmp_path):
     s = json.loads(r.stdout)
     for k in ("verdict", "max_attitude_error_deg", "max_position_error_m", "max_thrust_ratio", "saturated_s", "envelope_margin_min", "realtime_factor"):
         assert k in s
-    assert s["verdict"] in ("tracked", "not_tracked")
+    assert s["verdict"] == "tracked"  # the same flight as test_short_flight_and_determinism
     assert Path(s["mcap"]).exists() and len(s["plots"]) == 3 and all(Path(x).exists() for x in s["plots"])
     assert s["preflight"]["feasible"] is True
