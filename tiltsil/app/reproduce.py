@@ -92,7 +92,8 @@ def _index(r: dict) -> str:
         L.append("\n## Flights (§IV, §V)\n")
         L.append("*Attitude error (settled)* is counted only once the attitude reference has been constant for the "
                  f"attitude loop's settling time ({settle_txt}, from Table II's gains); *peak attitude error* is the "
-                 "largest error over the whole airborne flight, transients after each step or ramp included. "
+                 "largest error over the whole airborne flight, transients included (at an attitude step it is the "
+                 "step itself, during a ramp the lag behind it). "
                  "Position error is counted after each waypoint is reached.\n")
         L.append("| mission | pre-flight in envelope | verdict | attitude error, settled [deg] | peak attitude error, "
                  "transients [deg] | max position error [m] | peak thrust / limit | time at limit [s] | paper |")
