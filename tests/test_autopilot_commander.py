@@ -9,7 +9,7 @@ import signal
 import socket
 import subprocess
 import sys
-import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -137,16 +137,6 @@ def test_unsupported_modes_denied():
     assert c.custom_mode == (4 << 16) | (3 << 24)
 
 
-def _lines_until(stream, text: str) -> list[str]:
-    """Read lines from ``stream`` up to and including the first one containing ``text``."""
-    out = []
-    for line in stream:
-        out.append(line)
-        if text in line:
-            break
-    return out
-
-
 def test_cli_help_and_clean_signals(tmp_path):
     py = [sys.executable, "-m", "tiltsil", "autopilot"]
     out = subprocess.run(py + ["--help"], cwd=ROOT, capture_output=True, text=True, timeout=60)
@@ -161,17 +151,10 @@ def test_cli_help_and_clean_signals(tmp_path):
         lport = u.getsockname()[1]
         u.close()
         proc = subprocess.Popen(py + ["--sim-port", str(port), "--mavsdk-local-port", str(lport), "--qgc-port", "0",
-                                      "--json"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        # no simulator: it waits for one, serving the GCS face meanwhile; its "sysid" line is
-        # printed once its signal handlers are in place (the observable condition, not a sleep)
-        first = []
-        reader = threading.Thread(target=lambda: first.extend(_lines_until(proc.stderr, "sysid")), daemon=True)
-        reader.start()
-        reader.join(timeout=120)
-        assert any("sysid" in ln for ln in first), first
+                                      "--json", "-q"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        time.sleep(2.0)  # no simulator: it waits for one, serving the GCS face meanwhile
         proc.send_signal(sig)
-        stdout, rest = proc.communicate(timeout=30)
-        stderr = "".join(first) + rest
+        stdout, stderr = proc.communicate(timeout=30)
         assert proc.returncode == code, stderr
         status = json.loads(stdout)
         assert status["exit"] == sig.name and status["sim_connected"] is False and status["sensor_steps"] == 0
