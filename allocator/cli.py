@@ -208,7 +208,8 @@ def register(subparsers) -> None:
     sub.required = True
 
     common = argparse.ArgumentParser(add_help=False)
-    common.add_argument("--config", metavar="FILE", help="vehicle TOML (configs/*.toml)")
+    common.add_argument("--config", metavar="FILE",
+                        help="(required) vehicle TOML: a path, or a shipped config as configs/paper_pil.toml or paper_pil")
     common.add_argument("--out", metavar="DIR", help="write PNG plots and CSV data here")
     common.add_argument("--vertices", default="paper", metavar="paper|tight",
                         help="wrench vertex set: the paper's eq. (22) test, or eq. (17)'s corners (default paper)")
@@ -238,5 +239,5 @@ def register(subparsers) -> None:
                             "paper's 0.034), printed = 3/2")
         p.add_argument("--wind", default="1.0", metavar="M_S", help="wind speed for the default --d (1 m/s)")
     p = add("check", cmd_check, "one attitude: feasible or not, margin, binding wrench vertex and rotor")
-    p.add_argument("--phi", metavar="DEG", help="roll [deg], -90..90")
-    p.add_argument("--theta", metavar="DEG", help="pitch [deg], -90..90")
+    p.add_argument("--phi", metavar="DEG", help="(required) roll [deg], -90..90")
+    p.add_argument("--theta", metavar="DEG", help="(required) pitch [deg], -90..90")

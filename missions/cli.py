@@ -23,7 +23,7 @@ def register(subparsers) -> None:
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.set_defaults(func=_fly)
 
-    r = subparsers.add_parser("replay", help="summarise a flight log (MCAP) and re-make its plots")
+    r = subparsers.add_parser("replay", help="summarise a flight log (MCAP) and re-make its plots", description="Read LOG.mcap written by `tiltsil fly`, say whether the log was finished or interrupted, print the flight's summary (verdict, errors, peak thrust, time at limit) and re-draw its attitude, position and input plots from the log's /telemetry channel.")
     r.add_argument("log", help="<name>.mcap written by 'tiltsil fly'")
     r.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     r.add_argument("--out", default=None, help="where to write the plots (default: next to the log)")

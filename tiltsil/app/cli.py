@@ -33,7 +33,18 @@ def build_parser() -> argparse.ArgumentParser:
                 continue
             raise
         mod.register(sub)
+    _mark_required(parser)
     return parser
+
+
+def _mark_required(parser: argparse.ArgumentParser) -> None:
+    """Prefix the help of every required option, in every subcommand, with "(required)"."""
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for child in set(action.choices.values()):
+                _mark_required(child)
+        elif action.required and action.option_strings and not (action.help or "").startswith("(required)"):
+            action.help = "(required)" + (f" {action.help}" if action.help else "")
 
 
 def main(argv: list[str] | None = None) -> int:
