@@ -3,9 +3,9 @@
 A frozen dataclass's generated ``__init__`` sets each field through ``object.__setattr__`` (it
 must bypass its own ``__setattr__``, which raises): for the 10-field allocation record that is
 1.5-3.5 µs against 0.2-0.5 µs this way, a third to a half of a ~5 µs run-time allocation
-(``benchmarks/envelope.py`` prints both on its machine). On the paths that run every control tick -- :class:`tiltsil.allocator.runtime.Allocation`,
-:class:`tiltsil.vehicle_model.state.VehicleState`, the controller's output, the executor's
-setpoint, a sensor sample -- :func:`fast_instance` builds the same instance.
+(``benchmarks/envelope.py`` prints both on its machine). On the paths that run every control tick
+(:class:`tiltsil.allocator.runtime.Allocation`, :class:`tiltsil.vehicle_model.state.VehicleState`)
+:func:`fast_instance` builds the same instance.
 
 Contract (``tests/test_records.py`` checks it for each user): ``cls`` is a dataclass without
 ``__slots__``, ``__post_init__`` or ``InitVar``/``init=False`` fields, and ``fields`` names
