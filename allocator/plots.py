@@ -18,8 +18,8 @@ from tiltsil.atomic_io import save_png  # noqa: E402
 from .tables import write_csv  # noqa: E402,F401  (re-exported: plots.write_csv was its old home)
 
 #: Fig. 1's colour for attitudes the tilt limits alone rule out (chi = inf), distinct from the
-#: chi colour map (whose low end is a light yellow, not blank).
-TILT_INFEASIBLE_COLOUR = "#d62728"
+#: chi colour map (whose low end is a light yellow, not blank) and from the red largest square.
+TILT_INFEASIBLE_COLOUR = "#6e6e6e"
 
 
 def save_figure(fig, path: str | Path, dpi: int = 130) -> Path:
