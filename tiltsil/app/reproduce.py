@@ -58,9 +58,8 @@ def run(out: Path, configs=CONFIGS, missions=MISSIONS, *, quiet: bool = False) -
         s["preflight_feasible"] = res.preflight.to_dict().get("feasible")
         s["mcap"] = str(res.mcap_path.relative_to(out)) if res.mcap_path else None
         s["plots"] = [str(Path(p).relative_to(out)) for p in res.plot_paths]
-        # the peak during transients: every airborne sample, not only the settled windows
-        air = res.data["airborne"] > 0.5
-        err = res.data["att_err"][air]
+        # the peak during transients: every sample of the flight, not only the settled windows
+        err = res.data["att_err"]
         err = err[np.isfinite(err)]
         s["peak_attitude_error_deg"] = float(err.max()) if err.size else None
         result["flights"][name] = s
@@ -92,7 +91,7 @@ def _index(r: dict) -> str:
         L.append("\n## Flights (§IV, §V)\n")
         L.append("*Attitude error (settled)* is counted only once the attitude reference has been constant for the "
                  f"attitude loop's settling time ({settle_txt}, from Table II's gains); *peak attitude error* is the "
-                 "largest error over the whole airborne flight, transients included (at an attitude step it is the "
+                 "largest error over the whole flight, transients included (at an attitude step it is the "
                  "step itself, during a ramp the lag behind it). "
                  "Position error is counted after each waypoint is reached.\n")
         L.append("| mission | pre-flight in envelope | verdict | attitude error, settled [deg] | peak attitude error, "
