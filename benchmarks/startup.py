@@ -62,15 +62,17 @@ def _best(fn, repeat: int) -> float:
     return best
 
 
-def _compute_s(repeat: int, tmp: str) -> dict:
-    """The computing each command does, timed in this process after a warm-up [s]."""
+def _compute_s(repeat: int, tmp: str, smoke: bool) -> dict:
+    """The computing each command does, timed in this process after a warm-up [s] (``smoke``:
+    the grid's own ``grid_seconds`` stands in, filled in by the caller)."""
     from tiltsil.allocator.report import run_check, run_grid
     from tiltsil.config import load_vehicle
 
     cfg = load_vehicle("paper_pil")
     return {
         "envelope check": _best(lambda: run_check(cfg, 30.0, 30.0), repeat),
-        "envelope grid --no-plots": _best(lambda: run_grid(cfg, out=f"{tmp}/inproc", figures=False), repeat),
+        "envelope grid --no-plots": None if smoke else _best(
+            lambda: run_grid(cfg, out=f"{tmp}/inproc", figures=False), repeat),
         "fly --help": 0.0,
     }
 
@@ -90,9 +92,10 @@ def main(argv=None) -> int:
     grid_s = float("nan")
     with tempfile.TemporaryDirectory(prefix="tiltsil-startup-") as tmp:
         cwd = tmp  # an empty folder: nothing found through the working directory
-        _run(CHECK, env, cwd)  # fill the (in-tree) cache if it is empty
-        _run(_grid(tmp + "/g0"), env, cwd)
-        compute = _compute_s(repeat, tmp)
+        if not a.smoke:
+            _run(CHECK, env, cwd)  # fill the (in-tree) cache if it is empty
+            _run(_grid(tmp + "/g0"), env, cwd)
+        compute = _compute_s(repeat, tmp, a.smoke)
         for name, args in (("envelope check", CHECK), ("envelope grid --no-plots", None), ("fly --help", HELP)):
             warm = float("inf")
             for k in range(repeat):
@@ -101,7 +104,7 @@ def main(argv=None) -> int:
                 warm = min(warm, dt)
                 if args is None:
                     grid_s = float(json.loads(out)["grid_seconds"])
-            comp = compute[name]
+            comp = compute[name] if compute[name] is not None else grid_s
             cold_s = None
             if cold:
                 cenv = dict(env, NUMBA_CACHE_DIR=tempfile.mkdtemp(prefix="numba-cold-", dir=tmp))

@@ -20,7 +20,7 @@ SMOKE_ARGS = {
     "physics_step.py": ["--smoke"],
     "bridge.py": ["--smoke"],
     "startup.py": ["--smoke"],
-    "sim.py": ["--seconds", "2", "--repeat", "1"],
+    "sim.py": ["--smoke"],
 }
 
 
