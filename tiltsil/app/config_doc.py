@@ -31,6 +31,7 @@ VEHICLE_SOURCES = {
     "tilt.rate_limit_deg_s": "not in the paper (simulator servo model)",
     "tilt.time_constant_s": "not in the paper (simulator servo model)",
     "controller.*": "Table II (the paper's two-loop controller)",
+    "controller.allocation": "not in the paper (tiltsil's saturation priority; 'clip' as simple firmware does)",
     "controller.observer_tau_s": "Table II / §IV (disturbance observer)",
     "controller.rate_hz": "§IV (PIL loop rate)",
     "sensors.*": "not in the paper (Gazebo-classic noise defaults, PX4 HIL units)",
@@ -132,9 +133,18 @@ def vehicle_rows() -> list[tuple[str, ...]]:
             chk = f.metadata.get("check")
             rng = _VEHICLE_RANGE.get(chk, str(chk))
             if hints[f.name] is str:
-                rng = "see meaning"
+                choices = _choices(key)
+                rng = " \\| ".join(f"`{c}`" for c in choices) if choices else "see meaning"
             rows.append((key, _type_name(hints[f.name]), f.metadata.get("unit") or "—", rng, _fmt_default(f), text))
     return rows
+
+
+def _choices(key: str) -> tuple:
+    """The allowed values of a string key, from the constants the loader checks against."""
+    from tiltsil import config
+
+    names = {"airframe.layout": "_LAYOUTS", "controller.allocation": "ALLOCATION_POLICIES"}
+    return tuple(getattr(config, names[key], ())) if key in names else ()
 
 
 def mission_rows() -> list[tuple[str, ...]]:
