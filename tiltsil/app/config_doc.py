@@ -134,7 +134,7 @@ def vehicle_rows() -> list[tuple[str, ...]]:
             rng = _VEHICLE_RANGE.get(chk, str(chk))
             if hints[f.name] is str:
                 choices = _choices(key)
-                rng = " \\| ".join(f"`{c}`" for c in choices) if choices else "see meaning"
+                rng = " | ".join(f"`{c}`" for c in choices) if choices else "see meaning"
             rows.append((key, _type_name(hints[f.name]), f.metadata.get("unit") or "—", rng, _fmt_default(f), text))
     return rows
 
