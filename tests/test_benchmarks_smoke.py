@@ -14,13 +14,38 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
-#: The tiny-size arguments of each benchmark (``--smoke`` where the script has it).
+#: A 3 s flight for the benchmarks that take a mission file.
+TINY_MISSION = """\
+name = "tiny"
+description = "benchmark smoke run: take off to 1 m, hold 1 s, land"
+vehicle = "paper_pil"
+seed = 2
+duration_limit_s = 30
+
+[[steps]]
+kind = "takeoff"
+altitude_m = 1.0
+
+[[steps]]
+kind = "hold"
+seconds = 1.0
+
+[[steps]]
+kind = "land"
+"""
+
+#: The tiny-size arguments of each benchmark (``--smoke`` where the script has it; a callable
+#: gets the path of TINY_MISSION).
 SMOKE_ARGS = {
     "envelope.py": ["--smoke"],
     "physics_step.py": ["--smoke"],
     "bridge.py": ["--smoke"],
     "startup.py": ["--smoke"],
     "sim.py": ["--smoke"],
+    "parser.py": ["--smoke"],
+    "campaign.py": ["--smoke"],
+    "replay.py": lambda mission: [str(mission), "--repeat", "1"],
+    "mission.py": lambda mission: [str(mission), "--speed-factor", "0"],
 }
 
 
@@ -29,12 +54,18 @@ def _scripts():
 
 
 def test_every_benchmark_has_smoke_arguments():
-    assert set(_scripts()) <= set(SMOKE_ARGS), f"add the new benchmark's tiny-size flags here: {_scripts()}"
+    missing = set(_scripts()) - set(SMOKE_ARGS)
+    assert not missing, f"add the tiny-size arguments of {sorted(missing)} to SMOKE_ARGS"
 
 
 @pytest.mark.parametrize("script", _scripts())
-def test_benchmark_runs(script):
-    r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / script), *SMOKE_ARGS[script]], cwd=ROOT,
+def test_benchmark_runs(script, tmp_path):
+    args = SMOKE_ARGS[script]
+    if callable(args):
+        mission = tmp_path / "tiny.toml"
+        mission.write_text(TINY_MISSION)
+        args = args(mission)
+    r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / script), *args], cwd=ROOT,
                        capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, f"{script}: {r.stderr[-2000:]}"
     first = r.stdout.splitlines()[0] if r.stdout else ""
