@@ -43,7 +43,8 @@ def register(subparsers) -> None:
     r.add_argument("--no-plots", action="store_true")
     r.set_defaults(func=_replay)
 
-    u = subparsers.add_parser("ulog2mcap", help="convert a PX4 ULog into a Foxglove-native MCAP (tiltsil's channel layout)")
+    u = subparsers.add_parser("ulog2mcap", help="convert a PX4 ULog into a Foxglove-native MCAP (tiltsil's channel layout)",
+                              description="Convert a PX4 ULog into a Foxglove-native MCAP with tiltsil's channel layout.")
     u.add_argument("ulog", help="PX4 ULog file (.ulg)")
     u.add_argument("--config", default=None, metavar="VEHICLE.toml", help="vehicle for thrust ratios, tilts, envelope margin and the 3D model")
     u.add_argument("--out", default=None, help="output .mcap file (default: next to the ULog)")

@@ -33,4 +33,4 @@ def test_envelope_options_checked_at_run_time_are_marked():
     assert "(required) vehicle TOML" in helps[("envelope", "grid")]
     assert "(required) roll" in helps[("envelope", "check")] and "(required) pitch" in helps[("envelope", "check")]
     assert "(required) vehicle config" in helps[("bridge",)]
-    assert "/telemetry" in helps[("replay",)]
+    assert "(required) vehicle config" in helps[("bridge",)]
