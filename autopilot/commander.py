@@ -32,7 +32,6 @@ Behaviour, PX4's where PX4 defines it:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 

@@ -33,7 +33,6 @@ from tiltsil.frames import quat_to_euler
 from . import commander as cm
 from . import gcs_streams
 from .mission_protocol import MissionLink, MissionStore
-from .params import MAV_PARAM_TYPE_INT32, MAV_PARAM_TYPE_REAL32
 
 M = mavlink2
 

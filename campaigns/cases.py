@@ -23,7 +23,7 @@ import threading
 import time
 import traceback
 
-from .spec import apply_point
+from .overrides import apply_point
 
 STATUSES = ("ok", "error", "timeout")
 

@@ -55,7 +55,11 @@ def _run(args) -> int:
     from .report import write_outputs
     from .spec import load_campaign
 
+    from .cases import build_inputs
+
     c = load_campaign(args.campaign)
+    for case in c.cases[:1]:  # fail early (exit 2) on an override the schemas reject
+        build_inputs(case)
     if args.workers is not None and args.workers < 1:
         raise TiltsilError(f"--workers = {args.workers}: expected >= 1")
     out = Path(args.out) if args.out else Path("tiltsil-campaigns") / c.name

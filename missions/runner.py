@@ -49,6 +49,7 @@ import numpy as np
 
 from tiltsil.autopilot.controller import FullPoseController
 from tiltsil.clock import US_PER_S, rate_to_period_us, s_to_us
+from tiltsil.compile_notice import compile_seconds
 from tiltsil.vehicle_model.rotor_geometry import geometry_from_config
 
 from . import fast_loop as fl
@@ -442,6 +443,7 @@ def fly(
     f = _Flight(mission, out_dir, allocator=allocator, record=record, stop_after_s=stop_after_s, fast=fast, preflight=preflight)
     rec = f.rec
     wall0 = time.perf_counter()
+    compile0 = compile_seconds()  # a cold cache's numba compile is not flight time
     try:
         if rec is not None:
             rec.write("/preflight", 0, f.pre.to_dict())
@@ -454,7 +456,7 @@ def fly(
         if rec is not None:
             rec.close("error", f"{type(e).__name__}: {e}")
         raise
-    f.wall_s = time.perf_counter() - wall0
+    f.wall_s = time.perf_counter() - wall0 - (compile_seconds() - compile0)
     result = f.result()
     if rec is not None:
         rec.write("/summary", f.sim.time_us, dict(result.summary.__dict__))  # non-finite figures -> "nan"/"inf"/"-inf"

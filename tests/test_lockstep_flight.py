@@ -26,18 +26,17 @@ control path (a sign, a frame, a unit, a skipped step) is far larger.
 from __future__ import annotations
 
 import json
-import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-pytest.importorskip("mavsdk")
+import mavsdk  # noqa: F401  (a hard dependency: a missing one fails here, never skips)
 
-from tiltsil.missions.mavsdk_link import MavsdkLink, fly_mission  # noqa: E402
-from tiltsil.missions.runner import fly  # noqa: E402
-from tiltsil.missions.schema import load_mission  # noqa: E402
+from tiltsil.missions.mavsdk_link import MavsdkLink, fly_mission
+from tiltsil.missions.runner import fly
+from tiltsil.missions.schema import load_mission
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from test_mavsdk_flight import SPEED, VEHICLE, Stack  # noqa: E402
