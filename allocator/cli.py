@@ -48,12 +48,32 @@ def _choice(name: str, value: str, choices) -> str:
 
 def _load(args):
     from tiltsil.config import load_vehicle
+    from tiltsil.paths import check_out_dir
 
     if not args.config:
         raise TiltsilError("--config FILE is required (e.g. configs/paper_pil.toml)")
     _choice("--vertices", args.vertices, _VERTICES)
     _choice("--method", args.method, _METHODS)
+    if getattr(args, "out", None):
+        check_out_dir(args.out)  # before any computing
     return load_vehicle(args.config)
+
+
+# The strongest gusts measured near the ground are ~100 m/s; a larger "wind" is a unit slip.
+_WIND_MAX_M_S = 150.0
+
+
+def _wind(args, cfg) -> float:
+    """``--wind`` in m/s, refused (naming ``--wind``) when absurd or when its disturbance bound
+    under ``--wind-reading`` is not finite."""
+    from .disturbance import wind_to_d
+
+    wind = _number("--wind", args.wind, lo=0.0, hi=_WIND_MAX_M_S)
+    d = float(wind_to_d(cfg, wind, args.wind_reading))
+    if not math.isfinite(d):
+        raise TiltsilError(f"--wind {args.wind!r}: gives a non-finite disturbance bound ({d}) under "
+                           f"--wind-reading {args.wind_reading}")
+    return wind
 
 
 @contextlib.contextmanager
@@ -148,7 +168,7 @@ def cmd_disturbance(args) -> int:
     cfg = _load(args)
     _choice("--wind-reading", args.wind_reading, tuple(WIND_READINGS))
     d = None if args.d is None else _number("--d", args.d, lo=0.0)
-    wind = _number("--wind", args.wind, lo=0.0)
+    wind = _wind(args, cfg)
     with _progress(args, "disturbance") as cb:
         res, files, _ = run_disturbance(cfg, out=args.out, vertices=args.vertices, method=args.method, d=d,
                                         reading=args.wind_reading, wind_m_s=wind, progress=cb)
@@ -184,7 +204,12 @@ def cmd_report(args) -> int:
     cfg = _load(args)
     _choice("--wind-reading", args.wind_reading, tuple(WIND_READINGS))
     d = None if args.d is None else _number("--d", args.d, lo=0.0)
+    _wind(args, cfg)
     out = args.out or f"envelope-report-{cfg.name}"
+    if not args.out:
+        from tiltsil.paths import check_out_dir
+
+        check_out_dir(out)
     with _progress(args, "report") as cb:
         res, files = build_report(cfg, out, vertices=args.vertices, method=args.method, d=d,
                                   reading=args.wind_reading, progress=cb)

@@ -69,21 +69,15 @@ def run(args) -> int:
         except ValueError:
             raise TiltsilError(f"--param {item!r}: value is not a number") from None
 
-    got = []
+    from tiltsil import signals
 
-    def on_signal(signum, frame):
-        got.append(signum)
-        ap.stop()
-
-    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        log(f"sysid {ap.sysid}; MAVSDK link udp {ports.bind_host}:{ap.ports.mavsdk_local_port} -> "
-            f"{ports.target_host}:{ap.ports.mavsdk_port}"
-            + (f"; GCS link {ap.ports.qgc_local_port} -> {ap.ports.qgc_port}" if ap.ports.qgc_port else ""))
-        ap.run()
-    finally:
-        for s, h in old.items():
-            signal.signal(s, h)
+    stop = signals.active()
+    stop.on_stop(ap.stop)
+    log(f"sysid {ap.sysid}; MAVSDK link udp {ports.bind_host}:{ap.ports.mavsdk_local_port} -> "
+        f"{ports.target_host}:{ap.ports.mavsdk_port}"
+        + (f"; GCS link {ap.ports.qgc_local_port} -> {ap.ports.qgc_port}" if ap.ports.qgc_port else ""))
+    ap.run()
+    got = [stop.signum] if stop.signum is not None else []
     if args.trace:
         with open(args.trace, "w", encoding="utf-8") as f:
             for tp in ap.trace:

@@ -6,7 +6,6 @@ import argparse
 import json
 import signal
 import sys
-import threading
 from urllib.parse import urlparse
 
 import numpy as np
@@ -147,21 +146,13 @@ def run(args) -> int:
             api_addr=(args.udp_host, args.api_port) if args.api_port else None,
         )
 
-    interrupted = {"sig": None}
+    from tiltsil import signals
 
-    def on_signal(signum, _frame):
-        interrupted["sig"] = signum
-        server.stop()
-
-    old = {}
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            old[sig] = signal.signal(sig, on_signal)
+    stop = signals.active()
+    stop.on_stop(server.stop)
     try:
         server.serve()
     finally:
-        for sig, h in old.items():
-            signal.signal(sig, h)
         status = server.status()
         status["vehicle"] = cfg.name
         if args.json:
@@ -173,7 +164,7 @@ def run(args) -> int:
                 file=sys.stderr,
                 flush=True,
             )
-    return 130 if interrupted["sig"] == signal.SIGINT else 0
+    return 130 if stop.signum == signal.SIGINT else 0
 
 
 def _jsonable(o):

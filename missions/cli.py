@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import json
 import math
-import signal
 import sys
 from pathlib import Path
+
+from tiltsil import signals
+from tiltsil.paths import check_out_dir
 
 
 def register(subparsers) -> None:
@@ -31,21 +33,6 @@ def register(subparsers) -> None:
     r.set_defaults(func=_replay)
 
 
-class _Stop:
-    """SIGINT/SIGTERM -> set an event the flight loop polls each tick (a handler that raised
-    inside a numba kernel would corrupt the call); a second signal raises at once."""
-
-    def __init__(self):
-        import threading
-
-        self.event = threading.Event()
-
-    def __call__(self, signum, frame):
-        if self.event.is_set():
-            raise KeyboardInterrupt
-        self.event.set()
-
-
 def _fmt(v) -> str:
     if isinstance(v, float):
         return f"{v:.4g}" if math.isfinite(v) else str(v)
@@ -58,23 +45,19 @@ def _fly(args) -> int:
 
     mission = load_mission(args.mission, seed=args.seed)
     out = Path(args.out) if args.out else Path("tiltsil-runs") / mission.name
-    stop = _Stop()
-    old = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    check_out_dir(out)
+    stop_event = signals.active().use_event()  # the loop stops at a tick; see tiltsil.signals
     err = sys.stderr
-    try:
-        from .precheck import preflight_check
+    from .precheck import preflight_check
 
-        if not args.json:
-            for line in preflight_check(mission).lines():
-                print(line, file=err)
-        progress_cb, finish = _progress(args.json)
-        try:
-            res = fly(mission, out, progress=progress_cb, plots=not args.no_plots, stop_event=stop.event)
-        finally:
-            finish()
+    if not args.json:
+        for line in preflight_check(mission).lines():
+            print(line, file=err)
+    progress_cb, finish = _progress(args.json)
+    try:
+        res = fly(mission, out, progress=progress_cb, plots=not args.no_plots, stop_event=stop_event)
     finally:
-        for s, h in old.items():
-            signal.signal(s, h)
+        finish()
     s = res.summary.to_dict()
     if args.json:
         s["preflight"] = res.preflight.to_dict()

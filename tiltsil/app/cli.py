@@ -37,18 +37,22 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    try:
-        return int(args.func(args) or 0)
-    except TiltsilError as e:
-        print(f"tiltsil: error: {e}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("tiltsil: interrupted", file=sys.stderr)
-        return 130
-    except BrokenPipeError:
-        return 0
+    from tiltsil.signals import StopSignals
+
+    # SIGINT/SIGTERM honoured at any moment, even inside a numba compile (tiltsil.signals)
+    with StopSignals("tiltsil"):
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        try:
+            return int(args.func(args) or 0)
+        except TiltsilError as e:
+            print(f"tiltsil: error: {e}", file=sys.stderr)
+            return 2
+        except KeyboardInterrupt:
+            print("tiltsil: interrupted", file=sys.stderr)
+            return 130
+        except BrokenPipeError:
+            return 0
 
 
 if __name__ == "__main__":

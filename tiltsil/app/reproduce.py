@@ -16,6 +16,7 @@ from pathlib import Path
 
 from tiltsil.atomic_io import atomic_write_text
 from tiltsil.errors import TiltsilError
+from tiltsil.paths import check_out_dir
 
 CONFIGS = ("paper_pil", "paper_min_thrust", "inhouse_hw")
 MISSIONS = ("pil_beta61", "pil_beta63", "min_thrust_beta90", "hw_exp1_pos40", "hw_exp2_neg40")
@@ -43,6 +44,9 @@ def run(out: Path, configs=CONFIGS, missions=MISSIONS, *, quiet: bool = False) -
 
     from tiltsil.config import load_vehicle
 
+    from tiltsil import signals
+
+    stop_event = signals.active().use_event()  # a flight stops at a tick; elsewhere the deadline
     out.mkdir(parents=True, exist_ok=True)
     result: dict = {"envelope": {}, "flights": {}}
     t0 = time.perf_counter()
@@ -54,7 +58,7 @@ def run(out: Path, configs=CONFIGS, missions=MISSIONS, *, quiet: bool = False) -
     for i, name in enumerate(missions, 1):
         _say(quiet, f"[{i}/{len(missions)}] flight: {name}")
         mission = load_mission(name)
-        res = fly(mission, out / "flights" / name)
+        res = fly(mission, out / "flights" / name, stop_event=stop_event)
         s = res.summary.to_dict()
         s["preflight_feasible"] = res.preflight.to_dict().get("feasible")
         s["mcap"] = str(res.mcap_path.relative_to(out)) if res.mcap_path else None
@@ -103,7 +107,7 @@ def _cmd(args) -> int:
         for n in names:
             if n not in known:
                 raise TiltsilError(f"{flag}: {n!r} is not a shipped {kind} (shipped: {', '.join(known)})")
-    out = Path(args.out)
+    out = check_out_dir(args.out)
     r = run(out, configs, missions, quiet=args.json)
     if args.json:
         print(json.dumps(r, default=str))
