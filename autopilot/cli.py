@@ -8,6 +8,7 @@ import signal
 import sys
 from pathlib import Path
 
+from tiltsil import argtypes
 from tiltsil.errors import TiltsilError
 
 _DEFAULT_VEHICLE = Path(__file__).resolve().parent.parent / "configs" / "paper_pil.toml"
@@ -28,15 +29,15 @@ def register(subparsers) -> None:
     )
     p.add_argument("--config", "--vehicle", "-c", dest="vehicle", metavar="VEHICLE.toml", default=str(_DEFAULT_VEHICLE),
                    help="vehicle config TOML (the bridge's --config)")
-    p.add_argument("--instance", "-i", type=int, default=0, help="PX4 instance i: sysid i+1, ports 4560+i, 14540+i, 14580+i, 18570+i")
+    p.add_argument("--instance", "-i", type=argtypes.integer("--instance", 0, 249), default=0, help="PX4 instance i: sysid i+1, ports 4560+i, 14540+i, 14580+i, 18570+i")
     p.add_argument("--sim-host", default="127.0.0.1", help="simulator (bridge) host")
-    p.add_argument("--sim-port", type=int, default=None, help="simulator TCP port [4560+i]")
+    p.add_argument("--sim-port", type=argtypes.port("--sim-port"), default=None, help="simulator TCP port [4560+i]")
     p.add_argument("--bind", default="127.0.0.1", help="address the UDP endpoints bind to")
     p.add_argument("--target", default="127.0.0.1", help="address telemetry is sent to until a peer talks to us")
-    p.add_argument("--mavsdk-port", type=int, default=None, help="remote UDP port of the API link [14540+i]")
-    p.add_argument("--mavsdk-local-port", type=int, default=None, help="local UDP port of the API link [14580+i]")
-    p.add_argument("--qgc-port", type=int, default=14550, help="remote UDP port of the GCS link (0: no GCS link)")
-    p.add_argument("--qgc-local-port", type=int, default=None, help="local UDP port of the GCS link [18570+i]")
+    p.add_argument("--mavsdk-port", type=argtypes.port("--mavsdk-port"), default=None, help="remote UDP port of the API link [14540+i]")
+    p.add_argument("--mavsdk-local-port", type=argtypes.port("--mavsdk-local-port"), default=None, help="local UDP port of the API link [14580+i]")
+    p.add_argument("--qgc-port", type=argtypes.port("--qgc-port", allow_zero=True), default=14550, help="remote UDP port of the GCS link (0: no GCS link)")
+    p.add_argument("--qgc-local-port", type=argtypes.port("--qgc-local-port"), default=None, help="local UDP port of the GCS link [18570+i]")
     p.add_argument("--speed-factor", type=float, default=1.0,
                    help="expected sim speed / real time; scales COM_OF_LOSS_T like PX4_SIM_SPEED_FACTOR")
     p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE", help="set a parameter at start (repeatable)")
@@ -51,7 +52,17 @@ def run(args) -> int:
 
     from .runner import Autopilot, Ports
 
+    import math
+
     cfg = load_vehicle(args.vehicle)
+    if not (math.isfinite(args.speed_factor) and 0 < args.speed_factor <= 1000):
+        raise TiltsilError(f"--speed-factor {args.speed_factor}: expected a number in (0, 1000]")
+    if args.trace:
+        from tiltsil.paths import check_out_dir
+
+        check_out_dir(Path(args.trace).expanduser().absolute().parent, flag=f"--trace {args.trace}: its folder")
+        if Path(args.trace).is_dir():
+            raise TiltsilError(f"--trace {args.trace}: is a directory")
     ports = Ports(instance=args.instance, sim_host=args.sim_host, sim_port=args.sim_port, bind_host=args.bind,
                   target_host=args.target, mavsdk_port=args.mavsdk_port, mavsdk_local_port=args.mavsdk_local_port,
                   qgc_port=args.qgc_port, qgc_local_port=args.qgc_local_port)
@@ -64,10 +75,10 @@ def run(args) -> int:
         name, sep, value = item.partition("=")
         if not sep or name not in ap.params:
             raise TiltsilError(f"--param {item!r}: expected NAME=VALUE with a known parameter name")
-        try:
-            ap.params.set(name, float(value))
-        except ValueError:
-            raise TiltsilError(f"--param {item!r}: value is not a number") from None
+        why = ap.params.refusal(name, value)
+        if why is not None:
+            raise TiltsilError(f"--param {item!r}: {why}")
+        ap.params.set(name, float(value))
 
     from tiltsil import signals
 

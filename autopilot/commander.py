@@ -21,6 +21,14 @@ Behaviour, PX4's where PX4 defines it:
 * After having been airborne, on the ground (land detector) for ``COM_DISARM_LAND`` in any mode ->
   disarm (PX4's auto-disarm). No pre-flight auto-disarm (PX4's ``COM_DISARM_PRFLT``) here.
 * Hold: position captured on entry, attitude level at the current yaw.
+* Geofence (``GF_MAX_HOR_DIST`` from home, ``GF_MAX_VER_DIST`` above it, ``FENCE_BELOW_HOME_M``
+  below it): an offboard position target outside it is refused (not a setpoint: the last one
+  holds; :meth:`Commander.offboard_position` returns the reason for a STATUSTEXT), and a
+  position moved by velocity targets stops at the fence. Velocity targets are clamped to
+  ``MPC_XY_VEL_MAX`` / ``MPC_Z_VEL_MAX_UP`` / ``MPC_Z_VEL_MAX_DN`` as PX4 clamps them.
+* Controller failsafe (:meth:`Commander.controller_failure`): the controller could not produce
+  a finite output -> Hold at the current position; a second failure within 2 s of sim time ->
+  Land.
 * Offboard (DO_SET_MODE 6): needs a setpoint received within ``COM_OF_LOSS_T``. Position comes from
   the last SET_POSITION_TARGET_LOCAL_NED (velocity-only targets move the position setpoint),
   attitude from the last SET_ATTITUDE_TARGET; each keeps its last value (the attitude falls back to
@@ -35,6 +43,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from pymavlink.dialects.v20 import common as M
 
 from tiltsil.clock import s_to_us, us_to_s
 from tiltsil.frames import euler_to_quat, quat_normalize, quat_to_euler
@@ -44,9 +53,22 @@ MAIN_MANUAL, MAIN_ALTCTL, MAIN_POSCTL, MAIN_AUTO, MAIN_ACRO, MAIN_OFFBOARD, MAIN
 SUB_READY, SUB_TAKEOFF, SUB_LOITER, SUB_MISSION, SUB_RTL, SUB_LAND = 1, 2, 3, 4, 5, 6
 
 # MAV_RESULT
-ACCEPTED, TEMPORARILY_REJECTED, DENIED, UNSUPPORTED, FAILED = 0, 1, 2, 3, 4
+ACCEPTED = M.MAV_RESULT_ACCEPTED
+TEMPORARILY_REJECTED = M.MAV_RESULT_TEMPORARILY_REJECTED
+DENIED = M.MAV_RESULT_DENIED
+UNSUPPORTED = M.MAV_RESULT_UNSUPPORTED
+FAILED = M.MAV_RESULT_FAILED
 # MAV_LANDED_STATE
-LANDED_ON_GROUND, LANDED_IN_AIR, LANDED_TAKEOFF, LANDED_LANDING = 1, 2, 3, 4
+LANDED_ON_GROUND = M.MAV_LANDED_STATE_ON_GROUND
+LANDED_IN_AIR = M.MAV_LANDED_STATE_IN_AIR
+LANDED_TAKEOFF = M.MAV_LANDED_STATE_TAKEOFF
+LANDED_LANDING = M.MAV_LANDED_STATE_LANDING
+
+#: Offboard position targets more than this below home are refused (the simulator's ground is
+#: flat at the home altitude: such a target only drives the vehicle into the ground) [m].
+FENCE_BELOW_HOME_M = 1.0
+#: A second controller failure within this time of the first one's Hold turns it into Land [us].
+FAILSAFE_ESCALATE_US = 2_000_000
 
 FORCE_MAGIC = 21196
 
@@ -109,6 +131,9 @@ class Commander:
         self._airborne = False  # has left the ground since arming (for the auto-disarm)
         self._ground_since: int | None = None
         self.offboard_setpoint_log: list[tuple[int, tuple[float, float, float]]] = []  # position changes
+        self.refused_setpoints = 0
+        self.controller_failures = 0
+        self._failsafe_since: int | None = None
 
     # ------------------------------------------------------------------ helpers
     def _event(self, text: str) -> None:
@@ -247,8 +272,52 @@ class Commander:
         self._set_mode(MAIN_AUTO, SUB_LAND)
         return ACCEPTED
 
-    def offboard_position(self, t: int, pos=None, vel=None, yaw: float | None = None) -> None:
+    def offboard_target(self) -> np.ndarray | None:
+        """The current offboard position target (NED, m), None before the first one."""
+        return self._ob_pos
+
+    def fence_refusal(self, pos) -> str | None:
+        """Why position target ``pos`` (NED about home, m) is outside the geofence, or None."""
+        n, e, d = (float(x) for x in pos)
+        hor = math.hypot(n, e)
+        if not hor <= float(self.p["GF_MAX_HOR_DIST"]):
+            return f"target {hor:.0f} m from home, beyond GF_MAX_HOR_DIST {float(self.p['GF_MAX_HOR_DIST']):g} m"
+        if not -d <= float(self.p["GF_MAX_VER_DIST"]):
+            return f"target {-d:.0f} m above home, beyond GF_MAX_VER_DIST {float(self.p['GF_MAX_VER_DIST']):g} m"
+        if not d <= FENCE_BELOW_HOME_M:
+            return f"target {d:.1f} m below home (ground)"
+        return None
+
+    def _clamp_to_fence(self, pos: np.ndarray) -> np.ndarray:
+        r = float(self.p["GF_MAX_HOR_DIST"])
+        hor = math.hypot(float(pos[0]), float(pos[1]))
+        out = np.array(pos, dtype=float)
+        if hor > r:
+            out[:2] *= r / hor
+        out[2] = min(max(out[2], -float(self.p["GF_MAX_VER_DIST"])), FENCE_BELOW_HOME_M)
+        return out
+
+    def _clamp_velocity(self, vel) -> np.ndarray:
+        v = np.array(vel, dtype=float)
+        vmax = float(self.p["MPC_XY_VEL_MAX"])
+        h = math.hypot(float(v[0]), float(v[1]))
+        if h > vmax:
+            v[:2] *= vmax / h
+        v[2] = min(max(v[2], -float(self.p["MPC_Z_VEL_MAX_UP"])), float(self.p["MPC_Z_VEL_MAX_DN"]))
+        return v
+
+    def offboard_position(self, t: int, pos=None, vel=None, yaw: float | None = None) -> str | None:
+        """A position / velocity / yaw target (finite numbers; ``None`` = not given). Returns
+        None when taken, or why it was refused (outside the geofence); a refused target is not
+        a setpoint (the offboard loss timer keeps running)."""
         self.time_us = max(self.time_us, t)
+        if pos is not None:
+            why = self.fence_refusal(pos)
+            if why is not None:
+                self.refused_setpoints += 1
+                return why
+        if vel is not None:
+            vel = self._clamp_velocity(vel)
         if pos is not None:
             if self._ob_pos is None or not np.array_equal(self._ob_pos, pos):
                 self.offboard_setpoint_log.append((t, tuple(float(x) for x in pos)))
@@ -260,6 +329,23 @@ class Commander:
         if yaw is not None and math.isfinite(yaw):
             self._ob_yaw = float(yaw)
         self._ob_pos_t = t
+        return None
+
+    def controller_failure(self, t: int, est, why: str) -> None:
+        """The controller produced no finite output at ``t``: failsafe Hold at the current
+        position, or Land if it failed again within ``FAILSAFE_ESCALATE_US`` of the Hold."""
+        self.time_us = max(self.time_us, t)
+        self.controller_failures += 1
+        if not self.armed:
+            return
+        recent = self._failsafe_since is not None and t - self._failsafe_since <= FAILSAFE_ESCALATE_US
+        if recent and not (self.main == MAIN_AUTO and self.sub == SUB_LAND):
+            self.land(t, est)
+            self._event(f"failsafe: land ({why})")
+        elif not recent:
+            self._failsafe_since = t
+            self._enter_hold(est, f"failsafe: {why}")
+            self.flying = True
 
     def offboard_attitude(self, t: int, q) -> None:
         self.time_us = max(self.time_us, t)
@@ -335,7 +421,7 @@ class Commander:
             step_dt = us_to_s(max(0, t - last))
             self._ob_last_step = t
             if self._ob_vel is not None and self._ob_pos is not None:
-                self._ob_pos = self._ob_pos + self._ob_vel * step_dt
+                self._ob_pos = self._clamp_to_fence(self._ob_pos + self._ob_vel * step_dt)
             pos = self._ob_pos if self._ob_pos is not None else np.array(est.position_ned, dtype=float)
             yaw = self._ob_yaw if self._ob_yaw is not None else float(quat_to_euler(est.quat)[2])
             q = self._ob_q if self._ob_q is not None else level_quat(yaw)
@@ -356,5 +442,7 @@ class Commander:
             "custom_mode": self.custom_mode,
             "flying": self.flying,
             "offboard_losses": self.offboard_losses,
+            "refused_setpoints": self.refused_setpoints,
+            "controller_failures": self.controller_failures,
             "events": [{"time_s": us_to_s(t), "event": e} for t, e in self.events],
         }

@@ -3,10 +3,14 @@
 Like PX4 with ``EKF2`` replaced by ground truth, the estimate *is* HIL_STATE_QUATERNION: attitude
 quaternion and body rates (floats), position (lat/lon degE7, alt mm) and velocity (cm/s). The
 position is converted to NED about the first received HIL_STATE_QUATERNION position (PX4 also
-fixes its local origin once, at the first position it gets) with pymap3d's WGS-84
-``geodetic2ned`` formulas, evaluated in scalar ``math`` with the origin's ECEF position and
-rotation computed once (:class:`NedFrame`; equal to ``pymap3d.geodetic2ned`` to < 1e-9 m, see
-tests/test_autopilot_gcs.py) -- pymap3d itself cost ~8 us per call, on every step. HIL_GPS feeds
+fixes its local origin once, at the first position it gets) with tiltsil's one geodesy,
+:class:`tiltsil.vehicle_model.geodesy.LocalFrame` (equal to ``pymap3d.geodetic2ned`` to < 1e-8 m,
+see tests/test_autopilot_gcs.py) -- pymap3d itself cost ~8 us per call, on every step.
+
+Input from the simulator is checked: a HIL_STATE_QUATERNION with a non-finite or zero
+quaternion, non-finite rates or a position that is not on Earth, and a HIL_SENSOR with
+non-finite accelerations, are ignored and counted (``rejected``); the estimate keeps its last
+good value. HIL_GPS feeds
 GPS_RAW_INT and the GPS health bits only; HIL_SENSOR carries the time (and the IMU/baro health).
 
 ``on_ground`` is a land detector on the estimate (not the simulator's contact flag): within
@@ -22,40 +26,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from tiltsil.frames import quat_normalize, quat_to_euler
+from tiltsil.vehicle_model.geodesy import LocalFrame
 
-# WGS-84 (pymap3d's default ellipsoid)
-_WGS84_A = 6378137.0
-_WGS84_B = 6356752.31424518
-_WGS84_E2 = 1.0 - (_WGS84_B / _WGS84_A) ** 2
-
-
-def _geodetic2ecef(lat_deg: float, lon_deg: float, alt_m: float) -> tuple[float, float, float]:
-    lat, lon = math.radians(lat_deg), math.radians(lon_deg)
-    slat, clat = math.sin(lat), math.cos(lat)
-    n = _WGS84_A ** 2 / math.sqrt(_WGS84_A ** 2 * clat * clat + _WGS84_B ** 2 * slat * slat)
-    return ((n + alt_m) * clat * math.cos(lon), (n + alt_m) * clat * math.sin(lon),
-            (n * (_WGS84_B / _WGS84_A) ** 2 + alt_m) * slat)
-
-
-class NedFrame:
-    """Local NED about a fixed geodetic origin: ``pymap3d.geodetic2ned(lat, lon, alt, *origin)``
-    with the origin's ECEF position and the ECEF -> ENU rotation precomputed."""
-
-    def __init__(self, lat0_deg: float, lon0_deg: float, alt0_m: float):
-        self.x0, self.y0, self.z0 = _geodetic2ecef(lat0_deg, lon0_deg, alt0_m)
-        lat0, lon0 = math.radians(lat0_deg), math.radians(lon0_deg)
-        self.sl, self.cl = math.sin(lat0), math.cos(lat0)
-        self.so, self.co = math.sin(lon0), math.cos(lon0)
-
-    def ned(self, lat_deg: float, lon_deg: float, alt_m: float) -> tuple[float, float, float]:
-        x, y, z = _geodetic2ecef(lat_deg, lon_deg, alt_m)
-        u, v, w = x - self.x0, y - self.y0, z - self.z0
-        t = self.co * u + self.so * v
-        east = -self.so * u + self.co * v
-        up = self.cl * t + self.sl * w
-        north = -self.sl * t + self.cl * w
-        return north, east, -up
-
+NedFrame = LocalFrame  # the estimator's NED frame is the shared geodesy's
 
 @dataclass
 class GpsFix:
@@ -99,7 +72,8 @@ class Estimator:
         self.state = StateEstimate()
         self.origin: tuple[float, float, float] | None = None  # lat deg, lon deg, alt m
         self.origin_e7: tuple[int, int, int] | None = None
-        self._ned: NedFrame | None = None
+        self._ned: LocalFrame | None = None
+        self.rejected: dict[str, int] = {}
         self._ned_key: tuple | None = None  # the last (lat, lon, alt) converted and its NED
         self._ned_last: tuple[float, float, float] = (0.0, 0.0, 0.0)
         self.have_state = False
@@ -116,11 +90,18 @@ class Estimator:
         """Pre-arm: a ground-truth state, a sensor stream and a 3-D GPS fix."""
         return self.have_state and self.sensor_count > 0 and self.gps is not None and self.gps.fix_type >= 3
 
+    def _reject(self, what: str) -> None:
+        self.rejected[what] = self.rejected.get(what, 0) + 1
+
     def on_hil_sensor(self, msg) -> None:
         self.sensor_time_us = int(msg.time_usec)
         self.sensor_count += 1
         self.sensor_fields |= int(msg.fields_updated)
-        self.state.accel_frd = np.array([msg.xacc, msg.yacc, msg.zacc], dtype=float)
+        acc = (msg.xacc, msg.yacc, msg.zacc)
+        if all(math.isfinite(a) for a in acc):
+            self.state.accel_frd = np.array(acc, dtype=float)
+        else:
+            self._reject("HIL_SENSOR")
 
     def on_hil_gps(self, msg) -> None:
         self.gps = GpsFix(
@@ -131,17 +112,23 @@ class Estimator:
         )
 
     def on_hil_state_quaternion(self, msg, armed: bool) -> None:
+        q = msg.attitude_quaternion
+        w = (msg.rollspeed, msg.pitchspeed, msg.yawspeed)
+        if (not all(math.isfinite(x) for x in (*q, *w)) or not 0.5 < math.sqrt(sum(x * x for x in q)) < 2.0
+                or abs(msg.lat) > 900_000_000 or abs(msg.lon) > 1_800_000_000):
+            self._reject("HIL_STATE_QUATERNION")  # keep the last good estimate
+            return
         lat, lon, alt = msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3
         if self.origin is None:
             self.origin = (lat, lon, alt)
             self.origin_e7 = (int(msg.lat), int(msg.lon), int(msg.alt))
-            self._ned = NedFrame(*self.origin)
+            self._ned = LocalFrame(*self.origin)
             self._ned_key = None
         key = (msg.lat, msg.lon, msg.alt)  # integers (degE7, mm): NED is a pure function of them
         if key == self._ned_key:
             n, e, d = self._ned_last
         else:
-            n, e, d = self._ned_last = self._ned.ned(lat, lon, alt)
+            n, e, d = self._ned_last = self._ned.to_ned(lat, lon, alt)
             self._ned_key = key
         s = self.state
         s.time_us = int(msg.time_usec)

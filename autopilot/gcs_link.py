@@ -35,19 +35,19 @@ from .params import MAV_PARAM_TYPE_INT32, MAV_PARAM_TYPE_REAL32
 
 M = mavlink2
 
-# MAV_CMD ids used here
-CMD_NAV_LAND = 21
-CMD_NAV_TAKEOFF = 22
-CMD_DO_SET_MODE = 176
-CMD_DO_SET_HOME = 179
-CMD_ARM_DISARM = 400
-CMD_GET_HOME_POSITION = 410
-CMD_SET_MESSAGE_INTERVAL = 511
-CMD_REQUEST_MESSAGE = 512
-CMD_REQUEST_AUTOPILOT_CAPABILITIES = 520
-CMD_NAV_LOITER_UNLIM = 17
-CMD_NAV_RETURN_TO_LAUNCH = 20
-CMD_PREFLIGHT_REBOOT_SHUTDOWN = 246
+# MAV_CMD ids used here (pymavlink's constants)
+CMD_NAV_LAND = M.MAV_CMD_NAV_LAND
+CMD_NAV_TAKEOFF = M.MAV_CMD_NAV_TAKEOFF
+CMD_DO_SET_MODE = M.MAV_CMD_DO_SET_MODE
+CMD_DO_SET_HOME = M.MAV_CMD_DO_SET_HOME
+CMD_ARM_DISARM = M.MAV_CMD_COMPONENT_ARM_DISARM
+CMD_GET_HOME_POSITION = M.MAV_CMD_GET_HOME_POSITION
+CMD_SET_MESSAGE_INTERVAL = M.MAV_CMD_SET_MESSAGE_INTERVAL
+CMD_REQUEST_MESSAGE = M.MAV_CMD_REQUEST_MESSAGE
+CMD_REQUEST_AUTOPILOT_CAPABILITIES = M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES
+CMD_NAV_LOITER_UNLIM = M.MAV_CMD_NAV_LOITER_UNLIM
+CMD_NAV_RETURN_TO_LAUNCH = M.MAV_CMD_NAV_RETURN_TO_LAUNCH
+CMD_PREFLIGHT_REBOOT_SHUTDOWN = M.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN
 
 # default stream rates [Hz of sim time] (PX4 "onboard"-like, trimmed)
 DEFAULT_RATES_HZ = {
@@ -64,12 +64,10 @@ DEFAULT_RATES_HZ = {
     "ACTUATOR_OUTPUT_STATUS": 10.0,
     "SYSTEM_TIME": 1.0,
 }
-MSG_IDS = {
-    "HEARTBEAT": 0, "SYS_STATUS": 1, "SYSTEM_TIME": 2, "GPS_RAW_INT": 24, "ATTITUDE": 30,
-    "ATTITUDE_QUATERNION": 31, "LOCAL_POSITION_NED": 32, "GLOBAL_POSITION_INT": 33,
-    "AUTOPILOT_VERSION": 148, "BATTERY_STATUS": 147, "HOME_POSITION": 242, "EXTENDED_SYS_STATE": 245,
-    "ACTUATOR_OUTPUT_STATUS": 375,
-}
+MSG_IDS = {name: getattr(M, f"MAVLINK_MSG_ID_{name}") for name in (
+    "HEARTBEAT", "SYS_STATUS", "SYSTEM_TIME", "GPS_RAW_INT", "ATTITUDE", "ATTITUDE_QUATERNION",
+    "LOCAL_POSITION_NED", "GLOBAL_POSITION_INT", "AUTOPILOT_VERSION", "BATTERY_STATUS", "HOME_POSITION",
+    "EXTENDED_SYS_STATE", "ACTUATOR_OUTPUT_STATUS")}
 NAME_OF_ID = {v: k for k, v in MSG_IDS.items()}
 
 # SYS_STATUS sensor bits reported present/enabled/healthy
@@ -87,8 +85,13 @@ FLIGHT_SW_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255  # reported as PX4 v
 UID = 0x7417_5117_0000_0001
 
 # SET_POSITION_TARGET_LOCAL_NED type_mask bits
-_PT_POS, _PT_VEL, _PT_YAW = 0x7, 0x38, 0x400
-_AT_ATT_IGNORE = 0x80
+_PT_POS = (M.POSITION_TARGET_TYPEMASK_X_IGNORE | M.POSITION_TARGET_TYPEMASK_Y_IGNORE
+           | M.POSITION_TARGET_TYPEMASK_Z_IGNORE)
+_PT_VEL = (M.POSITION_TARGET_TYPEMASK_VX_IGNORE | M.POSITION_TARGET_TYPEMASK_VY_IGNORE
+           | M.POSITION_TARGET_TYPEMASK_VZ_IGNORE)
+_PT_YAW = M.POSITION_TARGET_TYPEMASK_YAW_IGNORE
+_AT_ATT_IGNORE = M.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE
+STATUSTEXT_EVERY_S = 1.0  # at most one STATUSTEXT of each kind per wall-clock second
 
 
 @dataclass
@@ -116,7 +119,7 @@ class Outputs:
 class GcsLink:
     def __init__(self, commander: cm.Commander, estimator, params, sysid: int = 1,
                  endpoints: list[tuple[str, str, int, str, int]] | None = None,
-                 keepalive_wall_s: float = 1.0):
+                 keepalive_wall_s: float = 1.0, log=None):
         """``endpoints``: (name, bind_host, bind_port, target_host, target_port) each."""
         self.cmd = commander
         self.est = estimator
@@ -124,16 +127,15 @@ class GcsLink:
         self.sysid = sysid
         self.mav = M.MAVLink(None, srcSystem=sysid, srcComponent=1)
         self.mav.robust_parsing = True
-        self._parsers: dict[str, M.MAVLink] = {}
+        self.rx_errors = 0  # datagrams / messages that could not be handled (counted, logged once)
+        self._statustext_wall: dict[str, float] = {}
+        self.log = log or (lambda line: None)
         self.endpoints: list[Endpoint] = []
         for name, bh, bp, th, tp in endpoints or []:
             s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             s.bind((bh, bp))
             s.setblocking(False)
             self.endpoints.append(Endpoint(name, s, (th, tp) if tp else None))
-            p = M.MAVLink(None, srcSystem=sysid, srcComponent=1)
-            p.robust_parsing = True
-            self._parsers[name] = p
         self.intervals_us = {k: int(round(1e6 / v)) for k, v in DEFAULT_RATES_HZ.items()}
         self._next_due: dict[str, int] = {}
         self._earliest_due = 0  # sim time before which tick() has nothing to send
@@ -188,13 +190,29 @@ class GcsLink:
                     continue
                 n += 1
                 e.rx += 1
-                e.peer = addr
-                msgs = self._parsers[e.name].parse_buffer(data) or []
-                for m in msgs:
-                    if m.get_type() != "BAD_DATA":
+                for m in parse_datagram(data):
+                    e.peer = addr  # answer whoever last sent a valid message (PX4 does too)
+                    try:
                         self.handle(m, e)
+                    except Exception as exc:  # noqa: BLE001 - no datagram may end the autopilot
+                        self._rx_error(m, exc)
         self._drain_param_stream()
         return n
+
+    def _rx_error(self, m, exc: Exception) -> None:
+        self.rx_errors += 1
+        if self.rx_errors == 1 or self.rx_errors % 1000 == 0:
+            self.log(f"ignored a {m.get_type()} that could not be handled ({type(exc).__name__}: {exc}); "
+                     f"{self.rx_errors} so far")
+
+    def statustext(self, text: str, severity: int = M.MAV_SEVERITY_WARNING, kind: str = "") -> None:
+        """One STATUSTEXT to every link (at most one per ``kind`` per wall second)."""
+        now = time.monotonic()
+        key = kind or text
+        if now - self._statustext_wall.get(key, -math.inf) < STATUSTEXT_EVERY_S:
+            return
+        self._statustext_wall[key] = now
+        self.send(self.mav.statustext_encode(severity, text.encode("ascii", "replace")[:50]))
 
     # ------------------------------------------------------------------ incoming
     def _for_us(self, ts: int, tc: int) -> bool:
@@ -228,8 +246,13 @@ class GcsLink:
             if self._for_us(m.target_system, m.target_component):
                 p = self.params.get_param(_param_name(m.param_id))
                 if p is not None:
-                    self.params.set(p.name, self.params.from_wire(p, m.param_value, m.param_type))
-                    self._send_param(p, None)  # PX4 broadcasts the new value on all links
+                    value = self.params.from_wire(p, m.param_value, m.param_type)
+                    why = p.refusal(value)
+                    if why is None:
+                        self.params.set(p.name, value)
+                    else:  # refused: PX4 answers with the current value
+                        self.statustext(f"param refused: {why}"[:50], kind="param")
+                    self._send_param(p, None)  # PX4 broadcasts the (new or kept) value on all links
         elif t == "PING":
             if m.target_system == 0 and m.target_component == 0:
                 self.send(self.mav.ping_encode(m.time_usec, m.seq, m.get_srcSystem(), m.get_srcComponent()), ep)
@@ -246,48 +269,12 @@ class GcsLink:
     def _handle_command(self, m, ep, is_int: bool) -> None:
         c = int(m.command)
         self.commands_rx[c] = self.commands_rx.get(c, 0) + 1
-        t, est = self.now_us, self.est.state
-        p1, p2, p3 = m.param1, m.param2, m.param3
-        p7 = m.z if is_int else m.param7
         follow_up = None
-        if c == CMD_ARM_DISARM:
-            if p1 >= 0.5:
-                r = self.cmd.arm(t, est, self.est.ready)
-            else:
-                r = self.cmd.disarm(t, est, force=int(round(p2)) == cm.FORCE_MAGIC)
-        elif c == CMD_NAV_TAKEOFF:
-            home_alt = self.est.origin[2] if self.est.origin else None
-            r = self.cmd.takeoff(t, est, alt_amsl_m=p7, home_alt_m=home_alt)
-        elif c == CMD_NAV_LAND:
-            r = self.cmd.land(t, est)
-        elif c == CMD_DO_SET_MODE:
-            if not (int(p1) & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED):
-                r = cm.UNSUPPORTED
-            else:
-                r = self.cmd.set_mode(t, est, int(p2), int(p3))
-        elif c == CMD_NAV_LOITER_UNLIM:
-            r = self.cmd.set_mode(t, est, cm.MAIN_AUTO, cm.SUB_LOITER)
-        elif c == CMD_SET_MESSAGE_INTERVAL:
-            r = self._set_interval(int(p1), p2)
-        elif c == CMD_REQUEST_MESSAGE:
-            name = NAME_OF_ID.get(int(p1))
-            if name is None:
-                r = cm.UNSUPPORTED
-            elif name == "HOME_POSITION" and self.est.origin is None:
-                r = cm.TEMPORARILY_REJECTED
-            else:
-                r, follow_up = cm.ACCEPTED, name
-        elif c == CMD_REQUEST_AUTOPILOT_CAPABILITIES:
-            r, follow_up = cm.ACCEPTED, "AUTOPILOT_VERSION"
-        elif c == CMD_GET_HOME_POSITION:
-            if self.est.origin is None:
-                r = cm.TEMPORARILY_REJECTED
-            else:
-                r, follow_up = cm.ACCEPTED, "HOME_POSITION"
-        elif c in (CMD_PREFLIGHT_REBOOT_SHUTDOWN, CMD_NAV_RETURN_TO_LAUNCH, CMD_DO_SET_HOME):
+        try:
+            r, follow_up = self._run_command(m, c, is_int)
+        except BadParam as e:
             r = cm.DENIED
-        else:
-            r = cm.UNSUPPORTED
+            self.statustext(f"cmd {c}: {e}", kind=f"cmd{c}")
         self._ack(m, r, ep)
         if follow_up:
             self.send_message(follow_up, ep)
@@ -295,11 +282,66 @@ class GcsLink:
             self.send_message("HEARTBEAT")  # state change visible at once, as PX4 does
             self.send_message("EXTENDED_SYS_STATE")
 
+    def _run_command(self, m, c: int, is_int: bool) -> tuple[int, str | None]:
+        """(MAV_RESULT, message to send after the ACK). Parameters are checked before use: a
+        NaN in a parameter the command may leave unset means "unset" (MAVLink's rule); any
+        other NaN/inf or out-of-range value raises :class:`BadParam` (-> DENIED)."""
+        t, est = self.now_us, self.est.state
+        p1, p2, p3 = m.param1, m.param2, m.param3
+        p7 = m.z if is_int else m.param7
+        if c == CMD_ARM_DISARM:
+            arm = _int_param("param1", p1, 0, 1)
+            if arm:
+                return self.cmd.arm(t, est, self.est.ready), None
+            force = _int_param("param2", p2, -(2 ** 31), 2 ** 31, nan_ok=True)
+            return self.cmd.disarm(t, est, force=force == cm.FORCE_MAGIC), None
+        if c == CMD_NAV_TAKEOFF:
+            if not (math.isnan(p7) or math.isfinite(p7)):
+                raise BadParam(f"param7 (altitude) {p7}: not finite")
+            home_alt = self.est.origin[2] if self.est.origin else None
+            if math.isfinite(p7) and home_alt is not None:
+                rel = p7 - home_alt
+                if not (0.0 <= rel <= float(self.params["GF_MAX_VER_DIST"])):
+                    raise BadParam(f"take-off altitude {rel:.1f} m above home outside [0, GF_MAX_VER_DIST]")
+            return self.cmd.takeoff(t, est, alt_amsl_m=p7, home_alt_m=home_alt), None
+        if c == CMD_NAV_LAND:
+            return self.cmd.land(t, est), None
+        if c == CMD_DO_SET_MODE:
+            base = _int_param("param1", p1, 0, 255)
+            if not (base & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED):
+                return cm.UNSUPPORTED, None
+            main = _int_param("param2", p2, 0, 255)
+            sub = _int_param("param3", p3, 0, 255, nan_ok=True) or 0
+            return self.cmd.set_mode(t, est, main, sub), None
+        if c == CMD_NAV_LOITER_UNLIM:
+            return self.cmd.set_mode(t, est, cm.MAIN_AUTO, cm.SUB_LOITER), None
+        if c == CMD_SET_MESSAGE_INTERVAL:
+            msg_id = _int_param("param1", p1, 0, 2 ** 24 - 1)
+            if not math.isfinite(p2):
+                raise BadParam(f"param2 (interval) {p2}: not finite")
+            return self._set_interval(msg_id, p2), None
+        if c == CMD_REQUEST_MESSAGE:
+            name = NAME_OF_ID.get(_int_param("param1", p1, 0, 2 ** 24 - 1))
+            if name is None:
+                return cm.UNSUPPORTED, None
+            if name == "HOME_POSITION" and self.est.origin is None:
+                return cm.TEMPORARILY_REJECTED, None
+            return cm.ACCEPTED, name
+        if c == CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+            return cm.ACCEPTED, "AUTOPILOT_VERSION"
+        if c == CMD_GET_HOME_POSITION:
+            if self.est.origin is None:
+                return cm.TEMPORARILY_REJECTED, None
+            return cm.ACCEPTED, "HOME_POSITION"
+        if c in (CMD_PREFLIGHT_REBOOT_SHUTDOWN, CMD_NAV_RETURN_TO_LAUNCH, CMD_DO_SET_HOME):
+            return cm.DENIED, None
+        return cm.UNSUPPORTED, None
+
     def _set_interval(self, msg_id: int, interval: float) -> int:
         name = NAME_OF_ID.get(msg_id)
         if name is None or name == "AUTOPILOT_VERSION":
             return cm.UNSUPPORTED
-        iv = int(interval)
+        iv = int(max(-1.0, min(interval, 1e9)))  # finite (checked); > 1000 s is "very rarely"
         if iv == 0:
             self.intervals_us[name] = int(round(1e6 / DEFAULT_RATES_HZ[name]))
         elif iv < 0:
@@ -311,13 +353,34 @@ class GcsLink:
         return cm.ACCEPTED
 
     def _handle_position_target(self, m) -> None:
+        """SET_POSITION_TARGET_LOCAL_NED. Per MAVLink/PX4, a NaN in a used field means "not
+        set": a NaN position axis keeps the current target on that axis, a NaN velocity axis is
+        no feed-forward, a NaN yaw keeps the yaw. ±inf in a used field refuses the message; a
+        position outside the geofence is refused too (STATUSTEXT, the last target holds)."""
         mask = int(m.type_mask)
         frame = int(m.coordinate_frame)
-        pos = None if mask & _PT_POS else [m.x, m.y, m.z]
-        vel = None if mask & _PT_VEL else [m.vx, m.vy, m.vz]
+        pos = None if mask & _PT_POS == _PT_POS else [m.x, m.y, m.z]
+        vel = None if mask & _PT_VEL == _PT_VEL else [m.vx, m.vy, m.vz]
         yaw = None if mask & _PT_YAW else float(m.yaw)
+        bad = [v for v in (pos or []) + (vel or []) + ([yaw] if yaw is not None else []) if math.isinf(v)]
+        if bad:
+            self.cmd.refused_setpoints += 1
+            self.statustext("offboard target refused: infinite field", kind="sp_inf")
+            return
+        if yaw is not None and math.isnan(yaw):
+            yaw = None
+        if vel is not None:
+            if all(math.isnan(v) for v in vel):
+                vel = None
+            else:
+                vel = [0.0 if math.isnan(v) else v for v in vel]
         if frame == M.MAV_FRAME_LOCAL_NED:
-            pass
+            if pos is not None:
+                if all(math.isnan(v) for v in pos):
+                    pos = None
+                elif any(math.isnan(v) for v in pos):
+                    keep = self.cmd.offboard_target() if self.cmd.offboard_target() is not None else self.est.state.position_ned
+                    pos = [float(keep[k]) if math.isnan(v) else v for k, v in enumerate(pos)]
         elif frame in (M.MAV_FRAME_BODY_NED, M.MAV_FRAME_BODY_FRD, M.MAV_FRAME_BODY_OFFSET_NED):
             # velocities relative to the heading (what MAVSDK's set_velocity_body sends)
             psi = float(quat_to_euler(self.est.state.quat)[2])
@@ -329,7 +392,11 @@ class GcsLink:
                 yaw = psi + yaw
         else:
             return
-        self.cmd.offboard_position(self.now_us, pos=pos, vel=vel, yaw=yaw)
+        if pos is None and vel is None and yaw is None:
+            return
+        why = self.cmd.offboard_position(self.now_us, pos=pos, vel=vel, yaw=yaw)
+        if why is not None:
+            self.statustext(f"offboard target refused: {why}"[:50], kind="sp_fence")
 
     # ------------------------------------------------------------------ params
     def _send_param(self, p, ep) -> None:
@@ -450,6 +517,43 @@ class GcsLink:
             act = (act + [0.0] * 32)[:32]
             return mav.actuator_output_status_encode(t, 0xFFFF, act)
         return None
+
+
+class BadParam(ValueError):
+    """A COMMAND_LONG/INT parameter that is not finite or out of range (-> MAV_RESULT_DENIED)."""
+
+
+def _int_param(name: str, x: float, lo: int, hi: int, nan_ok: bool = False) -> int | None:
+    """``x`` as an integer in ``[lo, hi]``; NaN -> None when ``nan_ok`` (unset), else BadParam."""
+    x = float(x)
+    if math.isnan(x) and nan_ok:
+        return None
+    if not math.isfinite(x):
+        raise BadParam(f"{name} {x}: not finite")
+    if not (lo - 0.5 <= x <= hi + 0.5):
+        raise BadParam(f"{name} {x:g}: outside [{lo}, {hi}]")
+    return int(round(x))
+
+
+def parse_datagram(data: bytes) -> list:
+    """Every valid MAVLink message in one UDP datagram. Each datagram is parsed on its own (a
+    fresh pymavlink parser), so a damaged or partial frame in one datagram can never hold back
+    the next datagram's messages."""
+    p = M.MAVLink(None)
+    p.robust_parsing = True
+    out = []
+    chunk = bytes(data)
+    for _ in range(len(data) + 1):  # each call consumes at least one byte or returns None
+        try:
+            m = p.parse_char(chunk)
+        except Exception:  # noqa: BLE001 - pymavlink raises on some undecodable payloads
+            m = p  # not a message; keep scanning what is left
+        chunk = b""
+        if m is None:
+            break
+        if m is not p and m.get_type() != "BAD_DATA" and not m.get_type().startswith("UNKNOWN"):
+            out.append(m)
+    return out
 
 
 def _param_name(pid) -> str:

@@ -5,6 +5,11 @@ PX4 names are used where PX4 has the parameter (``MIS_TAKEOFF_ALT``, ``COM_OF_LO
 the Table II gains of the paper's controller have no PX4 counterpart and are ``TS_*``
 (tiltsil) parameters whose defaults are the vehicle config's ``[controller]`` table.
 
+Every parameter has a declared range ``[lo, hi]`` (PX4's ``@min``/``@max`` where PX4 declares
+one). A value that is not finite, not an integer for an ``INT32``, or outside the range is
+refused: :meth:`ParamStore.set` returns ``None``, the value is unchanged, and the MAVLink face
+answers PARAM_SET with the *current* value, as PX4 does.
+
 Types are PX4's: ``INT32`` (MAV_PARAM_TYPE 6) or ``REAL32`` (9). Like PX4, integer values travel
 *bytewise* in PARAM_VALUE.param_value (the int32 bit pattern reinterpreted as a float), which is
 what MAVSDK and QGroundControl expect from an autopilot that reports MAV_AUTOPILOT_PX4.
@@ -18,10 +23,14 @@ import struct
 from dataclasses import dataclass
 from typing import Callable
 
+from pymavlink.dialects.v20 import common as _mavlink
+
 from tiltsil.config import VehicleConfig
 
-MAV_PARAM_TYPE_INT32 = 6
-MAV_PARAM_TYPE_REAL32 = 9
+MAV_PARAM_TYPE_INT32 = _mavlink.MAV_PARAM_TYPE_INT32
+MAV_PARAM_TYPE_REAL32 = _mavlink.MAV_PARAM_TYPE_REAL32
+_I32 = (-(2 ** 31), 2 ** 31 - 1)
+GAIN_MAX = 1.0e4  # Table II gains are O(0.1..10); above this is a typo, not a tuning
 
 _AXES = ("X", "Y", "Z")
 # TS_* gain parameters: name prefix -> cfg.controller field (3-vectors, one param per axis)
@@ -60,6 +69,22 @@ class Param:
     type: int  # MAV_PARAM_TYPE_INT32 or MAV_PARAM_TYPE_REAL32
     value: float | int
     doc: str = ""
+    lo: float = -math.inf  # declared range, both ends included
+    hi: float = math.inf
+
+    def refusal(self, value) -> str | None:
+        """Why ``value`` cannot be this parameter's value (None: it can)."""
+        try:
+            x = float(value)
+        except (TypeError, ValueError, OverflowError):
+            return f"{self.name}: {value!r} is not a number"
+        if not math.isfinite(x):
+            return f"{self.name}: {x} is not a finite number"
+        if self.type == MAV_PARAM_TYPE_INT32 and x != int(x):
+            return f"{self.name}: {x:g} is not an integer"
+        if not (self.lo <= x <= self.hi):
+            return f"{self.name}: {x:g} outside [{self.lo:g}, {self.hi:g}]"
+        return None
 
 
 class ParamStore:
@@ -71,35 +96,43 @@ class ParamStore:
         self._listeners: list[Callable[[str, float | int], None]] = []
         i, f = MAV_PARAM_TYPE_INT32, MAV_PARAM_TYPE_REAL32
         add = self._add
-        add("MIS_TAKEOFF_ALT", f, 2.5, "take-off altitude above home [m] (PX4 default 2.5)")
-        add("MPC_TKO_SPEED", f, 1.5, "take-off climb rate [m/s]")
-        add("MPC_LAND_SPEED", f, 0.7, "landing descent rate [m/s]")
-        add("COM_OF_LOSS_T", f, 1.0, "offboard setpoint loss timeout [s of sim time]")
-        add("COM_DISARM_LAND", f, 2.0, "auto-disarm after landing [s], < 0 disables")
-        add("NAV_ACC_RAD", f, 0.3, "acceptance radius used to finish a take-off [m]")
-        add("SYS_HITL", i, 0, "HITL mode (0: SITL)")
-        add("SYS_AUTOSTART", i, 10016, "airframe (none_iris class: external simulator)")
-        add("MAV_SYS_ID", i, 1, "MAVLink system id")
-        add("MAV_TYPE", i, 2, "MAV_TYPE_QUADROTOR")
-        add("CAL_GYRO0_ID", i, _SIM_IMU_ID, "gyro 0 device id (non-zero: calibrated)")
-        add("CAL_ACC0_ID", i, _SIM_IMU_ID, "accel 0 device id (non-zero: calibrated)")
-        add("CAL_MAG0_ID", i, _SIM_MAG_ID, "mag 0 device id (non-zero: calibrated)")
-        add("CAL_BARO0_ID", i, _SIM_BARO_ID, "baro 0 device id")
-        add("SENS_BOARD_ROT", i, 0, "board rotation")
-        add("COM_RC_IN_MODE", i, 4, "RC input disabled (stick input not required)")
-        add("CBRK_SUPPLY_CHK", i, 894281, "power supply check disabled (simulated battery)")
+        add("MIS_TAKEOFF_ALT", f, 2.5, "take-off altitude above home [m] (PX4 default 2.5)", 0.0, 80.0)
+        add("MPC_TKO_SPEED", f, 1.5, "take-off climb rate [m/s]", 0.1, 5.0)
+        add("MPC_LAND_SPEED", f, 0.7, "landing descent rate [m/s]", 0.1, 5.0)
+        add("COM_OF_LOSS_T", f, 1.0, "offboard setpoint loss timeout [s of sim time]", 0.0, 3600.0)
+        add("COM_DISARM_LAND", f, 2.0, "auto-disarm after landing [s], < 0 disables", -1.0, 20.0)
+        add("NAV_ACC_RAD", f, 0.3, "acceptance radius used to finish a take-off [m]", 0.05, 200.0)
+        add("GF_MAX_HOR_DIST", f, 1000.0, "geofence: offboard targets farther from home are refused [m]", 1.0, 1.0e5)
+        add("GF_MAX_VER_DIST", f, 500.0, "geofence: offboard targets higher above home are refused [m]", 1.0, 1.0e4)
+        add("MPC_XY_VEL_MAX", f, 12.0, "offboard horizontal velocity targets clamped to this [m/s]", 0.1, 50.0)
+        add("MPC_Z_VEL_MAX_UP", f, 3.0, "offboard climb velocity targets clamped to this [m/s]", 0.1, 20.0)
+        add("MPC_Z_VEL_MAX_DN", f, 1.5, "offboard descent velocity targets clamped to this [m/s]", 0.1, 20.0)
+        add("SYS_HITL", i, 0, "HITL mode (0: SITL)", -1, 2)
+        add("SYS_AUTOSTART", i, 10016, "airframe (none_iris class: external simulator)", 0, 9_999_999)
+        add("MAV_SYS_ID", i, 1, "MAVLink system id", 1, 250)
+        add("MAV_TYPE", i, 2, "MAV_TYPE_QUADROTOR", 0, 50)
+        add("CAL_GYRO0_ID", i, _SIM_IMU_ID, "gyro 0 device id (non-zero: calibrated)", *_I32)
+        add("CAL_ACC0_ID", i, _SIM_IMU_ID, "accel 0 device id (non-zero: calibrated)", *_I32)
+        add("CAL_MAG0_ID", i, _SIM_MAG_ID, "mag 0 device id (non-zero: calibrated)", *_I32)
+        add("CAL_BARO0_ID", i, _SIM_BARO_ID, "baro 0 device id", *_I32)
+        add("SENS_BOARD_ROT", i, 0, "board rotation", -1, 40)
+        add("COM_RC_IN_MODE", i, 4, "RC input disabled (stick input not required)", 0, 4)
+        add("CBRK_SUPPLY_CHK", i, 894281, "power supply check disabled (simulated battery)", 0, 894281)
         c = cfg.controller
         for prefix, fld in GAIN_VECTORS.items():
             vec = getattr(c, fld)
             for k, ax in enumerate(_AXES):
-                add(f"{prefix}_{ax}", f, float(vec[k]), f"Table II {fld}[{k}]")
+                add(f"{prefix}_{ax}", f, float(vec[k]), f"Table II {fld}[{k}]", 0.0, GAIN_MAX)
         for name, fld in GAIN_SCALARS.items():
-            add(name, f, float(getattr(c, fld)), f"Table II {fld}")
+            add(name, f, float(getattr(c, fld)), f"Table II {fld} [s]", 1e-3, 100.0)
 
-    def _add(self, name: str, typ: int, value, doc: str) -> None:
+    def _add(self, name: str, typ: int, value, doc: str, lo: float, hi: float) -> None:
         if len(name) > 16:
             raise ValueError(f"parameter name {name!r} longer than 16 characters")
-        self._params[name] = Param(name, typ, int(value) if typ == MAV_PARAM_TYPE_INT32 else float(value), doc)
+        p = Param(name, typ, int(value) if typ == MAV_PARAM_TYPE_INT32 else float(value), doc, lo, hi)
+        if p.refusal(p.value) is not None:  # a config default outside the range: widen, never refuse a config
+            p.lo, p.hi = min(lo, p.value), max(hi, p.value)
+        self._params[name] = p
         self._order.append(name)
 
     def __len__(self) -> int:
@@ -125,17 +158,20 @@ class ParamStore:
     def __getitem__(self, name: str) -> float | int:
         return self._params[name].value
 
-    def set(self, name: str, value: float | int) -> Param | None:
-        """Set by name; returns the updated Param, or None if unknown or not a finite number."""
+    def refusal(self, name: str, value) -> str | None:
+        """Why ``value`` cannot be set for ``name`` (None: it can)."""
         p = self._params.get(name)
         if p is None:
+            return f"{name}: no such parameter"
+        return p.refusal(value)
+
+    def set(self, name: str, value: float | int) -> Param | None:
+        """Set by name; returns the updated Param, or None (value unchanged) if the name is
+        unknown or the value is refused (not finite, not an integer for INT32, out of range)."""
+        p = self._params.get(name)
+        if p is None or p.refusal(value) is not None:
             return None
-        if p.type == MAV_PARAM_TYPE_INT32:
-            new = int(value)
-        else:
-            new = float(value)
-            if not math.isfinite(new):
-                return None
+        new = int(float(value)) if p.type == MAV_PARAM_TYPE_INT32 else float(value)
         if new != p.value:
             p.value = new
             for cb in list(self._listeners):
@@ -150,10 +186,13 @@ class ParamStore:
         return float_bits_of_int(p.value) if p.type == MAV_PARAM_TYPE_INT32 else float(p.value)
 
     def from_wire(self, p: Param, wire: float, wire_type: int) -> float | int:
-        """Decode a PARAM_SET value for parameter ``p`` (bytewise for INT32, like PX4)."""
+        """Decode a PARAM_SET value for parameter ``p`` (bytewise for INT32, like PX4). A value
+        that cannot be decoded (a cast NaN/inf) comes back as a float NaN, which :meth:`set`
+        refuses."""
         if p.type == MAV_PARAM_TYPE_INT32:
             if wire_type == MAV_PARAM_TYPE_REAL32:  # a client that casts instead of copying bits
-                return int(round(wire))
+                w = float(wire)
+                return int(round(w)) if math.isfinite(w) and abs(w) < 2 ** 31 else math.nan
             return int_of_float_bits(wire)
         return float(wire)
 

@@ -90,6 +90,7 @@ class RunStats:
     last_sensor_wall_ns: int | None = None
     gc_collections: int = 0  # full (generation 2) collections during the run
     gc_max_ms: float = 0.0
+    controller_failures: int = 0  # updates that raised or gave a non-finite output (failsafe)
 
 
 _ZERO4 = np.zeros(4)
@@ -125,7 +126,8 @@ class Autopilot:
         eps = [("mavsdk", p.bind_host, p.mavsdk_local_port, p.target_host, p.mavsdk_port)]
         if p.qgc_port:
             eps.append(("qgc", p.bind_host, p.qgc_local_port, p.target_host, p.qgc_port))
-        self.gcs = GcsLink(self.commander, self.estimator, self.params, sysid=self.sysid, endpoints=eps)
+        self._log = log or (lambda s: None)
+        self.gcs = GcsLink(self.commander, self.estimator, self.params, sysid=self.sysid, endpoints=eps, log=self._log)
         self.sim = SimLink(p.sim_host, p.sim_port, sysid=self.sysid)
         self.stats = RunStats()
         self.trace: list[TracePoint] = []
@@ -138,6 +140,7 @@ class Autopilot:
         self._gc_t0: float | None = None
         self._log = log or (lambda s: None)
         self._wake_r, self._wake_w = None, None
+        self._last_controls: np.ndarray | None = None
 
     # ------------------------------------------------------------------ control
     def stop(self) -> None:
@@ -199,21 +202,17 @@ class Autopilot:
         self._was_flying = cmd.flying
         outputs = self.gcs.outputs
         if cmd.armed and sp is not None and est.have_state:
-            from .controller import PoseSetpoint
-
             _w = time.perf_counter()
-            out = self.controller.update(t, est.state, PoseSetpoint(sp.position_ned, sp.quat, sp.velocity_ned))
+            out, controls = self._safe_update(t, sp)
             _w = time.perf_counter() - _w
             if _w > 0.05:  # the bridge's default lockstep bound is 100 ms of wall time
                 self._log(f"slow controller update: {_w * 1e3:.0f} ms of wall time at sim t = {t * 1e-6:.3f} s")
-            controls = np.zeros(16)
-            controls[0:4] = control_from_motor_speed(self.cfg, out.motor_speed_rad_s)
-            controls[4:8] = control_from_tilt(self.cfg, out.tilt_rad)
             self._answer_ready_ns = time.perf_counter_ns()
             self.sim.send_actuators(t, controls, cmd.armed)
             self._answer_sent_ns = time.perf_counter_ns()
-            outputs.thrust_n = np.asarray(getattr(out.allocation, "thrust_n", self.cfg.kf * out.motor_speed_rad_s ** 2), float)
-            outputs.tilt_rad = np.asarray(out.tilt_rad, float)
+            if out is not None:
+                outputs.thrust_n = np.asarray(getattr(out.allocation, "thrust_n", self.cfg.kf * out.motor_speed_rad_s ** 2), float)
+                outputs.tilt_rad = np.asarray(out.tilt_rad, float)
             outputs.controls = controls
             self.stats.control_steps += 1
         else:
@@ -228,6 +227,37 @@ class Autopilot:
             s = est.state
             self.trace.append(TracePoint(t, s.position_ned.copy(), s.velocity_ned.copy(), s.quat.copy(),
                                          cmd.mode_name, cmd.armed))
+
+    def _safe_update(self, t: int, sp):
+        """One controller update that never raises: (output or None, the 16 controls to send).
+
+        A controller error or a non-finite output (a non-finite wrench) is a failsafe: the
+        controller is reset, the commander goes to Hold (Land on a repeat, see
+        :meth:`Commander.controller_failure`) and this step repeats the last good controls."""
+        from .controller import PoseSetpoint
+
+        est = self.estimator
+        try:
+            out = self.controller.update(t, est.state, PoseSetpoint(sp.position_ned, sp.quat, sp.velocity_ned))
+            controls = np.zeros(16)
+            controls[0:4] = control_from_motor_speed(self.cfg, out.motor_speed_rad_s)
+            controls[4:8] = control_from_tilt(self.cfg, out.tilt_rad)
+            if not np.all(np.isfinite(controls)):
+                raise FloatingPointError("non-finite actuator output")
+        except Exception as e:  # noqa: BLE001 - the controller must never end a flight
+            self.stats.controller_failures += 1
+            if self.stats.controller_failures == 1 or self.stats.controller_failures % 250 == 0:
+                self._log(f"controller failure at sim t = {t * 1e-6:.3f} s ({type(e).__name__}: {e}); failsafe "
+                          f"({self.stats.controller_failures} so far)")
+            self.commander.controller_failure(t, est.state, f"controller: {type(e).__name__}")
+            try:
+                self.controller.reset()
+            except Exception:  # noqa: BLE001
+                pass
+            last = self._last_controls
+            return None, (last if last is not None else np.zeros(16))
+        self._last_controls = controls
+        return out, controls
 
     def _handle_sim_messages(self, msgs, t_read_ns: int | None = None) -> None:
         for m in msgs:
@@ -316,8 +346,15 @@ class Autopilot:
                             self._log(f"simulator link closed: {e}")
                             self.stats.sim_disconnected = True
                             return self.stats
+                        except Exception as e:  # noqa: BLE001 - bad simulator input must not end the flight
+                            self.stats.errors.append(f"{type(e).__name__}: {e}")
+                            del self.stats.errors[:-100]
+                            self._log(f"ignored simulator input that could not be handled ({type(e).__name__}: {e})")
                     elif key.data == "gcs":
-                        self.gcs.poll()
+                        try:
+                            self.gcs.poll()
+                        except Exception as e:  # noqa: BLE001 - no datagram may end the flight
+                            self._log(f"GCS link error ({type(e).__name__}: {e})")
                     else:
                         try:
                             self._wake_r.recv(64)
@@ -373,6 +410,9 @@ class Autopilot:
             "gc_full_collections": st.gc_collections,
             "gc_full_max_ms": round(st.gc_max_ms, 3),
             "non_monotonic_sensor_times": st.non_monotonic,
+            "controller_failures": st.controller_failures,
+            "rejected_sim_messages": dict(est.rejected),
+            "gcs_rx_errors": self.gcs.rx_errors,
             "sim_time_s": us_to_s(st.last_time_us) if st.last_time_us is not None else None,
             "position_ned_m": [round(float(x), 4) for x in s.position_ned] if est.have_state else None,
             "commands_received": {str(k): v for k, v in sorted(self.gcs.commands_rx.items())},

@@ -17,8 +17,10 @@ from typing import Callable
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-MAV_CMD_SET_MESSAGE_INTERVAL = 511
-HIL_STATE_QUATERNION_ID = 115
+from tiltsil.bridge.mavlink_io import BadFrame, Parser
+
+MAV_CMD_SET_MESSAGE_INTERVAL = mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL
+HIL_STATE_QUATERNION_ID = mavlink2.MAVLINK_MSG_ID_HIL_STATE_QUATERNION
 LOCKSTEP_FLAG = 1
 _MODE_ARMED = mavlink2.MAV_MODE_FLAG_SAFETY_ARMED | 1  # 129
 _MODE_DISARMED = 1
@@ -35,7 +37,8 @@ class SimLink:
         self.host, self.port = host, port
         self.state_interval_us = state_interval_us
         self.mav = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=compid)
-        self.mav.robust_parsing = True
+        self.parser = Parser()  # the bridge's framing: every good frame after damaged bytes
+        self.bad_frames = 0
         self.sock: socket.socket | None = None
         self.rx_messages = 0
         self.tx_actuators = 0
@@ -80,6 +83,14 @@ class SimLink:
                 self.sock = None
 
     # ------------------------------------------------------------------ I/O
+    def send(self, msg) -> None:
+        """Pack and send one message."""
+        self._send(msg)
+
+    def write(self, buf: bytes) -> None:
+        """Send raw bytes (tests: damaged frames)."""
+        self._write(buf)
+
     def _send(self, msg) -> None:
         buf = msg.pack(self.mav)  # pymavlink frames it (one pack per message)
         self.mav.seq = (self.mav.seq + 1) % 256
@@ -145,11 +156,11 @@ class SimLink:
             if not data:
                 raise SimLinkClosed("simulator closed the connection")
             self.bytes_rx += len(data)
-            msgs = self.mav.parse_buffer(data)
-            if msgs:
-                for m in msgs:
-                    if m.get_type() != "BAD_DATA":
-                        out.append(m)
+            for m in self.parser.feed(data):
+                if isinstance(m, BadFrame):
+                    self.bad_frames += 1
+                else:
+                    out.append(m)
             if len(data) < 65536:
                 break
         self.rx_messages += len(out)

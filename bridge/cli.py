@@ -10,6 +10,7 @@ from urllib.parse import urlparse
 
 import numpy as np
 
+from tiltsil import argtypes
 from tiltsil.errors import TiltsilError
 
 from .sitl import DEFAULT_PORT
@@ -41,17 +42,19 @@ def register(subparsers) -> None:
     )
     p.add_argument("--config", required=True, metavar="VEHICLE.toml", help="vehicle config")
     p.add_argument("--link", metavar="URL", help="tcp://HOST:PORT (SITL) or serial://DEVICE[:BAUD] (HITL)")
-    p.add_argument("--instance", type=int, default=0, metavar="I", help="PX4 instance: default port 4560+I")
+    p.add_argument("--instance", type=argtypes.integer("--instance", 0, 60000), default=0, metavar="I", help="PX4 instance: default port 4560+I")
     p.add_argument(
         "--speed-factor", type=float, default=1.0, metavar="K",
         help="SITL pacing: K x real time (1 = real time, 0 = as fast as PX4 answers); HITL is always 1",
     )
     p.add_argument("--lockstep-timeout-ms", type=float, default=100.0, metavar="MS", help="bounded lockstep wait (wall)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the sensor-noise generator")
-    p.add_argument("--max-peers", type=int, default=None, metavar="N", help="exit after N PX4 sessions have ended")
-    p.add_argument("--gcs-port", type=int, default=14550, help="HITL: QGroundControl UDP port on 127.0.0.1")
-    p.add_argument("--api-port", type=int, default=14540, help="HITL: MAVSDK/offboard UDP port on 127.0.0.1 (0 = off)")
+    p.add_argument("--seed", type=argtypes.seed("--seed"), default=0, help="seed of the sensor-noise generator")
+    p.add_argument("--max-peers", type=argtypes.integer("--max-peers", 1, 2 ** 31), default=None, metavar="N", help="exit after N PX4 sessions have ended")
+    p.add_argument("--gcs-port", type=argtypes.port("--gcs-port"), default=14550, help="HITL: QGroundControl UDP port on 127.0.0.1")
+    p.add_argument("--api-port", type=argtypes.port("--api-port", allow_zero=True), default=14540, help="HITL: MAVSDK/offboard UDP port on 127.0.0.1 (0 = off)")
     p.add_argument("--udp-host", default="127.0.0.1", help="HITL: host of the UDP ground-station ports")
+    p.add_argument("--idle-timeout-s", type=float, default=20.0, metavar="S",
+                   help="drop a peer that sends no valid MAVLink frame within S s of connecting")
     p.add_argument("--print-airframe", choices=("sitl", "hitl"), help="print the PX4 airframe file and exit")
     p.add_argument("--json", action="store_true", help="print one JSON status object on stdout at exit")
     p.add_argument("--quiet", action="store_true", help="only faults and errors on stderr")
@@ -82,6 +85,12 @@ def parse_link(link: str | None, instance: int) -> tuple[str, dict]:
             raise TiltsilError(f"--link {link!r}: expected serial:///dev/ttyACM0[:BAUD]")
         return "serial", {"device": path, "baud": baud}
     raise TiltsilError(f"--link {link!r}: expected tcp://HOST:PORT or serial://DEVICE[:BAUD]")
+
+
+def _positive(flag: str, x: float) -> float:
+    if not (x > 0 and x < 1e9):
+        raise TiltsilError(f"{flag} {x}: expected a positive number of seconds")
+    return x
 
 
 def physics_factory(cfg, seed: int):
@@ -132,7 +141,8 @@ def run(args) -> int:
     if kind == "tcp":
         from .sitl import SitlServer
 
-        server = SitlServer(cfg, make, host=where["host"], port=where["port"], options=opts, log=log, max_peers=args.max_peers)
+        server = SitlServer(cfg, make, host=where["host"], port=where["port"], options=opts, log=log, max_peers=args.max_peers,
+                            idle_timeout_s=_positive("--idle-timeout-s", args.idle_timeout_s))
         try:
             server.bind()
         except OSError as e:

@@ -1,4 +1,4 @@
-"""MAVLink 2 framing for the bridge: pymavlink does all packing and parsing.
+"""MAVLink framing for the bridge: pymavlink packs and decodes every frame.
 
 :class:`Encoder` packs messages (sys 1, comp 200, MAVLink 2 -- what Gazebo sends PX4).
 :class:`Parser` turns an arbitrary byte stream into valid messages and classified faults:
@@ -12,20 +12,31 @@
 | ``bad_frame``      | unsupported incompat flags / undecodable header or payload       |
 | ``unknown_message``| a well-formed frame with a message id this dialect does not know |
 
-After a bad frame the parser re-scans the frame's bytes after its first byte, so one
-corrupt or truncated frame never swallows the valid frame that follows it.
+The framing scan is our own, over our own buffer; each candidate frame (a magic byte and the
+length its header gives) is handed whole to pymavlink's ``MAVLink.decode``, which checks the
+CRC (with the message's CRC_EXTRA) and unpacks the payload. No state of pymavlink's stream
+parser is touched. The rule that keeps good frames: **a candidate that is not a valid frame
+only ever skips its first byte** -- the scan resumes at the next byte, so a valid frame that
+starts inside a corrupt, truncated or phantom frame (a magic byte in damaged data whose
+length field runs past the good frames after it), or inside a frame of unknown id (whose CRC
+cannot be checked), is found and delivered. Faults found while re-scanning the bytes of a
+fault already reported are not counted again. A frame still incomplete at the end of the
+buffer is held until more bytes come, unless a complete valid frame starts after its first
+byte (then it cannot be a real frame: it is a truncated one, and the scan moves on).
+
+MAVLink v1 frames (magic 0xFE) are accepted as well as v2: pymavlink's v2 dialect decodes
+both, and a v1 frame's CRC is checked the same way. PX4 itself sends v2 on this link.
 """
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import common as mavlink2
 
 SYS_ID = 1
 COMP_ID = 200  # MAV_COMP_ID_... used by Gazebo/jMAVSim for the simulator
-
-_MAGIC = (mavlink2.PROTOCOL_MARKER_V1, mavlink2.PROTOCOL_MARKER_V2)
 
 
 class Encoder:
@@ -65,113 +76,113 @@ def _classify(reason: str) -> str:
     return "bad_frame"
 
 
+_V1, _V2 = mavlink2.PROTOCOL_MARKER_V1, mavlink2.PROTOCOL_MARKER_V2
+_MAGIC_RE = re.compile(b"[\xfd\xfe]")
+_SIGNED = mavlink2.MAVLINK_IFLAG_SIGNED
+_SIG_LEN = mavlink2.MAVLINK_SIGNATURE_BLOCK_LEN
+
+
+def _frame_len(buf, i: int) -> int | None:
+    """Total length of the frame whose magic is at ``buf[i]``, from its header (None: the
+    header is not complete yet)."""
+    n = len(buf) - i
+    if buf[i] == _V2:
+        if n < 3:
+            return None
+        return mavlink2.HEADER_LEN_V2 + buf[i + 1] + 2 + (_SIG_LEN if buf[i + 2] & _SIGNED else 0)
+    if n < 2:
+        return None
+    return mavlink2.HEADER_LEN_V1 + buf[i + 1] + 2
+
+
 class Parser:
-    """Stateful stream parser. ``feed(data) -> list[message | BadFrame]`` in stream order."""
+    """Stream parser. ``feed(data) -> list[message | BadFrame]`` in stream order (see module doc)."""
 
     def __init__(self):
-        self.mav = mavlink2.MAVLink(None)
-        self.mav.robust_parsing = True
-        self._fold_budget = 0  # bytes of a re-scanned bad frame whose faults are already counted
+        self.mav = mavlink2.MAVLink(None)  # used only for decode(): CRC check + unpack
+        self._buf = bytearray()
+        self._fold = 0  # bytes at the front of _buf inside a fault already reported
 
-    def _rescan(self, data: bytes) -> None:
-        """Put ``data`` back in front of the unparsed remainder."""
-        mav = self.mav
-        rest = bytes(mav.buf[mav.buf_index :])
-        mav.buf = bytearray(data) + bytearray(rest)
-        mav.buf_index = 0
-        mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
+    def _decode(self, frame: bytearray):
+        """A message, a ``MAVLink_unknown``, or a BadFrame kind string."""
+        if frame[0] == _V2 and frame[2] & ~_SIGNED:
+            return "bad_frame"
+        try:
+            return self.mav.decode(frame)
+        except Exception as e:  # noqa: BLE001 - pymavlink raises MAVError / struct errors
+            return _classify(str(getattr(e, "message", e)))
 
-    def _valid_frame_inside(self, data: bytes) -> bool:
-        """True if a CRC-valid frame starts somewhere after the first byte of ``data`` (what a
-        truncated frame followed by the next frame looks like)."""
-        rest = bytes(self.mav.buf[self.mav.buf_index :])
-        return _valid_frame_starts(data + rest, len(data))
-
-    @staticmethod
-    def _valid_frame_inside_held(held: bytes) -> bool:
-        return _valid_frame_starts(held, len(held))
+    def _valid_after(self, buf, i: int, stop: int) -> int | None:
+        """Offset of the first complete, valid (known id, good CRC) frame starting in
+        ``(i, stop)`` of ``buf``, or None."""
+        j = i
+        while True:
+            mt = _MAGIC_RE.search(buf, j + 1, stop)
+            if mt is None:
+                return None
+            j = mt.start()
+            n = _frame_len(buf, j)
+            if n is not None and j + n <= len(buf):
+                m = self._decode(buf[j : j + n])
+                if not isinstance(m, (str, mavlink2.MAVLink_unknown)):
+                    return j
 
     def feed(self, data: bytes) -> list:
         out: list = []
-        mav = self.mav
-        pending = bytes(data)
-        while True:
-            try:
-                m = mav.parse_char(pending)
-            except Exception as e:  # noqa: BLE001 - pymavlink raises bare MAVError/struct errors
-                out.append(BadFrame("bad_frame", str(e), 0))
-                m = None
-                # drop one byte and carry on
-                if mav.buf_len() > 0:
-                    mav.buf_index += 1
-                pending = b""
+        buf = self._buf
+        if not buf and len(data) > 3 and data[0] == _V2:  # fast path: exactly one whole frame
+            n = _frame_len(data, 0)
+            if n == len(data):
+                m = self._decode(bytearray(data))
+                if not isinstance(m, (str, mavlink2.MAVLink_unknown)):
+                    out.append(m)
+                    return out
+        buf += data
+        i = 0
+        size = len(buf)
+        while i < size:
+            mt = _MAGIC_RE.search(buf, i)
+            j = mt.start() if mt is not None else size
+            if j > i:  # bytes that cannot start a frame
+                if j > self._fold:
+                    out.append(BadFrame("garbage", "bytes outside any frame", j - max(i, self._fold)))
+                i = j
+                if i >= size:
+                    break
+            n = _frame_len(buf, i)
+            if n is None or i + n > size:  # incomplete: hold it, unless it holds back a valid frame
+                k = self._valid_after(buf, i, size)
+                if k is None:
+                    break
+                if i >= self._fold:
+                    out.append(BadFrame("truncated_frame", "incomplete frame followed by a valid one", k - i))
+                    self._fold = k
+                i += 1
                 continue
-            pending = b""
-            if m is None:
-                held = bytes(mav.buf[mav.buf_index :])
-                if len(held) > 1 and self._valid_frame_inside_held(held):
-                    # an incomplete frame header (truncated frame, or garbage that happened to
-                    # contain a magic byte) is holding back a complete valid frame: drop it
-                    out.append(BadFrame("truncated_frame", "incomplete frame followed by a valid one", 0))
-                    mav.buf = bytearray()
-                    mav.buf_index = 0
-                    mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
-                    self._rescan(held[1:])
-                    self._fold_budget = 0
-                    continue
-                return out
-            if isinstance(m, mavlink2.MAVLink_bad_data):
-                raw = bytes(m.data)
-                kind = _classify(m.reason)
-                if self._fold_budget > 0:
-                    # the re-scanned rest of a bad frame we already reported (its bytes, or a
-                    # phantom frame starting at a magic byte inside it): not a new fault
-                    self._fold_budget -= max(1, len(raw))
-                    continue
-                if kind != "garbage" and len(raw) > 1:
-                    if kind == "bad_crc" and self._valid_frame_inside(raw):
-                        kind = "truncated_frame"
-                    out.append(BadFrame(kind, m.reason, len(raw)))
-                    self._rescan(raw[1:])
-                    self._fold_budget = len(raw) - 1
-                else:
-                    out.append(BadFrame(kind, m.reason, len(raw)))
+            m = self._decode(buf[i : i + n])
+            if isinstance(m, str) or isinstance(m, mavlink2.MAVLink_unknown):
+                if i >= self._fold:
+                    if self._valid_after(buf, i, i + n) is not None:
+                        kind, detail = "truncated_frame", "frame cut short by the next frame"
+                    elif isinstance(m, str):
+                        kind, detail = m, f"{m.replace('_', ' ')} ({n} bytes)"
+                    else:
+                        kind, detail = "unknown_message", f"message id {m.get_msgId()}"
+                    out.append(BadFrame(kind, detail, n))
+                    self._fold = i + n
+                i += 1  # re-scan from the next byte: a good frame may start inside
                 continue
-            if isinstance(m, mavlink2.MAVLink_unknown) and self._fold_budget > 0:
-                self._fold_budget -= len(m.get_msgbuf())
-                continue
-            if isinstance(m, mavlink2.MAVLink_unknown):
-                mb = bytes(m.get_msgbuf())
-                mid = mb[7] | mb[8] << 8 | mb[9] << 16 if mb[:1] == b"\xfd" and len(mb) > 9 else mb[5] if len(mb) > 5 else -1
-                out.append(BadFrame("unknown_message", f"message id {mid}", len(mb)))
-                continue
-            self._fold_budget = 0
             out.append(m)
-            if not mav.buf:
-                # nothing left (parse_char empties the buffer once it is consumed): another
-                # parse_char(b"") would only return None, so skip that call
-                return out
+            i += n
+        # keep what is not consumed
+        del buf[:i]
+        self._fold = max(0, self._fold - i)
+        return out
 
     def pending_bytes(self) -> int:
         """Bytes held in the parser (an incomplete frame) -- 'truncated' if the stream ends now."""
-        return self.mav.buf_len()
+        return len(self._buf)
 
     def reset(self) -> None:
-        self.__init__()
-
-
-def _valid_frame_starts(buf: bytes, stop: int) -> bool:
-    """True if a CRC-valid frame starts at some offset 1 <= i < stop of ``buf`` (probing with a
-    throw-away pymavlink parser)."""
-    for i in range(1, stop):
-        if buf[i] in _MAGIC:
-            probe = mavlink2.MAVLink(None)
-            probe.robust_parsing = True
-            try:
-                m = probe.parse_char(buf[i:])
-            except Exception:  # noqa: BLE001 - probing only
-                continue
-            if m is not None and not isinstance(m, mavlink2.MAVLink_bad_data):
-                return True
-    return False
-
+        self._buf = bytearray()
+        self._fold = 0

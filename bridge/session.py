@@ -45,7 +45,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from tiltsil.config import VehicleConfig
-from tiltsil.vehicle_model.geodesy import _ecef_to_geodetic, _local_frame, home_from_config, ned_to_geodetic  # noqa: F401
+from tiltsil.vehicle_model.geodesy import home_from_config, local_frame, ned_to_geodetic
 
 from . import messages
 from .actuators import LOCKSTEP_FLAG, ActuatorCommand, BadControls, decode_controls, idle_command
@@ -55,7 +55,7 @@ from .mavlink_io import BadFrame, Encoder, Parser
 INTERVAL_US = 4000  # one HIL_SENSOR per 4 ms of sim time (PX4 IMU_INTEG_RATE 250)
 HEARTBEAT_PERIOD_US = 1_000_000
 HITL_HEARTBEAT_PERIOD_S = 0.1  # until the board answers
-MSG_ID_HIL_STATE_QUATERNION = 115
+MSG_ID_HIL_STATE_QUATERNION = mavlink2.MAVLINK_MSG_ID_HIL_STATE_QUATERNION
 BEHIND_REANCHOR_S = 0.5  # pacing gives up catching up beyond this lag (re-anchors, logs once)
 
 
@@ -110,7 +110,7 @@ class LockstepSession:
         self.enc = Encoder()
         self._home = home_from_config(cfg)
         # ned_to_geodetic's home frame, looked up once instead of per step (same arithmetic)
-        (self._x0, self._y0, self._z0), self._r = _local_frame(self._home)
+        self._frame = local_frame(self._home)
         self._geo_ned: list | None = None  # the last position converted, and its result
         self._geo = None
         self.parser = Parser()
@@ -166,18 +166,13 @@ class LockstepSession:
         return self.opt.speed_factor if self.opt.speed_factor > 0 else 1.0
 
     def _geodetic(self, pos_ned):
-        """``ned_to_geodetic(self._home, pos_ned)``, term for term, with the frame precomputed."""
+        """``ned_to_geodetic(self._home, pos_ned)`` with the frame looked up once."""
         if type(pos_ned) is not np.ndarray or pos_ned.dtype != np.float64:
             return ned_to_geodetic(self._home, pos_ned)
         ned = pos_ned.tolist()
         if ned == self._geo_ned:  # a pure function of the position: standing still, reuse it
             return self._geo
-        n, e, d = ned
-        r = self._r
-        x = self._x0 + r[0][0] * n + r[0][1] * e + r[0][2] * d
-        y = self._y0 + r[1][0] * n + r[1][1] * e + r[1][2] * d
-        z = self._z0 + r[2][0] * n + r[2][1] * e + r[2][2] * d
-        self._geo_ned, self._geo = ned, _ecef_to_geodetic(x, y, z)
+        self._geo_ned, self._geo = ned, self._frame.to_geodetic(*ned)
         return self._geo
 
     def _step(self) -> list[bytes]:
@@ -269,8 +264,14 @@ class LockstepSession:
         return out
 
     def _on_command(self, msg) -> None:
-        if msg.command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL and int(round(msg.param1)) == MSG_ID_HIL_STATE_QUATERNION:
-            want = not (msg.param2 < 0)  # -1 disables; 0 = default rate; > 0 = interval
+        if msg.command != mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL:
+            return
+        p1, p2 = float(msg.param1), float(msg.param2)
+        if not (math.isfinite(p1) and math.isfinite(p2)):
+            self.faults.fault("bad_command_param", f"SET_MESSAGE_INTERVAL param1 {p1}, param2 {p2}: not finite; ignored")
+            return
+        if round(p1) == MSG_ID_HIL_STATE_QUATERNION:
+            want = not (p2 < 0)  # -1 disables; 0 = default rate; > 0 = interval
             if want != self.hil_state_requested:
                 self.log(f"tiltsil bridge: peer {'requested' if want else 'stopped'} HIL_STATE_QUATERNION (ground truth)")
             self.hil_state_requested = want
@@ -297,11 +298,18 @@ class LockstepSession:
             # the next sensor is still held for pacing: one answer per sensor
             self.extra_actuator_msgs += 1
             return out
-        if t != self.time_us and t in self._sent_times:
-            # answers an earlier HIL_SENSOR (sent in free run, or re-sent after a timeout and
-            # answered twice): the answer to the latest one is still to come
-            self.stale_answers += 1
-            return out
+        if t != self.time_us:
+            if t in self._sent_times:
+                # answers an earlier HIL_SENSOR (sent in free run, or re-sent after a timeout and
+                # answered twice): the answer to the latest one is still to come
+                self.stale_answers += 1
+                return out
+            # a stamp that is no HIL_SENSOR's time (0, the future, the far past): PX4 stamps
+            # with the last sensor time, so this is counted and logged; it still steps (1:1),
+            # so a peer that does not echo sensor time keeps working
+            how = "0" if t == 0 else ("in the future" if t > self.time_us else "in the past")
+            self.faults.fault("answer_time_mismatch",
+                              f"HIL_ACTUATOR_CONTROLS time_usec {t} ({how}) answers HIL_SENSOR {self.time_us}; stepped")
         self.answers += 1
         self.cmd = cmd
         self._awaiting_since = None

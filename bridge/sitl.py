@@ -5,7 +5,11 @@ One peer at a time. When it goes away (EOF, reset, or a send that cannot complet
 ``send_timeout_s``) its session ends, and the next PX4 that connects gets a fresh session with
 fresh physics from ``make_physics(peer_index)`` -- the vehicle back at its initial state and sim
 time restarting from 0 (a new PX4 process takes its clock from the first HIL_SENSOR).
-A second PX4 connecting while one is active is refused (accepted and closed, logged once).
+A second PX4 connecting while one is active is refused (accepted and closed, logged once) --
+after ``REFUSE_AFTER_S``: a PX4 that closes and reconnects at once has its new connection
+waiting in the backlog while the old one's EOF is read, and is then accepted, not refused.
+A peer that has sent no valid MAVLink frame within ``idle_timeout_s`` of wall time after it
+connected (a port scanner, a wrong protocol) is dropped, so it cannot hold the port.
 """
 
 from __future__ import annotations
@@ -23,6 +27,8 @@ from .faults import FaultLog, stderr_log
 from .session import LockstepSession, Outbox, SessionOptions
 
 DEFAULT_PORT = 4560
+REFUSE_AFTER_S = 0.5  # a second connection waits this long for the current peer's EOF
+IDLE_TIMEOUT_S = 20.0  # PX4 sends HEARTBEAT + SET_MESSAGE_INTERVAL at once on connect
 
 
 class SitlServer:
@@ -38,6 +44,7 @@ class SitlServer:
         status_every_s: float = 10.0,
         send_timeout_s: float = 2.0,
         max_peers: int | None = None,
+        idle_timeout_s: float = IDLE_TIMEOUT_S,
     ):
         self.cfg = cfg
         self.make_physics = make_physics
@@ -49,6 +56,10 @@ class SitlServer:
         self.status_every_s = status_every_s
         self.send_timeout_s = send_timeout_s
         self.max_peers = max_peers
+        self.idle_timeout_s = idle_timeout_s
+        self.idle_peers = 0
+        self._connected_at = 0.0
+        self._extra_since: float | None = None
         self.stop_event = threading.Event()
         self.session: LockstepSession | None = None
         self.sessions: list[dict] = []  # status of finished sessions
@@ -144,6 +155,8 @@ class SitlServer:
         gc.collect()
         gc.freeze()
         self._reset_wall_stats()
+        self._connected_at = time.monotonic()
+        self._extra_since = None
         self.log(f"tiltsil bridge: peer {self.peers} connected from {addr[0]}:{addr[1]} (fresh simulation, sim time 0)")
         self._send(self.session.start(time.monotonic()))
 
@@ -161,13 +174,18 @@ class SitlServer:
         sess = self.session
         now = time.monotonic()
         wait = min(0.05, sess.next_wakeup(now))
+        if self._extra_since is not None and now - self._extra_since >= REFUSE_AFTER_S:
+            self._refuse_extra()  # the current peer is still there: the new one is a second PX4
+            self._extra_since = None
+        # while a second connection waits in the backlog, the listener is left out of select
+        watch = [self._peer] if self._extra_since is not None else [self._peer, self._listener]
         try:
-            r, _, _ = select.select([self._peer, self._listener], [], [], wait)
+            r, _, _ = select.select(watch, [], [], wait)
         except (OSError, ValueError):
             self._end_session("socket error")
             return
         if self._listener in r:
-            self._refuse_extra()
+            self._extra_since = now  # decided after the peer's own events (its EOF may be next)
         if self._peer in r:
             t0 = time.perf_counter_ns()
             try:
@@ -193,6 +211,11 @@ class SitlServer:
         if not self._send(sess.tick(time.monotonic())):
             return
         now = time.monotonic()
+        if not sess.received and now - self._connected_at >= self.idle_timeout_s:
+            self.idle_peers += 1
+            self.faults.fault("idle_peer", f"no valid MAVLink frame within {self.idle_timeout_s:g} s of connecting")
+            self._end_session(f"no valid MAVLink within {self.idle_timeout_s:g} s")
+            return
         if now - self._last_status >= self.status_every_s:
             self._last_status = now
             st = sess.status()
@@ -244,6 +267,7 @@ class SitlServer:
             "link": f"tcp://{self.host}:{self.port}",
             "peers": self.peers,
             "refused_peers": self.refused_peers,
+            "idle_peers": self.idle_peers,
             "steps": sum(s["steps"] for s in sessions),
             "timeouts": sum(s["timeouts"] for s in sessions),
             "faults": self.faults.as_dict(),

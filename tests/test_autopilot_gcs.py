@@ -360,4 +360,4 @@ def test_ned_frame_equals_pymap3d():
         lat = HOME[0] + rng.uniform(-0.01, 0.01)
         lon = HOME[1] + rng.uniform(-0.01, 0.01)
         alt = HOME[2] + rng.uniform(-50.0, 500.0)
-        assert np.allclose(frame.ned(lat, lon, alt), pymap3d.geodetic2ned(lat, lon, alt, *HOME), rtol=0, atol=1e-8)
+        assert np.allclose(frame.to_ned(lat, lon, alt), pymap3d.geodetic2ned(lat, lon, alt, *HOME), rtol=0, atol=1e-8)

@@ -5,12 +5,16 @@ Earth's magnetic field (pygeomag, World Magnetic Model).
 MSL altitudes, i.e. the geoid undulation is assumed constant over the flight area (a
 sub-millimetre error over kilometres). No flat-earth formula is used.
 
+This is tiltsil's one geodesy: the simulator's sensors, the bridge's HIL_STATE_QUATERNION /
+HIL_GPS and the autopilot's estimate all go through :class:`LocalFrame`.
+
 Speed: ``pymap3d.ned2geodetic`` costs ~0.2 ms per scalar call (its array masking), too slow
-for a 250 Hz HIL_STATE/GPS stream at 50x real time. :func:`ned_to_geodetic` therefore uses
-pymap3d once per home (home ECEF position and the NED -> ECEF rotation) and then, per call,
-that exact linear map plus Heikkinen's exact closed-form ECEF -> geodetic inversion; it is
-tested equal to ``pymap3d.ned2geodetic`` (:func:`ned_to_geodetic_pymap3d`) to 1e-10 deg and
-0.1 mm over tens of kilometres.
+for a 250 Hz HIL_STATE/GPS stream at 50x real time. :class:`LocalFrame` therefore uses pymap3d
+once per origin (its ECEF position and the NED -> ECEF rotation) and then, per call, that exact
+linear map plus Heikkinen's exact closed-form ECEF -> geodetic inversion (and, the other way,
+the closed-form geodetic -> ECEF with the rotation's transpose); both are tested equal to
+pymap3d (:func:`ned_to_geodetic_pymap3d`, ``pymap3d.geodetic2ned``) to 1e-10 deg / 1e-8 m over
+kilometres.
 """
 
 from __future__ import annotations
@@ -48,18 +52,56 @@ _E2 = 1.0 - (_B / _A) ** 2
 _EP2 = (_A / _B) ** 2 - 1.0
 
 
+def geodetic_to_ecef(lat_deg: float, lon_deg: float, alt_m: float) -> tuple[float, float, float]:
+    """ECEF [m] of a geodetic point (WGS-84, the closed form pymap3d.geodetic2ecef evaluates)."""
+    lat, lon = math.radians(lat_deg), math.radians(lon_deg)
+    slat, clat = math.sin(lat), math.cos(lat)
+    n = _A * _A / math.sqrt(_A * _A * clat * clat + _B * _B * slat * slat)
+    return ((n + alt_m) * clat * math.cos(lon), (n + alt_m) * clat * math.sin(lon),
+            (n * (_B / _A) ** 2 + alt_m) * slat)
+
+
+class LocalFrame:
+    """Local NED [m] about a fixed geodetic origin (WGS-84). The origin's ECEF position and the
+    NED -> ECEF rotation come from pymap3d once; each conversion is then scalar arithmetic."""
+
+    __slots__ = ("origin", "x0", "y0", "z0", "r")
+
+    def __init__(self, lat0_deg: float, lon0_deg: float, alt0_m: float):
+        vals = (float(lat0_deg), float(lon0_deg), float(alt0_m))
+        if not all(math.isfinite(v) for v in vals) or abs(vals[0]) > 90.0:
+            raise ValueError(f"geodetic origin {vals} is not a point on Earth")
+        self.origin = vals
+        self.x0, self.y0, self.z0 = (float(v) for v in pymap3d.geodetic2ecef(*vals))
+        cols = []
+        for e, n, u in ((0.0, 1.0, 0.0), (1.0, 0.0, 0.0), (0.0, 0.0, -1.0)):  # N, E, D unit vectors
+            cols.append([float(v) for v in pymap3d.enu2uvw(e, n, u, vals[0], vals[1])])
+        self.r = tuple(tuple(cols[j][i] for j in range(3)) for i in range(3))  # rows of NED -> ECEF
+
+    def to_geodetic(self, n: float, e: float, d: float) -> tuple[float, float, float]:
+        """(lat [deg], lon [deg], alt [m]) of the NED point (n, e, d) [m]."""
+        r = self.r
+        x = self.x0 + r[0][0] * n + r[0][1] * e + r[0][2] * d
+        y = self.y0 + r[1][0] * n + r[1][1] * e + r[1][2] * d
+        z = self.z0 + r[2][0] * n + r[2][1] * e + r[2][2] * d
+        return ecef_to_geodetic(x, y, z)
+
+    def to_ned(self, lat_deg: float, lon_deg: float, alt_m: float) -> tuple[float, float, float]:
+        """NED (n, e, d) [m] of a geodetic point (``pymap3d.geodetic2ned`` to float rounding)."""
+        x, y, z = geodetic_to_ecef(lat_deg, lon_deg, alt_m)
+        u, v, w = x - self.x0, y - self.y0, z - self.z0
+        r = self.r  # ECEF -> NED is the transpose
+        return (r[0][0] * u + r[1][0] * v + r[2][0] * w, r[0][1] * u + r[1][1] * v + r[2][1] * w,
+                r[0][2] * u + r[1][2] * v + r[2][2] * w)
+
+
 @functools.lru_cache(maxsize=8)
-def _local_frame(home: Home) -> tuple[tuple[float, float, float], tuple[tuple[float, ...], ...]]:
-    """(home ECEF [m], rows of the 3x3 NED -> ECEF rotation), both from pymap3d."""
-    x0 = tuple(float(v) for v in pymap3d.geodetic2ecef(home.lat_deg, home.lon_deg, home.alt_m))
-    cols = []
-    for e, n, u in ((0.0, 1.0, 0.0), (1.0, 0.0, 0.0), (0.0, 0.0, -1.0)):  # N, E, D unit vectors
-        cols.append([float(v) for v in pymap3d.enu2uvw(e, n, u, home.lat_deg, home.lon_deg)])
-    rows = tuple(tuple(cols[j][i] for j in range(3)) for i in range(3))
-    return x0, rows
+def local_frame(home: Home) -> LocalFrame:
+    """The (cached) :class:`LocalFrame` of a home point."""
+    return LocalFrame(home.lat_deg, home.lon_deg, home.alt_m)
 
 
-def _ecef_to_geodetic(x: float, y: float, z: float) -> tuple[float, float, float]:
+def ecef_to_geodetic(x: float, y: float, z: float) -> tuple[float, float, float]:
     """Heikkinen's exact closed form (lat, lon [deg], h [m]) of an ECEF point, WGS-84."""
     a, b, e2 = _A, _B, _E2
     p2 = x * x + y * y
@@ -89,11 +131,7 @@ def ned_to_geodetic(home: Home, ned) -> tuple[float, float, float]:
     """(lat [deg], lon [deg], alt [m MSL]) of a point ``ned`` [m] about ``home`` (WGS-84;
     equal to :func:`ned_to_geodetic_pymap3d`, ~100x faster)."""
     n, e, d = ned.tolist() if type(ned) is np.ndarray and ned.dtype == np.float64 else (float(v) for v in ned)
-    (x0, y0, z0), r = _local_frame(home)
-    x = x0 + r[0][0] * n + r[0][1] * e + r[0][2] * d
-    y = y0 + r[1][0] * n + r[1][1] * e + r[1][2] * d
-    z = z0 + r[2][0] * n + r[2][1] * e + r[2][2] * d
-    return _ecef_to_geodetic(x, y, z)
+    return local_frame(home).to_geodetic(n, e, d)
 
 
 def ned_to_geodetic_pymap3d(home: Home, ned) -> tuple[float, float, float]:

@@ -42,8 +42,8 @@ def main(argv: list[str] | None = None) -> int:
     # SIGINT/SIGTERM honoured at any moment, even inside a numba compile (tiltsil.signals)
     with StopSignals("tiltsil"):
         parser = build_parser()
-        args = parser.parse_args(argv)
         try:
+            args = parser.parse_args(argv)  # checked types (tiltsil.argtypes) raise TiltsilError
             return int(args.func(args) or 0)
         except TiltsilError as e:
             print(f"tiltsil: error: {e}", file=sys.stderr)
