@@ -64,7 +64,8 @@ from pathlib import Path
 from typing import Any
 
 from tiltsil.config import VehicleConfig, load_vehicle, read_toml
-from tiltsil.errors import ConfigError
+from tiltsil.errors import ConfigError, TiltsilError
+from tiltsil.paths import safe_name
 
 
 @dataclass(frozen=True)
@@ -195,7 +196,7 @@ _FIELDS: dict[str, dict[str, tuple[str, str | None, bool]]] = {
     },
     "attitude_step": {"roll_deg": ("num", "angle", False), "pitch_deg": ("num", "angle", False), "yaw_deg": ("num", "angle", False)},
     "attitude_ramp": {
-        "beta_deg": ("num", "angle", True),
+        "beta_deg": ("num", "beta", True),
         "trigger_z_m": ("num", None, False),
         "duration_s": ("num", "pos", False),
         "yaw_deg": ("num", "angle", False),
@@ -208,13 +209,15 @@ _SECTION_FIELDS: dict[str, dict[str, tuple[str, str | None, bool]]] = {
     "wind": {
         "velocity_ned_m_s": ("vec3", None, False),
         "gust_std_m_s": ("num", "nonneg", False),
-        "gust_tau_s": ("num", "pos", False),
+        "gust_tau_s": ("num", "tau", False),
         "seed": ("int", "nonneg", False),
     },
-    "rates": {"physics_hz": ("num", "pos", False), "control_hz": ("num", "pos", False), "record_hz": ("num", "pos", False), "sensor_hz": ("num", "pos", False)},
+    "rates": {"physics_hz": ("num", "rate", False), "control_hz": ("num", "rate", False), "record_hz": ("num", "rate", False), "sensor_hz": ("num", "rate", False)},
     "verdict": {"attitude_tol_deg": ("num", "pos", False), "position_tol_m": ("num", "pos", False), "settle_s": ("num", "nonneg", False)},
 }
 _SECTION_TYPES = {"wind": Wind, "rates": Rates, "verdict": VerdictRule}
+RATE_HZ_RANGE = (1.0, 1e5)  # loop/record rates [Hz]
+TAU_MAX_S = 1e4  # time constants [s]
 _TOP = {"name", "description", "vehicle", "seed", "duration_limit_s", "wind", "rates", "verdict", "steps"}
 
 
@@ -245,6 +248,12 @@ def _value(where: str, key: str, value: Any, typ: str, check: str | None) -> Any
         raise ConfigError(f"{loc}: must be >= 0")
     if check == "angle" and abs(v) > 180.0:
         raise ConfigError(f"{loc}: must be within [-180, 180] deg")
+    if check == "beta" and abs(v) > 90.0:
+        raise ConfigError(f"{loc}: the diagonal attitude roll = pitch = beta must be within [-90, 90] deg (radians?)")
+    if check == "rate" and not RATE_HZ_RANGE[0] <= v <= RATE_HZ_RANGE[1]:
+        raise ConfigError(f"{loc}: implausible, outside [{RATE_HZ_RANGE[0]:g}, {RATE_HZ_RANGE[1]:g}] Hz (a period in s?)")
+    if check == "tau" and not 0 < v <= TAU_MAX_S:
+        raise ConfigError(f"{loc}: implausible time constant, outside (0, {TAU_MAX_S:g}] s (milliseconds?)")
     return v
 
 
@@ -285,6 +294,10 @@ def mission_from_dict(data: dict, source: str = "<dict>", base_dir: Path | None 
         if key not in _TOP:
             raise ConfigError(f"{src}: {key} = {data[key]!r}: unknown key (known: {', '.join(sorted(_TOP))})")
     name = _value(f"{src}: ", "name", data.get("name", Path(src).stem), "str", None)
+    try:
+        safe_name(name)  # the log and plots are <out>/<name>.*: never outside --out
+    except TiltsilError as e:
+        raise ConfigError(f"{src}: {e}") from None
     desc = data.get("description", "")
     if not isinstance(desc, str):
         raise ConfigError(f"{src}: description = {desc!r}: expected a string")

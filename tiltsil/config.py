@@ -241,6 +241,12 @@ def vehicle_from_dict(data: dict, source: str = "<dict>") -> VehicleConfig:
     name = data.get("name", Path(source).stem)
     if not isinstance(name, str) or not name:
         raise ConfigError(f"{src}: name = {name!r}: expected a non-empty string")
+    from .paths import safe_name
+
+    try:
+        safe_name(name)  # names become file names (reports, logs)
+    except Exception as e:  # noqa: BLE001 - re-raised as a config error naming the file
+        raise ConfigError(f"{src}: {e}") from None
     desc = data.get("description", "")
     if not isinstance(desc, str):
         raise ConfigError(f"{src}: description = {desc!r}: expected a string")
@@ -250,8 +256,59 @@ def vehicle_from_dict(data: dict, source: str = "<dict>") -> VehicleConfig:
     return cfg
 
 
+#: Plausible ranges of a multirotor's values: (lo, hi, what a value outside most likely is).
+#: A valid number outside its range is refused with the likely unit slip named.
+_PLAUSIBLE: dict[str, tuple[float, float, str]] = {
+    "environment.gravity_m_s2": (0.5, 30.0, "expected m/s^2 (Earth: 9.8)"),
+    "environment.air_density_kg_m3": (0.01, 5.0, "expected kg/m^3 (sea level: 1.225)"),
+    "environment.home_lat_deg": (-90.0, 90.0, "a latitude is within +-90 deg"),
+    "environment.home_lon_deg": (-180.0, 180.0, "a longitude is within +-180 deg"),
+    "environment.home_alt_m": (-500.0, 9000.0, "metres above MSL (feet? millimetres?)"),
+    "airframe.mass_kg": (0.005, 500.0, "expected kg (grams?)"),
+    "airframe.inertia_kg_m2": (1e-7, 1000.0, "expected kg m^2 (g cm^2? g mm^2?)"),
+    "airframe.arm_length_m": (0.005, 10.0, "expected m (millimetres? centimetres?)"),
+    "airframe.reference_area_m2": (1e-5, 50.0, "expected m^2 (cm^2? mm^2?)"),
+    "airframe.aero_drag_coefficient": (0.0, 10.0, "a drag coefficient is O(1)"),
+    "airframe.linear_drag_kg_s": (0.0, 100.0, "expected kg/s"),
+    "airframe.max_speed_m_s": (0.01, 300.0, "expected m/s (km/h? mm/s?)"),
+    "airframe.max_body_rate_rad_s": (0.01, 100.0, "expected rad/s (deg/s?)"),
+    "rotor.km_over_kf_m": (1e-6, 1.0, "expected m (a moment arm of the drag torque, ~0.01)"),
+    "rotor.max_speed_rad_s": (1.0, 1e5, "expected rad/s (RPM?)"),
+    "rotor.max_thrust_to_weight": (0.0, 100.0, "a per-rotor thrust-to-weight ratio is O(1) (grams-force? newtons?)"),
+    "rotor.inertia_kg_m2": (0.0, 1.0, "expected kg m^2 (g cm^2?)"),
+    "rotor.time_constant_s": (1e-5, 10.0, "expected s (milliseconds?)"),
+    "tilt.range_deg": (0.0, 180.0, "180 deg already means unlimited (radians?)"),
+    "tilt.rate_limit_deg_s": (0.01, 1e5, "expected deg/s (rad/s?)"),
+    "tilt.time_constant_s": (1e-5, 10.0, "expected s (milliseconds?)"),
+    "envelope.force_margin_n": (0.0, 1e4, "expected N"),
+    "envelope.moment_margin_nm": (0.0, 1e4, "expected N m"),
+    "controller.observer_tau_s": (1e-4, 1000.0, "expected s (milliseconds?)"),
+    "controller.rate_hz": (1.0, 1e5, "expected Hz (a period in s?)"),
+    "sensors.imu_rate_hz": (1.0, 1e5, "expected Hz (a period in s?)"),
+    "sensors.mag_rate_hz": (0.1, 1e5, "expected Hz (a period in s?)"),
+    "sensors.baro_rate_hz": (0.1, 1e5, "expected Hz (a period in s?)"),
+    "sensors.gps_rate_hz": (0.1, 1e4, "expected Hz (a period in s?)"),
+    "sensors.gyro_bias_corr_s": (1e-3, 1e7, "expected s"),
+    "sensors.accel_bias_corr_s": (1e-3, 1e7, "expected s"),
+    "sensors.gps_delay_s": (0.0, 10.0, "expected s (milliseconds?)"),
+}
+_PLAUSIBLE.update({f"controller.{k}": (0.0, 1e4, "a Table II gain is O(0.1..10)") for k in (
+    "rate_kp", "rate_ki", "rate_kd", "attitude_kp", "velocity_kp", "velocity_ki", "velocity_kd", "position_kp")})
+
+
+def _plausibility(cfg: VehicleConfig) -> None:
+    for key, (lo, hi, hint) in _PLAUSIBLE.items():
+        sec, fld = key.split(".")
+        val = getattr(getattr(cfg, sec), fld)
+        for i, v in enumerate(val if isinstance(val, tuple) else (val,)):
+            if not lo <= v <= hi:
+                where = f"{key}[{i}]" if isinstance(val, tuple) else key
+                raise ConfigError(f"{cfg.source}: {where} = {v!r}: implausible, outside [{lo:g}, {hi:g}]; {hint}")
+
+
 def _cross_check(cfg: VehicleConfig) -> None:
     src = cfg.source
+    _plausibility(cfg)
     if cfg.airframe.layout not in _LAYOUTS:
         raise ConfigError(f"{src}: airframe.layout = {cfg.airframe.layout!r}: supported: {', '.join(_LAYOUTS)}")
     if 4 * cfg.rotor.max_thrust_to_weight <= 1.0:
