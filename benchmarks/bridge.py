@@ -17,7 +17,7 @@ and, as PX4 asks for it, one HIL_STATE_QUATERNION):
    two send() calls, and the rest of the round trip (wake-ups, scheduling) as "transport".
    Run twice: as the OS places the processes, and both pinned to CPU 0 (informational: on a
    small VM a wake-up across vCPUs costs more than the step itself);
-5. the same with a bare PX4-rule peer (bridge.px4peer) instead of the autopilot.
+5. the same with a bare PX4-rule peer (tests/px4_peer.py, on autopilot.sim_link) instead of the autopilot.
 """
 
 from __future__ import annotations
@@ -39,7 +39,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from tiltsil.bridge.cli import physics_factory  # noqa: E402
-from tiltsil.bridge.px4peer import Px4TestPeer  # noqa: E402
+sys.path.insert(0, str(ROOT / "tests"))
+from px4_peer import Px4TestPeer  # noqa: E402  (test-only helper)
 from tiltsil.bridge.session import LockstepSession, SessionOptions  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 from tiltsil.config import load_vehicle  # noqa: E402

@@ -2,6 +2,7 @@
 directory (several tests name files as `configs/...`, as a user at the repo root would)."""
 
 import os
+import sys
 from pathlib import Path
 
 import pytest
@@ -9,6 +10,7 @@ import pytest
 from tiltsil.config import load_vehicle
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # test helpers: _procs, px4_peer
 
 
 @pytest.fixture(scope="session", autouse=True)

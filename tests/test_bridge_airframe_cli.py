@@ -22,7 +22,7 @@ from tiltsil.bridge.airframe import (
     sitl_airframe,
 )
 from tiltsil.bridge.cli import parse_link
-from tiltsil.bridge.px4peer import Px4TestPeer
+from px4_peer import Px4TestPeer
 from tiltsil.config import load_vehicle
 from tiltsil.errors import TiltsilError
 from tiltsil.vehicle_model.rotor_geometry import geometry_from_config, rotor_wrenches, thrust_directions

@@ -1,5 +1,5 @@
 """SITL contract tests over loopback TCP: the real Simulator/SensorSuite behind the bridge,
-and a PX4-side peer following PX4 v1.15's rules (bridge.px4peer). Assertions count messages
+and a PX4-side peer following PX4 v1.15's rules (tests/px4_peer.py, on autopilot.sim_link). Assertions count messages
 per *sim* second and compare sim times; wall time only bounds how long a test may wait."""
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ import pytest
 
 from tiltsil.bridge.cli import physics_factory
 from tiltsil.bridge.messages import ACCEL_BITS, BARO_BITS, GYRO_BITS, MAG_BITS
-from tiltsil.bridge.px4peer import Px4TestPeer
+from px4_peer import Px4TestPeer
 from tiltsil.bridge.session import SessionOptions
 from tiltsil.bridge.sitl import SitlServer
 from tiltsil.config import load_vehicle

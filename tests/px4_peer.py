@@ -1,22 +1,17 @@
-"""A minimal PX4-SITL-side protocol client, for contract tests and benchmarks.
-
-It follows PX4 v1.15 ``SimulatorMavlink``'s rules on the simulator link -- connect as a TCP
-client, send one HEARTBEAT (autopilot 12) and one ``COMMAND_LONG SET_MESSAGE_INTERVAL(115,
-5000 us)``, then answer each ``HIL_SENSOR`` with exactly one ``HIL_ACTUATOR_CONTROLS``
-stamped with that sensor's ``time_usec`` and the lockstep flag -- and has no autopilot logic:
-the controls it sends come from ``controls_fn(sensor_msg)`` (default: disarmed, all zero).
-"""
+"""A PX4-SITL-side test peer for contract tests and benchmarks, built on the one PX4-side
+simulator link, :class:`tiltsil.autopilot.sim_link.SimLink` (connect as a TCP client, one
+HEARTBEAT and one ``SET_MESSAGE_INTERVAL(115)``, one HIL_ACTUATOR_CONTROLS per HIL_SENSOR
+stamped with its ``time_usec``), with no autopilot logic: the controls come from
+``controls_fn(sensor_msg)`` (default: disarmed, all zero). Test-only: not shipped."""
 
 from __future__ import annotations
 
-import socket
+import select
 import time
 from dataclasses import dataclass, field
 from typing import Callable
 
-from pymavlink.dialects.v20 import common as mavlink2
-
-from .mavlink_io import Parser
+from tiltsil.autopilot.sim_link import SimLink, SimLinkClosed
 
 
 @dataclass
@@ -38,38 +33,29 @@ class Px4TestPeer:
     received: list[Received] = field(default_factory=list)
 
     def __post_init__(self):
-        self.mav = mavlink2.MAVLink(None, srcSystem=self.sysid, srcComponent=1)
-        self.parser = Parser()
-        self.sock: socket.socket | None = None
+        self.link = SimLink(self.host, self.port, sysid=self.sysid, state_interval_us=5000)
+        self.mav = self.link.mav
         self.sensors_seen = 0
         self.answers_sent = 0
-        self.bad = []
+
+    @property
+    def sock(self):
+        return self.link.sock
 
     def connect(self, timeout: float = 5.0) -> None:
         deadline = time.monotonic() + timeout
-        while True:
-            try:
-                self.sock = socket.create_connection((self.host, self.port), timeout=timeout)
-                break
-            except OSError:
-                if time.monotonic() > deadline:
-                    raise
-                time.sleep(0.01)
-        self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        self.send(self.mav.heartbeat_encode(0, 12, 0, 0, 0))
+        if not self.link.connect(lambda: time.monotonic() > deadline, retry_s=0.01):
+            raise TimeoutError(f"nothing accepted on tcp://{self.host}:{self.port} within {timeout} s")
         if self.request_ground_truth:
-            self.send(
-                self.mav.command_long_encode(
-                    0, 0, mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 0, 115, 5000, 0, 0, 0, 0, 0
-                )
-            )
+            self.link.send_hello()
+        else:
+            self.send(self.mav.heartbeat_encode(0, 12, 0, 0, 0))
 
     def send(self, msg) -> None:
-        self.send_raw(msg.pack(self.mav))
-        self.mav.seq = (self.mav.seq + 1) % 256
+        self.link.send(msg)
 
     def send_raw(self, data: bytes) -> None:
-        self.sock.sendall(data)
+        self.link.write(data)
 
     def actuator_msg(self, time_usec: int, controls=None, mode: int = 1, flags: int | None = None):
         c = list(controls) if controls is not None else [0.0] * 16
@@ -80,21 +66,18 @@ class Px4TestPeer:
 
     def read(self, timeout: float = 1.0) -> list[Received]:
         """Read what is available (waiting up to ``timeout`` for the first bytes)."""
-        self.sock.settimeout(timeout)
-        try:
-            data = self.sock.recv(65536)
-        except socket.timeout:
+        r, _, _ = select.select([self.link.sock], [], [], timeout)
+        if not r:
             return []
-        if not data:
-            raise ConnectionError("bridge closed the connection")
+        try:
+            msgs = self.link.read()
+        except SimLinkClosed as e:
+            raise ConnectionError("bridge closed the connection") from e
         out = []
-        for m in self.parser.feed(data):
-            if not hasattr(m, "get_type"):
-                self.bad.append(m)
-                continue
-            r = Received(m.get_type(), m, time.monotonic())
-            self.received.append(r)
-            out.append(r)
+        for m in msgs:
+            rr = Received(m.get_type(), m, time.monotonic())
+            self.received.append(rr)
+            out.append(rr)
         return out
 
     def run(self, answers: int, timeout: float = 5.0, answer: bool = True) -> None:
@@ -119,9 +102,7 @@ class Px4TestPeer:
         self.answers_sent += 1
 
     def close(self) -> None:
-        if self.sock is not None:
-            self.sock.close()
-            self.sock = None
+        self.link.close()
 
     def of_type(self, name: str) -> list:
         return [r.msg for r in self.received if r.name == name]
