@@ -7,7 +7,7 @@ import math
 import sys
 from pathlib import Path
 
-from tiltsil import signals
+from tiltsil import argtypes, signals
 from tiltsil.paths import check_out_dir
 
 
@@ -21,7 +21,7 @@ def register(subparsers) -> None:
     p.add_argument("mission", help="mission TOML file (see missions/paper/*.toml)")
     p.add_argument("--out", default=None, help="output directory (default: tiltsil-runs/<mission name>)")
     p.add_argument("--json", action="store_true", help="print one JSON object (summary) on stdout, nothing else")
-    p.add_argument("--seed", type=int, default=None, help="override the mission's seed")
+    p.add_argument("--seed", type=argtypes.seed("--seed"), default=None, help="override the mission's seed")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.set_defaults(func=_fly)
 
