@@ -67,6 +67,8 @@ LANDED_LANDING = M.MAV_LANDED_STATE_LANDING
 #: Offboard position targets more than this below home are refused (the simulator's ground is
 #: flat at the home altitude: such a target only drives the vehicle into the ground) [m].
 FENCE_BELOW_HOME_M = 1.0
+#: Offboard velocity targets faster than this are refused, not clamped (a unit slip or junk) [m/s].
+VELOCITY_ABSURD_M_S = 100.0
 #: A second controller failure within this time of the first one's Hold turns it into Land [us].
 FAILSAFE_ESCALATE_US = 2_000_000
 
@@ -317,7 +319,12 @@ class Commander:
                 self.refused_setpoints += 1
                 return why
         if vel is not None:
+            if not max(abs(float(v)) for v in vel) <= VELOCITY_ABSURD_M_S:
+                self.refused_setpoints += 1
+                return f"velocity beyond {VELOCITY_ABSURD_M_S:g} m/s"
             vel = self._clamp_velocity(vel)
+        if yaw is not None and math.isfinite(yaw):
+            yaw = math.remainder(float(yaw), 2.0 * math.pi)
         if pos is not None:
             if self._ob_pos is None or not np.array_equal(self._ob_pos, pos):
                 self.offboard_setpoint_log.append((t, tuple(float(x) for x in pos)))
@@ -350,7 +357,8 @@ class Commander:
     def offboard_attitude(self, t: int, q) -> None:
         self.time_us = max(self.time_us, t)
         qa = np.asarray(q, dtype=float)
-        if qa.shape == (4,) and np.all(np.isfinite(qa)) and np.linalg.norm(qa) > 0.5:
+        # a unit quaternion (to 10 %): anything else is junk, not an attitude to normalise
+        if qa.shape == (4,) and np.all(np.isfinite(qa)) and abs(np.linalg.norm(qa) - 1.0) < 0.1:
             self._ob_q = quat_normalize(qa)
         self._ob_att_t = t
 

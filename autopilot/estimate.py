@@ -115,7 +115,8 @@ class Estimator:
         q = msg.attitude_quaternion
         w = (msg.rollspeed, msg.pitchspeed, msg.yawspeed)
         if (not all(math.isfinite(x) for x in (*q, *w)) or not 0.5 < math.sqrt(sum(x * x for x in q)) < 2.0
-                or abs(msg.lat) > 900_000_000 or abs(msg.lon) > 1_800_000_000):
+                or abs(msg.lat) > 900_000_000 or abs(msg.lon) > 1_800_000_000
+                or not -1_000_000 <= msg.alt <= 100_000_000):  # -1 km .. 100 km AMSL [mm]
             self._reject("HIL_STATE_QUATERNION")  # keep the last good estimate
             return
         lat, lon, alt = msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3

@@ -150,11 +150,13 @@ def test_cli_help_and_clean_signals(tmp_path):
         u.bind(("127.0.0.1", 0))
         lport = u.getsockname()[1]
         u.close()
-        proc = subprocess.Popen(py + ["--sim-port", str(port), "--mavsdk-local-port", str(lport), "--qgc-port", "0",
-                                      "--json", "-q"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        time.sleep(2.0)  # no simulator: it waits for one, serving the GCS face meanwhile
-        proc.send_signal(sig)
-        stdout, stderr = proc.communicate(timeout=30)
-        assert proc.returncode == code, stderr
+        from _procs import Proc
+
+        proc = Proc(["autopilot", "--sim-port", str(port), "--mavsdk-local-port", str(lport), "--qgc-port", "0", "--json"])
+        # start-up (the controller compiled and warmed up) done: it now waits for a simulator,
+        # serving the GCS face meanwhile
+        proc.wait_line("Waiting for simulator", timeout=300)
+        got, stdout = proc.stop(sig, timeout=30)
+        assert got == code, proc.stderr
         status = json.loads(stdout)
         assert status["exit"] == sig.name and status["sim_connected"] is False and status["sensor_steps"] == 0

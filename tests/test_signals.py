@@ -1,0 +1,71 @@
+"""SIGINT / SIGTERM stop every long-running command within 2 s at any moment, including a cold
+start inside numba's compiler (tiltsil.signals). Each child gets an empty NUMBA_CACHE_DIR, so it
+compiles; the test waits for an observable condition -- llvmlite (numba's compiler) mapped into
+the child, and for the autopilot its start-up line -- never a fixed sleep, then signals."""
+
+from __future__ import annotations
+
+import signal
+import socket
+import time
+from pathlib import Path
+
+import pytest
+from _procs import Proc, free_port
+
+
+def _llvm_loaded(pid: int) -> bool:
+    try:
+        return "llvmlite" in Path(f"/proc/{pid}/maps").read_text()
+    except OSError:
+        return False
+
+
+def _wait(cond, timeout: float, what: str) -> None:
+    deadline = time.monotonic() + timeout
+    while not cond():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"no {what} within {timeout} s")
+        time.sleep(0.01)  # polling an observable condition, not synchronising by time
+
+
+def _commands(tmp: Path):
+    sim_port = free_port()
+    bridge_port = free_port()
+    return {
+        "autopilot": (["autopilot", "--sim-port", str(sim_port), "--mavsdk-local-port", str(free_port(socket.SOCK_DGRAM)),
+                       "--qgc-port", "0"], "sysid", None),
+        "bridge": (["bridge", "--config", "paper_pil", "--link", f"tcp://127.0.0.1:{bridge_port}"], "waiting for PX4",
+                   bridge_port),
+        "fly": (["fly", "pil_beta61", "--out", str(tmp / "fly"), "--no-plots"], None, None),
+        "reproduce": (["reproduce", "--out", str(tmp / "rep"), "--configs", "paper_pil", "--no-flights"], None, None),
+        "envelope": (["envelope", "grid", "--config", "paper_pil", "--out", str(tmp / "env")], None, None),
+    }
+
+
+@pytest.mark.parametrize("name, sig", [("autopilot", signal.SIGTERM), ("bridge", signal.SIGINT), ("fly", signal.SIGTERM),
+                                       ("reproduce", signal.SIGINT), ("envelope", signal.SIGTERM)])
+def test_signal_stops_a_cold_start_within_2_s(tmp_path, name, sig):
+    args, line, connect_port = _commands(tmp_path)[name]
+    cache = tmp_path / "numba-cache"
+    cache.mkdir()
+    p = Proc(args, env={"NUMBA_CACHE_DIR": str(cache)})
+    try:
+        if line:
+            p.wait_line(line, timeout=120)
+        if connect_port:  # a PX4 connects: the bridge builds (compiles) its physics now
+            c = socket.create_connection(("127.0.0.1", connect_port), timeout=30)
+        _wait(lambda: _llvm_loaded(p.p.pid) or not p.alive(), 120, "numba compiler loaded")
+        assert p.alive(), p.stderr
+        t0 = time.monotonic()
+        p.p.send_signal(sig)
+        p.p.wait(timeout=30)
+        took = time.monotonic() - t0
+        if connect_port:
+            c.close()
+    finally:
+        p.kill()
+    code, _ = p.stop()
+    assert took < 2.0, f"{name} took {took:.2f} s to stop:\n{p.stderr}"
+    assert code in (0, 130, 128 + sig), p.stderr
+    assert "Traceback" not in p.stderr, p.stderr
