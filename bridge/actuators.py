@@ -16,12 +16,14 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from pymavlink.dialects.v20 import common as mavlink2
 
 from tiltsil.config import VehicleConfig
 from tiltsil.vehicle_model.actuator_map import MOTOR_CHANNELS, SERVO_CHANNELS, motor_speed_from_control, tilt_from_control
 
-ARMED_FLAG = 128  # MAV_MODE_FLAG_SAFETY_ARMED
-LOCKSTEP_FLAG = 1  # HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP (SITL only; HITL reuses 'flags')
+ARMED_FLAG = mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
+LOCKSTEP_FLAG = mavlink2.HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP  # SITL only; HITL reuses 'flags'
+
 RANGE_TOLERANCE = 1e-3
 
 

@@ -32,6 +32,13 @@ def _under_pseudo(p: Path) -> str | None:
     return None
 
 
+def _read_only_fs(p: Path) -> bool:
+    try:
+        return bool(os.statvfs(p).f_flag & os.ST_RDONLY)
+    except OSError:
+        return False
+
+
 def check_out_dir(path: str | os.PathLike, flag: str = "--out", create: bool = True) -> Path:
     """Make sure ``path`` is (or can become) a writable directory and return it, resolved.
 
@@ -61,7 +68,8 @@ def check_out_dir(path: str | os.PathLike, flag: str = "--out", create: bool = T
             raise TiltsilError(f"{flag} {raw}: is a file, not a directory")
         raise TiltsilError(f"{flag} {raw}: {probe} is a file, so no directory can be made under it")
     if not os.access(probe, os.W_OK | os.X_OK):
-        what = "is not writable" if probe == p else f"cannot be created ({probe} is not writable)"
+        why = "on a read-only file system" if _read_only_fs(probe) else "not writable"
+        what = f"is {why}" if probe == p else f"cannot be created ({probe} is {why})"
         raise TiltsilError(f"{flag} {raw}: {what}")
     if not create:
         return p
