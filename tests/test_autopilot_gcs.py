@@ -116,13 +116,13 @@ class StandInController:
 
 
 class Rig:
-    def __init__(self, **params):
+    def __init__(self, controller_factory=StandInController, **params):
         self.sim_port = free_port(socket.SOCK_STREAM)
         self.gcs_port = free_port()
         self.sim = FakeSim(self.sim_port)
         self.sim.start()
         ports = Ports(instance=3, sim_port=self.sim_port, mavsdk_port=self.gcs_port, mavsdk_local_port=free_port(), qgc_port=0)
-        self.ap = Autopilot(CFG, ports, controller_factory=StandInController)
+        self.ap = Autopilot(CFG, ports, controller_factory=controller_factory)
         for k, v in params.items():
             self.ap.params.set(k, v)
         self.thread = self.ap.start_thread()
@@ -361,3 +361,39 @@ def test_ned_frame_equals_pymap3d():
         lon = HOME[1] + rng.uniform(-0.01, 0.01)
         alt = HOME[2] + rng.uniform(-50.0, 500.0)
         assert np.allclose(frame.to_ned(lat, lon, alt), pymap3d.geodetic2ned(lat, lon, alt, *HOME), rtol=0, atol=1e-8)
+
+
+import math  # noqa: E402
+
+from tiltsil.autopilot import commander as cm  # noqa: E402
+
+
+class FailingController(StandInController):
+    """Raises what the paper's controller raises on a non-finite wrench, once told to."""
+
+    failing = False
+
+    def update(self, t, est, sp):
+        if FailingController.failing:
+            raise ValueError("wrench must be 6 finite numbers")
+        return super().update(t, est, sp)
+
+
+def test_controller_failure_in_flight_is_a_failsafe_hold_then_land():
+    FailingController.failing = False
+    r = Rig(controller_factory=FailingController)
+    try:
+        r.wait_ready()
+        assert r.command(400, 1).result == M.MAV_RESULT_ACCEPTED
+        assert r.command(22, 0, 0, 0, math.nan, math.nan, math.nan, math.nan).result == M.MAV_RESULT_ACCEPTED
+        r.wait("HEARTBEAT", lambda m: _mode(m) == cm.custom_mode(4, 2))
+        FailingController.failing = True
+        r.wait("HEARTBEAT", lambda m: _mode(m) == cm.custom_mode(4, 6), timeout=30)  # Hold at once, Land on the repeat
+        events = [e for _, e in r.ap.commander.events]
+        assert any("failsafe" in e and "HOLD" in e for e in events) and any("failsafe: land" in e for e in events)
+        assert r.thread.is_alive() and r.ap.stats.controller_failures > 1
+        st = r.ap.status()
+        assert st["unanswered_steps"] == 0
+    finally:
+        FailingController.failing = False
+        r.close()
