@@ -24,7 +24,9 @@ Rules (PX4 v1.15 ``SimulatorMavlink``, see docs/bridge.md):
   intervals on valid answers. PX4 stamps its answer with the time of the last HIL_SENSOR it
   received; an answer stamped with the time of an *earlier* HIL_SENSOR (one sent during
   free-run, or a re-sent one answered twice) is stale and ignored, so exactly one interval
-  is simulated per HIL_SENSOR. Peers that do not echo sensor time are answered 1:1.
+  is simulated per HIL_SENSOR. Any other stamp (0, the future, the far past) is counted and
+  logged (``answer_time_mismatch``) and still steps: peers that do not echo sensor time are
+  answered 1:1.
 * Bad input never steps the physics: unparsable bytes, bad CRCs, truncated frames, unknown
   messages and actuator messages with NaN/inf/out-of-range controls are counted by kind
   (:class:`~bridge.faults.FaultLog`) and ignored; a rejected actuator message is not an answer.
