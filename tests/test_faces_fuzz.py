@@ -492,10 +492,14 @@ def test_bridge_survives_bad_frames_and_fields(bridge_proc):
         peer.send_raw(d)
     peer.run(3, timeout=20)
     for name, m in variants(peer.actuator_msg(0, [0.1] * 16, mode=129)):
-        if name.startswith("controls"):
-            m.time_usec = last()
-            peer.send(m)
+        if not name.startswith("time_usec"):
+            m.time_usec = last()  # an answer to the pending sensor, one field bad
+        peer.send(m)
+        peer.read(timeout=0.0)
     peer.run(2, timeout=20)
+    for _, m in variants(peer.mav.heartbeat_encode(0, 12, 0, 0, 0)):
+        peer.send(m)
+    peer.run(1, timeout=20)
     for k in range(1, 8):
         for v in BAD_FLOATS:
             p = [115.0, 5000.0, 0, 0, 0, 0, 0]

@@ -69,3 +69,21 @@ def test_signal_stops_a_cold_start_within_2_s(tmp_path, name, sig):
     assert took < 2.0, f"{name} took {took:.2f} s to stop:\n{p.stderr}"
     assert code in (0, 130, 128 + sig), p.stderr
     assert "Traceback" not in p.stderr, p.stderr
+
+
+def test_signal_mid_flight_stops_within_2_s_with_a_finished_log(tmp_path):
+    """Warm, in the middle of a flight: the loop stops at a tick and the log is finished."""
+    out = tmp_path / "out"
+    p = Proc(["fly", "pil_beta61", "--out", str(out), "--no-plots", "--json"])
+    try:
+        _wait(lambda: (out / "pil_beta61.mcap.part").exists() or not p.alive(), 180, "a log being written")
+        assert p.alive(), p.stderr
+        t0 = time.monotonic()
+        p.p.send_signal(signal.SIGINT)
+        p.p.wait(timeout=30)
+        took = time.monotonic() - t0
+    finally:
+        p.kill()
+    code, _ = p.stop()
+    assert took < 2.0 and code == 130, (took, code, p.stderr)
+    assert (out / "pil_beta61.mcap").exists() and not (out / "pil_beta61.mcap.part").exists()
