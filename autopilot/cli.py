@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import signal
+import socket
 import sys
 from pathlib import Path
 
@@ -52,8 +54,6 @@ def run(args) -> int:
 
     from .runner import Autopilot, Ports
 
-    import math
-
     cfg = load_vehicle(args.vehicle)
     if not (math.isfinite(args.speed_factor) and 0 < args.speed_factor <= 1000):
         raise TiltsilError(f"--speed-factor {args.speed_factor}: expected a number in (0, 1000]")
@@ -63,21 +63,31 @@ def run(args) -> int:
         check_out_dir(Path(args.trace).expanduser().absolute().parent, flag=f"--trace {args.trace}: its folder")
         if Path(args.trace).is_dir():
             raise TiltsilError(f"--trace {args.trace}: is a directory")
+    for flag, host in (("--sim-host", args.sim_host), ("--bind", args.bind), ("--target", args.target)):
+        try:
+            socket.getaddrinfo(host, None, socket.AF_INET)
+        except (OSError, UnicodeError) as e:
+            raise TiltsilError(f"{flag} {host!r}: not an IPv4 host ({getattr(e, 'strerror', None) or e})") from None
     ports = Ports(instance=args.instance, sim_host=args.sim_host, sim_port=args.sim_port, bind_host=args.bind,
                   target_host=args.target, mavsdk_port=args.mavsdk_port, mavsdk_local_port=args.mavsdk_local_port,
                   qgc_port=args.qgc_port, qgc_local_port=args.qgc_local_port)
+    from .params import ParamStore
+
+    params, check = [], ParamStore(cfg)  # checked before any socket is opened
+    for item in args.param:
+        name, sep, value = item.partition("=")
+        if not sep or name not in check:
+            raise TiltsilError(f"--param {item!r}: expected NAME=VALUE with a known parameter name")
+        why = check.refusal(name, value)
+        if why is not None:
+            raise TiltsilError(f"--param {item!r}: {why}")
+        params.append((name, value))
     log = (lambda s: None) if args.quiet else (lambda s: print(f"tiltsil autopilot: {s}", file=sys.stderr, flush=True))
     try:
         ap = Autopilot(cfg, ports, speed_factor=args.speed_factor, trace_every=5 if args.trace else 0, log=log)
     except OSError as e:
         raise TiltsilError(f"cannot open the MAVLink UDP endpoints: {e}") from None
-    for item in args.param:
-        name, sep, value = item.partition("=")
-        if not sep or name not in ap.params:
-            raise TiltsilError(f"--param {item!r}: expected NAME=VALUE with a known parameter name")
-        why = ap.params.refusal(name, value)
-        if why is not None:
-            raise TiltsilError(f"--param {item!r}: {why}")
+    for name, value in params:
         ap.params.set(name, float(value))
 
     from tiltsil import signals
@@ -90,11 +100,13 @@ def run(args) -> int:
     ap.run()
     got = [stop.signum] if stop.signum is not None else []
     if args.trace:
-        with open(args.trace, "w", encoding="utf-8") as f:
-            for tp in ap.trace:
-                f.write(json.dumps({"time_us": tp.time_us, "position_ned": [float(x) for x in tp.position_ned],
-                                    "velocity_ned": [float(x) for x in tp.velocity_ned],
-                                    "quat": [float(x) for x in tp.quat], "mode": tp.mode, "armed": tp.armed}) + "\n")
+        from tiltsil.atomic_io import atomic_write_text
+
+        atomic_write_text(args.trace, "".join(
+            json.dumps({"time_us": tp.time_us, "position_ned": [float(x) for x in tp.position_ned],
+                        "velocity_ned": [float(x) for x in tp.velocity_ned],
+                        "quat": [float(x) for x in tp.quat], "mode": tp.mode, "armed": tp.armed}) + "\n"
+            for tp in ap.trace))
     status = ap.status()
     status["exit"] = (signal.Signals(got[0]).name if got else
                       ("simulator closed" if status["sim_disconnected"] else "stopped"))

@@ -133,3 +133,16 @@ def test_envelope_wind_error_names_the_users_flag(capsys):
     code, err = run(["envelope", "disturbance", "--config", "paper_pil", "--wind", "1e308"], capsys)
     one_line_error(code, err, "--wind", "1e308")
     assert "--d " not in err
+
+
+@pytest.mark.parametrize("argv, flag", [
+    (["autopilot", "--sim-host", "no.such.host.invalid"], "--sim-host"),
+    (["autopilot", "--instance", "-1"], "--instance"),
+    (["autopilot", "--param", "MIS_TAKEOFF_ALT=1e30"], "MIS_TAKEOFF_ALT"),
+    (["autopilot", "--speed-factor", "nan"], "--speed-factor"),
+    (["bridge", "--config", "paper_pil", "--seed", "-5"], "--seed"),
+    (["bridge", "--config", "paper_pil", "--idle-timeout-s", "0"], "--idle-timeout-s"),
+])
+def test_long_running_commands_refuse_bad_flags_at_once(capsys, argv, flag):
+    code, err = run(argv, capsys)
+    one_line_error(code, err, flag)
