@@ -32,6 +32,14 @@ MAV_PARAM_TYPE_REAL32 = _mavlink.MAV_PARAM_TYPE_REAL32
 _I32 = (-(2 ** 31), 2 ** 31 - 1)
 GAIN_MAX = 1.0e4  # Table II gains are O(0.1..10); above this is a typo, not a tuning
 
+#: Declared ranges of parameters added without one in the ``add`` call (PX4's @min/@max).
+RANGES: dict[str, tuple[float, float]] = {
+    "MPC_XY_CRUISE": (0.1, 20.0),
+    "MPC_ACC_HOR": (0.01, 15.0),
+    "TS_FULL_POSE": (1, 1),
+    "TS_ALLOC": (0, 1),
+}
+
 _AXES = ("X", "Y", "Z")
 # TS_* gain parameters: name prefix -> cfg.controller field (3-vectors, one param per axis)
 GAIN_VECTORS = {
@@ -126,7 +134,9 @@ class ParamStore:
         for name, fld in GAIN_SCALARS.items():
             add(name, f, float(getattr(c, fld)), f"Table II {fld} [s]", 1e-3, 100.0)
 
-    def _add(self, name: str, typ: int, value, doc: str, lo: float, hi: float) -> None:
+    def _add(self, name: str, typ: int, value, doc: str, lo: float | None = None, hi: float | None = None) -> None:
+        if lo is None or hi is None:  # declared in RANGES (tests/test_autopilot_commander.py: all finite)
+            lo, hi = RANGES.get(name, (-math.inf, math.inf))
         if len(name) > 16:
             raise ValueError(f"parameter name {name!r} longer than 16 characters")
         p = Param(name, typ, int(value) if typ == MAV_PARAM_TYPE_INT32 else float(value), doc, lo, hi)

@@ -160,3 +160,17 @@ def test_cli_help_and_clean_signals(tmp_path):
         assert got == code, proc.stderr
         status = json.loads(stdout)
         assert status["exit"] == sig.name and status["sim_connected"] is False and status["sensor_steps"] == 0
+
+
+def test_every_parameter_has_a_declared_finite_range_and_refuses_outside_it():
+    p = ParamStore(CFG)
+    for name in p.names():
+        prm = p.get_param(name)
+        assert math.isfinite(prm.lo) and math.isfinite(prm.hi) and prm.lo <= prm.value <= prm.hi, name
+        before = p[name]
+        for bad in (math.nan, math.inf, -math.inf, prm.hi + max(1.0, abs(prm.hi)), prm.lo - max(1.0, abs(prm.lo))):
+            assert p.set(name, bad) is None and p[name] == before, (name, bad)
+    # the examples
+    for name, bad in (("MIS_TAKEOFF_ALT", 1e30), ("MPC_TKO_SPEED", -5.0), ("COM_OF_LOSS_T", -1.0)):
+        assert p.set(name, bad) is None
+    assert p.set("SYS_HITL", 0.5) is None  # not an integer
