@@ -236,6 +236,7 @@ class SitlServer:
             return False
 
     def _end_session(self, why: str) -> None:
+        line = None
         if self.session is not None:
             self.session.close()
             st = self.session.status()
@@ -243,10 +244,8 @@ class SitlServer:
             st["ended"] = why
             st["step_wall_us"] = self._wall_stats()
             self.sessions.append(st)
-            self.log(
-                f"tiltsil bridge: peer {self.peers}: {why} after {st['steps']} steps "
-                f"(sim t = {st['sim_time_us'] / 1e6:.3f} s, {st['timeouts']} timeouts)"
-            )
+            line = (f"tiltsil bridge: peer {self.peers}: {why} after {st['steps']} steps "
+                    f"(sim t = {st['sim_time_us'] / 1e6:.3f} s, {st['timeouts']} timeouts)")
             self.session = None
         if self._peer is not None:
             try:
@@ -254,6 +253,8 @@ class SitlServer:
             except OSError:
                 pass
             self._peer = None
+        if line:
+            self.log(line)  # after the socket is closed: the line means the session is gone
 
     def status(self) -> dict:
         sessions = list(self.sessions)

@@ -520,8 +520,18 @@ def test_bridge_survives_bad_frames_and_fields(bridge_proc):
         assert f.get(kind, 0) > 0, (kind, f)
 
 
+def _fds(pid: int) -> int:
+    import os
+
+    return len(os.listdir(f"/proc/{pid}/fd"))
+
+
 def test_bridge_connect_kill_cycles_reconnect_idle_and_second_peer(bridge_proc):
     b, port = bridge_proc
+    first = socket.create_connection(("127.0.0.1", port), timeout=10)  # the first session builds the
+    first.close()  # physics (numba loads, opens what it keeps): count descriptors after it
+    b.wait_line("peer 1: ", 60)
+    fds0 = _fds(b.p.pid)
     for k in range(15):  # connect / kill, some mid-frame
         s = socket.create_connection(("127.0.0.1", port), timeout=10)
         if k % 3 == 1:
@@ -553,6 +563,8 @@ def test_bridge_connect_kill_cycles_reconnect_idle_and_second_peer(bridge_proc):
     p1.run(3, timeout=60)
     assert b.alive(), b.stderr
     p1.close()
+    b.wait_line(f"peer {1 + 15 + 3 + 2}: peer disconnected", 30)
+    assert _fds(b.p.pid) <= fds0  # nothing leaked over the cycles
     code, out = b.stop()
     st = json.loads(out)
     assert code == 0 and st["refused_peers"] == 1 and st["idle_peers"] >= 1, st
