@@ -31,7 +31,6 @@ from pymavlink.dialects.v20 import common as mavlink2
 from tiltsil.frames import quat_to_euler
 
 from . import commander as cm
-from .params import MAV_PARAM_TYPE_INT32, MAV_PARAM_TYPE_REAL32
 
 M = mavlink2
 

@@ -365,8 +365,6 @@ def test_ned_frame_equals_pymap3d():
 
 import math  # noqa: E402
 
-from tiltsil.autopilot import commander as cm  # noqa: E402
-
 
 class FailingController(StandInController):
     """Raises what the paper's controller raises on a non-finite wrench, once told to."""

@@ -3,7 +3,6 @@ traceback, and nothing written outside --out (issue 8, "Command line, files and 
 
 from __future__ import annotations
 
-import os
 import shutil
 import subprocess
 import sys
