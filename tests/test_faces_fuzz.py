@@ -500,12 +500,12 @@ def test_bridge_survives_bad_frames_and_fields(bridge_proc):
     for _, m in variants(peer.mav.heartbeat_encode(0, 12, 0, 0, 0)):
         peer.send(m)
     peer.run(1, timeout=20)
-    for k in range(1, 8):
-        for v in BAD_FLOATS:
-            p = [115.0, 5000.0, 0, 0, 0, 0, 0]
-            p[k - 1] = v
-            peer.send(peer.mav.command_long_encode(0, 0, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0, *p))
-    peer.run(2, timeout=20)
+    for _, m in variants(peer.mav.command_long_encode(0, 0, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0, 115, 5000, 0, 0, 0, 0, 0)):
+        peer.send(m)  # (param2 = -1e38 / -inf-free variants may switch ground truth off: asked again below)
+    peer.send(peer.mav.command_long_encode(0, 0, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0, 115, 5000, 0, 0, 0, 0, 0))
+    n_gt = len(peer.of_type("HIL_STATE_QUATERNION"))
+    peer.run(3, timeout=20)
+    assert len(peer.of_type("HIL_STATE_QUATERNION")) > n_gt  # the session still obeys a good request
     for t in (0, 2 ** 63, 1):  # answer stamps that are no HIL_SENSOR's time
         peer.send(peer.actuator_msg(t))
         peer.run(1, timeout=20)
