@@ -31,6 +31,8 @@ from pymavlink.dialects.v20 import common as mavlink2
 from tiltsil.frames import quat_to_euler
 
 from . import commander as cm
+from . import gcs_streams
+from .mission_protocol import MissionLink, MissionStore
 
 M = mavlink2
 
@@ -62,6 +64,7 @@ DEFAULT_RATES_HZ = {
     "HOME_POSITION": 0.5,
     "ACTUATOR_OUTPUT_STATUS": 10.0,
     "SYSTEM_TIME": 1.0,
+    **gcs_streams.DEFAULT_RATES_HZ,  # what PX4 streams to a GCS besides (SERVO_OUTPUT_RAW, ...)
 }
 MSG_IDS = {name: getattr(M, f"MAVLINK_MSG_ID_{name}") for name in (
     "HEARTBEAT", "SYS_STATUS", "SYSTEM_TIME", "GPS_RAW_INT", "ATTITUDE", "ATTITUDE_QUATERNION",
@@ -77,7 +80,12 @@ _SENSORS = (M.MAV_SYS_STATUS_SENSOR_3D_GYRO | M.MAV_SYS_STATUS_SENSOR_3D_ACCEL |
             | M.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL | M.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
             | M.MAV_SYS_STATUS_AHRS | M.MAV_SYS_STATUS_SENSOR_BATTERY)
 
+MSG_IDS.update(gcs_streams.MSG_IDS)  # what PX4 streams to a GCS besides (SERVO_OUTPUT_RAW, ...)
+NAME_OF_ID.update({v: k for k, v in gcs_streams.MSG_IDS.items()})
+
 CAPABILITIES = (M.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+                | M.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | M.MAV_PROTOCOL_CAPABILITY_MISSION_INT  # mission_protocol
+                | M.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE | M.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY
                 | M.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET | M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
                 | M.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE)
 FLIGHT_SW_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255  # reported as PX4 v1.15.0 (release)
@@ -145,6 +153,11 @@ class GcsLink:
         self.commands_rx: dict[int, int] = {}
         self.acks: list[tuple[int, int]] = []  # (command, result), most recent last (bounded)
         self._param_stream: list[tuple[Endpoint | None, int]] = []
+        # mission protocol: one store, one transfer state machine per link (as PX4)
+        self.missions = MissionStore()
+        self._mission_links = {e.name: MissionLink(self.missions, sysid) for e in self.endpoints}
+        self._mission_links[None] = MissionLink(self.missions, sysid)
+        self.streams = gcs_streams.Streams(self)
 
     # ------------------------------------------------------------------ plumbing
     @property
@@ -232,6 +245,10 @@ class GcsLink:
                     self.cmd.offboard_attitude(self.now_us, list(m.q))
                 else:
                     self.cmd.offboard_attitude(self.now_us, [math.nan] * 4)
+        elif t.startswith("MISSION_"):
+            for out in self._mission_links[ep.name if ep else None].handle(m, self.now_us):
+                self.send(out, ep)
+            self.streams.after_mission_input()
         elif t == "PARAM_REQUEST_LIST":
             if self._for_us(m.target_system, m.target_component):
                 self._param_stream = [(ep, i) for i in range(len(self.params))]
@@ -332,9 +349,17 @@ class GcsLink:
             if self.est.origin is None:
                 return cm.TEMPORARILY_REJECTED, None
             return cm.ACCEPTED, "HOME_POSITION"
+        if c == M.MAV_CMD_MISSION_START:
+            return self._mission_start(p1), None
         if c in (CMD_PREFLIGHT_REBOOT_SHUTDOWN, CMD_NAV_RETURN_TO_LAUNCH, CMD_DO_SET_HOME):
             return cm.DENIED, None
         return cm.UNSUPPORTED, None
+
+    def _mission_start(self, first: float) -> int:
+        """MAV_CMD_MISSION_START: AUTO.MISSION, from item ``first`` (param1) when it is one."""
+        if math.isfinite(first) and 0 < int(first) < self.missions.count(0):
+            self.missions.current_seq = int(first)
+        return self.cmd.set_mode(self.now_us, self.est.state, cm.MAIN_AUTO, cm.SUB_MISSION)
 
     def _set_interval(self, msg_id: int, interval: float) -> int:
         name = NAME_OF_ID.get(msg_id)
@@ -415,6 +440,7 @@ class GcsLink:
         At the default rates about 0.6 messages are due per 4 ms step, so most steps send
         nothing: ``_earliest_due`` (the smallest next-due time, 0 while some stream has not
         gone out yet) lets those steps return at once instead of walking every stream."""
+        self.streams.tick(t_us)  # mission protocol retries, MISSION_ITEM_REACHED, STATUSTEXT
         if t_us < self._earliest_due and not self._param_stream:
             return
         earliest = None
@@ -510,6 +536,8 @@ class GcsLink:
                 return None
             lat, lon, alt = est.origin_e7
             return mav.home_position_encode(lat, lon, alt, 0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, t)
+        if name in gcs_streams.MSG_IDS:
+            return self.streams.build(name)
         if name == "ACTUATOR_OUTPUT_STATUS":
             o = self.outputs
             act = [float(x) for x in o.thrust_n] + [float(x) for x in o.tilt_rad] + [float(x) for x in o.controls[:8]]

@@ -129,6 +129,11 @@ class Autopilot:
         self._log = log or (lambda s: None)
         self.gcs = GcsLink(self.commander, self.estimator, self.params, sysid=self.sysid, endpoints=eps, log=self._log)
         self.sim = SimLink(p.sim_host, p.sim_port, sysid=self.sysid)
+
+        from .auto_mission import AutoMission  # AUTO.MISSION flies the uploaded mission
+
+        self.commander.auto = AutoMission(self.params, self.gcs.missions)
+        self.commander.auto.origin_fn = lambda: self.estimator.origin
         self.stats = RunStats()
         self.trace: list[TracePoint] = []
         self.trace_every = trace_every
@@ -214,6 +219,8 @@ class Autopilot:
                 outputs.thrust_n = np.asarray(getattr(out.allocation, "thrust_n", self.cfg.kf * out.motor_speed_rad_s ** 2), float)
                 outputs.tilt_rad = np.asarray(out.tilt_rad, float)
             outputs.controls = controls
+
+            outputs.rate_sp = getattr(out, "rate_setpoint_frd", None)  # ATTITUDE_TARGET (gcs_streams)
             self.stats.control_steps += 1
         else:
             self._answer_ready_ns = time.perf_counter_ns()
@@ -418,6 +425,10 @@ class Autopilot:
             "commands_received": {str(k): v for k, v in sorted(self.gcs.commands_rx.items())},
         }
         d.update(self.commander.status())
+        a, ms = self.commander.auto, self.gcs.missions
+        d["mission"] = {"items": [[it.command, it.frame] for it in ms.mission], "fence_items": ms.count(1),
+                        "rally_items": ms.count(2), "current_seq": ms.current_seq,
+                        "finished": bool(a is not None and a.finished), "reached_sent": list(self.gcs.streams.reached_log)}
         log = self.commander.offboard_setpoint_log
         d["offboard_position_setpoints"] = len(log)
         d["offboard_position_setpoint_changes"] = [
