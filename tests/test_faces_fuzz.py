@@ -197,7 +197,7 @@ def _gcs_messages(gcs: Gcs):
                     (M.MAV_CMD_SET_MESSAGE_INTERVAL, [32, 100000]), (M.MAV_CMD_REQUEST_MESSAGE, [148]),
                     (M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, [1]), (M.MAV_CMD_GET_HOME_POSITION, []),
                     (M.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, []), (M.MAV_CMD_NAV_RETURN_TO_LAUNCH, []),
-                    (M.MAV_CMD_DO_SET_HOME, []), (31999, [])):
+                    (M.MAV_CMD_DO_SET_HOME, []), (M.MAV_CMD_MISSION_START, [0, 0]), (31999, [])):
         p = (list(base) + [0.0] * 7)[:7]
         cmds.append(mav.command_long_encode(1, 1, c, 0, *p))
         cmds.append(mav.command_int_encode(1, 1, M.MAV_FRAME_GLOBAL, c, 0, 0, *p[:4], 0, 0, p[6]))
@@ -210,6 +210,17 @@ def _gcs_messages(gcs: Gcs):
         mav.ping_encode(1, 0, 0, 0),
         mav.timesync_encode(0, 5),
         mav.heartbeat_encode(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0),
+        # the mission protocol (autopilot/mission_protocol.py)
+        mav.mission_request_list_encode(1, 1, 0),
+        mav.mission_count_encode(1, 1, 2, 0),
+        mav.mission_item_int_encode(1, 1, 0, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, M.MAV_CMD_NAV_WAYPOINT, 0, 1,
+                                    0, 0, 0, math.nan, 473977420, 85455940, 5.0, 0),
+        mav.mission_item_encode(1, 1, 1, M.MAV_FRAME_GLOBAL_RELATIVE_ALT, M.MAV_CMD_NAV_WAYPOINT, 0, 1,
+                                0, 0, 0, math.nan, 47.397742, 8.545594, 5.0, 0),
+        mav.mission_request_int_encode(1, 1, 0, 0),
+        mav.mission_set_current_encode(1, 1, 0),
+        mav.mission_ack_encode(1, 1, 0, 0),
+        mav.mission_clear_all_encode(1, 1, 0),
     ]
 
 
