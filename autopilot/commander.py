@@ -40,13 +40,13 @@ Behaviour, PX4's where PX4 defines it:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 from pymavlink.dialects.v20 import common as M
 
 from tiltsil.clock import s_to_us, us_to_s
 from tiltsil.frames import euler_to_quat, quat_normalize, quat_to_euler
+from tiltsil.setpoint import PoseSetpoint
 
 # PX4 custom main modes / AUTO sub modes
 MAIN_MANUAL, MAIN_ALTCTL, MAIN_POSCTL, MAIN_AUTO, MAIN_ACRO, MAIN_OFFBOARD, MAIN_STABILIZED = 1, 2, 3, 4, 5, 6, 7
@@ -87,13 +87,8 @@ def mode_name(main: int, sub: int) -> str:
             MAIN_ACRO: "ACRO", MAIN_STABILIZED: "STABILIZED"}.get(main, f"MODE.{main}")
 
 
-@dataclass
-class Setpoint:
-    """What the commander asks of the controller (mirrors ``PoseSetpoint``)."""
-
-    position_ned: np.ndarray
-    quat: np.ndarray
-    velocity_ned: np.ndarray | None = None
+#: what the commander asks of the controller: the one full-pose setpoint type
+Setpoint = PoseSetpoint
 
 
 def level_quat(yaw: float) -> np.ndarray:

@@ -62,6 +62,10 @@ def register(subparsers) -> None:
                    help="append every accepted HIL_ACTUATOR_CONTROLS (time, armed, controls, thrust ratios) to this CSV")
     p.set_defaults(func=run)
 
+    from .sitl_cli import register as register_sitl
+
+    register_sitl(subparsers)
+
 
 def parse_link(link: str | None, instance: int) -> tuple[str, dict]:
     if instance < 0:

@@ -32,12 +32,12 @@ Semantics:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Protocol, Sequence
 
 import numpy as np
 
-from tiltsil.autopilot.controller import PoseSetpoint
+from tiltsil.setpoint import PoseSetpoint
 from tiltsil.clock import s_to_us
 from tiltsil.frames import euler_to_quat
 
