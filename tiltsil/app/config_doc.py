@@ -78,7 +78,8 @@ MISSION_NOTES = {
 }
 
 _VEHICLE_RANGE = {"positive": "> 0", "nonneg": "≥ 0", None: "any"}
-_MISSION_RANGE = {"pos": "> 0", "nonneg": "≥ 0", "angle": "[-180, 180]", None: "any"}
+_MISSION_RANGE = {"pos": "> 0", "nonneg": "≥ 0", "angle": "[-180, 180]", "beta": "[-90, 90]",
+                  "rate": "[1, 1e5] Hz", "tau": "(0, 1e4] s", None: "any"}
 _MISSION_TYPE = {"num": "number", "vec3": "[x, y, z] numbers", "int": "integer", "str": "string"}
 
 
