@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import json
 import math
-import signal
 import sys
 from pathlib import Path
+
+from tiltsil import argtypes, signals
+from tiltsil.paths import check_out_dir
 
 
 def register(subparsers) -> None:
@@ -21,7 +23,7 @@ def register(subparsers) -> None:
                    help="re-fly the flight of a tiltsil log from the file alone (its attached mission and vehicle, its seed)")
     p.add_argument("--out", default=None, help="output directory (default: tiltsil-runs/<mission name>)")
     p.add_argument("--json", action="store_true", help="print one JSON object (summary) on stdout, nothing else")
-    p.add_argument("--seed", type=int, default=None, help="override the mission's seed")
+    p.add_argument("--seed", type=argtypes.seed("--seed"), default=None, help="override the mission's seed")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument("--allocation", choices=("prioritized", "clip"), default=None,
                    help="override the vehicle's allocation policy (controller.allocation; docs/flying.md)")
@@ -54,21 +56,6 @@ def register(subparsers) -> None:
     u.set_defaults(func=_ulog2mcap)
 
 
-class _Stop:
-    """SIGINT/SIGTERM -> set an event the flight loop polls each tick (a handler that raised
-    inside a numba kernel would corrupt the call); a second signal raises at once."""
-
-    def __init__(self):
-        import threading
-
-        self.event = threading.Event()
-
-    def __call__(self, signum, frame):
-        if self.event.is_set():
-            raise KeyboardInterrupt
-        self.event.set()
-
-
 def _fmt(v) -> str:
     if isinstance(v, float):
         return f"{v:.4g}" if math.isfinite(v) else str(v)
@@ -77,29 +64,7 @@ def _fmt(v) -> str:
 
 def _check_out_dir(path: Path, flag: str = "--out") -> None:
     """One-line error (exit 2) unless ``path`` is or can become a writable directory."""
-    from tiltsil.errors import TiltsilError
-
-    try:
-        from tiltsil.paths import check_out_dir  # the shared check, where it exists
-    except ImportError:
-        check_out_dir = None
-    if check_out_dir is not None:
-        check_out_dir(path, flag)
-        return
-    p = Path(path)
-    q = p
-    while not q.exists():
-        if q.parent == q:
-            break
-        q = q.parent
-    if q.exists() and not q.is_dir():
-        raise TiltsilError(f"{flag} {p}: {q} is a file, not a directory")
-    if str(p.resolve()).startswith(("/proc", "/sys")):
-        raise TiltsilError(f"{flag} {p}: not a place for results")
-    import os
-
-    if q.exists() and not os.access(q, os.W_OK | os.X_OK):
-        raise TiltsilError(f"{flag} {p}: {q} is not writable")
+    check_out_dir(path, flag)
 
 
 def _mission_from_log(path: str, seed, extract_dir=None):
@@ -136,23 +101,18 @@ def _fly(args) -> int:
         v = mission.vehicle
         v = dataclasses.replace(v, controller=dataclasses.replace(v.controller, allocation=args.allocation))
         mission = dataclasses.replace(mission, vehicle=v)
-    stop = _Stop()
-    old = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    stop_event = signals.active().use_event()  # the loop stops at a tick; see tiltsil.signals
     err = sys.stderr
-    try:
-        from .precheck import preflight_check
+    from .precheck import preflight_check
 
-        if not args.json:
-            for line in preflight_check(mission).lines():
-                print(line, file=err)
-        progress_cb, finish = _progress(args.json)
-        try:
-            res = fly(mission, out, progress=progress_cb, plots=not args.no_plots, stop_event=stop.event)
-        finally:
-            finish()
+    if not args.json:
+        for line in preflight_check(mission).lines():
+            print(line, file=err)
+    progress_cb, finish = _progress(args.json)
+    try:
+        res = fly(mission, out, progress=progress_cb, plots=not args.no_plots, stop_event=stop_event)
     finally:
-        for s, h in old.items():
-            signal.signal(s, h)
+        finish()
     s = res.summary.to_dict()
     if args.json:
         s["preflight"] = res.preflight.to_dict()

@@ -48,21 +48,25 @@ def _mark_required(parser: argparse.ArgumentParser) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    from tiltsil import compile_notice
+    from tiltsil.signals import StopSignals
 
-    compile_notice.install()  # after parsing: ``--help`` never imports numba
-    try:
-        return int(args.func(args) or 0)
-    except TiltsilError as e:
-        print(f"tiltsil: error: {e}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("tiltsil: interrupted", file=sys.stderr)
-        return 130
-    except BrokenPipeError:
-        return 0
+    # SIGINT/SIGTERM honoured at any moment, even inside a numba compile (tiltsil.signals)
+    with StopSignals("tiltsil"):
+        parser = build_parser()
+        try:
+            args = parser.parse_args(argv)  # checked types (tiltsil.argtypes) raise TiltsilError
+            from tiltsil import compile_notice
+
+            compile_notice.install()  # after parsing: ``--help`` never imports numba
+            return int(args.func(args) or 0)
+        except TiltsilError as e:
+            print(f"tiltsil: error: {e}", file=sys.stderr)
+            return 2
+        except KeyboardInterrupt:
+            print("tiltsil: interrupted", file=sys.stderr)
+            return 130
+        except BrokenPipeError:
+            return 0
 
 
 if __name__ == "__main__":

@@ -16,6 +16,7 @@ from pathlib import Path
 
 from tiltsil.atomic_io import atomic_write_text
 from tiltsil.errors import TiltsilError
+from tiltsil.paths import check_out_dir
 
 from .headline import PAPER_FLIGHTS as _PAPER
 from .headline import headline_markdown, headline_rows
@@ -42,6 +43,9 @@ def run(out: Path, configs=CONFIGS, missions=MISSIONS, *, quiet: bool = False) -
     from tiltsil.missions.runner import fly
     from tiltsil.missions.schema import load_mission
 
+    from tiltsil import signals
+
+    stop_event = signals.active().use_event()  # a flight stops at a tick; elsewhere the deadline
     out.mkdir(parents=True, exist_ok=True)
     result: dict = {"envelope": {}, "flights": {}}
     t0 = time.perf_counter()
@@ -53,7 +57,7 @@ def run(out: Path, configs=CONFIGS, missions=MISSIONS, *, quiet: bool = False) -
     for i, name in enumerate(missions, 1):
         _say(quiet, f"[{i}/{len(missions)}] flight: {name}")
         mission = load_mission(name)
-        res = fly(mission, out / "flights" / name)
+        res = fly(mission, out / "flights" / name, stop_event=stop_event)
         s = res.summary.to_dict()
         s["preflight_feasible"] = res.preflight.to_dict().get("feasible")
         s["mcap"] = str(res.mcap_path.relative_to(out)) if res.mcap_path else None
@@ -122,7 +126,7 @@ def _cmd(args) -> int:
         for n in names:
             if n not in known:
                 raise TiltsilError(f"{flag}: {n!r} is not a shipped {kind} (shipped: {', '.join(known)})")
-    out = Path(args.out)
+    out = check_out_dir(args.out)
     r = run(out, configs, missions, quiet=args.json)
     if args.json:
         print(json.dumps(r, default=str))
