@@ -596,6 +596,28 @@ OUT_N = 30
 
 
 @njit(cache=True)
+def write_outputs(out, f, m, fmax, kf):
+    """Fill ``out`` (``OUT_N`` long) from the rotor forces ``f`` (8,) of eq. (8): f, thrust F_i (N),
+    tilt alpha_i = atan2(f_h, f_v) (rad; eq. (15) corrected), rotor speed sqrt(F_i / k_f) (rad/s),
+    achieved wrench M f (FRD, N and N m) and F_i / F_max. Shared by every allocation policy."""
+    for j in range(8):
+        out[OUT_F + j] = f[j]
+    for i in range(4):
+        fh = f[2 * i]
+        fv = f[2 * i + 1]
+        t = math.hypot(fh, fv)
+        out[OUT_THRUST + i] = t
+        out[OUT_TILT + i] = math.atan2(fh, fv)
+        out[OUT_SPEED + i] = math.sqrt(t / kf)
+        out[OUT_RATIO + i] = t / fmax
+    for r in range(6):
+        acc = 0.0
+        for j in range(8):
+            acc += m[r, j] * f[j]
+        out[OUT_ACHIEVED + r] = acc
+
+
+@njit(cache=True)
 def allocate_into(out, wrench, keep, has_keep, m_pinv, n_a, n_b, A, B, C, cone, fmax, m, weights, lipschitz, kf):
     """:func:`allocate_kernel` plus the per-rotor post-processing of
     :meth:`allocator.runtime.Allocator.allocate`, in one compiled call.
@@ -612,19 +634,5 @@ def allocate_into(out, wrench, keep, has_keep, m_pinv, n_a, n_b, A, B, C, cone, 
     for i in range(6):
         kp[i] = keep[i] if has_keep else (wrench[i] if i >= 3 else 0.0)
     f, mode, demand, scale = allocate_kernel(wrench, kp, m_pinv, n_a, n_b, A, B, C, cone, fmax, m, weights, lipschitz)
-    for j in range(8):
-        out[OUT_F + j] = f[j]
-    for i in range(4):
-        fh = f[2 * i]
-        fv = f[2 * i + 1]
-        t = math.hypot(fh, fv)
-        out[OUT_THRUST + i] = t
-        out[OUT_TILT + i] = math.atan2(fh, fv)
-        out[OUT_SPEED + i] = math.sqrt(t / kf)
-        out[OUT_RATIO + i] = t / fmax
-    for r in range(6):
-        acc = 0.0
-        for j in range(8):
-            acc += m[r, j] * f[j]
-        out[OUT_ACHIEVED + r] = acc
+    write_outputs(out, f, m, fmax, kf)
     return mode, demand, scale

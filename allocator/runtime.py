@@ -47,7 +47,7 @@ from tiltsil.records import fast_instance
 from tiltsil.vehicle_model.rotor_geometry import body_wrench
 
 from .feasibility import model_for
-from .minmax import OUT_ACHIEVED, OUT_F, OUT_N, OUT_RATIO, OUT_SPEED, OUT_THRUST, OUT_TILT, allocate_into
+from .minmax import OUT_ACHIEVED, OUT_F, OUT_N, OUT_RATIO, OUT_SPEED, OUT_THRUST, OUT_TILT, allocate_into, write_outputs
 
 MODES = ("min_norm", "redistributed", "saturated", "least_squares", "clipped")
 #: mode index of a clip-policy allocation in which some rotor was clipped
@@ -86,6 +86,24 @@ class Allocation:
         """``cls(**fields)`` through :func:`tiltsil.records.fast_instance` (the frozen
         ``__init__`` would be ~3 us of the ~5 us an unsaturated allocation costs)."""
         return fast_instance(cls, fields)
+
+    @classmethod
+    def from_outputs(cls, out: np.ndarray, wrench: np.ndarray, mode: int, demand: float, scale: float) -> "Allocation":
+        """The allocation held in a compiled kernel's ``out`` vector (``minmax.OUT_*`` layout)."""
+        return cls._make(
+            {
+                "f": out[OUT_F:OUT_F + 8],
+                "thrust_n": out[OUT_THRUST:OUT_THRUST + 4],
+                "tilt_rad": out[OUT_TILT:OUT_TILT + 4],
+                "rotor_speed_rad_s": out[OUT_SPEED:OUT_SPEED + 4],
+                "requested_wrench": wrench,
+                "achieved_wrench": out[OUT_ACHIEVED:OUT_ACHIEVED + 6],
+                "mode": MODES[mode],
+                "demand_ratio": float(demand),
+                "scale": float(scale),
+                "thrust_ratio": out[OUT_RATIO:OUT_RATIO + 4],
+            }
+        )
 
 
 _NO_KEEP = np.zeros(6)
@@ -131,20 +149,7 @@ class Allocator:
         mode, demand, scale = allocate_into(out, w, keep, has_keep, *self._args, self._kf)
         if mode < 0:
             raise ValueError(f"wrench must be 6 finite numbers, got {w!r}")
-        return Allocation._make(
-            {
-                "f": out[0:8],
-                "thrust_n": out[8:12],
-                "tilt_rad": out[12:16],
-                "rotor_speed_rad_s": out[16:20],
-                "requested_wrench": w,
-                "achieved_wrench": out[20:26],
-                "mode": MODES[mode],
-                "demand_ratio": float(demand),
-                "scale": float(scale),
-                "thrust_ratio": out[26:30],
-            }
-        )
+        return Allocation.from_outputs(out, w, mode, demand, scale)
 
     def wrench_of(self, thrust_n: np.ndarray, tilt_rad: np.ndarray) -> np.ndarray:
         """Wrench produced by given thrusts and tilts (the simulator's model)."""
@@ -204,21 +209,7 @@ def clip_allocate_into(out, wrench, m_pinv, fmax, cone, m, kf):
         if not math.isfinite(wrench[i]):
             return -1, 0.0, 0.0
     f, clipped, demand = clip_allocation(wrench, m_pinv, fmax, cone)
-    for j in range(8):
-        out[OUT_F + j] = f[j]
-    for i in range(4):
-        fh = f[2 * i]
-        fv = f[2 * i + 1]
-        t = math.hypot(fh, fv)
-        out[OUT_THRUST + i] = t
-        out[OUT_TILT + i] = math.atan2(fh, fv)
-        out[OUT_SPEED + i] = math.sqrt(t / kf)
-        out[OUT_RATIO + i] = t / fmax
-    for r in range(6):
-        acc = 0.0
-        for j in range(8):
-            acc += m[r, j] * f[j]
-        out[OUT_ACHIEVED + r] = acc
+    write_outputs(out, f, m, fmax, kf)
     return (MODE_CLIPPED if clipped else 0), demand, 1.0
 
 
@@ -256,20 +247,7 @@ class ClipAllocator(Allocator):
         mode, demand, scale = clip_allocate_into(out, w, a[0], a[7], a[6], a[8], self._kf)
         if mode < 0:
             raise ValueError(f"wrench must be 6 finite numbers, got {w!r}")
-        return Allocation._make(
-            {
-                "f": out[0:8],
-                "thrust_n": out[8:12],
-                "tilt_rad": out[12:16],
-                "rotor_speed_rad_s": out[16:20],
-                "requested_wrench": w,
-                "achieved_wrench": out[20:26],
-                "mode": MODES[mode],
-                "demand_ratio": float(demand),
-                "scale": float(scale),
-                "thrust_ratio": out[26:30],
-            }
-        )
+        return Allocation.from_outputs(out, w, mode, demand, scale)
 
 
 def allocator_for(cfg: VehicleConfig) -> Allocator:
