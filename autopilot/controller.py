@@ -106,6 +106,7 @@ from typing import Any, Protocol
 import numpy as np
 from numba import njit
 
+from tiltsil.records import fast_instance
 from tiltsil.allocator import runtime as _runtime
 from tiltsil.allocator.minmax import OUT_ACHIEVED, OUT_F, OUT_RATIO, OUT_SPEED, OUT_THRUST, OUT_TILT, allocate_into
 from tiltsil.config import VehicleConfig
@@ -547,8 +548,8 @@ class FullPoseController:
                 "thrust_ratio": out[OUT_RATIO : OUT_RATIO + 4],
             }
         )
-        o = _new(ControlOutput)
-        o.__dict__.update(
+        return fast_instance(
+            ControlOutput,
             {
                 "time_us": time_us,
                 "wrench_frd": wrench,
@@ -563,10 +564,8 @@ class FullPoseController:
                 "attitude_error_rad": float(ang),
             }
         )
-        return o
 
 
-_new = object.__new__
 _ZERO3 = np.zeros(3)
 
 

@@ -37,6 +37,7 @@ from typing import Protocol, Sequence
 
 import numpy as np
 
+from tiltsil.records import fast_instance
 from tiltsil.setpoint import PoseSetpoint
 from tiltsil.clock import s_to_us
 from tiltsil.frames import euler_to_quat
@@ -255,11 +256,10 @@ class MissionExecutor:
         else:
             omega_ff = _ZERO3
         kind = self.steps[self._index].kind if not self._done else "done"
-        # (PoseSetpoint(...) and SetpointInfo(...) without the dataclass __init__: every tick)
-        sp = _new(PoseSetpoint)
-        sp.__dict__.update({"position_ned": self._pos_sp.copy(), "quat": q, "velocity_ned": None, "omega_frd": omega_ff})
-        info = _new(SetpointInfo)
-        info.__dict__.update(
+        # (PoseSetpoint(...) and SetpointInfo(...) through tiltsil.records.fast_instance: every tick)
+        sp = fast_instance(PoseSetpoint, {"position_ned": self._pos_sp.copy(), "quat": q, "velocity_ned": None, "omega_frd": omega_ff})
+        info = fast_instance(
+            SetpointInfo,
             {
                 "setpoint": sp,
                 "step_index": self._index,
@@ -351,7 +351,6 @@ class MissionExecutor:
         self._reached_since = None if r < 0 else r
 
 
-_new = object.__new__
 _ZERO3 = np.zeros(3)
 _ZERO3.flags.writeable = False
 

@@ -44,6 +44,7 @@ import zlib
 from pathlib import Path
 from typing import Any
 
+import orjson as _orjson
 from mcap.records import Chunk, ChunkIndex, MessageIndex
 from mcap.writer import CompressionType, IndexType, Writer
 
@@ -159,27 +160,9 @@ def from_log_number(x) -> float:
     return float(x)
 
 
-def _json_default(o: Any):
-    import numpy as np
-
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, (np.floating, np.integer, np.bool_)):
-        return o.item()
-    raise TypeError(f"not JSON serialisable: {type(o)}")
-
-
-try:  # the fast path; orjson writes NaN/inf as null, which _encode catches
-    import orjson as _orjson
-
-    def _dumps(msg: dict) -> bytes:
-        return _orjson.dumps(msg, option=_orjson.OPT_SERIALIZE_NUMPY)
-
-except ImportError:  # pragma: no cover - orjson is a dependency
-    _JSON_ENC = json.JSONEncoder(default=_json_default, separators=(",", ":"), check_circular=False).encode
-
-    def _dumps(msg: dict) -> bytes:
-        return _JSON_ENC(msg).replace("NaN", "null").replace("-Infinity", "null").replace("Infinity", "null").encode()
+def _dumps(msg: dict) -> bytes:
+    """orjson (a dependency) with numpy arrays; it writes NaN/inf as null, which :func:`encode` catches."""
+    return _orjson.dumps(msg, option=_orjson.OPT_SERIALIZE_NUMPY)
 
 
 def encode(msg: dict) -> tuple[bytes, bool]:

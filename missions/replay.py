@@ -16,7 +16,6 @@ each figure), ``topics_absent``, ``cut_off`` / ``cut_off_at_s``, plots.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -28,10 +27,7 @@ from .recorder import from_log_number
 __all__ = ["LogError", "read_log", "replay", "is_ulog"]
 
 ULOG_MAGIC = b"ULog\x01\x12\x35"
-try:
-    from orjson import loads as _json_loads  # (JSONDecodeError is a ValueError)
-except ImportError:  # pragma: no cover - orjson is a dependency
-    _json_loads = json.loads
+from orjson import loads as _json_loads  # (JSONDecodeError is a ValueError)
 _TILTSIL_TOPICS = ("/mission", "/preflight", "/summary", "/mission/status", "/mission/events")
 #: the channels replay decodes (the others are only counted)
 _READ_TOPICS = _TILTSIL_TOPICS + ("/telemetry", "/envelope", "/actuators", "/setpoint/pose")

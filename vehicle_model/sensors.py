@@ -29,6 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from tiltsil.records import fast_instance
 from tiltsil.clock import rate_to_period_us, s_to_us
 from tiltsil.config import VehicleConfig
 from tiltsil.frames import quat_to_dcm
@@ -218,9 +219,4 @@ class SensorSuite:
         return _make(SensorSample, {"time_us": t, "accel": accel, "gyro": gyro, "mag": mag, "baro": baro, "gps": gps})
 
 
-def _make(cls, fields: dict):
-    """``cls(**fields)`` of a frozen dataclass without its per-field ``object.__setattr__``
-    (samples are made at the sensor rates); every field must be given."""
-    obj = object.__new__(cls)
-    obj.__dict__.update(fields)
-    return obj
+_make = fast_instance  # samples are made at the sensor rates (tiltsil.records' contract)
