@@ -229,22 +229,10 @@ def _vehicle_for(log: dict, config):
         return load_vehicle(config), str(config)
     data = log["attachments"].get("vehicle.toml")
     if data is not None:
+        from tiltsil.config import vehicle_from_bytes
+
         return vehicle_from_bytes(data, "vehicle.toml (attached to the log)"), "vehicle.toml (attached)"
     return None, None
-
-
-def vehicle_from_bytes(data: bytes, source: str):
-    """A vehicle config from TOML bytes (an attachment); one-line ConfigError when bad."""
-    import tomllib
-
-    from tiltsil.config import vehicle_from_dict
-    from tiltsil.errors import ConfigError
-
-    try:
-        d = tomllib.loads(data.decode())
-    except (UnicodeDecodeError, tomllib.TOMLDecodeError) as e:
-        raise ConfigError(f"{source}: not valid TOML ({e})") from None
-    return vehicle_from_dict(d, source=source)
 
 
 def _plot_departure(r: dict, od: Path, name: str) -> list[str]:

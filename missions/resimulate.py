@@ -36,7 +36,7 @@ def mission_from_log(log: dict, vehicle=None, extract_dir=None):
 
     from tiltsil.atomic_io import atomic_write_bytes
 
-    from .replay import vehicle_from_bytes
+    from tiltsil.config import vehicle_from_bytes
     from .schema import mission_from_dict
 
     att = log["attachments"]

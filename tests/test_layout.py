@@ -134,7 +134,7 @@ def test_core_imports_nothing_above_itself():
 
 #: Known cycles, each made of function-level imports, to be broken by the package's owner (an edge
 #: (a, b) listed here is ignored); docs/ARCHITECTURE.md lists them. Keep this empty.
-KNOWN_CYCLE_EDGES = {("tiltsil.missions.resimulate", "tiltsil.missions.replay")}
+KNOWN_CYCLE_EDGES: set[tuple[str, str]] = set()
 
 
 def test_modules_form_no_cycle():

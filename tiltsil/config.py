@@ -355,6 +355,16 @@ def read_toml(path: str | Path, what: str) -> dict:
         raise ConfigError(f"{p}: not valid TOML ({e})") from None
 
 
+def vehicle_from_bytes(data: bytes, source: str) -> VehicleConfig:
+    """A vehicle config from TOML bytes (e.g. a log's ``vehicle.toml`` attachment); any failure is
+    one :class:`ConfigError` line naming ``source``."""
+    try:
+        d = tomllib.loads(data.decode("utf-8"))
+    except (UnicodeDecodeError, tomllib.TOMLDecodeError) as e:
+        raise ConfigError(f"{source}: not valid TOML ({e})") from None
+    return vehicle_from_dict(d, source=source)
+
+
 def load_vehicle(path: str | Path) -> VehicleConfig:
     """Read and validate a vehicle TOML file (see docs/configuration.md).
 
