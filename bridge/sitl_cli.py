@@ -8,7 +8,11 @@ import signal
 import sys
 import threading
 
+from tiltsil import signals
 from tiltsil.errors import TiltsilError
+
+#: deadline after Ctrl-C/SIGTERM [s]: PX4's stop timeout (20 s) + the bridge's (5 s)
+STOP_GRACE_S = 25.0
 
 EPILOG = """\
 PATH is a PX4 SITL build: build/px4_sitl_default of a PX4-Autopilot checkout, or a folder laid out
@@ -63,13 +67,13 @@ def run(args) -> int:
     sitl = Px4Sitl(build, cfg, instance=args.instance, speed_factor=args.speed_factor, out_dir=args.out, seed=args.seed, params=params,
                    log=lambda s: print(f"tiltsil sitl: {s}", file=err, flush=True))
     done = threading.Event()
-    got: list[int] = []
-
-    def on_signal(signum, _frame):
-        got.append(signum)
-        done.set()
-
-    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    # Ctrl-C / SIGTERM through the one signal policy (tiltsil.signals): the first signal ends the
+    # wait; stopping PX4 (SIGTERM to its process group, up to 20 s) and then the bridge (5 s) is
+    # an orderly shutdown of child processes, so this command's deadline is their timeouts, not
+    # the default 1.5 s (a second signal still ends it at once).
+    stop = signals.active()
+    stop.grace_s = max(stop.grace_s, STOP_GRACE_S)
+    stop.on_stop(done.set)
     try:
         sitl.start()
         ep = sitl.endpoints
@@ -81,11 +85,10 @@ def run(args) -> int:
               "  Ctrl-C stops both", file=err, flush=True)
         threading.Thread(target=lambda: (sitl.px4.wait(), done.set()), daemon=True).start()
         done.wait()
+        got = [stop.signum] if stop.signum is not None else []
         ended = "signal " + signal.Signals(got[0]).name if got else "PX4 exited"
     finally:
         st = sitl.stop()
-        for s, h in old.items():
-            signal.signal(s, h)
     print(f"tiltsil sitl: stopped ({ended}); PX4 exit {st.px4_exit}, {len(st.ulogs)} ULog(s), console {st.console}",
           file=err, flush=True)
     if args.json:
