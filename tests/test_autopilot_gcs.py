@@ -26,12 +26,6 @@ CFG = load_vehicle(Path(__file__).resolve().parent.parent / "configs" / "paper_p
 HOME = (47.397742, 8.545594, 488.0)
 
 
-def free_port(kind=socket.SOCK_DGRAM) -> int:
-    s = socket.socket(socket.AF_INET, kind)
-    s.bind(("127.0.0.1", 0))
-    p = s.getsockname()[1]
-    s.close()
-    return p
 
 
 class FakeSim(threading.Thread):
@@ -115,10 +109,10 @@ class StandInController:
 class Rig:
     def __init__(self, controller_factory=StandInController, **params):
         self.sim_port = free_port(socket.SOCK_STREAM)
-        self.gcs_port = free_port()
+        self.gcs_port = free_port(socket.SOCK_DGRAM)
         self.sim = FakeSim(self.sim_port)
         self.sim.start()
-        ports = Ports(instance=3, sim_port=self.sim_port, mavsdk_port=self.gcs_port, mavsdk_local_port=free_port(), qgc_port=0)
+        ports = Ports(instance=3, sim_port=self.sim_port, mavsdk_port=self.gcs_port, mavsdk_local_port=free_port(socket.SOCK_DGRAM), qgc_port=0)
         self.ap = Autopilot(CFG, ports, controller_factory=controller_factory)
         for k, v in params.items():
             self.ap.params.set(k, v)
@@ -295,9 +289,9 @@ def test_arm_mode_changes_and_disarm(rig):
 
 def test_arm_denied_before_prearm_checks():
     sim_port = free_port(socket.SOCK_STREAM)
-    gcs_port = free_port()
+    gcs_port = free_port(socket.SOCK_DGRAM)
     # no simulator at all: the autopilot waits for it, but the GCS face answers meanwhile
-    ap = Autopilot(CFG, Ports(instance=5, sim_port=sim_port, mavsdk_port=gcs_port, mavsdk_local_port=free_port(), qgc_port=0),
+    ap = Autopilot(CFG, Ports(instance=5, sim_port=sim_port, mavsdk_port=gcs_port, mavsdk_local_port=free_port(socket.SOCK_DGRAM), qgc_port=0),
                    controller_factory=StandInController)
     th = ap.start_thread()
     gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{gcs_port}", source_system=255, source_component=190)
@@ -363,6 +357,7 @@ def test_ned_frame_equals_pymap3d():
 import math  # noqa: E402
 
 from tiltsil.autopilot import commander as cm  # noqa: E402
+from _procs import free_port  # noqa: E402
 
 
 class FailingController(StandInController):

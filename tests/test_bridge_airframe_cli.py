@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import math
 import signal
-import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -25,6 +24,7 @@ from px4_peer import Px4TestPeer
 from tiltsil.config import load_vehicle
 from tiltsil.errors import TiltsilError
 from tiltsil.vehicle_model.rotor_geometry import geometry_from_config, rotor_wrenches, thrust_directions
+from _procs import free_port  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG_FILES = sorted((ROOT / "configs").glob("*.toml"))
@@ -119,16 +119,10 @@ def test_cli_help_and_print_airframe():
     assert r.returncode == 2 and "no such vehicle config" in r.stderr
 
 
-def _free_port() -> int:
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
 
 
 def test_cli_serves_one_peer_and_prints_json():
-    port = _free_port()
+    port = free_port()
     proc = subprocess.Popen(
         [sys.executable, "-m", "tiltsil", "bridge", "--config", "configs/paper_pil.toml",
          "--link", f"tcp://127.0.0.1:{port}", "--speed-factor", "0", "--max-peers", "1", "--json"],
@@ -151,7 +145,7 @@ def test_cli_serves_one_peer_and_prints_json():
 
 
 def test_cli_sigterm_clean_shutdown():
-    port = _free_port()
+    port = free_port()
     proc = subprocess.Popen(
         [sys.executable, "-m", "tiltsil", "bridge", "--config", "configs/paper_pil.toml",
          "--link", f"tcp://127.0.0.1:{port}", "--json"],

@@ -19,6 +19,7 @@ from px4_peer import Px4TestPeer
 from tiltsil.bridge.session import SessionOptions
 from tiltsil.bridge.sitl import SitlServer
 from tiltsil.config import load_vehicle
+from _procs import free_port  # noqa: E402
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
@@ -247,12 +248,6 @@ def test_bad_input_over_tcp_and_peer_vanishing_mid_frame(bridge):
     assert srv.status()["peers"] == 2
 
 
-def _free_port() -> int:
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    p = s.getsockname()[1]
-    s.close()
-    return p
 
 
 def test_lockstep_with_tiltsil_autopilot_process(bridge):
@@ -265,8 +260,8 @@ def test_lockstep_with_tiltsil_autopilot_process(bridge):
     srv = bridge(timeout_s=5.0)
     ap = subprocess.Popen(
         [sys.executable, "-m", "tiltsil", "autopilot", "--config", str(CONFIGS / "paper_pil.toml"),
-         "--sim-port", str(srv.port), "--qgc-port", "0", "--mavsdk-port", str(_free_port()),
-         "--mavsdk-local-port", str(_free_port()), "--quiet"],
+         "--sim-port", str(srv.port), "--qgc-port", "0", "--mavsdk-port", str(free_port()),
+         "--mavsdk-local-port", str(free_port()), "--quiet"],
         cwd=root, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
     )
     try:

@@ -24,6 +24,7 @@ import mavsdk  # a hard dependency: a missing one fails here, never skips
 from tiltsil.autopilot.controller import PoseSetpoint
 from tiltsil.missions.mavsdk_link import MavsdkLink
 from tiltsil.frames import euler_to_quat, quat_to_euler
+from _procs import free_port  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 VEHICLE = ROOT / "configs" / "paper_pil.toml"
@@ -33,12 +34,6 @@ VEHICLE = ROOT / "configs" / "paper_pil.toml"
 SPEED = 3.0
 
 
-def free_port(kind=socket.SOCK_DGRAM) -> int:
-    s = socket.socket(socket.AF_INET, kind)
-    s.bind(("127.0.0.1", 0))
-    p = s.getsockname()[1]
-    s.close()
-    return p
 
 
 class Stack:
@@ -68,7 +63,7 @@ class Stack:
         self.ap_log = open(self.log_dir / "autopilot.stderr", "wb")
         self.br_log = open(self.log_dir / "bridge.stderr", "wb")
         self.sim_port = free_port(socket.SOCK_STREAM)
-        self.api_port = free_port()
+        self.api_port = free_port(socket.SOCK_DGRAM)
         loss = self.OFFBOARD_LOSS_T_S if offboard_loss_s is None else offboard_loss_s
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         py = [sys.executable, "-m", "tiltsil"]
@@ -79,7 +74,7 @@ class Stack:
             cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=self.br_log)
         self.autopilot = subprocess.Popen(
             py + ["autopilot", "--config", str(VEHICLE), "--speed-factor", str(speed_factor or 1.0), "--sim-port", str(self.sim_port), "--instance", "7",
-                  "--mavsdk-port", str(self.api_port), "--mavsdk-local-port", str(free_port()), "--qgc-port", "0",
+                  "--mavsdk-port", str(self.api_port), "--mavsdk-local-port", str(free_port(socket.SOCK_DGRAM)), "--qgc-port", "0",
                   "--param", f"COM_OF_LOSS_T={loss}", "--json", *extra_ap_args],
             cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=self.ap_log)
         self.url = f"udpin://127.0.0.1:{self.api_port}"

@@ -25,6 +25,7 @@ import pytest
 from pymavlink.dialects.v20 import common as M
 
 from tiltsil.autopilot.mission_protocol import RETRY_US, TIMEOUT_US, MissionLink, MissionStore, wrap_deg_px4
+from _procs import free_port  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 PROBE = ROOT / "tests" / "gcs_probe.py"
@@ -276,19 +277,13 @@ def test_probe_same_answers_as_px4_sitl(probe_tiltsil, probe_px4):
 
 
 # --------------------------------------------------------------------------- MAVSDK Mission plugin
-def _free_port(kind=socket.SOCK_DGRAM) -> int:
-    s = socket.socket(socket.AF_INET, kind)
-    s.bind(("127.0.0.1", 0))
-    p = s.getsockname()[1]
-    s.close()
-    return p
 
 
 class _Stack:
     """``tiltsil bridge`` + ``tiltsil autopilot`` on free loopback ports (as tests/test_mavsdk_flight.py)."""
 
     def __init__(self, tmp: Path, speed: float = 3.0, extra_ap_args=()):
-        self.sim_port, self.api_port = _free_port(socket.SOCK_STREAM), _free_port()
+        self.sim_port, self.api_port = free_port(socket.SOCK_STREAM), free_port(socket.SOCK_DGRAM)
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         py = [sys.executable, "-m", "tiltsil"]
         vehicle = str(ROOT / "configs" / "paper_pil.toml")
@@ -298,7 +293,7 @@ class _Stack:
             cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=open(tmp / "bridge.stderr", "wb"))
         self.autopilot = subprocess.Popen(
             py + ["autopilot", "--config", vehicle, "--speed-factor", str(speed), "--sim-port", str(self.sim_port),
-                  "--instance", "5", "--mavsdk-port", str(self.api_port), "--mavsdk-local-port", str(_free_port()),
+                  "--instance", "5", "--mavsdk-port", str(self.api_port), "--mavsdk-local-port", str(free_port(socket.SOCK_DGRAM)),
                   "--qgc-port", "0", "--json", *extra_ap_args],
             cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=open(tmp / "autopilot.stderr", "wb"))
         self.url = f"udpin://127.0.0.1:{self.api_port}"
