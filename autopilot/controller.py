@@ -108,7 +108,7 @@ from numba import njit
 
 from tiltsil.records import fast_instance
 from tiltsil.allocator import runtime as _runtime
-from tiltsil.allocator.minmax import OUT_ACHIEVED, OUT_F, OUT_RATIO, OUT_SPEED, OUT_THRUST, OUT_TILT, allocate_into
+from tiltsil.allocator.minmax import OUT_ACHIEVED, allocate_into
 from tiltsil.config import VehicleConfig
 from tiltsil.frames import quat_angle, quat_error_vector, quat_to_dcm
 from tiltsil.setpoint import PoseSetpoint  # noqa: F401  (defined in the core; re-exported here)
@@ -399,7 +399,7 @@ class FullPoseController:
         if allocator is None:  # the config's policy (controller.allocation; default prioritized)
             allocator = _runtime.allocator_for(cfg)
         self.allocator = allocator
-        from tiltsil.allocator.runtime import MODES, Allocation, Allocator
+        from tiltsil.allocator.runtime import Allocator
 
         # the runtime's own allocators run inside the controller's compiled step (_control_step),
         # the policy chosen there by its code (allocator.runtime.allocate_policy_into)
@@ -407,7 +407,6 @@ class FullPoseController:
         own = isinstance(allocator, Allocator) and type(allocator).__module__ == _runtime.__name__
         self._policy = _POLICY_CODES.get(pol) if own else None
         self._fused = self._policy is not None
-        self._make_allocation, self._modes = Allocation._make, MODES
         import inspect
 
         try:
@@ -532,22 +531,8 @@ class FullPoseController:
         wrench = out[O_WRENCH : O_WRENCH + 6]
         if mode < 0:
             raise ValueError(f"wrench must be 6 finite numbers, got {wrench.copy()!r}")
-        speed = out[OUT_SPEED : OUT_SPEED + 4]
-        tilt = out[OUT_TILT : OUT_TILT + 4]
-        alloc = self._make_allocation(
-            {
-                "f": out[OUT_F : OUT_F + 8],
-                "thrust_n": out[OUT_THRUST : OUT_THRUST + 4],
-                "tilt_rad": tilt,
-                "rotor_speed_rad_s": speed,
-                "requested_wrench": wrench,
-                "achieved_wrench": out[OUT_ACHIEVED : OUT_ACHIEVED + 6],
-                "mode": self._modes[mode],
-                "demand_ratio": float(demand),
-                "scale": float(scale),
-                "thrust_ratio": out[OUT_RATIO : OUT_RATIO + 4],
-            }
-        )
+        alloc = _runtime.Allocation.from_outputs(out, wrench, mode, demand, scale)
+        speed, tilt = alloc.rotor_speed_rad_s, alloc.tilt_rad
         return fast_instance(
             ControlOutput,
             {
