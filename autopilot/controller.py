@@ -563,7 +563,7 @@ def attitude_settling_time_s(cfg: VehicleConfig) -> float:
     J the axis inertia, Kp/Ki/Kd the rate PID and Kp2 the attitude P gain. With Table II's
     gains and the shipped inertia: ~9.1 s (roll/pitch poles -0.90, -0.44 +- 0.89j rad/s).
     Missions use it as the default time a reference must be constant before its tracking
-    error counts (``missions.metrics``)."""
+    error counts (``logs.flight_data``)."""
     c = cfg.controller
     worst = math.inf
     for j, kp, ki, kd, kp2 in zip(cfg.airframe.inertia_kg_m2, c.rate_kp, c.rate_ki, c.rate_kd, c.attitude_kp):

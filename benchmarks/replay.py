@@ -5,7 +5,7 @@
 Flies MISSION (default missions/paper/pil_beta61.toml) in-process once to get its MCAP log,
 then times, on the same file in the same run (best of ``--repeat``):
 
-* ``replay``: :func:`missions.replay.replay` without plots (read up to any damage, decode the
+* ``replay``: :func:`logs.replay.replay` without plots (read up to any damage, decode the
   tiltsil channels, rebuild the rows, envelope check from the log's own margins);
 * ``plain read``: ``mcap.reader.make_reader(f).iter_messages()`` over every message, nothing
   decoded -- the floor any MCAP reader of this file pays.
@@ -46,7 +46,7 @@ def main(argv=None) -> int:
 
     from mcap.reader import make_reader
 
-    from tiltsil.missions.replay import replay
+    from tiltsil.logs.replay import replay
     from tiltsil.missions.runner import fly
     from tiltsil.missions.schema import load_mission
 

@@ -89,7 +89,7 @@ def in_flight_costs(mission, out_dir, seconds=None) -> tuple[dict, float, object
     from tiltsil.autopilot.controller import FullPoseController
     from tiltsil.missions import runner
     from tiltsil.missions.executor import MissionExecutor
-    from tiltsil.missions.recorder import McapRecorder
+    from tiltsil.logs.recorder import McapRecorder
     from tiltsil.vehicle_model.sensors import SensorSuite
     from tiltsil.vehicle_model.simulator import Simulator
 
@@ -100,7 +100,7 @@ def in_flight_costs(mission, out_dir, seconds=None) -> tuple[dict, float, object
     tm.wrap(FullPoseController, "update", "controller incl. allocator")
     tm.wrap(MissionExecutor, "update", "mission executor")
     tm.wrap(SensorSuite, "sample", "sensors (50 Hz)")
-    from tiltsil.missions.flight_log import FlightLog
+    from tiltsil.logs.flight_log import FlightLog
 
     for f in ("tick", "sensors", "command", "event"):
         tm.wrap(FlightLog, f, "logging (build + JSON + MCAP)")
@@ -121,7 +121,7 @@ def allocator_share(mission, data, repeat: int) -> tuple[float, dict]:
     the controller's keep wrench [-m g R^T e_z; M_B] (R from the row's Euler angles), and the
     count of ticks per mode."""
     from tiltsil.allocator.runtime import Allocator
-    from tiltsil.missions.metrics import SLICES
+    from tiltsil.logs.flight_data import SLICES
     from tiltsil.frames import euler_to_quat, quat_to_dcm
 
     cfg = mission.vehicle
@@ -267,7 +267,8 @@ def recording_before_after(rev: str, mission_path: str, seconds: float | None, r
     old = _missions_at(rev)
     o_run = importlib.import_module(old.__name__ + ".runner")
     o_rec = importlib.import_module(old.__name__ + ".recorder")
-    from tiltsil.missions import flight_log, recorder, runner, schema
+    from tiltsil.logs import flight_log, recorder
+    from tiltsil.missions import runner, schema
 
     impls = {
         f"before ({rev})": (o_run, importlib.import_module(old.__name__ + ".schema"),
@@ -364,7 +365,7 @@ def main(argv=None) -> int:
     cfg = m.vehicle
     rows = data.array
     idx = np.linspace(0, len(rows) - 1, 200).astype(int)
-    from tiltsil.missions.metrics import SLICES
+    from tiltsil.logs.flight_data import SLICES
 
     sim = Simulator(cfg, rng=np.random.default_rng(0), physics_rate_hz=m.rates.physics_hz)
     w_h = math.sqrt(cfg.weight_n / 4 / cfg.kf)

@@ -6,7 +6,7 @@ ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1
 WORKDIR /opt/tiltsil
 COPY . /opt/tiltsil
 RUN pip install . \
- && python -c "import tiltsil.bridge.session, tiltsil.vehicle_model.simulator, tiltsil.missions.replay" \
+ && python -c "import tiltsil.bridge.session, tiltsil.vehicle_model.simulator, tiltsil.logs.replay" \
  && useradd --create-home tiltsil
 USER tiltsil
 # numba compiles the physics on first use; warm its cache into the image layer of the user

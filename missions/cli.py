@@ -1,4 +1,7 @@
-"""``tiltsil fly``, ``tiltsil replay`` and ``tiltsil mission run``."""
+"""``tiltsil fly``, ``tiltsil replay`` and ``tiltsil mission run``.
+
+``replay`` is registered here, not in ``tiltsil.logs.cli``: its ``--resimulate`` flies the log
+(``missions.resimulate``), and the logs wing never imports the flight code above it."""
 
 from __future__ import annotations
 
@@ -47,14 +50,6 @@ def register(subparsers) -> None:
 
     register_mission(subparsers)
 
-    u = subparsers.add_parser("ulog2mcap", help="convert a PX4 ULog into a Foxglove-native MCAP (tiltsil's channel layout)",
-                              description="Convert a PX4 ULog into a Foxglove-native MCAP with tiltsil's channel layout.")
-    u.add_argument("ulog", help="PX4 ULog file (.ulg)")
-    u.add_argument("--config", default=None, metavar="VEHICLE.toml", help="vehicle for thrust ratios, tilts, envelope margin and the 3D model")
-    u.add_argument("--out", default=None, help="output .mcap file (default: next to the ULog)")
-    u.add_argument("--json", action="store_true", help="print one JSON object on stdout")
-    u.set_defaults(func=_ulog2mcap)
-
 
 def _fmt(v) -> str:
     if isinstance(v, float):
@@ -70,7 +65,7 @@ def _check_out_dir(path: Path, flag: str = "--out") -> None:
 def _mission_from_log(path: str, seed, extract_dir=None):
     import dataclasses
 
-    from .replay import read_log
+    from tiltsil.logs.replay import read_log
     from .resimulate import mission_from_log
 
     m = mission_from_log(read_log(path), extract_dir=extract_dir)
@@ -176,18 +171,20 @@ def _table(s: dict, res) -> None:
 
 def _jsonable(o):
     """JSON-safe copy: non-finite floats as the log's strings ("nan", "inf", "-inf")."""
-    from .recorder import clean
+    from tiltsil.logs.recorder import clean
 
     return clean(o)
 
 
 def _replay(args) -> int:
-    from .replay import replay
+    from tiltsil.logs.replay import replay
 
     if args.out is not None and not args.no_plots:
         _check_out_dir(Path(args.out))
+    from . import resimulate as resimulator
+
     res = replay(args.log, out_dir=args.out, plots=not args.no_plots, config=args.config, resimulate=args.resimulate or args.closed_loop,
-                 closed_loop=args.closed_loop)
+                 closed_loop=args.closed_loop, resimulator=resimulator)
     if args.json:
         res = dict(res)
         res.pop("events", None)
@@ -329,17 +326,4 @@ def _print_ulog(res: dict) -> int:
     _print_check(c, res)
     for p in res["plots"]:
         c.print(f"plot: {p}")
-    return 0
-
-
-def _ulog2mcap(args) -> int:
-    from .ulog2mcap import convert
-
-    if args.out is not None:
-        _check_out_dir(Path(args.out).parent)
-    res = convert(args.ulog, args.out, config=args.config)
-    if args.json:
-        print(json.dumps(_jsonable(res)))
-    else:
-        print(f"wrote {res['mcap']} ({sum(res['channels'].values())} messages; absent: {', '.join(res['topics_absent']) or 'none'})")
     return 0

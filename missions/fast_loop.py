@@ -10,7 +10,7 @@ does, per 250 Hz control tick and inside one numba call:
    eq. (57) ramp), as :meth:`missions.executor.MissionExecutor.update` computes them;
 2. the controller and allocator (:func:`autopilot.controller._control_step`, the very
    function the controller's own fused path calls; the allocation policy is chosen there);
-3. the row of :class:`missions.metrics.FlightData` (:func:`fill_row`) and the few extra
+3. the row of :class:`logs.flight_data.FlightData` (:func:`fill_row`) and the few extra
    numbers a recorded tick needs (``AUX_*``);
 4. the actuator command (:func:`vehicle_model.actuators.sanitize_into`) and the RK4 physics
    (:func:`vehicle_model.dynamics.simulate`), with the wind sampled beforehand at the times
@@ -45,7 +45,7 @@ from tiltsil.vehicle_model.actuators import sanitize_into
 from tiltsil.vehicle_model.dynamics import U_CMD_T, U_CMD_W, U_WIND, simulate
 from tiltsil.vehicle_model.state import I_OMEGA, I_POS, I_QUAT, I_ROTOR, I_TILT, I_VEL, NX
 
-from .metrics import SLICES
+from tiltsil.logs.flight_data import SLICES
 
 # ---- seg_f: float64 segment numbers
 SF_POS_SP = 0  # (3) current position setpoint [m, NED] (advanced by the loop)
@@ -102,7 +102,7 @@ _REL = 1e-9  # relative guard band of the event tests (see the module docstring)
 @njit(cache=True)
 def fill_row(r, o, t_s, pos, pos_sp, vel, q, q_sp, eul_ref, speed, kf, thrust_cmd, fmax, tilt, tilt_cmd, wrench, achieved, d_f, d_m,
              sat_level, demand, alloc_saturated, att_window, pos_window, airborne, step):
-    """Write one control-rate row (the columns of missions.metrics.FIELDS; ``o`` =
+    """Write one control-rate row (the columns of logs.flight_data.FIELDS; ``o`` =
     :data:`ROW_OFFSETS`): thrust ratio k_f omega_i^2 / F_max from the actual rotor speeds,
     commanded ratio F_i / F_max; "saturated" is the allocator's flag or any commanded ratio at
     ``sat_level``."""

@@ -22,8 +22,8 @@ import tomllib
 
 import numpy as np
 
-from .log_reader import LogError
-from .metrics import FlightData
+from tiltsil.logs.log_reader import LogError
+from tiltsil.logs.flight_data import FlightData
 
 
 def mission_from_log(log: dict, vehicle=None, extract_dir=None):

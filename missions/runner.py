@@ -22,7 +22,7 @@ The envelope margin of the current roll/pitch is sampled at 10 Hz while airborne
 :func:`allocator.feasibility.required_chi` does, in batches of 20 (2 s of flight), each in a
 worker thread while the flight goes on (see :class:`_MarginBatch`).
 
-Logging rates (MCAP, :mod:`missions.recorder`): ``/tf``, ``/pose``, ``/setpoint/pose``,
+Logging rates (MCAP, :mod:`logs.recorder`): ``/tf``, ``/pose``, ``/setpoint/pose``,
 ``/setpoint``, ``/rotors``, ``/wrench`` and ``/telemetry`` at ``rates.record_hz`` (default
 50 Hz: Foxglove's 3D panel and plots need no more, and every control-rate row is kept in
 ``FlightData`` anyway); ``/sensors/*`` at the sensor sampling (``sensor_hz``, each sensor only
@@ -54,9 +54,10 @@ from tiltsil.vehicle_model.rotor_geometry import geometry_from_config
 
 from . import fast_loop as fl
 from .executor import MissionExecutor
-from .metrics import SAT_LEVEL, SLICES, FlightData, Summary, decide, flight_figures
+from tiltsil.logs.flight_data import SAT_LEVEL, SLICES, FlightData, Summary, flight_figures
+from .verdict import decide
 from .precheck import PreflightResult, preflight_check
-from .flight_log import TELEMETRY_FIELDS, FlightLog  # noqa: F401 (TELEMETRY_FIELDS: the /telemetry columns)
+from tiltsil.logs.flight_log import TELEMETRY_FIELDS, FlightLog  # noqa: F401 (TELEMETRY_FIELDS: the /telemetry columns)
 
 MARGIN_RATE_HZ = 10.0
 TAIL_S = 1.0  # keep flying this long after the last step
@@ -463,7 +464,7 @@ def fly(
         status = "finished" if f.diverged_at_us is None else DIVERGED
         result.mcap_path = rec.close(status, result.summary.verdict_reasons[0] if f.diverged_at_us is not None else "")
     if plots and out_dir is not None:
-        from .plots import make_plots
+        from tiltsil.logs.plots import make_plots
 
         result.plot_paths = make_plots(f.data, Path(out_dir), mission.name, title=f"{mission.name} ({f.cfg.name})", limit=f.cfg.rotor.max_thrust_to_weight)
     return result

@@ -19,7 +19,7 @@ A mission names its vehicle config, the wind, the seed, the rates, and a list of
     gust_tau_s = 2.0
     seed = 7
 
-    [verdict]                                    # optional; see missions.metrics
+    [verdict]                                    # optional; see missions.verdict
     attitude_tol_deg = 5.0
     position_tol_m = 0.5
     settle_s = 9.1                               # default: the attitude loop's settling time

@@ -3,7 +3,7 @@
 import numpy as np
 
 from tiltsil.frames import euler_to_quat, quat_multiply, quat_to_dcm, quat_to_euler
-from tiltsil.missions.plots import _quat_from_euler_rows, tilt_angle_deg
+from tiltsil.logs.plots import _quat_from_euler_rows, tilt_angle_deg
 
 
 def _through_90_pitch():

@@ -13,8 +13,8 @@ import pytest
 from mcap.reader import make_reader
 
 from tiltsil.frames import NED_IN_ENU_QUAT_WXYZ, quat_to_dcm
-from tiltsil.missions import foxglove_schemas
-from tiltsil.missions.recorder import FOXGLOVE_TOPICS, McapRecorder
+from tiltsil.logs import foxglove_schemas
+from tiltsil.logs.recorder import FOXGLOVE_TOPICS, McapRecorder
 
 ROOT = Path(__file__).resolve().parents[1]
 PIL = ROOT / "configs" / "paper_pil.toml"
@@ -164,7 +164,7 @@ def test_scene_vehicle_model(flown, messages):
     assert ents["arms"]["frame_id"] == "body" and len(ents["arms"]["lines"][0]["points"]) == 8
     t_last = sc[-1][0]
     ratio = rot[t_last]["thrust_ratio"]
-    from tiltsil.missions.foxglove_scene import VehicleScene
+    from tiltsil.logs.foxglove_scene import VehicleScene
     from tiltsil.vehicle_model.rotor_geometry import geometry_from_config
 
     arrow_m = VehicleScene(geometry_from_config(flown.mission.vehicle).position, 0.0).arrow_m
@@ -177,7 +177,7 @@ def test_scene_vehicle_model(flown, messages):
 
 
 def test_scene_colours_saturated_rotor_and_outside_envelope():
-    from tiltsil.missions.foxglove_scene import RED, VehicleScene
+    from tiltsil.logs.foxglove_scene import RED, VehicleScene
 
     s = VehicleScene(np.array([[0.2, 0.2, 0], [-0.2, 0.2, 0], [-0.2, -0.2, 0], [0.2, -0.2, 0]]), 0.0)
     m = s.message({"sec": 1, "nsec": 0}, [1.0, 0.5, 0.5, 0.5], [1.0, 0, 0, 0], True)
@@ -259,8 +259,8 @@ def test_non_finite_values_are_valid_json_with_one_representation(tmp_path):
     """An infinite demand in /telemetry, /rotors and /envelope still gives valid JSON: the
     strings "inf"/"-inf"/"nan", which every tiltsil schema declares; Foxglove-schema messages
     with a non-finite number are dropped (counted), never written invalid."""
-    from tiltsil.missions.flight_log import _TELEMETRY_FMT, TELEMETRY_COLS
-    from tiltsil.missions.recorder import CUSTOM, format_row
+    from tiltsil.logs.flight_log import _TELEMETRY_FMT, TELEMETRY_COLS
+    from tiltsil.logs.recorder import CUSTOM, format_row
 
     row = [0.5] * len(TELEMETRY_COLS)
     row[3], row[4], row[5] = math.inf, -math.inf, math.nan
@@ -288,7 +288,7 @@ def test_non_finite_values_are_valid_json_with_one_representation(tmp_path):
 
 
 def test_nanmax_keeps_an_infinite_demand():
-    from tiltsil.missions.metrics import FlightData, SLICES, flight_figures
+    from tiltsil.logs.flight_data import FlightData, SLICES, flight_figures
 
     d = FlightData(8)
     for k in range(5):

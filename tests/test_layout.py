@@ -5,8 +5,9 @@
     ``tiltsil.vehicle_model``                                                   floor 1
     ``tiltsil.allocator``, ``tiltsil.bridge`` (not each other)                  floor 2
     ``tiltsil.autopilot``                                                       floor 3
-    ``tiltsil.missions``, ``tiltsil.campaigns`` (campaigns may use missions)    floor 4
-    ``tiltsil.app`` (and ``python -m tiltsil``)                                 floor 5
+    ``tiltsil.logs`` (MCAP/ULog reading and writing, replay's checks)           floor 4
+    ``tiltsil.missions``, ``tiltsil.campaigns`` (campaigns may use missions)    floor 5
+    ``tiltsil.app`` (and ``python -m tiltsil``)                                 floor 6
 
 The folder of each package is read from ``pyproject.toml``'s ``[tool.setuptools.package-dir]``,
 so a new package is walked as soon as it is declared there.
@@ -29,15 +30,16 @@ FLOOR = {
     "allocator": 2,
     "bridge": 2,
     "autopilot": 3,
-    "missions": 4,
-    "campaigns": 4,
-    "app": 5,
-    "__main__": 5,
+    "logs": 4,
+    "missions": 5,
+    "campaigns": 5,
+    "app": 6,
+    "__main__": 6,
 }
 #: Same-floor edges that are not allowed (the rest of a floor may use each other).
 FORBIDDEN_SIDEWAYS = {("allocator", "bridge"), ("bridge", "allocator"), ("missions", "campaigns")}
 #: The folder names that were once top-level import packages; never imported bare any more.
-OLD_ROOTS = {"allocator", "bridge", "missions", "autopilot", "vehicle_model", "campaigns", "configs"}
+OLD_ROOTS = {"allocator", "bridge", "missions", "logs", "autopilot", "vehicle_model", "campaigns", "configs"}
 
 
 def _package_dirs() -> dict[str, Path]:
@@ -97,7 +99,7 @@ MODULES = list(_modules())
 
 def test_walks_every_package():
     layers = {_layer(m) for m, _, _ in MODULES}
-    assert {"core", "vehicle_model", "allocator", "bridge", "autopilot", "missions", "app"} <= layers
+    assert {"core", "vehicle_model", "allocator", "bridge", "autopilot", "logs", "missions", "app"} <= layers
     assert len(MODULES) > 40
 
 

@@ -14,8 +14,8 @@ from mcap.reader import make_reader
 from mcap.records import Footer, Header, Statistics
 from mcap.stream_reader import StreamReader
 
-from tiltsil.missions.recorder import McapRecorder
-from tiltsil.missions.replay import LogError, replay
+from tiltsil.logs.recorder import McapRecorder
+from tiltsil.logs.replay import LogError, replay
 
 ROOT = Path(__file__).resolve().parents[1]
 PIL = ROOT / "configs" / "paper_pil.toml"

@@ -16,7 +16,8 @@ from pathlib import Path
 
 import pytest
 
-from tiltsil.missions.mavlink_runner import MissionRefused, arun, envelope_refusal
+from tiltsil.missions.capabilities import MissionRefused, envelope_refusal
+from tiltsil.missions.mavlink_runner import arun
 from tiltsil.missions.precheck import preflight_check
 from tiltsil.missions.schema import load_mission
 
@@ -79,7 +80,7 @@ async def test_paper_missions_over_mavlink_match_fly(tmp_path):
     assert t["steps_total"] == 5 and t["flight_time_s"] > 20
     assert _mcap_status(r63.mcap_path)["status"] == "finished"
     # the MCAP is in fly's layout: replay reads it
-    from tiltsil.missions.replay import replay
+    from tiltsil.logs.replay import replay
 
     rp = replay(r61.mcap_path, plots=False)
     assert rp["status"] == "finished" and rp["summary"]["verdict"] == "tracked"

@@ -28,7 +28,8 @@ import pytest
 
 from tiltsil.bridge.px4_sitl import Px4Sitl, find_build
 from tiltsil.config import load_vehicle
-from tiltsil.missions.mavlink_runner import MissionRefused, arun
+from tiltsil.missions.capabilities import MissionRefused
+from tiltsil.missions.mavlink_runner import arun
 from tiltsil.missions.schema import load_mission
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -90,7 +90,7 @@ def test_endpoints_follow_px4_rc_mavlink():
 def test_actuator_map_inverts_the_output_functions(pil):
     """SERVO_OUTPUT_RAW PWM -> thrust ratio u^2 and tilt u alpha_max (closed forms of
     vehicle_model.actuator_map); ACTUATOR_OUTPUT_STATUS in tiltsil's layout."""
-    from tiltsil.missions.mavlink_runner import ActuatorMap
+    from tiltsil.missions.actuator_decode import ActuatorMap
 
     m = ActuatorMap(pil)
     u = np.array([0.0, 0.25, 0.5, 1.0])

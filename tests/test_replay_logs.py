@@ -13,8 +13,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tiltsil.missions.log_reader import read_mcap
-from tiltsil.missions.replay import LogError, replay
+from tiltsil.logs.log_reader import read_mcap
+from tiltsil.missions import resimulate as resimulator
+from tiltsil.logs.replay import LogError, replay
 
 ROOT = Path(__file__).resolve().parents[1]
 PIL = ROOT / "configs" / "paper_pil.toml"
@@ -49,7 +50,7 @@ def flown(tmp_path_factory):
 
 
 def test_replay_reproduces_the_live_summary(flown):
-    res = replay(flown.mcap_path, plots=False, resimulate=True)
+    res = replay(flown.mcap_path, plots=False, resimulate=True, resimulator=resimulator)
     live = flown.summary.to_dict()
     assert res["source"] == "tiltsil" and res["summary"]["verdict"] == live["verdict"]
     # the envelope check from the log: margins are the flight's own samples
@@ -65,7 +66,7 @@ def test_replay_reproduces_the_live_summary(flown):
 
 
 def test_open_loop_resimulation_departs_less_than_a_centimetre(flown):
-    r = replay(flown.mcap_path, plots=False, resimulate=True)["resimulation"]
+    r = replay(flown.mcap_path, plots=False, resimulate=True, resimulator=resimulator)["resimulation"]
     assert r["mode"] == "open_loop" and r["samples"] == replay(flown.mcap_path, plots=False)["telemetry_rows"]
     assert r["max_departure_m"] < 0.01
     # (the logged positions carry 7 significant digits: the departure is their rounding)
@@ -73,7 +74,7 @@ def test_open_loop_resimulation_departs_less_than_a_centimetre(flown):
 
 
 def test_closed_loop_resimulation_reports_departure_over_time(flown, tmp_path):
-    r = replay(flown.mcap_path, out_dir=tmp_path, plots=True, closed_loop=True)
+    r = replay(flown.mcap_path, out_dir=tmp_path, plots=True, closed_loop=True, resimulator=resimulator)
     d = r["resimulation"]
     assert d["mode"] == "closed_loop" and d["samples"] > 100
     assert d["max_departure_m"] < 0.05  # the same controller on setpoints held at the record rate
@@ -214,7 +215,7 @@ def test_replay_envelope_margin_with_another_vehicle(flown):
     assert r["topics_used"]["margin"].startswith("solved from /telemetry")
     d = replay(flown.mcap_path, plots=False)
     assert r["envelope_margin_min"] <= d["duration_s"] * 100  # a number
-    from tiltsil.missions.replay import read_log
+    from tiltsil.logs.replay import read_log
 
     data = read_log(flown.mcap_path)["data"]
     e = data["euler"]

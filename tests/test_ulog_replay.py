@@ -12,8 +12,9 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from tiltsil.missions.replay import LogError, replay
-from tiltsil.missions.ulog_source import read_ulog
+from tiltsil.missions import resimulate as resimulator
+from tiltsil.logs.replay import LogError, replay
+from tiltsil.logs.ulog_source import read_ulog
 
 ROOT = Path(__file__).resolve().parents[1]
 ULOGS = ROOT.parent / "shared" / "data" / "ulog"
@@ -80,7 +81,7 @@ def test_motor_outputs_two_px4_topics_agree_and_thrust_model():
     """actuator_motors (normalised) and actuator_outputs (PWM 1000..2000) of the same flight
     give the same motor output (THR_MDL_FAC = 0 in this log); the thrust ratio is
     k_f (u omega_max)^2 / F_max. And the THR_MDL_FAC inversion solves PX4's thrust curve."""
-    from tiltsil.missions.ulog_source import motor_output_from_thrust_setpoint
+    from tiltsil.logs.ulog_source import motor_output_from_thrust_setpoint
 
     u = np.linspace(0, 1, 11)
     for f in (0.0, 0.3, 1.0):
@@ -88,7 +89,7 @@ def test_motor_outputs_two_px4_topics_agree_and_thrust_model():
     from pyulog import ULog
 
     from tiltsil.config import load_vehicle
-    from tiltsil.missions.envelope_check import thrust_ratio_from_motor_outputs
+    from tiltsil.logs.envelope_check import thrust_ratio_from_motor_outputs
 
     path = ULOGS / "sample_px4_events.ulg"
     u = ULog(str(path), message_name_filter_list=["actuator_motors", "actuator_outputs"])
@@ -117,9 +118,9 @@ def test_ulog_without_config_is_refused_in_one_line(tmp_path):
 
 
 def test_ulog2mcap_writes_the_foxglove_native_layout(tmp_path):
-    from tiltsil.missions import foxglove_schemas
-    from tiltsil.missions.recorder import FOXGLOVE_TOPICS
-    from tiltsil.missions.ulog2mcap import convert
+    from tiltsil.logs import foxglove_schemas
+    from tiltsil.logs.recorder import FOXGLOVE_TOPICS
+    from tiltsil.logs.ulog2mcap import convert
 
     res = convert(ULOGS / "sample_px4_events.ulg", tmp_path / "ev.mcap", config=PIL)
     tr = read_ulog(ULOGS / "sample_px4_events.ulg")
@@ -143,6 +144,6 @@ def test_ulog2mcap_writes_the_foxglove_native_layout(tmp_path):
 
 
 def test_ulog_resimulation_is_a_model_check():
-    r = replay(ULOGS / "sample_px4_events.ulg", plots=False, config=PIL, resimulate=True)["resimulation"]
+    r = replay(ULOGS / "sample_px4_events.ulg", plots=False, config=PIL, resimulate=True, resimulator=resimulator)["resimulation"]
     assert r["mode"] == "open_loop_from_px4_outputs" and r["samples"] > 100
     assert np.isfinite(r["max_departure_m"]) and r["topics"]["motors"] == "actuator_motors"

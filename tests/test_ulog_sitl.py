@@ -57,8 +57,8 @@ def _wait(pred, timeout: float, what: str):
 def test_px4_sitl_ulog_thrust_ratios_match_the_bridge_record(tmp_path):
     from pymavlink import mavutil
 
-    from tiltsil.missions.replay import replay
-    from tiltsil.missions.ulog_source import read_ulog
+    from tiltsil.logs.replay import replay
+    from tiltsil.logs.ulog_source import read_ulog
 
     inst = _free_instance()
     work = tmp_path / "w"
@@ -126,7 +126,7 @@ def test_px4_sitl_ulog_thrust_ratios_match_the_bridge_record(tmp_path):
     assert res["source"] == "px4-ulog" and res["topics_used"]["thrust"] in ("actuator_motors", "actuator_outputs")
     tr = read_ulog(ulg)
     from tiltsil.config import load_vehicle
-    from tiltsil.missions.envelope_check import thrust_ratio_from_motor_outputs
+    from tiltsil.logs.envelope_check import thrust_ratio_from_motor_outputs
 
     cfg = load_vehicle(ROOT / "configs" / "paper_pil.toml")
     ratio_log = thrust_ratio_from_motor_outputs(cfg, tr.motors.v)

@@ -15,7 +15,7 @@ import sys
 from tiltsil.errors import TiltsilError
 
 # Packages whose ``cli`` module registers subcommands, in help order.
-_COMMAND_MODULES = ("tiltsil.app.reproduce", "tiltsil.allocator.cli", "tiltsil.missions.cli", "tiltsil.bridge.cli", "tiltsil.autopilot.cli", "tiltsil.campaigns.cli")
+_COMMAND_MODULES = ("tiltsil.app.reproduce", "tiltsil.allocator.cli", "tiltsil.missions.cli", "tiltsil.logs.cli", "tiltsil.bridge.cli", "tiltsil.autopilot.cli", "tiltsil.campaigns.cli")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,6 +1,6 @@
 """``tiltsil ulog2mcap``: a PX4 ULog as a Foxglove-native MCAP in tiltsil's layout.
 
-Channels (same names and schemas as a ``tiltsil fly`` log, :mod:`missions.recorder`):
+Channels (same names and schemas as a ``tiltsil fly`` log, :mod:`logs.recorder`):
 ``/tf_static`` (map ENU -> world NED), ``/tf`` (world -> body from ``vehicle_attitude`` and
 ``vehicle_local_position``, body -> rotor<i> at the servo tilts when a vehicle is given),
 ``/attitude`` (deg), ``/velocity`` (m/s), ``/setpoint/pose``, ``/rotors`` (thrust
@@ -50,7 +50,7 @@ def convert(path: str | Path, out: str | Path | None = None, config: str | Path 
 
     from .envelope_check import decimate, margins, thrust_ratio_from_motor_outputs, tilt_deg_from_servo_outputs
     from .foxglove_scene import VehicleScene
-    from .metrics import SAT_LEVEL
+    from .flight_data import SAT_LEVEL
     from .ulog_source import read_ulog
 
     p = Path(path)

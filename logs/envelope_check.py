@@ -15,14 +15,14 @@ Figures (``duration_s``, ``envelope_margin_min``, ``outside_envelope_s``, ``satu
   flight itself samples it); ``outside_envelope_s`` adds the sample intervals with margin < 0
   (phases outside the envelope are listed as [start, end] intervals);
 * ``saturated_s`` adds the intervals where any rotor's thrust ratio is at or above
-  :data:`missions.metrics.SAT_LEVEL` (or a given saturation flag is set).
+  :data:`logs.flight_data.SAT_LEVEL` (or a given saturation flag is set).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from .metrics import SAT_LEVEL
+from .flight_data import SAT_LEVEL
 
 MARGIN_HZ = 10.0
 

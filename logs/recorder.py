@@ -6,7 +6,7 @@ Container
   ``finish()`` and renames to ``<name>.mcap``. Use it as a context manager (or call
   ``close()`` in a ``finally``): an exception or Ctrl-C still leaves a valid, finished file,
   with ``/mission/status`` saying how the flight ended. A SIGKILLed ``.part`` is read back up
-  to its last complete chunk by ``tiltsil replay`` (:mod:`missions.log_reader`).
+  to its last complete chunk by ``tiltsil replay`` (:mod:`logs.log_reader`).
 * Messages go straight into the open chunk (``_FastMessages``: the bytes ``add_message``
   would write) and full 1 MiB chunks are zstd-compressed in a worker thread.
 
@@ -19,7 +19,7 @@ Time
 Encoding and schemas
 * Every message is JSON (``orjson``) with a JSON Schema. Foxglove's well-known messages
   (``/tf``, ``/tf_static``, ``/setpoint/pose``, ``/scene``, ``/gps``, ``/log``)
-  use the schemas Foxglove's own SDK defines (:mod:`missions.foxglove_schemas`); their numbers
+  use the schemas Foxglove's own SDK defines (:mod:`logs.foxglove_schemas`); their numbers
   are always finite (a message that would carry a non-finite number is dropped and counted).
 * tiltsil's own channels declare every number as :data:`NUMBER`: a JSON number, or for a
   non-finite value one of the strings ``"nan"``, ``"inf"``, ``"-inf"`` -- the one

@@ -9,7 +9,7 @@
 * ``<name>_inputs.png``: per-rotor thrust-to-weight F_i/F_max and tilt angles (Fig. 9/13), plus
   the envelope margin of the current attitude.
 
-Made from :class:`missions.metrics.FlightData`, so ``tiltsil replay`` draws the same plots from
+Made from :class:`logs.flight_data.FlightData`, so ``tiltsil replay`` draws the same plots from
 the log's ``/telemetry`` channel. Files are written atomically (:mod:`tiltsil.atomic_io`).
 """
 

@@ -1,6 +1,6 @@
 """The flight's MCAP log: what an in-process flight records, channel by channel.
 
-:class:`FlightLog` wraps a :class:`missions.recorder.McapRecorder` for one mission; the runner
+:class:`FlightLog` wraps a :class:`logs.recorder.McapRecorder` for one mission; the runner
 hands it plain arrays:
 
 * :meth:`FlightLog.command` every control tick (the actuator commands given to the simulator;
@@ -28,7 +28,7 @@ import numpy as np
 from tiltsil.frames import NED_IN_ENU_QUAT_WXYZ
 
 from .foxglove_scene import VehicleScene
-from .metrics import FIELDS, SAT_LEVEL, SLICES
+from .flight_data import FIELDS, SAT_LEVEL, SLICES
 from .recorder import McapRecorder, _dumps, clean, encode, format_row, git_commit, library_versions, log_message
 
 SCENE_HZ = 10.0

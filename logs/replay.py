@@ -1,11 +1,11 @@
 """Replay a flight log: a tiltsil MCAP or a PX4 ULog, checked against a vehicle's envelope.
 
-* tiltsil MCAP (``tiltsil fly``): the log is read up to any damage (:mod:`missions.log_reader`:
+* tiltsil MCAP (``tiltsil fly``): the log is read up to any damage (:mod:`logs.log_reader`:
   a SIGKILLed ``.part`` or a cut-off copy gives what it holds, with "log cut off at t = ... s");
   the live summary is taken from ``/summary``, or recomputed from ``/telemetry`` when the
   flight did not finish; the envelope check uses the flight's own ``/envelope`` margins, or
   re-solves them from the attitude when ``--config`` names another vehicle.
-* PX4 ULog (``.ulg``, :mod:`missions.ulog_source`): the attitude flown, the motor outputs
+* PX4 ULog (``.ulg``, :mod:`logs.ulog_source`): the attitude flown, the motor outputs
   through the vehicle's thrust model and the servo outputs as tilts, against the
   ``--config`` vehicle (required).
 
@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from .log_reader import LogError, read_mcap
-from .metrics import SLICES, FlightData, flight_figures
+from .flight_data import SLICES, FlightData, flight_figures
 from .recorder import from_log_number
 
 __all__ = ["LogError", "read_log", "replay", "is_ulog"]
@@ -126,7 +126,7 @@ def read_log(path: str | Path) -> dict:
     return out
 
 
-def _tiltsil_replay(p: Path, out_dir, plots: bool, config, resim: bool, closed_loop: bool) -> dict:
+def _tiltsil_replay(p: Path, out_dir, plots: bool, config, resim: bool, closed_loop: bool, resimulator=None) -> dict:
     from .envelope_check import check, plot_check
 
     log = read_log(p)
@@ -184,10 +184,9 @@ def _tiltsil_replay(p: Path, out_dir, plots: bool, config, resim: bool, closed_l
         res["note"] = f"log cut off at t = {cut_at:.1f} s ({log['damage']})" if cut_at is not None else f"log cut off ({log['damage']})"
     _figures_into(res, res_env)
     if resim or closed_loop:
-        from .resimulate import public, resimulate_tiltsil
-
         cfg_override = cfg if config is not None else None
-        r = resimulate_tiltsil(log, closed_loop=closed_loop, vehicle=cfg_override)
+        public = resimulator.public
+        r = resimulator.resimulate_tiltsil(log, closed_loop=closed_loop, vehicle=cfg_override)
         res["resimulation"] = public(r)
         if not closed_loop and r.get("max_thrust_ratio") is not None:
             # every control tick re-simulated: the thrust figure at the flight's own rate
@@ -259,7 +258,7 @@ def _plot_departure(r: dict, od: Path, name: str) -> list[str]:
     return [str(path)]
 
 
-def _ulog_replay(p: Path, out_dir, plots: bool, config, resim: bool = False) -> dict:
+def _ulog_replay(p: Path, out_dir, plots: bool, config, resim: bool = False, resimulator=None) -> dict:
     from tiltsil.config import load_vehicle
     from tiltsil.frames import quat_to_euler
 
@@ -310,9 +309,7 @@ def _ulog_replay(p: Path, out_dir, plots: bool, config, resim: bool = False) -> 
     _figures_into(res, env)
     od = Path(out_dir) if out_dir is not None else p.parent
     if resim:
-        from .resimulate import resimulate_ulog
-
-        r = resimulate_ulog(tr, cfg)
+        r = resimulator.resimulate_ulog(tr, cfg)
         res["resimulation"] = r
         if plots:
             res["plots"] += _plot_departure(r, od, p.stem)
@@ -322,12 +319,19 @@ def _ulog_replay(p: Path, out_dir, plots: bool, config, resim: bool = False) -> 
 
 
 def replay(path: str | Path, out_dir: str | Path | None = None, plots: bool = True, config: str | Path | None = None,
-           resimulate: bool = False, closed_loop: bool = False) -> dict:
+           resimulate: bool = False, closed_loop: bool = False, resimulator=None) -> dict:
     """Summary and envelope check of a log (+ plots into ``out_dir``, default next to the log);
-    ``resimulate``: also re-simulate it (open loop; ``closed_loop``: through the controller)."""
+    ``resimulate``: also re-simulate it (open loop; ``closed_loop``: through the controller).
+
+    Re-simulation flies the log, which is the missions wing's job: ``resimulator`` is the module
+    that does it (``tiltsil.missions.resimulate``: ``resimulate_tiltsil``, ``resimulate_ulog``,
+    ``public``), handed in by the caller so that ``tiltsil.logs`` never imports the flight code
+    above it (docs/ARCHITECTURE.md)."""
     p = Path(path)
     if not p.exists():
         raise LogError(f"{p}: no such log file")
+    if (resimulate or closed_loop) and resimulator is None:
+        raise ValueError("re-simulation needs resimulator=tiltsil.missions.resimulate")
     if is_ulog(p):
-        return _ulog_replay(p, out_dir, plots, config, resimulate or closed_loop)
-    return _tiltsil_replay(p, out_dir, plots, config, resimulate, closed_loop)
+        return _ulog_replay(p, out_dir, plots, config, resimulate or closed_loop, resimulator)
+    return _tiltsil_replay(p, out_dir, plots, config, resimulate, closed_loop, resimulator)

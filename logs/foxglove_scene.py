@@ -10,7 +10,7 @@ Entities (all ``frame_locked``, so they move with ``/tf`` between scene messages
   tilt axis, as ``/tf`` carries it): a disc of the rotor's radius and an arrow along the
   thrust direction (-z of the rotor frame) whose length is ``arrow_m`` times the thrust ratio
   F_i / F_max. Colour: green, or red when the rotor is saturated (commanded thrust at or above
-  :data:`missions.metrics.SAT_LEVEL` of F_max).
+  :data:`logs.flight_data.SAT_LEVEL` of F_max).
 
 The message follows Foxglove's ``foxglove.SceneUpdate`` definition (every field present).
 """
