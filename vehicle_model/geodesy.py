@@ -26,6 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import pymap3d
+from numba import njit
 
 from tiltsil.config import VehicleConfig
 
@@ -101,6 +102,7 @@ def local_frame(home: Home) -> LocalFrame:
     return LocalFrame(home.lat_deg, home.lon_deg, home.alt_m)
 
 
+@njit(cache=True)
 def ecef_to_geodetic(x: float, y: float, z: float) -> tuple[float, float, float]:
     """Heikkinen's exact closed form (lat, lon [deg], h [m]) of an ECEF point, WGS-84."""
     a, b, e2 = _A, _B, _E2

@@ -23,7 +23,6 @@ Models (defaults of ``cfg.sensors`` are Gazebo-classic's, PX4-SITL_gazebo-classi
 
 from __future__ import annotations
 
-import collections
 import math
 from dataclasses import dataclass
 
@@ -32,17 +31,12 @@ import numpy as np
 from tiltsil.records import fast_instance
 from tiltsil.clock import rate_to_period_us, s_to_us
 from tiltsil.config import VehicleConfig
-from tiltsil.frames import quat_to_dcm
-
-from .geodesy import Home, decimal_year, home_from_config, magnetic_field_ned_gauss, ned_to_geodetic
+from . import sensor_sampling as ss
+from .geodesy import Home, decimal_year, home_from_config, local_frame, magnetic_field_ned_gauss, ned_to_geodetic
 from .state import VehicleState
 
 # ISA troposphere (as Gazebo's barometer plugin)
-ISA_T0_K = 288.15
-ISA_LAPSE_K_M = 0.0065
-ISA_P0_PA = 101325.0
-ISA_EXPONENT = 5.256
-ISA_RHO0 = 1.225
+from .sensor_sampling import ISA_EXPONENT, ISA_LAPSE_K_M, ISA_P0_PA, ISA_RHO0, ISA_T0_K  # noqa: E402,F401
 DEFAULT_UTC_EPOCH_US = 1_735_689_600_000_000  # 2025-01-01T00:00:00Z
 
 
@@ -94,23 +88,11 @@ class SensorSample:
     gps: GpsSample | None = None
 
 
-class _Schedule:
-    """Fires at t = 0, P, 2P, ... (at the first sample() at or after each)."""
-
-    def __init__(self, rate_hz: float):
-        self.period = rate_to_period_us(rate_hz)
-        self.next = 0
-
-    def due(self, t: int) -> bool:
-        if t < self.next:
-            return False
-        self.next = (t // self.period + 1) * self.period
-        return True
-
-
 class SensorSuite:
     """All sensors of the vehicle, drawing noise from ``rng`` only (same seed and same
-    sequence of states -> bit-identical samples)."""
+    sequence of states -> bit-identical samples). The models run in one compiled kernel,
+    :func:`vehicle_model.sensor_sampling.sample_into`, on the arrays this object owns
+    (:meth:`kernel_args`); the in-process flight's compiled loop calls the same kernel."""
 
     def __init__(self, cfg: VehicleConfig, rng: np.random.Generator, utc_epoch_us: int = DEFAULT_UTC_EPOCH_US, home: Home | None = None):
         s = cfg.sensors
@@ -119,65 +101,64 @@ class SensorSuite:
         self.home = home or home_from_config(cfg)
         self.utc_epoch_us = int(utc_epoch_us)
         self.gravity = cfg.environment.gravity_m_s2
-        self._imu = _Schedule(s.imu_rate_hz)
-        self._mag = _Schedule(s.mag_rate_hz)
-        self._baro = _Schedule(s.baro_rate_hz)
-        self._gps = _Schedule(s.gps_rate_hz)
-        self.gyro_sigma = s.gyro_noise_density * math.sqrt(s.imu_rate_hz)
-        self.accel_sigma = s.accel_noise_density * math.sqrt(s.imu_rate_hz)
-        self.mag_sigma = s.mag_noise_density * math.sqrt(s.mag_rate_hz)
-        dt = 1.0 / s.imu_rate_hz
-        self._gphi = math.exp(-dt / s.gyro_bias_corr_s)
-        self._aphi = math.exp(-dt / s.accel_bias_corr_s)
-        self._gkick = s.gyro_bias_sigma * math.sqrt(1.0 - self._gphi**2)
-        self._akick = s.accel_bias_sigma * math.sqrt(1.0 - self._aphi**2)
-        self._bias_on = s.gyro_bias_sigma > 0.0 or s.accel_bias_sigma > 0.0
-        b = rng.standard_normal(6) if self._bias_on else np.zeros(6)
-        self.gyro_bias = s.gyro_bias_sigma * b[:3]
-        self.accel_bias = s.accel_bias_sigma * b[3:]
         h = self.home
         self.mag_field_ned_gauss = magnetic_field_ned_gauss(h.lat_deg, h.lon_deg, h.alt_m, decimal_year(self.utc_epoch_us))
         self._delay_us = s_to_us(s.gps_delay_s)
-        self._history: collections.deque = collections.deque()
-
-    # ------------------------------------------------------------ sensors
-    def _imu_sample(self, st: VehicleState):
-        rng = self.rng
-        if self._bias_on:
+        frame = local_frame(h)
+        periods = [rate_to_period_us(r) for r in (s.imu_rate_hz, s.mag_rate_hz, s.baro_rate_hz, s.gps_rate_hz)]
+        self.sp, self.si, self.sb, self.hist = ss.new_arrays(cfg, self.mag_field_ned_gauss, (frame.x0, frame.y0, frame.z0), frame.r,
+                                                             self._delay_us, periods)
+        if self.sp[ss.SP_BIAS_ON] != 0.0:  # initial biases from the stationary law
             b = rng.standard_normal(6)
-            self.gyro_bias = self._gphi * self.gyro_bias + self._gkick * b[:3]
-            self.accel_bias = self._aphi * self.accel_bias + self._akick * b[3:]
-        n = rng.standard_normal(6)
-        gyro = st.omega_frd + self.gyro_bias + self.gyro_sigma * n[:3]
-        accel = st.specific_force_frd + self.accel_bias + self.accel_sigma * n[3:]
-        return accel, gyro
+            self.sb[:3] = s.gyro_bias_sigma * b[:3]
+            self.sb[3:] = s.accel_bias_sigma * b[3:]
+        self.out = np.zeros(ss.NSO)
 
-    def _mag_sample(self, st: VehicleState) -> np.ndarray:
-        b = quat_to_dcm(st.quat).T @ self.mag_field_ned_gauss
-        return b + self.mag_sigma * self.rng.standard_normal(3)
+    @property
+    def gyro_bias(self) -> np.ndarray:
+        """The gyro's current bias [rad/s, FRD] (truth, for tests and logs)."""
+        return self.sb[:3].copy()
 
-    def _baro_sample(self, st: VehicleState) -> BaroSample:
-        alt = ned_to_geodetic(self.home, st.position_ned)[2]
-        temp_k = isa_temperature_k(alt)
-        noise = self.cfg.sensors.baro_noise_pa * float(self.rng.standard_normal())
-        p = isa_pressure_pa(alt) + noise
-        rho = ISA_RHO0 * (temp_k / ISA_T0_K) ** (ISA_EXPONENT - 1.0)
-        return _make(BaroSample, {"abs_pressure_hpa": p / 100.0, "pressure_alt_m": alt - noise / (self.gravity * rho), "temperature_c": temp_k - 273.15})
+    @property
+    def accel_bias(self) -> np.ndarray:
+        """The accelerometer's current bias [m/s^2, FRD]."""
+        return self.sb[3:].copy()
 
-    def _gps_sample(self, t: int) -> GpsSample:
-        s, rng = self.cfg.sensors, self.rng
-        target = t - self._delay_us
-        hist = self._history
-        tm, pos, vel = hist[0]
-        for entry in hist:  # newest state at or before the measurement time
-            if entry[0] > target:
-                break
-            tm, pos, vel = entry
-        sig_p = np.array([s.gps_horizontal_sigma_m, s.gps_horizontal_sigma_m, s.gps_vertical_sigma_m])
-        p = pos + sig_p * rng.standard_normal(3)
-        v = vel + s.gps_velocity_sigma_m_s * rng.standard_normal(3)
+    def kernel_args(self) -> tuple:
+        """``(sp, si, sb, hist, rng)``: the live arrays of :func:`sensor_sampling.sample_into`."""
+        return self.sp, self.si, self.sb, self.hist, self.rng
+
+    # ------------------------------------------------------------ public
+    def sample(self, st: VehicleState) -> SensorSample:
+        """Readings of the sensors due at ``st.time_us`` (others None). Call it with
+        non-decreasing times; the GPS delay line records every state passed here."""
+        t = int(st.time_us)
+        if not ss.sample_into(self.out, t, st.position_ned, st.velocity_ned, st.quat, st.omega_frd, st.specific_force_frd,
+                              self.sp, self.si, self.sb, self.hist, self.rng):
+            raise ValueError(f"sample() time went backwards: {t} < {int(self.si[ss.SI_LAST])} us")
+        return self.to_sample(t, self.out)
+
+    def to_sample(self, t: int, o: np.ndarray) -> SensorSample:
+        """The :class:`SensorSample` of one kernel output row ``o`` (``SO_*`` layout) at ``t``."""
+        accel = gyro = mag = baro = gps = None
+        if o[ss.SO_HAS_IMU]:
+            accel = o[ss.SO_ACC:ss.SO_ACC + 3].copy()
+            gyro = o[ss.SO_GYRO:ss.SO_GYRO + 3].copy()
+        if o[ss.SO_HAS_MAG]:
+            mag = o[ss.SO_MAG:ss.SO_MAG + 3].copy()
+        if o[ss.SO_HAS_BARO]:
+            baro = _make(BaroSample, {"abs_pressure_hpa": float(o[ss.SO_BARO_HPA]), "pressure_alt_m": float(o[ss.SO_BARO_ALT]),
+                                      "temperature_c": float(o[ss.SO_BARO_TEMP])})
+        if o[ss.SO_HAS_GPS]:
+            gps = self._gps_sample(o)
+        return _make(SensorSample, {"time_us": t, "accel": accel, "gyro": gyro, "mag": mag, "baro": baro, "gps": gps})
+
+    def _gps_sample(self, o: np.ndarray) -> GpsSample:
+        s = self.cfg.sensors
+        p = o[ss.SO_GPS_POS:ss.SO_GPS_POS + 3]
+        v = o[ss.SO_GPS_VEL:ss.SO_GPS_VEL + 3]
         lat, lon, alt = ned_to_geodetic(self.home, p)
-        vn, ve, vd = (int(round(c * 100.0)) for c in v)
+        vn, ve, vd = (int(round(float(c) * 100.0)) for c in v)
         cog = int(round(math.degrees(math.atan2(v[1], v[0])) * 100.0)) % 36000
         return _make(
             GpsSample,
@@ -192,31 +173,9 @@ class SensorSuite:
                 "epv_cm": max(1, min(65534, int(round(s.gps_vertical_sigma_m * 100.0)))),
                 "fix_type": 3,
                 "satellites": 10,
-                "time_utc_us": self.utc_epoch_us + int(tm),
+                "time_utc_us": self.utc_epoch_us + int(o[ss.SO_GPS_TM]),
             },
         )
-
-    # ------------------------------------------------------------ public
-    def sample(self, st: VehicleState) -> SensorSample:
-        """Readings of the sensors due at ``st.time_us`` (others None). Call it with
-        non-decreasing times; the GPS FIFO records every state passed here."""
-        t = int(st.time_us)
-        hist = self._history
-        if hist and t < hist[-1][0]:
-            raise ValueError(f"sample() time went backwards: {t} < {hist[-1][0]} us")
-        hist.append((t, st.position_ned.copy(), st.velocity_ned.copy()))
-        while len(hist) > 1 and hist[1][0] <= t - self._delay_us:
-            hist.popleft()
-        accel = gyro = mag = baro = gps = None
-        if self._imu.due(t):
-            accel, gyro = self._imu_sample(st)
-        if self._mag.due(t):
-            mag = self._mag_sample(st)
-        if self._baro.due(t):
-            baro = self._baro_sample(st)
-        if self._gps.due(t):
-            gps = self._gps_sample(t)
-        return _make(SensorSample, {"time_us": t, "accel": accel, "gyro": gyro, "mag": mag, "baro": baro, "gps": gps})
 
 
 _make = fast_instance  # samples are made at the sensor rates (tiltsil.records' contract)
