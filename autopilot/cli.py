@@ -46,6 +46,8 @@ def register(subparsers) -> None:
     p.add_argument("--trace", default=None, metavar="FILE", help="write the estimate trajectory (JSON lines, 50 Hz of sim time) at exit")
     p.add_argument("--json", action="store_true", help="print the status at exit as JSON on stdout")
     p.add_argument("--quiet", "-q", action="store_true", help="no progress messages on stderr")
+    p.add_argument("--estimator", choices=("ekf", "truth"), default="ekf",
+                   help="estimate from HIL_SENSOR/HIL_GPS with the EKF (default, as PX4's EKF2) or take HIL_STATE_QUATERNION as the estimate")
     p.set_defaults(func=run)
 
 
@@ -84,7 +86,7 @@ def run(args) -> int:
         params.append((name, value))
     log = (lambda s: None) if args.quiet else (lambda s: print(f"tiltsil autopilot: {s}", file=sys.stderr, flush=True))
     try:
-        ap = Autopilot(cfg, ports, speed_factor=args.speed_factor, trace_every=5 if args.trace else 0, log=log)
+        ap = Autopilot(cfg, ports, speed_factor=args.speed_factor, trace_every=5 if args.trace else 0, log=log, estimator=args.estimator)
     except OSError as e:
         raise TiltsilError(f"cannot open the MAVLink UDP endpoints: {e}") from None
     for name, value in params:

@@ -179,8 +179,8 @@ class Commander:
         self.time_us = t
         if self.armed:
             return ACCEPTED
-        if not ready:
-            self._event("arm denied: pre-arm checks (no estimate / GPS yet)")
+        if not ready:  # the estimator's reason (ekf15), as PX4's "Preflight Fail" text
+            self._event("arm denied: " + (getattr(est, "not_ready_reason", "") or "pre-arm checks (no estimate / GPS yet)"))
             return DENIED
         if not (self.main == MAIN_OFFBOARD or (self.main == MAIN_AUTO and self.sub in (SUB_LOITER, SUB_TAKEOFF, SUB_READY, SUB_MISSION))):
             self._event(f"arm denied in mode {self.mode_name}")

@@ -19,6 +19,7 @@ from dataclasses import dataclass, fields, replace
 import numpy as np
 
 from . import ekf as K
+from .ekf_record import COUNTER_NAMES
 
 
 @dataclass(frozen=True)
@@ -111,10 +112,7 @@ class EkfParams:
 PARAM_NAMES = tuple(f.name for f in fields(EkfParams))
 
 #: names of the counters in the status array (logged, reported)
-COUNTERS = {
-    "gps_fused": K.ES_N_GPS, "baro_fused": K.ES_N_BARO, "mag_fused": K.ES_N_MAG_FUSED, "gps_pos_rejected": K.ES_REJ_GPS_P,
-    "gps_vel_rejected": K.ES_REJ_GPS_V, "baro_rejected": K.ES_REJ_BARO, "mag_rejected": K.ES_REJ_MAG, "gps_resets": K.ES_N_GPS_RESET,
-}
+COUNTERS = {name: K.ES_N_GPS + i for i, name in enumerate(COUNTER_NAMES)}
 
 
 class Ekf:
@@ -191,17 +189,18 @@ class Ekf:
         return {k: int(self.es[i]) for k, i in COUNTERS.items()}
 
     def not_ready_reason(self) -> str:
-        """Why the filter is not ready (PX4-like pre-arm text), or "" when it is."""
+        """Why the filter is not ready (a pre-arm text of <= 38 characters: STATUSTEXT holds 50),
+        or "" when it is."""
         es = self.es
         if es[K.ES_READY]:
             return ""
         if es[K.ES_MODE] != K.MODE_RUN:
-            return "EKF: aligning (keep the vehicle still)" if es[K.ES_N_ACC] > 0 else "EKF: no IMU/mag data"
+            return "ekf2 not ready: aligning, keep still" if es[K.ES_N_ACC] > 0 else "ekf2 not ready: no IMU/mag data"
         if not es[K.ES_POS_INIT]:
-            return "EKF: waiting for a GPS fix"
+            return "ekf2 not ready: no GPS position"
         if not es[K.ES_BARO_INIT]:
-            return "EKF: waiting for the barometer"
-        return "EKF: attitude/position not converged"
+            return "ekf2 not ready: no baro"
+        return "ekf2 not ready: not converged"
 
 
 _Z3 = np.zeros(3)

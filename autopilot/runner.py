@@ -108,7 +108,7 @@ def _default_controller_factory(cfg: VehicleConfig):
 class Autopilot:
     def __init__(self, cfg: VehicleConfig, ports: Ports | None = None,
                  controller_factory: Callable[[VehicleConfig], object] | None = None,
-                 speed_factor: float = 1.0, trace_every: int = 0, log: Callable[[str], None] | None = None):
+                 speed_factor: float = 1.0, trace_every: int = 0, log: Callable[[str], None] | None = None, estimator: str = "ekf"):
         self.cfg = cfg
         self.ports = (ports or Ports()).resolved()
         self.sysid = self.ports.instance + 1
@@ -116,7 +116,7 @@ class Autopilot:
         self.params.set("MAV_SYS_ID", self.sysid)
         if speed_factor and speed_factor != 1.0:  # as PX4's rcS does for PX4_SIM_SPEED_FACTOR
             self.params.set("COM_OF_LOSS_T", float(self.params["COM_OF_LOSS_T"]) * speed_factor)
-        self.estimator = Estimator()
+        self.estimator = Estimator(mode=estimator, cfg=cfg)  # "ekf": EKF on HIL_SENSOR/HIL_GPS (ekf15)
         self.commander = Commander(self.params)
         self._controller_factory = controller_factory or _default_controller_factory
         self.controller = None  # built when first needed (the allocator may be costly to set up)
@@ -193,7 +193,7 @@ class Autopilot:
             st.first_time_us = t
         st.last_time_us = t
         st.sensor_steps += 1
-        self.estimator.on_hil_sensor(msg)
+        self.estimator.on_hil_sensor(msg, armed=self.commander.armed)
         self._control_step(t)
 
     def _control_step(self, t: int) -> None:

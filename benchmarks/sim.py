@@ -100,6 +100,7 @@ def in_flight_costs(mission, out_dir, seconds=None) -> tuple[dict, float, object
     tm.wrap(FullPoseController, "update", "controller incl. allocator")
     tm.wrap(MissionExecutor, "update", "mission executor")
     tm.wrap(SensorSuite, "sample", "sensors (50 Hz)")
+    tm.wrap(runner._Flight, "_sense", "sensors + estimator (every tick)")
     from tiltsil.logs.flight_log import FlightLog
 
     for f in ("tick", "sensors", "command", "event"):
@@ -309,6 +310,8 @@ def main(argv=None) -> int:
     ap.add_argument("--before", metavar="REV", default=None,
                     help="also time the recording of the runner+recorder at git revision REV against today's, in this run")
     ap.add_argument("--only-before-after", action="store_true", help="with --before: print only that comparison")
+    ap.add_argument("--estimator", choices=("ekf", "truth"), default=None,
+                    help="fly the mission on this estimator (default: the mission's, ekf)")
     args = ap.parse_args(argv)
     if args.smoke:
         args.seconds, args.repeat, args.rotorpy_seconds = 2.0, 1, 0.5
@@ -341,6 +344,12 @@ def main(argv=None) -> int:
     from tiltsil.missions.runner import fly
 
     m = load_mission(args.mission)
+    if args.estimator:
+        import dataclasses
+
+        m = dataclasses.replace(m, estimator=args.estimator)
+    if not args.json:
+        print(f"estimator: {m.estimator}")
     ctrl_us = round(1e6 / m.rates.control_hz)
     out: dict = {"machine": machine(), "mission": m.name, "physics_hz": m.rates.physics_hz, "control_hz": m.rates.control_hz,
                  "record_hz": m.rates.record_hz}

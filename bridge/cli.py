@@ -58,6 +58,8 @@ def register(subparsers) -> None:
     p.add_argument("--print-airframe", choices=("sitl", "hitl"), help="print the PX4 airframe file and exit")
     p.add_argument("--json", action="store_true", help="print one JSON status object on stdout at exit")
     p.add_argument("--quiet", action="store_true", help="only faults and errors on stderr")
+    p.add_argument("--record-sensors", metavar="FILE.tlog", default=None,
+                   help="record the HIL_SENSOR/HIL_GPS stream sent to PX4 and the true state (MAVLink tlog; 'tiltsil replay --estimate')")
     p.add_argument("--record-actuators", metavar="FILE.csv", default=None,
                    help="append every accepted HIL_ACTUATOR_CONTROLS (time, armed, controls, thrust ratios) to this CSV")
     p.set_defaults(func=run)
@@ -134,6 +136,7 @@ def run(args) -> int:
             speed_factor=1.0 if kind == "serial" else args.speed_factor,
             timeout_s=args.lockstep_timeout_ms / 1000.0,
             record_actuators=args.record_actuators,
+            record_sensors=args.record_sensors,
         )
     except ValueError as e:
         raise TiltsilError(str(e)) from None

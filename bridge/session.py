@@ -72,6 +72,9 @@ class SessionOptions:
     #: driven controls, the rotor thrust ratios F_i/F_max the command asks for) -- the bridge's
     #: own record of a flight, to check a PX4 log against (tests/test_ulog_sitl.py)
     record_actuators: str | None = None
+    #: write the sensor stream sent to PX4 (HIL_SENSOR, HIL_GPS) and the true state to this
+    #: MAVLink .tlog (bridge.sensor_record; ``tiltsil replay --estimate``)
+    record_sensors: str | None = None
 
     def __post_init__(self):
         if not (math.isfinite(self.speed_factor) and self.speed_factor >= 0):
@@ -153,6 +156,11 @@ class LockstepSession:
             self._act_rec = open(self.opt.record_actuators, "a", encoding="utf-8")
             if new:
                 self._act_rec.write("time_usec,armed," + ",".join(f"c{i}" for i in range(8)) + "," + ",".join(f"thrust_ratio{i}" for i in range(4)) + "\n")
+        self._sens_rec = None
+        if self.opt.record_sensors:
+            from .sensor_record import SensorRecord
+
+            self._sens_rec = SensorRecord(self.opt.record_sensors)
         imu_period_us = 1e6 / cfg.sensors.imu_rate_hz
         if abs(imu_period_us - self.opt.interval_us) > 1e-6 * self.opt.interval_us:
             self.log(
@@ -213,6 +221,8 @@ class LockstepSession:
             lat, lon, alt = self._geodetic(state.position_ned)
             frames.append(messages.hil_state_quaternion(self.enc, state, lat, lon, alt))
             self.sent["HIL_STATE_QUATERNION"] += 1
+        if self._sens_rec is not None:  # what went to PX4 and the truth (ekf15)
+            self._sens_rec.write(t, frames[:2] if gps is not None else frames[:1], state, *self._geodetic(state.position_ned))
         if t >= self._next_hb_us:
             frames.append(self._heartbeat())
             self._next_hb_us = t + HEARTBEAT_PERIOD_US
@@ -413,6 +423,9 @@ class LockstepSession:
         if self._act_rec is not None:
             self._act_rec.close()
             self._act_rec = None
+        if self._sens_rec is not None:
+            self._sens_rec.close()
+            self._sens_rec = None
         if self.parser.pending_bytes():
             self.faults.fault("truncated_frame", f"stream ended {self.parser.pending_bytes()} bytes into a frame")
             self.parser.reset()

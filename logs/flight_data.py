@@ -14,7 +14,7 @@ vehicle's current roll and pitch (sampled at 10 Hz while airborne).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -127,6 +127,17 @@ class Summary:
     steps_total: int
     failures: list
     attitude_settle_s: float = float("nan")  # how long a reference was constant before its error counted
+    # ---- estimation (ekf15): what the controller flew on; with "ekf", the estimate's errors
+    # against the truth once the filter was ready (deg, m, m/s) and its fusion/rejection counts
+    estimator: str = "truth"
+    est_attitude_rms_deg: float = float("nan")
+    est_attitude_max_deg: float = float("nan")
+    est_position_rms_m: float = float("nan")
+    est_position_max_m: float = float("nan")
+    est_velocity_rms_m_s: float = float("nan")
+    est_velocity_max_m_s: float = float("nan")
+    ekf_counts: dict = field(default_factory=dict)
+    ekf_ready: bool = False
 
     def to_dict(self) -> dict:
         d = dict(self.__dict__)

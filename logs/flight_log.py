@@ -12,7 +12,9 @@ hands it plain arrays:
   ``/velocity``, ``/telemetry``, and every ``scene_every``-th record tick ``/scene`` (10 Hz);
 * :meth:`FlightLog.sensors` at the sensor rate (``/sensors/imu|mag|baro``, GPS as
   ``/gps``, ``foxglove.LocationFix``); :meth:`FlightLog.event` for mission events (``/mission/events``
-  and ``/log``).
+  and ``/log``);
+* :meth:`FlightLog.estimate` every record tick of a flight on the EKF: ``/estimate/pose``,
+  ``/estimate``, ``/estimate/innovations`` (:mod:`logs.estimate_channels`).
 
 Frames: ``map`` (ENU, Foxglove's z-up convention) -> ``world`` (NED) is one static transform on
 ``/tf_static``; ``world`` -> ``body`` (FRD) and ``body`` -> ``rotor<i>`` are on ``/tf``.
@@ -27,6 +29,7 @@ import numpy as np
 
 from tiltsil.frames import NED_IN_ENU_QUAT_WXYZ
 
+from .estimate_channels import messages as estimate_messages
 from .foxglove_scene import VehicleScene
 from .flight_data import FIELDS, SAT_LEVEL, SLICES
 from .recorder import McapRecorder, _dumps, clean, encode, format_row, git_commit, library_versions, log_message
@@ -115,6 +118,7 @@ class FlightLog:
                                        "/telemetry")}
         self._foxglove = {self._ch[t] for t in ("/tf", "/setpoint/pose", "/scene")} | {ch("/gps")}
         self._sch = [ch(t) for t in ("/sensors/imu", "/sensors/mag", "/sensors/baro", "/gps")]
+        self._ech: dict | None = None  # the estimator's channels (estimate())
         self.rec.write("/mission", 0, mission_message(mission))
         w, x, y, z = NED_IN_ENU_QUAT_WXYZ
         self.rec.write("/tf_static", 0, {"timestamp": self.rec.stamp(0), "parent_frame_id": "map", "child_frame_id": "world",
@@ -241,6 +245,14 @@ class FlightLog:
                                # Foxglove's velocity is ENU (x east, y north, z up), m/s
                                "velocity": {"x": ve * 0.01, "y": vn * 0.01, "z": -vd * 0.01}}))
         self._put_all(t, out)
+
+    def estimate(self, t: int, er: np.ndarray) -> None:
+        """The estimator's channels from one estimate record row (:mod:`logs.estimate_channels`)."""
+        if self._ech is None:
+            self._ech = {topic: self.rec.channel(topic) for topic in ("/estimate/pose", "/estimate", "/estimate/innovations")}
+            self._foxglove.add(self._ech["/estimate/pose"])
+        ts = self.rec.stamp(t)
+        self._put_all(t, [(self._ech[topic], msg) for topic, msg in estimate_messages(ts, er)])
 
     def _put_all(self, t: int, out: list, extra: tuple = ()) -> None:
         """Encode ``[(channel, dict)]`` (non-finite numbers: the log's strings; a Foxglove

@@ -123,6 +123,11 @@ FOXGLOVE_TOPICS = {
     "/gps": "LocationFix",
     "/log": "Log",
 }
+# ---- the estimator's channels (ekf15): declared in logs/estimate_channels.py
+from .estimate_channels import FOXGLOVE as _ESTIMATE_FOXGLOVE, schemas as _estimate_schemas  # noqa: E402
+
+CUSTOM.update(_estimate_schemas(_obj))
+FOXGLOVE_TOPICS.update(_ESTIMATE_FOXGLOVE)
 LOG_LEVEL = {"debug": 1, "info": 2, "warning": 3, "error": 4, "fatal": 5}
 
 

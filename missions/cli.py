@@ -30,6 +30,9 @@ def register(subparsers) -> None:
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument("--allocation", choices=("prioritized", "clip"), default=None,
                    help="override the vehicle's allocation policy (controller.allocation; docs/flying.md)")
+    p.add_argument("--estimator", choices=("ekf", "truth"), default=None,
+                   help="what the controller flies on: the EKF on the simulated sensors (the mission's default: ekf) or the true state "
+                        "(docs/estimator.md)")
     p.set_defaults(func=_fly)
 
     r = subparsers.add_parser(
@@ -96,6 +99,10 @@ def _fly(args) -> int:
         v = mission.vehicle
         v = dataclasses.replace(v, controller=dataclasses.replace(v.controller, allocation=args.allocation))
         mission = dataclasses.replace(mission, vehicle=v)
+    if getattr(args, "estimator", None):
+        import dataclasses
+
+        mission = dataclasses.replace(mission, estimator=args.estimator)
     stop_event = signals.active().use_event()  # the loop stops at a tick; see tiltsil.signals
     err = sys.stderr
     from .precheck import preflight_check

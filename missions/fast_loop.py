@@ -5,6 +5,9 @@ one by one) only where the mission can change: the first tick, and every tick on
 may complete or time out or an attitude ramp may start or end. Between those, :func:`run_ticks`
 does, per 250 Hz control tick and inside one numba call:
 
+0. the state the executor and controller see: the EKF's estimate (or the truth), advanced
+   after each tick's physics by :func:`missions.sense_estimate.sense_and_estimate` (the sensors
+   sampled at their rates and fed to the filter, the same kernel the per-tick path calls);
 1. the executor's setpoint for the current step (fixed target, a ``goto`` at ``speed_m_s``,
    a ``land`` descent) and attitude profile (constant, waiting for the ramp's trigger, the
    eq. (57) ramp), as :meth:`missions.executor.MissionExecutor.update` computes them;
@@ -16,8 +19,8 @@ does, per 250 Hz control tick and inside one numba call:
    (:func:`vehicle_model.dynamics.simulate`), with the wind sampled beforehand at the times
    :meth:`vehicle_model.simulator.Simulator.advance` would sample it.
 
-It returns after ``n`` ticks (the runner picks ``n`` so that it stops before the next sensor
-sample, the end of the flight or the mission's tail), *before* a tick on which an event is
+It returns after ``n`` ticks (the runner picks ``n`` so that it stops at the end of its
+buffers, the end of the flight or the mission's tail), *before* a tick on which an event is
 possible (that tick then runs in Python: exactly the per-tick path), or after a tick whose
 physics left the state non-finite (verdict ``diverged``).
 
@@ -46,6 +49,8 @@ from tiltsil.vehicle_model.dynamics import U_CMD_T, U_CMD_W, U_WIND, simulate
 from tiltsil.vehicle_model.state import I_OMEGA, I_POS, I_QUAT, I_ROTOR, I_TILT, I_VEL, NX
 
 from tiltsil.logs.flight_data import SLICES
+
+from .sense_estimate import sense_and_estimate
 
 # ---- seg_f: float64 segment numbers
 SF_POS_SP = 0  # (3) current position setpoint [m, NED] (advanced by the loop)
@@ -187,7 +192,8 @@ def _event_possible(t, x, grounded, sf, si):
 
 @njit(cache=True)
 def run_ticks(n, t0, x, u, prm, dt_phys, grounded, sf_out, wind_tab, rp, cp, cs, last_us, policy, m_pinv, n_a, n_b, A, B, C, cone, afmax, M, weights,
-              lipschitz, kf, wmax, amax, sf, si, rows, row0, off, fmax, sat_level, aux, res):
+              lipschitz, kf, wmax, amax, sf, si, rows, row0, off, fmax, sat_level, aux, res, sens_p, sens_i, sens_b, sens_h, rng, so, use_ekf,
+              xn, P, es, ep, eh, xe, er, eacc, srows, erows):
     """Run up to ``n`` control ticks from sim time ``t0`` [us] (see the module docstring).
 
     ``x``, ``u``: the simulator's state and input vectors (advanced in place); ``sf_out`` (3,)
@@ -195,6 +201,10 @@ def run_ticks(n, t0, x, u, prm, dt_phys, grounded, sf_out, wind_tab, rp, cp, cs,
     value the largest touchdown speed. ``cp``, ``cs``: the controller's parameter and state
     vectors; ``sf``, ``si``: the executor's segment; ``rows[row0 + j]`` and ``aux[j]`` receive
     tick j's FlightData row and aux numbers. ``res`` (int64) gets the ``R_*`` results.
+    Sensing and estimation (``sens_*``, ``rng``: the sensor suite's arrays; ``xn``..``eh``: the
+    EKF's; see :func:`missions.sense_estimate.sense_and_estimate`): ``xe`` holds the state the
+    executor and controller see at ``t0`` and is advanced after each tick's physics;
+    ``srows[j]``/``erows[j]`` receive tick j's sensor output and estimate record.
     Returns (last touchdown speed [m/s] or -1, time of the last tick run [us])."""
     ctrl_us = rp[RP_CTRL_US]
     spt = rp[RP_STEPS_PER_TICK]
@@ -215,6 +225,10 @@ def run_ticks(n, t0, x, u, prm, dt_phys, grounded, sf_out, wind_tab, rp, cp, cs,
     vel = np.empty(3)
     q = np.empty(4)
     om = np.empty(3)
+    epos = np.empty(3)
+    evel = np.empty(3)
+    eq = np.empty(4)
+    eom = np.empty(3)
     speed = np.empty(4)
     tilt = np.empty(4)
     td_last = -1.0
@@ -227,7 +241,7 @@ def run_ticks(n, t0, x, u, prm, dt_phys, grounded, sf_out, wind_tab, rp, cp, cs,
     j = 0
     while j < n:
         t = t0 + j * ctrl_us
-        if _event_possible(t, x, grounded, sf, si):
+        if _event_possible(t, xe, grounded, sf, si):
             res[R_REASON] = REASON_EVENT
             break
         for k in range(3):  # the tick's state (a VehicleState copy in the per-tick path)
@@ -238,6 +252,11 @@ def run_ticks(n, t0, x, u, prm, dt_phys, grounded, sf_out, wind_tab, rp, cp, cs,
             q[k] = x[I_QUAT + k]
             speed[k] = x[I_ROTOR + k]
             tilt[k] = x[I_TILT + k]
+            eq[k] = xe[I_QUAT + k]
+        for k in range(3):  # what the executor and controller see (the estimate)
+            epos[k] = xe[I_POS + k]
+            evel[k] = xe[I_VEL + k]
+            eom[k] = xe[I_OMEGA + k]
         # ---- executor: the setpoint of this tick
         elapsed = t - si[SI_STEP_T0]
         pm = si[SI_PM]
@@ -288,9 +307,9 @@ def run_ticks(n, t0, x, u, prm, dt_phys, grounded, sf_out, wind_tab, rp, cp, cs,
                 q_sp[k] = qq[k]
         # ---- controller + allocator (the controller's own compiled step)
         dt = (t - last) * 1e-6 if t > last else 1e-6 * ctrl_us
-        hold = grounded and pos_sp[2] > pos[2] - 0.05
-        mode, demand, _, _ = _control_step(out, cp, cs, dt, pos, vel, q, om, pos_sp, q_sp, zero3, omega_ff, False, hold, policy, m_pinv, n_a,
-                                           n_b, A, B, C, cone, afmax, M, weights, lipschitz, kf)
+        hold = grounded and pos_sp[2] > epos[2] - 0.05
+        mode, demand, _, _ = _control_step(out, cp, cs, dt, epos, evel, eq, eom, pos_sp, q_sp, zero3, omega_ff, False, hold, policy, m_pinv,
+                                           n_a, n_b, A, B, C, cone, afmax, M, weights, lipschitz, kf)
         if mode < 0:  # a non-finite wrench: only from a non-finite state (caught below)
             res[R_REASON] = REASON_DIVERGED
             break
@@ -311,6 +330,8 @@ def run_ticks(n, t0, x, u, prm, dt_phys, grounded, sf_out, wind_tab, rp, cp, cs,
             a[AUX_TILT + k] = tilt[k]
             a[AUX_SPEED_CMD + k] = out[OUT_SPEED + k]
             a[AUX_TILT_CMD + k] = out[OUT_TILT + k]
+        srows[j, :] = so
+        erows[j, :] = er
         # ---- actuators and physics (Simulator.command + Simulator.advance)
         bad += sanitize_into(u[U_CMD_W:U_CMD_W + 4], u[U_CMD_T:U_CMD_T + 4], out[OUT_SPEED:OUT_SPEED + 4], out[OUT_TILT:OUT_TILT + 4], wmax,
                              amax, wrap)
@@ -341,6 +362,7 @@ def run_ticks(n, t0, x, u, prm, dt_phys, grounded, sf_out, wind_tab, rp, cp, cs,
         if not finite:
             res[R_REASON] = REASON_DIVERGED
             break
+        sense_and_estimate(t + ctrl_us, x, sf_out, sens_p, sens_i, sens_b, sens_h, rng, so, use_ekf, xn, P, es, ep, eh, xe, er, eacc)
     res[R_TICKS] = j
     res[R_GROUNDED] = 1 if grounded else 0
     res[R_BAD] = bad

@@ -52,7 +52,11 @@ from tiltsil.clock import US_PER_S, rate_to_period_us, s_to_us
 from tiltsil.compile_notice import compile_seconds
 from tiltsil.vehicle_model.rotor_geometry import geometry_from_config
 
+from tiltsil.vehicle_model.state import NX, VehicleState
+
 from . import fast_loop as fl
+from . import sense_estimate as se
+from tiltsil.vehicle_model.sensor_sampling import SO_HAS_BARO as _SO_BARO, SO_HAS_GPS as _SO_GPS, SO_HAS_IMU as _SO_IMU, SO_HAS_MAG as _SO_MAG
 from .executor import MissionExecutor
 from tiltsil.logs.flight_data import SAT_LEVEL, SLICES, FlightData, Summary, flight_figures
 from .verdict import decide
@@ -183,6 +187,7 @@ class _Flight:
     summary."""
 
     def __init__(self, mission, out_dir, *, allocator, record: bool, stop_after_s, fast: bool, preflight=None):
+        from tiltsil.autopilot.ekf_setup import Ekf
         from tiltsil.vehicle_model.sensors import SensorSuite
         from tiltsil.vehicle_model.simulator import Simulator
 
@@ -219,7 +224,7 @@ class _Flight:
         self.done_at_us: int | None = None
         self.k = 0  # control ticks run
         self.next_progress = 0
-        self.aux = np.empty((max(self.sens_every, 1), fl.NAUX))
+        self.aux = np.empty((STRETCH_TICKS, fl.NAUX))
         self.wall_s = 0.0
         # the compiled loop's fixed arguments, made once
         x, u, prm, dt, ground, _, wconst, wsteps, wmax, amax, wrap = self.sim.loop_handle()
@@ -231,8 +236,27 @@ class _Flight:
         self._lim = (wmax, amax)
         self._res = np.zeros(6, dtype=np.int64)
         self._sfo = np.empty(3)
+        # ---- sensing and estimation (missions.sense_estimate; the same kernel in both paths)
+        self.use_ekf = mission.estimator == "ekf"
+        self.ekf = Ekf.for_vehicle(cfg, self.sensors.mag_field_ned_gauss)
+        self._sens = self.sensors.kernel_args()
+        self._ekfa = self.ekf.kernel_args()
+        self.so = self.sensors.out
+        self.xe = np.empty(NX)  # the state the executor and controller see (estimate or truth)
+        self.er = np.zeros(se.NER)
+        self.eacc = np.zeros(se.NEA)
+        self.srows = np.empty((STRETCH_TICKS, len(self.so)))
+        self.erows = np.empty((STRETCH_TICKS, se.NER))
+        self._sense()
 
     # ------------------------------------------------------------------ the loop
+    def _sense(self) -> None:
+        """Sensors and estimate at the simulator's current time (after its physics)."""
+        sim = self.sim
+        x = self._sim_args[0]
+        se.sense_and_estimate(sim.time_us, x, sim.state.specific_force_frd, *self._sens, self.so, self.use_ekf, *self._ekfa, self.xe, self.er,
+                              self.eacc)
+
     def _end_us(self) -> int:
         """Sim time at which the loop stops (the limit, or the tail after the last step)."""
         end = self.limit_us
@@ -250,33 +274,32 @@ class _Flight:
             end = self._end_us()
             if t >= end:
                 break
-            smp = self.sensors.sample(sim.state) if self.k % self.sens_every == 0 else None
             if self.fast and self.k > 0:
                 if seg is None:
                     seg = self.exe.quiet_segment()
                 if seg is not None:
-                    n = min(self.sens_every - self.k % self.sens_every, -(-(end - t) // self.ctrl_us))
-                    ran, reason = self._compiled_ticks(n, seg, smp, progress)
+                    n = min(STRETCH_TICKS, -(-(end - t) // self.ctrl_us))
+                    ran, reason = self._compiled_ticks(n, seg, progress)
                     if reason == fl.REASON_DIVERGED:
                         break
                     if reason == fl.REASON_N:
                         continue
-                    smp = smp if ran == 0 else None  # the event tick runs in Python below
                     self.exe.apply_quiet(seg[0], seg[1])
                     seg = None
-            self._python_tick(smp, progress)
+            self._python_tick(progress)
             seg = None
             if self.diverged_at_us is not None:
                 break
         self.margins.flush()
 
-    def _python_tick(self, smp, progress) -> None:
+    def _python_tick(self, progress) -> None:
         """One tick as the executor, controller and simulator objects compute it."""
         sim, exe = self.sim, self.exe
         st = sim.state
         t = st.time_us
-        info = exe.update(st)
-        out = self.ctrl.update(t, st, info.setpoint)
+        est = VehicleState.from_vector(t, self.xe, st.on_ground, st.specific_force_frd)  # what the autopilot knows
+        info = exe.update(est)
+        out = self.ctrl.update(t, est, info.setpoint)
         sim.command(out.motor_speed_rad_s, out.tilt_rad)
         if self.rec is not None:
             self._cmd_m(out.motor_speed_rad_s)  # (FlightLog.command_sinks: fresh arrays every tick)
@@ -307,13 +330,15 @@ class _Flight:
         aux[fl.AUX_TILT : fl.AUX_TILT + 4] = st.tilt_rad
         aux[fl.AUX_SPEED_CMD : fl.AUX_SPEED_CMD + 4] = out.motor_speed_rad_s
         aux[fl.AUX_TILT_CMD : fl.AUX_TILT_CMD + 4] = out.tilt_rad
-        self._book(t, self.data.n - 1, row, aux, smp, info.step_index, info.step_kind, progress)
+        self._book(t, self.data.n - 1, row, aux, self.so, self.er, info.step_index, info.step_kind, progress)
         sim.advance(self.ctrl_us)
         self.k += 1
         if not sim.state_finite:
             self.diverged_at_us = t
+        else:
+            self._sense()
 
-    def _compiled_ticks(self, n: int, seg, smp, progress) -> tuple[int, int]:
+    def _compiled_ticks(self, n: int, seg, progress) -> tuple[int, int]:
         """Up to ``n`` quiet ticks in one :func:`missions.fast_loop.run_ticks` call; returns
         (ticks run, reason)."""
         sim, data = self.sim, self.data
@@ -326,7 +351,8 @@ class _Flight:
         rp[fl.RP_PHASE] = _PHASES[self.phase]
         row0 = data.reserve(n)
         td, last = fl.run_ticks(n, t0, x, u, prm, dt, sim.on_ground, sfo, wind, rp, cp, cs, self.ctrl.last_time_us, *al, *self._lim, sf, si,
-                                data.raw, row0, fl.ROW_OFFSETS, self.fmax, SAT_LEVEL, self.aux, res)
+                                data.raw, row0, fl.ROW_OFFSETS, self.fmax, SAT_LEVEL, self.aux, res, *self._sens, self.so, self.use_ekf,
+                                *self._ekfa, self.xe, self.er, self.eacc, self.srows, self.erows)
         ran, reason = int(res[fl.R_TICKS]), int(res[fl.R_REASON])
         if not self._wind_const:
             sim.wind_used(ran)
@@ -342,7 +368,7 @@ class _Flight:
                 a = self.aux[j]
                 self._cmd_m(a[fl.AUX_SPEED_CMD : fl.AUX_SPEED_CMD + 4].copy())
                 self._cmd_t(a[fl.AUX_TILT_CMD : fl.AUX_TILT_CMD + 4].copy())
-            self._book(t0 + j * self.ctrl_us, row0 + j, raw[row0 + j], self.aux[j], smp if j == 0 else None, step, kind, progress)
+            self._book(t0 + j * self.ctrl_us, row0 + j, raw[row0 + j], self.aux[j], self.srows[j], self.erows[j], step, kind, progress)
             self.k += 1
         if reason == fl.REASON_DIVERGED:
             self.diverged_at_us = t0 + max(ran - 1, 0) * self.ctrl_us
@@ -358,15 +384,18 @@ class _Flight:
             if self.rec is not None:
                 self.rec.event(ev)
 
-    def _book(self, t: int, ri: int, row, aux, smp, step_index: int, step_kind: str, progress) -> None:
+    def _book(self, t: int, ri: int, row, aux, so, er, step_index: int, step_kind: str, progress) -> None:
         """After tick ``t``'s row (index ``ri``) is written: margin sample, log messages,
-        progress."""
+        progress. ``so``/``er``: the tick's sensor output and estimate record."""
         if row[_C_AIRBORNE] > 0.5 and self.k % self.margin_every == 0:
             self.margins.add(ri, t, float(row[_O_EUL]), float(row[_O_EUL + 1]))
         rec = self.rec
         if rec is not None:
-            if smp is not None:
-                rec.sensors(t, smp)
+            imu = self.k % self.sens_every == 0  # the IMU at rates.sensor_hz, the others at each new sample
+            if (imu and so[_SO_IMU]) or so[_SO_MAG] or so[_SO_BARO] or so[_SO_GPS]:
+                rec.sensors(t, self.sensors.to_sample(t, so if imu else _no_imu(so)))
+            if self.use_ekf and self.k % self.rec_every == 0:
+                rec.estimate(t, er)
             if self.k % self.rec_every == 0:  # plain arrays: the row and the aux numbers
                 rec.tick(t, row[_C_POS : _C_POS + 3], aux[fl.AUX_QUAT : fl.AUX_QUAT + 4], row[_C_VEL : _C_VEL + 3],
                          aux[fl.AUX_TILT : fl.AUX_TILT + 4], aux[fl.AUX_QSP : fl.AUX_QSP + 4], row,
@@ -376,6 +405,12 @@ class _Flight:
             self.next_progress = t + US_PER_S
 
     # ------------------------------------------------------------------ verdict
+    def _estimation_figures(self) -> dict:
+        """What the controller flew on, and (EKF) the estimation errors and counters."""
+        if not self.use_ekf:
+            return {"estimator": "truth"}
+        return {"estimator": "ekf", **se.error_figures(self.eacc), "ekf_counts": self.ekf.counts(), "ekf_ready": self.ekf.ready}
+
     def result(self) -> FlightResult:
         mission, cfg, exe, sim = self.mission, self.cfg, self.exe, self.sim
         flight_s = sim.time_us * 1e-6
@@ -405,11 +440,20 @@ class _Flight:
             failures=failures,
             attitude_settle_s=self.settle_us * 1e-6,
             **fig,
+            **self._estimation_figures(),
         )
         return FlightResult(mission=mission, summary=summary, data=self.data, preflight=self.pre, events=list(exe.events))
 
 
 _PHASES = {"pre": fl.PHASE_PRE, "air": fl.PHASE_AIR, "landing": fl.PHASE_LANDING}
+#: most control ticks per compiled call (the size of the per-tick buffers: 1 s at 250 Hz)
+STRETCH_TICKS = 250
+
+
+def _no_imu(so: np.ndarray) -> np.ndarray:
+    o = so.copy()
+    o[_SO_IMU] = 0.0
+    return o
 _NO_WIND = np.zeros((0, 3))
 
 

@@ -6,12 +6,13 @@ A mission names its vehicle config, the wind, the seed, the rates, and a list of
     vehicle = "../../configs/paper_pil.toml"    # relative to the mission file
     seed = 1
     duration_limit_s = 120                       # optional sim-time cap of the whole flight
+    estimator = "ekf"                            # optional: fly on the EKF's estimate (default) or "truth"
 
     [rates]                                      # optional
     physics_hz = 1000
     control_hz = 250
     record_hz = 50                               # MCAP telemetry decimation
-    sensor_hz = 50                               # how often the sensor suite is sampled (log only)
+    sensor_hz = 50                               # IMU recording rate (sensors are sampled at their own rates)
 
     [wind]                                       # optional
     velocity_ned_m_s = [0.0, 1.0, 0.0]           # mean air velocity (NED, "towards")
@@ -165,7 +166,10 @@ class Mission:
     verdict: VerdictRule = field(default_factory=VerdictRule)
     duration_limit_s: float = 600.0
     description: str = ""
+    estimator: str = "ekf"  # what the controller flies on: "ekf" (autopilot.ekf on the sensors) or "truth"
 
+
+ESTIMATORS = ("ekf", "truth")
 
 # ---------------------------------------------------------------------------------------------
 
@@ -218,7 +222,7 @@ _SECTION_FIELDS: dict[str, dict[str, tuple[str, str | None, bool]]] = {
 _SECTION_TYPES = {"wind": Wind, "rates": Rates, "verdict": VerdictRule}
 RATE_HZ_RANGE = (1.0, 1e5)  # loop/record rates [Hz]
 TAU_MAX_S = 1e4  # time constants [s]
-_TOP = {"name", "description", "vehicle", "seed", "duration_limit_s", "wind", "rates", "verdict", "steps"}
+_TOP = {"name", "description", "vehicle", "seed", "duration_limit_s", "wind", "rates", "verdict", "steps", "estimator"}
 
 
 def _value(where: str, key: str, value: Any, typ: str, check: str | None) -> Any:
@@ -316,6 +320,9 @@ def mission_from_dict(data: dict, source: str = "<dict>", base_dir: Path | None 
             raise ConfigError(f"{src}: vehicle = {vpath!r}: {e}") from None
     seed = _value(f"{src}: ", "seed", data.get("seed", 0), "int", "nonneg")
     dur = _value(f"{src}: ", "duration_limit_s", data.get("duration_limit_s", 600.0), "num", "pos")
+    estimator = _value(f"{src}: ", "estimator", data.get("estimator", "ekf"), "str", None)
+    if estimator not in ESTIMATORS:
+        raise ConfigError(f"{src}: estimator = {estimator!r}: expected one of {', '.join(ESTIMATORS)}")
     sections = {}
     for sec, cls in _SECTION_TYPES.items():
         if sec in data:
@@ -354,6 +361,7 @@ def mission_from_dict(data: dict, source: str = "<dict>", base_dir: Path | None 
         verdict=sections["verdict"],
         duration_limit_s=dur,
         description=desc,
+        estimator=estimator,
     )
 
 
