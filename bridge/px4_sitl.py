@@ -296,7 +296,8 @@ class Px4Sitl:
         src = Path(str(self.cfg.source))
         cmd = [sys.executable, "-m", "tiltsil", "bridge", "--config", str(src.resolve()) if src.is_file() else str(src), "--instance", str(self.instance),
                "--speed-factor", f"{self.speed_factor:g}", "--max-peers", "1", "--seed", str(self.seed),
-               "--lockstep-timeout-ms", f"{self.lockstep_timeout_ms:g}", "--json"]
+               "--lockstep-timeout-ms", f"{self.lockstep_timeout_ms:g}", "--json",
+               "--record-sensors", str(self.out_dir / "sensors.tlog")]  # what PX4 was sent (replay --estimate; ekf15)
         self.bridge = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL,
                                        start_new_session=True)
         self._bridge_log = _LineLog(self.bridge.stderr, self.out_dir / "bridge.log", "bridge-log")

@@ -46,6 +46,10 @@ def register(subparsers) -> None:
                    help="vehicle to check against (required for a ULog; default for an MCAP: the vehicle attached to the log)")
     r.add_argument("--resimulate", action="store_true", help="re-simulate open loop from the logged actuator commands and report the departure")
     r.add_argument("--closed-loop", action="store_true", help="with --resimulate: fly the logged setpoints through the controller instead")
+    r.add_argument("--estimate", action="store_true",
+                   help="report the estimation errors: a bridge --record-sensors .tlog runs tiltsil's EKF offline on the stream PX4 was "
+                        "sent (with --ulog: PX4 EKF2 on the same flight too); a tiltsil .mcap: the in-flight estimate's errors")
+    r.add_argument("--ulog", default=None, metavar="PX4.ulg", help="with --estimate on a .tlog: PX4's ULog of the same flight")
     r.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     r.add_argument("--out", default=None, help="where to write the plots (default: next to the log)")
     r.add_argument("--no-plots", action="store_true")
@@ -183,9 +187,42 @@ def _jsonable(o):
     return clean(o)
 
 
+def _replay_estimate(args) -> int:
+    from tiltsil.errors import TiltsilError
+    from tiltsil.logs import estimate_check
+
+    if args.log.endswith(".tlog"):
+        if args.config is None:
+            raise TiltsilError("replay --estimate LOG.tlog: give the vehicle with --config VEHICLE.toml (the filter's sensor models)")
+        from tiltsil.config import load_vehicle
+
+        res = estimate_check.check_tlog(args.log, load_vehicle(args.config), ulog=args.ulog)
+    else:
+        if args.ulog:
+            raise TiltsilError("replay --estimate --ulog: only with a bridge --record-sensors .tlog")
+        res = estimate_check.check_mcap(args.log)
+    if args.json:
+        print(json.dumps(_jsonable(res)))
+        return 0
+    print(f"{res['log']}: {res['estimator']}")
+    for who in ("tiltsil", "px4_ekf2"):
+        f = res.get(who)
+        if not f:
+            continue
+        print(f"  {who}: " + ", ".join(f"{k} {_fmt(v)}" for k, v in f.items() if not isinstance(v, dict)))
+        for k, v in f.items():
+            if isinstance(v, dict):
+                print(f"    {k}: " + ", ".join(f"{a} {_fmt(b)}" for a, b in v.items()))
+    if res.get("ratio_tiltsil_to_px4"):
+        print("  tiltsil / PX4 EKF2: " + ", ".join(f"{k} {_fmt(v)}" for k, v in res["ratio_tiltsil_to_px4"].items()))
+    return 0
+
+
 def _replay(args) -> int:
     from tiltsil.logs.replay import replay
 
+    if getattr(args, "estimate", False):
+        return _replay_estimate(args)
     if args.out is not None and not args.no_plots:
         _check_out_dir(Path(args.out))
     from . import resimulate as resimulator

@@ -51,7 +51,8 @@ class LocalStack:
 
         self.bridge = subprocess.Popen(
             py + ["bridge", "--config", vehicle, "--link", f"tcp://127.0.0.1:{self.sim_port}", "--speed-factor", f"{speed_factor:g}",
-                  "--max-peers", "1", "--json", "--lockstep-timeout-ms", "10000", "--seed", str(seed)],
+                  "--max-peers", "1", "--json", "--lockstep-timeout-ms", "10000", "--seed", str(seed),
+                  "--record-sensors", str(self.dir / "sensors.tlog")],  # the stream the autopilot's EKF saw (replay --estimate)
             env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL, start_new_session=True)
         self.autopilot = subprocess.Popen(
             py + ["autopilot", "--config", vehicle, "--speed-factor", f"{speed_factor or 1.0:g}", "--sim-port", str(self.sim_port),
