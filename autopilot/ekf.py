@@ -8,9 +8,9 @@ filter is the same at 90 deg pitch, inverted or at any yaw.
 
 Propagation from each IMU sample (gyro omega_m, specific force f_m, interval dt)::
 
-    omega = mean(omega_m) - b_g,  q1 = q (x) Exp(omega dt)       (trapezoidal over the interval)
-    a_N = (R(q) (f_prev - b_a) + R(q1) (f_m - b_a)) / 2 + g e_D
-    p += v dt + a_N dt^2 / 2,  v += a_N dt,  q = q1,  R = R(mid-interval attitude), a = mean(f) - b_a
+    omega = mean(omega_prev, omega_m) - b_g,  q1 = q (x) Exp(omega dt),  a = f_m - b_a
+    a_N = R_mid a + g e_D        (f_m: the specific force over the interval; R_mid mid-interval)
+    p += v dt + a_N dt^2 / 2,  v += a_N dt,  q = q1,  R = R_mid
     Phi = I + F dt with  dtheta' = -[omega]x dtheta - db_g,  dv' = -R [a]x dtheta - R db_a,
                          dp' = dv,  biases: random walks
     P = Phi P Phi^T + Q,  Q = diag(N_g dt, N_a dt, 0, N_bg dt, N_ba dt)
@@ -24,8 +24,9 @@ P -= K (H P) (symmetrised).
 * GPS position (N, E together, then D) and velocity (N, E, D), noise = the receiver's reported
   accuracy (eph, epv, sacc) floored by ``EKF2_GPS_P_NOISE``/``EKF2_GPS_V_NOISE``, compared
   with the estimate ``EKF2_GPS_DELAY`` in the past (a ring of past p, v shifted by every
-  later correction). A horizontal position rejected for longer than ``EKF2_GPS_RESET_S``
-  resets the position to GPS (counted as a reset).
+  later correction). A position rejected for longer than ``gps_reset_s`` (7 s, EKF2's reset
+  timeout) resets the position to GPS, a velocity rejected for ``gps_vel_reset_s`` (1 s) the
+  velocity (each counted as a reset).
 * Barometer: pressure altitude = b - p_D, with the baro offset b a 16th (random-walk) state
   (EKF2 estimates a baro bias too), started at the first sample with p_D's error.
 * Magnetometer heading (EKF2's heading fusion, ``EKF2_MAG_TYPE`` 1, without Euler angles): the
@@ -64,9 +65,9 @@ NE = 16
 # ---- parameters ep
 (EP_GYRO_PSD, EP_ACC_PSD, EP_GBIAS_PSD, EP_ABIAS_PSD, EP_G, EP_MAG_HDG_SIG, EP_BARO_SIG, EP_GPS_P_MIN, EP_GPS_V_MIN, EP_GATE_GPS_P,
  EP_GATE_GPS_V, EP_GATE_BARO, EP_GATE_MAG, EP_GPS_DELAY_US, EP_ALIGN_US, EP_INIT_TILT, EP_INIT_YAW, EP_INIT_V, EP_INIT_BG, EP_INIT_BA,
- EP_READY_ATT, EP_READY_POS, EP_GPS_RESET_US, EP_BBIAS_PSD, EP_STILL_ACC, EP_STILL_GYRO) = range(26)
-EP_MAG_NED = 26  # (3) reference field [gauss, NED]
-NEP = 29
+ EP_READY_ATT, EP_READY_POS, EP_GPS_RESET_US, EP_BBIAS_PSD, EP_STILL_ACC, EP_STILL_GYRO, EP_GPS_VEL_RESET_US) = range(27)
+EP_MAG_NED = 27  # (3) reference field [gauss, NED]
+NEP = 30
 # ---- status es
 MODE_ALIGN, MODE_RUN = 0.0, 1.0
 (ES_MODE, ES_POS_INIT, ES_BARO_INIT, ES_READY, ES_T_IMU, ES_T_ALIGN0, ES_N_ACC, ES_N_MAG, ES_BARO_OFS, ES_HEAD, ES_COUNT,
@@ -86,7 +87,8 @@ ES_TR_MAG = 36
 (ES_N_GPS, ES_N_BARO, ES_N_MAG_FUSED, ES_REJ_GPS_P, ES_REJ_GPS_V, ES_REJ_BARO, ES_REJ_MAG, ES_N_GPS_RESET) = range(37, 45)
 ES_PREV_GYRO = 45  # (3) the previous IMU sample (trapezoidal propagation)
 ES_PREV_ACC = 48  # (3)
-NES = 51
+ES_T_GPS_V_OK = 51  # last time GPS velocity passed its gate [us]
+NES = 52
 # ---- history rows: t [us], p (3), v (3)
 NEH = 7
 
@@ -199,35 +201,26 @@ def _mid(q0, q1):
 
 @njit(cache=True)
 def predict(xn, P, es, ep, gyro, acc, dt):
-    """Propagate the nominal state and the covariance over ``dt`` [s] from the previous IMU
-    sample (in ``es``) to this one (trapezoidal: the mean body rate, the mean of the two
-    specific forces rotated into NED by the attitudes at either end)."""
+    """Propagate the nominal state and the covariance over ``dt`` [s] to this IMU sample: the
+    attitude with the mean of this and the previous gyro sample (in ``es``), the velocity with
+    this accelerometer sample (the specific force over the interval, as the sensor model gives
+    it) rotated by the mid-interval attitude."""
     w = np.empty(3)
     a = np.empty(3)
-    a0 = np.empty(3)
     for k in range(3):
         w[k] = 0.5 * (gyro[k] + es[ES_PREV_GYRO + k]) - xn[X_BG + k]
-        a0[k] = es[ES_PREV_ACC + k] - xn[X_BA + k]
-        a[k] = 0.5 * (acc[k] + es[ES_PREV_ACC + k]) - xn[X_BA + k]
+        a[k] = acc[k] - xn[X_BA + k]
     q0 = xn[X_Q:X_Q + 4].copy()
     q = quat_normalize(quat_multiply(q0, _exp_quat(w[0] * dt, w[1] * dt, w[2] * dt)))
-    R0 = quat_to_dcm(q0)
-    R1 = quat_to_dcm(q)
-    an = np.empty(3)
-    for i in range(3):
-        s0 = 0.0
-        s1 = 0.0
-        for k in range(3):
-            s0 += R0[i, k] * a0[k]
-            s1 += R1[i, k] * (acc[k] - xn[X_BA + k])
-        an[i] = 0.5 * (s0 + s1)
+    Rm = quat_to_dcm(_mid(q0, q))
+    an = Rm @ a
     an[2] += ep[EP_G]
     for k in range(3):
         xn[X_P + k] += xn[X_V + k] * dt + 0.5 * an[k] * dt * dt
         xn[X_V + k] += an[k] * dt
     for k in range(4):
         xn[X_Q + k] = q[k]
-    R = quat_to_dcm(_mid(q0, q))
+    R = Rm
     # ---- Phi = I + F dt
     F = np.zeros((NE, NE))
     for i in range(NE):
@@ -378,6 +371,7 @@ def _fuse_gps(xn, P, eh, es, ep, pos, vel, eph, epv, sacc, t):
         _push_history(eh, es, t, xn)
         es[ES_POS_INIT] = 1.0
         es[ES_T_GPS_OK] = t
+        es[ES_T_GPS_V_OK] = t
         return
     row = _delayed_row(eh, es, tm)
     # ---- velocity N, E, D (checked together, then fused one by one)
@@ -398,8 +392,21 @@ def _fuse_gps(xn, P, eh, es, ep, pos, vel, eph, epv, sacc, t):
             H[:] = 0.0
             H[E_V + k] = 1.0
             fuse_scalar(xn, P, eh, es, H, vel[k] - eh[row, 4 + k], sv2)
+        es[ES_T_GPS_V_OK] = t
     else:
         es[ES_REJ_GPS_V] += 1.0
+        if t - es[ES_T_GPS_V_OK] > ep[EP_GPS_VEL_RESET_US]:  # rejected for too long: velocity from GPS
+            for k in range(3):
+                dv = vel[k] - eh[row, 4 + k]
+                xn[X_V + k] += dv
+                for r in range(int(es[ES_COUNT])):
+                    eh[(int(es[ES_HEAD]) + r) % eh.shape[0], 4 + k] += dv
+                for j in range(NE):
+                    P[E_V + k, j] = 0.0
+                    P[j, E_V + k] = 0.0
+                P[E_V + k, E_V + k] = sv2
+            es[ES_T_GPS_V_OK] = t
+            es[ES_N_GPS_RESET] += 1.0
     # ---- position: N and E together, D on its own
     gate = ep[EP_GATE_GPS_P]
     hor_ok = True

@@ -41,6 +41,7 @@ class EkfParams:
     heading_gate: float = 2.6  # EKF2_HDG_GATE [SD]
     gps_delay_s: float = 0.1  # EKF2_GPS_DELAY
     gps_reset_s: float = 7.0  # position rejected this long -> reset to GPS (EKF2 reset_timeout_max)
+    gps_vel_reset_s: float = 1.0  # velocity rejected this long -> velocity reset to GPS
     align_s: float = 0.2  # static accel/mag averaging before the filter starts
     init_tilt_rad: float = math.radians(1.0)
     init_yaw_rad: float = math.radians(3.0)
@@ -62,7 +63,7 @@ class EkfParams:
         rho_g = 1.225 * (t_home / 288.15) ** 4.256 * cfg.environment.gravity_m_s2
         vals = dict(
             gyro_noise=max(s.gyro_noise_density, 1e-4) * 1.2,
-            accel_noise=max(s.accel_noise_density, 1e-3) * 1.2,
+            accel_noise=max(s.accel_noise_density, 1e-3) * 1.5,
             gyro_bias_noise=max(s.gyro_bias_sigma * math.sqrt(2.0 / s.gyro_bias_corr_s), 2e-5),
             accel_bias_noise=max(s.accel_bias_sigma * math.sqrt(2.0 / s.accel_bias_corr_s), 2e-4),
             heading_noise_rad=max(mag_sig / 0.2, 0.005),  # refined by Ekf.for_vehicle with the field
@@ -105,6 +106,7 @@ class EkfParams:
         ep[K.EP_BBIAS_PSD] = self.baro_bias_noise**2
         ep[K.EP_STILL_ACC] = self.still_accel_m_s2
         ep[K.EP_STILL_GYRO] = self.still_gyro_rad_s
+        ep[K.EP_GPS_VEL_RESET_US] = round(self.gps_vel_reset_s * 1e6)
         ep[K.EP_MAG_NED:K.EP_MAG_NED + 3] = mag_ned_gauss
         return ep
 

@@ -9,7 +9,9 @@
   the HIL_SENSOR time, so ULog timestamps are sim time).
 * ``LOG.mcap`` of ``tiltsil fly``: the in-flight estimate's errors logged on ``/estimate``.
 
-Figures (after the filter is ready, while the vehicle is airborne if ``airborne_only``):
+Figures (after the filter is ready; with ``airborne_only``, from the instant the vehicle is 0.3 m
+above where it stood to its first touchdown (0.05 m) -- for both filters; the simulator's
+ground contact is a hard stop, a bounce an IMU can clip on, which is no estimation test):
 RMS and max of the attitude error angle [deg], the position and velocity error norms [m,
 m/s]; for tiltsil's EKF also the NEES of (attitude, velocity, position) (mean, and the
 fraction of samples within the 95 % chi-square(9) interval) and the mean NIS per sensor (a
@@ -79,7 +81,7 @@ def check_tlog(path: str | Path, cfg, ulog: str | Path | None = None, airborne_o
     nis = {"gps_pos": [], "gps_vel": [], "baro": [], "heading": []}
     last_counts = None
     n_msgs = 0
-    airborne = False
+    z_ground = None  # the truth's D where the filter became ready (on the ground)
     while True:
         m = conn.recv_match(type=["HIL_SENSOR", "HIL_GPS", "HIL_STATE_QUATERNION"], blocking=False)
         if m is None:
@@ -96,9 +98,9 @@ def check_tlog(path: str | Path, cfg, ulog: str | Path | None = None, airborne_o
             f = est.ekf
             if tr is None or f is None or not f.ready:
                 continue
-            airborne = airborne or float(np.linalg.norm(tr.velocity_ned)) > 0.3
-            if airborne_only and not airborne:
-                continue
+            if z_ground is None:
+                z_ground = float(tr.position_ned[2])
+            height = z_ground - float(tr.position_ned[2])
             q, p, v = f.quat, f.position_ned, f.velocity_ned
             dth = _att_error_vec(q, tr.quat)
             e = np.concatenate([dth, tr.velocity_ned - v, tr.position_ned - p])
@@ -106,7 +108,8 @@ def check_tlog(path: str | Path, cfg, ulog: str | Path | None = None, airborne_o
                 nees = float(e @ np.linalg.solve(f.P[:9, :9], e))
             except np.linalg.LinAlgError:
                 nees = float("nan")
-            rows.append((int(m.time_usec), math.degrees(quat_angle(q, tr.quat)), float(np.linalg.norm(e[6:9])), float(np.linalg.norm(e[3:6])), nees))
+            rows.append((int(m.time_usec), math.degrees(quat_angle(q, tr.quat)), float(np.linalg.norm(e[6:9])), float(np.linalg.norm(e[3:6])), nees,
+                         height))
         elif typ == "HIL_GPS":
             est.on_hil_gps(m)
         else:
@@ -128,7 +131,14 @@ def check_tlog(path: str | Path, cfg, ulog: str | Path | None = None, airborne_o
             last_counts = c
     if n_msgs == 0 or est.ekf is None:
         raise TiltsilError(f"replay --estimate: {path}: no HIL_SENSOR/HIL_GPS stream with a 3-D fix in it")
-    r = np.array(rows) if rows else np.zeros((0, 5))
+    r = np.array(rows) if rows else np.zeros((0, 6))
+    if airborne_only and len(r):  # from 0.3 m above the ground to the first touchdown (0.05 m)
+        up = np.nonzero(r[:, 5] > 0.3)[0]
+        if up.size:
+            down = np.nonzero(r[up[0]:, 5] < 0.05)[0]
+            r = r[up[0]:up[0] + down[0]] if down.size else r[up[0]:]
+        else:
+            r = r[:0]
     lo, hi = chi2.ppf(0.025, 9), chi2.ppf(0.975, 9)
     tiltsil = _stats(r[:, 1], r[:, 2], r[:, 3])
     nees = r[:, 4][np.isfinite(r[:, 4])]

@@ -129,7 +129,7 @@ class Summary:
     attitude_settle_s: float = float("nan")  # how long a reference was constant before its error counted
     # ---- estimation (ekf15): what the controller flew on; with "ekf", the estimate's errors
     # against the truth once the filter was ready (deg, m, m/s) and its fusion/rejection counts
-    estimator: str = "truth"
+    estimator: str = ""  # "" where the flight path does not know (a MAVLink flight of another autopilot)
     est_attitude_rms_deg: float = float("nan")
     est_attitude_max_deg: float = float("nan")
     est_position_rms_m: float = float("nan")

@@ -163,3 +163,39 @@ def test_autopilot_estimate_ready_gate_and_reason():
     assert cmd.arm(0, fresh.state, fresh.ready) == DENIED
     assert cmd.events[-1][1].startswith("arm denied: ekf2 not ready")
     assert len(cmd.events[-1][1]) <= 50
+
+
+def test_replay_estimate_on_a_bridge_sensor_record(tmp_path):
+    """The bridge's tlog (what PX4 is sent + the truth) read back by ``replay --estimate``: the
+    offline EKF's errors against the recorded truth, consistent NEES/NIS."""
+    from tiltsil.bridge import messages
+    from tiltsil.bridge.mavlink_io import Encoder
+    from tiltsil.bridge.sensor_record import SensorRecord
+    from tiltsil.config import load_vehicle
+    from tiltsil.logs.estimate_check import check_tlog
+    from tiltsil.vehicle_model.geodesy import home_from_config, ned_to_geodetic
+    from tiltsil.vehicle_model.sensors import SensorSuite
+    from tiltsil.vehicle_model.simulator import Simulator
+
+    cfg = load_vehicle(HERE.parent / "configs" / "paper_pil.toml")
+    sim = Simulator(cfg, rng=np.random.default_rng(0))
+    suite = SensorSuite(cfg, np.random.default_rng(1))
+    enc = Encoder()
+    rec = SensorRecord(tmp_path / "s.tlog")
+    home = home_from_config(cfg)
+    for _ in range(250 * 20):
+        st = sim.state
+        smp = suite.sample(st)
+        frames = [messages.hil_sensor(enc, st.time_us, smp)[0]]
+        if smp.gps is not None:
+            frames.append(messages.hil_gps(enc, smp.gps))
+        rec.write(st.time_us, frames, st, *ned_to_geodetic(home, st.position_ned))
+        sim.advance(4000)
+    assert not (tmp_path / "s.tlog").exists()  # .part until closed
+    rec.close()
+    r = check_tlog(tmp_path / "s.tlog", cfg, airborne_only=False)
+    f = r["tiltsil"]
+    assert f["samples"] > 4000
+    assert f["attitude_rms_deg"] < 1.0 and f["position_rms_m"] < 0.3
+    assert 3.0 < f["nees_mean"] < 13.0 and f["nees_in_95pct"] > 0.8
+    assert 0.5 < f["nis_mean"]["gps_pos"] < 1.6 and 0.5 < f["nis_mean"]["gps_vel"] < 1.6

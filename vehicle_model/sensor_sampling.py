@@ -10,8 +10,9 @@ from another kernel), in a fixed order: IMU bias kicks (6, if a bias is modelled
 
 Models (see :mod:`vehicle_model.sensors` for units and sources):
 
-* IMU: accel = specific force [m/s^2, FRD] + bias + white noise, gyro = body rate [rad/s] +
-  bias + white noise; biases are first-order Gauss-Markov (discrete: b <- phi b + kick n).
+* IMU: accel = specific force [m/s^2, FRD] over the interval since the previous IMU sample
+  (R^T (dv/dt - g e_D), as a delta-velocity IMU integrates it) + bias + white noise, gyro = body
+  rate [rad/s] + bias + white noise; biases are first-order Gauss-Markov (b <- phi b + kick n).
 * Magnetometer [gauss, FRD]: R(q)^T m_NED + white noise.
 * Barometer: ISA troposphere at the true altitude (geodetic height of the NED position,
   WGS-84, :func:`vehicle_model.geodesy.ecef_to_geodetic`), abs pressure [hPa] with white noise,
@@ -56,7 +57,9 @@ SI_PER = 0  # (4) periods [us] of imu, mag, baro, gps
 SI_NEXT = 4  # (4) next due time [us]
 SI_DELAY, SI_HEAD, SI_COUNT, SI_LAST = 8, 9, 10, 11
 NSI = 12
-# ---- sb: bias state (gyro 3, accel 3)
+# ---- sb: bias state (gyro 3, accel 3), then the velocity [m/s NED] and time [us] of the last IMU sample
+SB_V_PREV, SB_T_PREV, SB_Q_PREV = 6, 9, 10  # (3), (1), (4)
+NSB = 14
 # ---- hist rows: t [us], pos (3), vel (3)
 NH = 7
 
@@ -84,6 +87,44 @@ def _due(si, k, t):
     p = si[SI_PER + k]
     si[SI_NEXT + k] = (t // p + 1) * p
     return True
+
+
+@njit(cache=True)
+def _mean_specific_force(t, vel, q, sf, sp, sb):
+    """The specific force [m/s^2 FRD] over the IMU interval ending at ``t``: R_mid^T (dv/dt - g e_D)
+    from the velocity change since the previous sample, R_mid the mid-interval attitude (what a
+    delta-velocity IMU integrates; a touchdown that stops the vehicle within one physics step
+    shows as the impulse it is); the instantaneous ``sf`` at the first sample."""
+    f = np.empty(3)
+    if sb[SB_T_PREV] < 0.0 or t <= sb[SB_T_PREV]:
+        for k in range(3):
+            f[k] = sf[k]
+    else:
+        dt = (t - sb[SB_T_PREV]) * 1e-6
+        qm = np.empty(4)
+        dot = 0.0
+        for k in range(4):
+            dot += q[k] * sb[SB_Q_PREV + k]
+        sgn = 1.0 if dot >= 0.0 else -1.0
+        nq = 0.0
+        for k in range(4):
+            qm[k] = q[k] + sgn * sb[SB_Q_PREV + k]
+            nq += qm[k] * qm[k]
+        nq = math.sqrt(nq)
+        for k in range(4):
+            qm[k] /= nq
+        R = quat_to_dcm(qm)
+        a0 = (vel[0] - sb[SB_V_PREV]) / dt
+        a1 = (vel[1] - sb[SB_V_PREV + 1]) / dt
+        a2 = (vel[2] - sb[SB_V_PREV + 2]) / dt - sp[SP_G]
+        for k in range(3):
+            f[k] = R[0, k] * a0 + R[1, k] * a1 + R[2, k] * a2
+    for k in range(3):
+        sb[SB_V_PREV + k] = vel[k]
+    for k in range(4):
+        sb[SB_Q_PREV + k] = q[k]
+    sb[SB_T_PREV] = t
+    return f
 
 
 @njit(cache=True)
@@ -119,8 +160,9 @@ def sample_into(out, t, pos, vel, q, omega, sf, sp, si, sb, hist, rng):
                 sb[3 + k] = sp[SP_APHI] * sb[3 + k] + sp[SP_AKICK] * rng.standard_normal()
         for k in range(3):
             out[SO_GYRO + k] = omega[k] + sb[k] + sp[SP_GYRO_SIG] * rng.standard_normal()
+        f = _mean_specific_force(t, vel, q, sf, sp, sb)
         for k in range(3):
-            out[SO_ACC + k] = sf[k] + sb[3 + k] + sp[SP_ACC_SIG] * rng.standard_normal()
+            out[SO_ACC + k] = f[k] + sb[3 + k] + sp[SP_ACC_SIG] * rng.standard_normal()
         out[SO_HAS_IMU] = 1.0
     if _due(si, 1, t):
         R = quat_to_dcm(q)
@@ -183,4 +225,6 @@ def new_arrays(cfg, mag_ned_gauss, ecef0, r_ned_to_ecef, delay_us: int, periods_
     si[SI_PER:SI_PER + 4] = periods_us
     si[SI_DELAY] = delay_us
     hist = np.zeros((history_rows(delay_us), NH))
-    return sp, si, np.zeros(6), hist
+    sb = np.zeros(NSB)
+    sb[SB_T_PREV] = -1.0
+    return sp, si, sb, hist

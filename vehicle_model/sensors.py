@@ -4,7 +4,8 @@
     s = suite.sample(sim.state)                # SensorSample; a field is None unless new at s.time_us
 
 Models (defaults of ``cfg.sensors`` are Gazebo-classic's, PX4-SITL_gazebo-classic):
-* IMU (``imu_rate_hz``): accel = specific force [m/s^2, FRD] + bias + white noise; gyro = body
+* IMU (``imu_rate_hz``): accel = specific force [m/s^2, FRD] over the interval since the previous
+  sample (vehicle_model.sensor_sampling) + bias + white noise; gyro = body
   rates [rad/s] + bias + white noise. Discrete white-noise std = density * sqrt(rate)
   (Gazebo's ``1/sqrt(dt) * noise_density``). Bias: first-order Gauss-Markov with stationary std
   ``*_bias_sigma`` and correlation time ``*_bias_corr_s``, started from its stationary law.
@@ -111,7 +112,7 @@ class SensorSuite:
         if self.sp[ss.SP_BIAS_ON] != 0.0:  # initial biases from the stationary law
             b = rng.standard_normal(6)
             self.sb[:3] = s.gyro_bias_sigma * b[:3]
-            self.sb[3:] = s.accel_bias_sigma * b[3:]
+            self.sb[3:6] = s.accel_bias_sigma * b[3:]
         self.out = np.zeros(ss.NSO)
 
     @property
@@ -122,7 +123,7 @@ class SensorSuite:
     @property
     def accel_bias(self) -> np.ndarray:
         """The accelerometer's current bias [m/s^2, FRD]."""
-        return self.sb[3:].copy()
+        return self.sb[3:6].copy()
 
     def kernel_args(self) -> tuple:
         """``(sp, si, sb, hist, rng)``: the live arrays of :func:`sensor_sampling.sample_into`."""
