@@ -99,6 +99,7 @@ def run(args) -> int:
     log(f"sysid {ap.sysid}; MAVSDK link udp {ports.bind_host}:{ap.ports.mavsdk_local_port} -> "
         f"{ports.target_host}:{ap.ports.mavsdk_port}"
         + (f"; GCS link {ap.ports.qgc_local_port} -> {ap.ports.qgc_port}" if ap.ports.qgc_port else ""))
+    log("estimator: " + ("EKF on HIL_SENSOR/HIL_GPS (arming waits for it)" if args.estimator == "ekf" else "HIL_STATE_QUATERNION (truth)"))
     ap.run()
     got = [stop.signum] if stop.signum is not None else []
     if args.trace:

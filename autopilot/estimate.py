@@ -23,8 +23,8 @@ values and a HIL_GPS with a position not on Earth or non-finite numbers are igno
 (``rejected``); the estimate keeps its last good value.
 
 ``on_ground`` is a land detector on the estimate (not the simulator's contact flag): within
-``ground_tolerance_m`` of the lowest altitude seen while disarmed and slower than
-``still_speed_m_s``.
+``ground_tolerance_m`` (EKF: at least 0.3 m and 3 sigma of the height) of the lowest altitude
+seen while disarmed and slower than ``still_speed_m_s``.
 """
 
 from __future__ import annotations
@@ -35,6 +35,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from tiltsil.frames import quat_normalize, quat_to_euler
+
+from .ekf import E_P
 from tiltsil.vehicle_model.geodesy import LocalFrame
 
 NedFrame = LocalFrame  # the estimator's NED frame is the shared geodesy's
@@ -78,6 +80,9 @@ class StateEstimate:
 
 
 ESTIMATOR_MODES = ("ekf", "truth")
+#: the land detector's height band on the EKF's estimate [m] (its height is not exact; PX4's own
+#: land detector uses no absolute height at all)
+EKF_GROUND_TOLERANCE_M = 0.3
 
 
 class Estimator:
@@ -180,7 +185,10 @@ class Estimator:
             self.ground_z = d if self.ground_z is None else max(self.ground_z, d)
         gz = self.ground_z if self.ground_z is not None else d
         vx, vy, vz = (float(v) for v in vel)
-        s.on_ground = bool(d > gz - self._tol and math.sqrt(vx * vx + vy * vy + vz * vz) < self._still)
+        tol = self._tol
+        if self.mode == "ekf" and self.ekf is not None:  # an estimated height drifts by decimetres in a flight
+            tol = max(tol, EKF_GROUND_TOLERANCE_M, 3.0 * math.sqrt(max(float(self.ekf.P[E_P + 2, E_P + 2]), 0.0)))
+        s.on_ground = bool(d > gz - tol and math.sqrt(vx * vx + vy * vy + vz * vz) < self._still)
 
     def on_hil_gps(self, msg) -> None:
         fix = GpsFix(

@@ -113,7 +113,9 @@ class Rig:
         self.sim = FakeSim(self.sim_port)
         self.sim.start()
         ports = Ports(instance=3, sim_port=self.sim_port, mavsdk_port=self.gcs_port, mavsdk_local_port=free_port(socket.SOCK_DGRAM), qgc_port=0)
-        self.ap = Autopilot(CFG, ports, controller_factory=controller_factory)
+        # the stand-in simulator's sensors are constants (its HIL_STATE_QUATERNION is the pose): the
+        # GCS contract is tested on the HIL_STATE estimate (the EKF's: tests/test_ekf_loop.py)
+        self.ap = Autopilot(CFG, ports, controller_factory=controller_factory, estimator="truth")
         for k, v in params.items():
             self.ap.params.set(k, v)
         self.thread = self.ap.start_thread()

@@ -44,10 +44,13 @@ from test_mavsdk_flight import SPEED, VEHICLE, Stack  # noqa: E402
 POS_TOL_M = 0.10
 HOLD_S = 60.0
 
+# The control path is compared on the true state on both sides ("truth": the autopilot's
+# HIL_STATE_QUATERNION pass-through); on the EKF the two flights draw different sensor noise
 MISSION = f"""
 name = "lockstep_tko5_hold60_land"
 description = "take off to 5 m, hold 60 s, land"
 vehicle = "{VEHICLE.as_posix()}"
+estimator = "truth"
 seed = 3
 duration_limit_s = 150
 
@@ -92,7 +95,7 @@ def flights(tmp_path_factory):
     ref = fly(mission, out_dir=None, plots=False, record=False)
 
     trace = tmp / "trace.jsonl"
-    stack = Stack(speed_factor=SPEED, extra_ap_args=("--trace", str(trace)), log_dir=tmp)
+    stack = Stack(speed_factor=SPEED, extra_ap_args=("--trace", str(trace), "--estimator", "truth"), log_dir=tmp)
 
     async def run():
         link = MavsdkLink(stack.url)
