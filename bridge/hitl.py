@@ -26,7 +26,7 @@ import serial
 from tiltsil.config import VehicleConfig
 
 from .faults import FaultLog, stderr_log
-from .session import LockstepSession, Outbox, SessionOptions
+from .session import LockstepSession, unknown_totals, Outbox, SessionOptions
 
 GCS_PORT = 14550
 API_PORT = 14540
@@ -202,6 +202,8 @@ class HitlBridge:
             "steps": sum(s["steps"] for s in sessions),
             "timeouts": 0,
             "faults": self.faults.as_dict(),
+            "unknown_ids": unknown_totals(sessions),
+            "gcs_unknown_ids": unknown_totals(sessions, "gcs_unknown_ids"),
             "sim_time_us": sessions[-1]["sim_time_us"] if sessions else 0,
             "udp": [f"{a[0]}:{a[1]}" for _, a in self.udp],
             "sessions": sessions,

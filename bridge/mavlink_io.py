@@ -10,7 +10,13 @@
 | ``truncated_frame``| a frame cut short: a valid frame starts inside it, or the stream |
 |                    | ended mid-frame                                                  |
 | ``bad_frame``      | unsupported incompat flags / undecodable header or payload       |
-| ``unknown_message``| a well-formed frame with a message id this dialect does not know |
+
+A well-framed frame whose message id this dialect does not know (PX4's EVENT 410,
+CURRENT_EVENT_SEQUENCE 411, CURRENT_MODE 436, ...) is no fault: it comes out as an
+:class:`UnknownFrame` (its id and its bytes, unchanged) for the caller to count and forward.
+Its CRC cannot be checked (the CRC_EXTRA of an unknown id is unknown), so it is accepted only
+when no valid frame starts inside it (else it is a ``truncated_frame``, as before); while a
+frame that starts inside it is still incomplete, it is held until that one can be checked.
 
 The framing scan is our own, over our own buffer; each candidate frame (a magic byte and the
 length its header gives) is handed whole to pymavlink's ``MAVLink.decode``, which checks the
@@ -58,6 +64,14 @@ class Encoder:
         )
 
 
+@dataclass(frozen=True)
+class UnknownFrame:
+    """A whole frame of a message id outside the dialect: ``data`` is the frame as received."""
+
+    msgid: int
+    data: bytes
+
+
 @dataclass
 class BadFrame:
     kind: str
@@ -95,8 +109,16 @@ def _frame_len(buf, i: int) -> int | None:
     return mavlink2.HEADER_LEN_V1 + buf[i + 1] + 2
 
 
+def _msgid(buf, i: int) -> int:
+    """The message id in the header of the frame whose magic is at ``buf[i]``."""
+    if buf[i] == _V2:
+        return buf[i + 7] | buf[i + 8] << 8 | buf[i + 9] << 16
+    return buf[i + 5]
+
+
 class Parser:
-    """Stream parser. ``feed(data) -> list[message | BadFrame]`` in stream order (see module doc)."""
+    """Stream parser. ``feed(data) -> list[message | UnknownFrame | BadFrame]`` in stream order
+    (see module doc)."""
 
     def __init__(self):
         self.mav = mavlink2.MAVLink(None)  # used only for decode(): CRC check + unpack
@@ -126,6 +148,19 @@ class Parser:
                 m = self._decode(buf[j : j + n])
                 if not isinstance(m, (str, mavlink2.MAVLink_unknown)):
                     return j
+
+    @staticmethod
+    def _open_inside(buf, i: int, stop: int) -> bool:
+        """Whether a candidate frame starting in ``(i, stop)`` runs past the end of ``buf``."""
+        j = i
+        while True:
+            mt = _MAGIC_RE.search(buf, j + 1, stop)
+            if mt is None:
+                return False
+            j = mt.start()
+            n = _frame_len(buf, j)
+            if n is None or j + n > len(buf):
+                return True
 
     def feed(self, data: bytes) -> list:
         out: list = []
@@ -161,13 +196,19 @@ class Parser:
                 continue
             m = self._decode(buf[i : i + n])
             if isinstance(m, str) or isinstance(m, mavlink2.MAVLink_unknown):
+                inner = self._valid_after(buf, i, i + n)
+                if inner is None and not isinstance(m, str) and self._open_inside(buf, i, i + n):
+                    break  # a frame starting inside it is not complete yet: decide when it is
+                if inner is None and not isinstance(m, str):
+                    # a well-framed frame of an id this dialect lacks: passed on whole
+                    out.append(UnknownFrame(_msgid(buf, i), bytes(buf[i : i + n])))
+                    i += n
+                    continue
                 if i >= self._fold:
-                    if self._valid_after(buf, i, i + n) is not None:
+                    if inner is not None:
                         kind, detail = "truncated_frame", "frame cut short by the next frame"
-                    elif isinstance(m, str):
-                        kind, detail = m, f"{m.replace('_', ' ')} ({n} bytes)"
                     else:
-                        kind, detail = "unknown_message", f"message id {m.get_msgId()}"
+                        kind, detail = m, f"{m.replace('_', ' ')} ({n} bytes)"
                     out.append(BadFrame(kind, detail, n))
                     self._fold = i + n
                 i += 1  # re-scan from the next byte: a good frame may start inside

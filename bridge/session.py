@@ -27,13 +27,14 @@ Rules (PX4 v1.15 ``SimulatorMavlink``, see docs/bridge.md):
   is simulated per HIL_SENSOR. Any other stamp (0, the future, the far past) is counted and
   logged (``answer_time_mismatch``) and still steps: peers that do not echo sensor time are
   answered 1:1.
-* Bad input never steps the physics: unparsable bytes, bad CRCs, truncated frames, unknown
-  messages and actuator messages with NaN/inf/out-of-range controls are counted by kind
+* Bad input never steps the physics: unparsable bytes, bad CRCs, truncated frames and actuator messages with NaN/inf/out-of-range controls are counted by kind
   (:class:`~bridge.faults.FaultLog`) and ignored; a rejected actuator message is not an answer.
 * HITL: no lockstep, no HIL_STATE_QUATERNION. Heartbeats every 0.1 s until the board sends
   anything, then physics runs in real time (one interval per 4 ms of wall time) using the
   latest valid actuator command; every other message is forwarded to the ground stations
-  (``to_gcs``) and their messages to the board.
+  (``to_gcs``) and their messages to the board -- also frames of ids outside the dialect
+  (PX4's EVENT, CURRENT_MODE, ...), passed on byte for byte and counted by id
+  (``unknown_ids``), never as faults.
 """
 
 from __future__ import annotations
@@ -53,7 +54,7 @@ from tiltsil.vehicle_model.geodesy import home_from_config, local_frame, ned_to_
 from . import messages
 from .actuators import LOCKSTEP_FLAG, ActuatorCommand, BadControls, decode_controls, idle_command
 from .faults import FaultLog, stderr_log
-from .mavlink_io import BadFrame, Encoder, Parser
+from .mavlink_io import BadFrame, Encoder, Parser, UnknownFrame
 
 INTERVAL_US = 4000  # one HIL_SENSOR per 4 ms of sim time (PX4 IMU_INTEG_RATE 250)
 HEARTBEAT_PERIOD_US = 1_000_000
@@ -89,6 +90,14 @@ class Outbox:
         self.to_peer += other.to_peer
         self.to_gcs += other.to_gcs
         return self
+
+
+def unknown_totals(sessions: list[dict], key: str = "unknown_ids") -> dict[str, int]:
+    """Frames of ids outside the dialect over all ``sessions`` (their ``status()``), by id."""
+    tot: Counter[str] = Counter()
+    for st in sessions:
+        tot.update(st.get(key, {}))
+    return dict(sorted(tot.items(), key=lambda kv: int(kv[0])))
 
 
 class LockstepSession:
@@ -131,6 +140,9 @@ class LockstepSession:
         self.extra_actuator_msgs = 0
         self.sent = Counter()  # message name -> count
         self.received = Counter()
+        #: frames of ids outside the dialect, by id: from the peer / from the ground stations
+        self.unknown_ids: Counter[int] = Counter()
+        self.gcs_unknown_ids: Counter[int] = Counter()
         self.hil_state_requested = False
         self.peer_heartbeat = None
         self.lockstep_since_us: int | None = None
@@ -235,14 +247,28 @@ class LockstepSession:
     def receive(self, data: bytes, now: float) -> Outbox:
         """Bytes from the peer."""
         items = self.parser.feed(data)
-        if len(items) == 1 and not isinstance(items[0], BadFrame):
+        if len(items) == 1 and not isinstance(items[0], (BadFrame, UnknownFrame)):
             return self._handle(items[0], now)  # the common case: one answer per read
         out = Outbox()
         for item in items:
             if isinstance(item, BadFrame):
                 self.faults.fault(item.kind, item.detail)
                 continue
+            if isinstance(item, UnknownFrame):
+                out.extend(self._on_unknown(item, now))
+                continue
             out.extend(self._handle(item, now))
+        return out
+
+    def _on_unknown(self, item: UnknownFrame, now: float) -> Outbox:
+        """A well-framed frame of an id outside the dialect (PX4's EVENT 410, CURRENT_MODE 436,
+        ...): counted by id, apart from faults; in HITL forwarded to the ground stations as is."""
+        out = Outbox()
+        self.unknown_ids[item.msgid] += 1
+        if self.phase == self.HITL_WAIT:
+            self._board_answered(f"message id {item.msgid}", now)
+        if self.opt.hitl:
+            out.to_gcs.append(item.data)
         return out
 
     def receive_gcs(self, data: bytes, now: float) -> Outbox:
@@ -252,6 +278,10 @@ class LockstepSession:
             if isinstance(item, BadFrame):
                 self.faults.fault("gcs_" + item.kind, item.detail)
                 continue
+            if isinstance(item, UnknownFrame):
+                self.gcs_unknown_ids[item.msgid] += 1
+                out.to_peer.append(item.data)
+                continue
             out.to_peer.append(bytes(item.get_msgbuf()))
         return out
 
@@ -260,11 +290,7 @@ class LockstepSession:
         name = msg.get_type()
         self.received[name] += 1
         if self.phase == self.HITL_WAIT:
-            self.phase = self.HITL_RUN
-            self.log(f"tiltsil bridge: board answered ({name}); streaming sensors in real time")
-            self._next_tick = now
-            self._pace_wall0 = now
-            self._pace_sim0 = self.time_us
+            self._board_answered(name, now)
         if name == "HIL_ACTUATOR_CONTROLS":
             return self._on_actuators(msg, now)
         if self.opt.hitl:
@@ -275,6 +301,13 @@ class LockstepSession:
         elif name == "COMMAND_LONG":
             self._on_command(msg)
         return out
+
+    def _board_answered(self, what: str, now: float) -> None:
+        self.phase = self.HITL_RUN
+        self.log(f"tiltsil bridge: board answered ({what}); streaming sensors in real time")
+        self._next_tick = now
+        self._pace_wall0 = now
+        self._pace_sim0 = self.time_us
 
     def _on_command(self, msg) -> None:
         if msg.command != mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL:
@@ -430,4 +463,6 @@ class LockstepSession:
             "hil_state_requested": self.hil_state_requested,
             "sent": dict(self.sent),
             "received": dict(self.received),
+            "unknown_ids": {str(k): v for k, v in sorted(self.unknown_ids.items())},
+            "gcs_unknown_ids": {str(k): v for k, v in sorted(self.gcs_unknown_ids.items())},
         }

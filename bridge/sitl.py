@@ -24,7 +24,7 @@ from typing import Callable
 from tiltsil.config import VehicleConfig
 
 from .faults import FaultLog, stderr_log
-from .session import LockstepSession, Outbox, SessionOptions
+from .session import LockstepSession, unknown_totals, Outbox, SessionOptions
 
 DEFAULT_PORT = 4560
 REFUSE_AFTER_S = 0.5  # a second connection waits this long for the current peer's EOF
@@ -272,6 +272,8 @@ class SitlServer:
             "steps": sum(s["steps"] for s in sessions),
             "timeouts": sum(s["timeouts"] for s in sessions),
             "faults": self.faults.as_dict(),
+            "unknown_ids": unknown_totals(sessions),
+            "gcs_unknown_ids": unknown_totals(sessions, "gcs_unknown_ids"),
             "sim_time_us": sessions[-1]["sim_time_us"] if sessions else 0,
             "sessions": sessions,
         }

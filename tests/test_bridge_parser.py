@@ -19,7 +19,7 @@ def act(t: int) -> bytes:
 
 
 def good_times(items) -> list[int]:
-    return [m.time_usec for m in items if not isinstance(m, BadFrame)]
+    return [m.time_usec for m in items if hasattr(m, "time_usec")]
 
 
 def kinds(items) -> list[str]:
@@ -120,3 +120,35 @@ def test_incomplete_frame_is_held_until_it_completes():
     f = act(11)
     assert p.feed(f[:50]) == [] and p.pending_bytes() == 50
     assert good_times(p.feed(f[50:])) == [11] and p.pending_bytes() == 0
+
+
+def _unknown(msgid: int, payload: bytes) -> bytes:
+    from pymavlink import mavutil
+
+    hdr = bytes([0xFD, len(payload), 0, 0, 9, 1, 1, msgid & 0xFF, (msgid >> 8) & 0xFF, msgid >> 16])
+    crc = mavutil.x25crc(hdr[1:] + payload)
+    return hdr + payload + crc.crc.to_bytes(2, "little")
+
+
+@pytest.mark.parametrize("chunk", [1, 5, 64, 4096])
+def test_frames_of_unknown_ids_come_out_whole_and_in_order(chunk):
+    """EVENT-like frames (ids outside the dialect, payloads holding magic bytes) between good
+    frames: each comes out as an UnknownFrame with its exact bytes, no good frame is lost, no fault."""
+    from tiltsil.bridge.mavlink_io import UnknownFrame
+
+    rng = random.Random(chunk)
+    stream, want = b"", []
+    for t in range(1, 301):
+        stream += act(t)
+        want.append(t)
+        if t % 3 == 0:
+            payload = bytes(rng.choice((0xFD, 0xFE, rng.randrange(256))) for _ in range(rng.randrange(1, 60)))
+            u = _unknown(rng.choice((410, 411, 436)), payload)
+            stream += u
+            want.append(u)
+    for t in range(301, 305):  # (an unknown frame is decided once every frame starting inside it can be checked)
+        stream += act(t)
+        want.append(t)
+    items = feed_in_chunks(stream, chunk)
+    got = [m.data if isinstance(m, UnknownFrame) else m.time_usec for m in items if not isinstance(m, BadFrame)]
+    assert got == want and kinds(items) == []

@@ -234,7 +234,6 @@ def _unknown_id(frame: bytes) -> bytes:
         ("garbage", lambda w, t: b"\x00\x01hello, not mavlink\x02" * 5),
         ("bad_crc", lambda w, t: _corrupt_crc(w.act(t, mode=129))),
         ("truncated_frame", lambda w, t: w.act(t, mode=129)[:40]),
-        ("unknown_message", lambda w, t: _unknown_id(w.act(t))),
         ("nonfinite_controls", lambda w, t: w.act(t, [float("nan")] * 4, mode=129)),
         ("nonfinite_controls", lambda w, t: w.act(t, [0.5, float("inf"), 0.5, 0.5], mode=129)),
         ("controls_out_of_range", lambda w, t: w.act(t, [0.5, 0.5, 1.5, 0.5], mode=129)),
@@ -436,3 +435,45 @@ def test_fast_paths_match_their_references(cfg):
         else:
             assert got.armed == want.armed and got.motor_speed_rad_s.tobytes() == want.motor_speed_rad_s.tobytes()
             assert got.tilt_rad.tobytes() == want.tilt_rad.tobytes()
+
+
+def _frame_of_id(w, msgid: int, payload: bytes) -> bytes:
+    """A MAVLink 2 frame of ``msgid`` (an id outside the common dialect; the CRC is what such a
+    sender would compute with some CRC_EXTRA: the bridge cannot check it)."""
+    from pymavlink import mavutil
+
+    hdr = bytes([0xFD, len(payload), 0, 0, 7, 1, 1, msgid & 0xFF, (msgid >> 8) & 0xFF, msgid >> 16])
+    crc = mavutil.x25crc(hdr[1:] + payload)
+    crc.accumulate(bytes([123]))
+    return hdr + payload + crc.crc.to_bytes(2, "little")
+
+
+def test_unknown_id_is_counted_apart_from_faults_and_never_steps(make):
+    sess, phys, w, lines = make(speed_factor=0, timeout_s=0.1)
+    w.decode(sess.start(0.0))
+    w.decode(sess.receive(w.act(4000), 0.0))
+    t = phys.time_us
+    out = sess.receive(_unknown_id(w.act(t)) + w.act(t), 0.01)
+    assert phys.time_us == t + 4000 and len(_sensors(w.decode(out))) == 1  # the good frame after it stepped
+    assert sess.unknown_ids == {60000: 1} and "unknown_message" not in sess.faults.counts
+    assert not any("fault" in ln for ln in lines)
+    assert sess.status()["unknown_ids"] == {"60000": 1}
+
+
+def test_hitl_forwards_frames_of_unknown_ids_both_ways_byte_for_byte(make):
+    """PX4's EVENT (410), CURRENT_EVENT_SEQUENCE (411) and CURRENT_MODE (436) are not in the
+    bridge's dialect: they reach the ground stations unchanged, and a GCS's REQUEST_EVENT (412)
+    reaches the board."""
+    sess, phys, w, _ = make(hitl=True)
+    sess.start(0.0)
+    event = _frame_of_id(w, 410, bytes(range(40)))
+    seq = _frame_of_id(w, 411, b"\x05\x00\x00")
+    mode = _frame_of_id(w, 436, b"\x00\x00\x04\x03" * 2 + b"\x01")
+    hb = w.enc(w.mav.heartbeat_encode(2, 12, 0, 0, 3))
+    out = sess.receive(b"\x00junk" + event + seq + hb + mode, 1.0)
+    assert out.to_gcs == [event, seq, bytes(hb), mode]
+    assert sess.phase == sess.HITL_RUN  # an unknown id is an answer of the board too
+    assert sess.unknown_ids == {410: 1, 411: 1, 436: 1} and set(sess.faults.counts) == {"garbage"}
+    req = _frame_of_id(w, 412, b"\x01\x01\x05\x00\x05\x00")
+    assert sess.receive_gcs(req, 1.1).to_peer == [req]
+    assert sess.gcs_unknown_ids == {412: 1}

@@ -227,13 +227,14 @@ def test_bad_input_over_tcp_and_peer_vanishing_mid_frame(bridge):
     unknown = bytearray(peer.mav.heartbeat_encode(0, 12, 0, 0, 0).pack(peer.mav))
     unknown[7:10] = b"\x60\xea\x00"
     peer.send_raw(bytes(unknown))
-    _wait(lambda: sum(srv.faults.counts.values()) >= 5)
+    _wait(lambda: sum(srv.faults.counts.values()) >= 4 and srv.session.unknown_ids)
     assert srv.session.time_us == t  # nothing stepped the physics
     peer.send(peer.actuator_msg(t))
     _wait(lambda: srv.session.time_us == t + 4000)
     f = srv.status()["faults"]
-    for kind in ("garbage", "bad_crc", "nonfinite_controls", "controls_out_of_range", "unknown_message"):
+    for kind in ("garbage", "bad_crc", "nonfinite_controls", "controls_out_of_range"):
         assert f.get(kind, 0) >= 1, kind
+    assert "unknown_message" not in f and srv.status()["unknown_ids"] == {"60000": 1}  # counted apart, not a fault
     # the peer vanishes in the middle of a frame
     half = peer.actuator_msg(t + 4000).pack(peer.mav)[:30]
     peer.send_raw(half)
