@@ -242,7 +242,8 @@ def register_mission(subparsers) -> None:
     g.add_argument("--connect", metavar="URL", help="MAVSDK URL of a running autopilot")
     g.add_argument("--px4", metavar="PATH", nargs="?", const="", default=None,
                    help="PX4 SITL build to start (default: $TILTSIL_PX4)")
-    r.add_argument("-i", "--instance", type=int, default=0, help="PX4 instance with --px4 (ports 4560+i, 14540+i)")
+    r.add_argument("-i", "--instance", type=int, default=None,
+                   help="PX4 instance with --px4 (ports 4560+i, 14540+i; default: the first free one)")
     r.add_argument("--speed-factor", type=float, default=1.0, metavar="K",
                    help="simulation speed x real time for the helpers it starts (PX4_SIM_SPEED_FACTOR)")
     r.add_argument("--via", choices=("offboard", "mission"), default="offboard",

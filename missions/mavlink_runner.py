@@ -94,7 +94,7 @@ class RunResult:
     events: list = field(default_factory=list)
 
 
-async def arun(mission, *, connect: str | None = None, px4: str | None = None, instance: int = 0,
+async def arun(mission, *, connect: str | None = None, px4: str | None = None, instance: int | None = None,
                speed_factor: float = 1.0, via: str = "offboard", allow_infeasible: bool = False, full_pose: str = "auto",
                out_dir: str | Path | None = None, connect_timeout_s: float = 30.0, link_timeout_s: float = 10.0,
                display=None, stop_event: asyncio.Event | None = None, record: bool = True, on_helpers=None,

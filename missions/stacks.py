@@ -99,7 +99,7 @@ class SitlHelper:
 
     backend = "px4-sitl"
 
-    def __init__(self, px4, mission, instance: int, speed_factor: float, out_dir: Path):
+    def __init__(self, px4, mission, instance: int | None, speed_factor: float, out_dir: Path):
         from tiltsil.bridge.px4_sitl import Px4Sitl, resolve_build
 
         self.sitl = Px4Sitl(resolve_build(px4), mission.vehicle, instance=instance, speed_factor=speed_factor or 1.0,
@@ -112,7 +112,8 @@ class SitlHelper:
 
     def stop(self) -> dict:
         st = self.sitl.stop().to_dict()
-        return {"px4_console": st["console"], "ulogs": st["ulogs"], "bridge_timeouts": st["bridge"].get("timeouts")}
+        return {"px4_console": st["console"], "ulogs": st["ulogs"], "bridge_timeouts": st["bridge"].get("timeouts"),
+                "instance": st["instance"], "endpoints": st["endpoints"], "px4_run_files": st["run_files"]}
 
 
 def backend_of_url(url: str) -> str | None:

@@ -51,9 +51,11 @@ def test_private_copy_leaves_the_build_untouched(tmp_path):
         p.chmod(0o555 if p.is_dir() else 0o444)  # a read-only build (as ../shared is)
     try:
         s = Px4Sitl(resolve_build(b), load_vehicle("paper_pil"), instance=3, out_dir=tmp_path / "out")
-        rootfs = s.prepare()
-        px4 = s.tmp / "px4"
-        assert (rootfs / "etc").resolve() == (px4 / "etc").resolve()
+        run = s.prepare()
+        s.instance = 3
+        px4 = run / "px4"
+        # every path PX4 uses is given: data directory (positional, linked as ./etc) and -w
+        assert s.px4_command() == [str(px4 / "bin" / "px4"), "-d", "-i", "3", "-w", str(run / "rootfs"), str(px4 / "etc")]
         assert os.readlink(px4 / "bin" / "px4-commander") == "px4"
         assert s.airframe.parent == px4 / "etc" / "init.d-posix" / "airframes"
         assert s.airframe.name == "22100_tiltsil_paper_pil" and s.autostart == 22100  # the shipped file
@@ -63,7 +65,7 @@ def test_private_copy_leaves_the_build_untouched(tmp_path):
     assert sorted((str(p), p.stat().st_mtime_ns) for p in b.rglob("*")) == before
     assert not any("tiltsil" in p.name for p in b.rglob("*"))
     st = s.stop()
-    assert not s.tmp.exists() and st.endpoints["api_udp_port"] == 14543
+    assert not s.tmp.exists() and st.endpoints["api_udp_port"] == 14543 and st.run_files == []
 
 
 def test_user_config_gets_a_generated_airframe_with_a_free_id(tmp_path):
@@ -82,9 +84,95 @@ def test_user_config_gets_a_generated_airframe_with_a_free_id(tmp_path):
 
 
 def test_endpoints_follow_px4_rc_mavlink():
+    """The ports of etc/init.d-posix/px4-rc.mavlink of the shared PX4 v1.15 tree, evaluated by
+    the shell for instances 2 and 12 (the API remote port is 14549 above 9)."""
+    import subprocess
+
+    rc = Path(__file__).resolve().parents[2] / "shared" / "px4-sitl" / "etc" / "init.d-posix" / "px4-rc.mavlink"
     e = Endpoints(2)
     assert (e.sim_port, e.api_port, e.sysid, e.mavsdk_url) == (4562, 14542, 3, "udpin://0.0.0.0:14542")
     assert e.to_dict()["px4_local_udp_ports"] == [14582, 18572] and e.to_dict()["gcs_udp_port"] == 14550
+    assert e.to_dict()["lock_file"] == "/tmp/px4_lock-2" and e.to_dict()["socket_file"] == "/tmp/px4-sock-2"
+    if not rc.is_file():
+        return
+    for n in (2, 12):
+        script = f"mavlink() {{ echo \"$@\"; }}; px4_instance={n}; . {rc}"
+        lines = subprocess.run(["sh", "-c", script], capture_output=True, text=True, check=True).stdout.splitlines()
+        starts = [ln.split() for ln in lines if ln.startswith("start")]
+        links = {}
+        for a in starts:
+            local = int(a[a.index("-u") + 1])
+            remote = int(a[a.index("-o") + 1]) if "-o" in a else 14550  # mavlink's default remote port
+            links[local] = remote
+        want = Endpoints(n).to_dict()["udp_links"]
+        assert links == {v["local"]: v["remote"] for v in want.values()}, (n, links)
+
+
+@pytest.fixture
+def lock_dir(tmp_path, monkeypatch):
+    from tiltsil.bridge import px4_instances
+
+    monkeypatch.setattr(px4_instances, "LOCK_DIR", tmp_path)
+    monkeypatch.setattr(px4_instances, "SELECT_LOCK", tmp_path / "tiltsil-px4-instances.lock")
+    return tmp_path
+
+
+def _hold_lock(path: Path):
+    """A child process holding an fcntl write lock on ``path``, as PX4's set_server_running does."""
+    import subprocess
+    import sys
+
+    code = ("import fcntl, os, sys; fd = os.open(sys.argv[1], os.O_RDWR | os.O_CREAT, 0o666); "
+            "fcntl.lockf(fd, fcntl.LOCK_EX | fcntl.LOCK_NB); print('held', flush=True); sys.stdin.read()")
+    p = subprocess.Popen([sys.executable, "-c", code, str(path)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    assert p.stdout.readline().strip() == "held"
+    return p
+
+
+def test_instance_locks_pick_the_first_free_and_name_the_holder(lock_dir):
+    from tiltsil.bridge.px4_instances import claim, lock_holder
+
+    (lock_dir / "px4_lock-0").write_text("")  # a file left by a killed PX4: free
+    assert lock_holder(0) is None and lock_holder(7) is None
+    holders = [_hold_lock(lock_dir / f"px4_lock-{n}") for n in (0, 1)]
+    try:
+        assert [lock_holder(n) for n in (0, 1)] == [h.pid for h in holders]
+        c = claim(None)
+        assert c.instance == 2
+        c.release()
+        with pytest.raises(TiltsilError, match=rf"-i 1: PX4 instance 1 is taken: .*px4_lock-1 is held by pid {holders[1].pid}"):
+            claim(1)
+        assert claim(5).instance == 5
+    finally:
+        for h in holders:
+            h.stdin.close()
+            h.wait(10)
+    assert lock_holder(0) is None  # the holder is gone: free again
+
+
+def test_taken_instance_exits_2_fast_naming_the_pid(lock_dir, monkeypatch):
+    """``tiltsil sitl -i 1`` with instance 1 taken: exit 2, one line naming the holder, before
+    anything is copied or started (the CLI's own lock dir is redirected by the environment)."""
+    import subprocess
+    import sys
+    import time
+
+    h = _hold_lock(lock_dir / "px4_lock-1")
+    try:
+        code = ("import sys; from tiltsil.bridge import px4_instances as p; from pathlib import Path; "
+                f"p.LOCK_DIR = Path({str(lock_dir)!r}); from tiltsil.app.cli import main; "
+                "sys.exit(main(sys.argv[1:]))")
+        b = _fake_build(lock_dir / "build")
+        t0 = time.monotonic()
+        r = subprocess.run([sys.executable, "-c", code, "sitl", "--px4", str(b), "--config", "paper_pil", "-i", "1"],
+                           capture_output=True, text=True, timeout=60)
+        took = time.monotonic() - t0
+    finally:
+        h.stdin.close()
+        h.wait(10)
+    assert r.returncode == 2 and r.stdout == ""
+    assert f"held by pid {h.pid}" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    print(f"exit 2 after {took:.2f} s (incl. interpreter start)")
 
 
 def test_actuator_map_inverts_the_output_functions(pil):
