@@ -31,7 +31,10 @@ Rules (PX4 v1.15 ``SimulatorMavlink``, see docs/bridge.md):
   (:class:`~bridge.faults.FaultLog`) and ignored; a rejected actuator message is not an answer.
 * HITL: no lockstep, no HIL_STATE_QUATERNION. Heartbeats every 0.1 s until the board sends
   anything, then physics runs in real time (one interval per 4 ms of wall time) using the
-  latest valid actuator command; every other message is forwarded to the ground stations
+  latest valid actuator command; a tick late by more than one interval steps the physics
+  through every missed interval but sends only the newest HIL_SENSOR (PX4 stamps samples at
+  reception: a burst would repeat one stamp), counted as ``sensors_coalesced``; more than
+  0.5 s behind, the pacing re-anchors (logged once); every other message is forwarded to the ground stations
   (``to_gcs``) and their messages to the board -- also frames of ids outside the dialect
   (PX4's EVENT, CURRENT_MODE, ...), passed on byte for byte and counted by id
   (``unknown_ids``), never as faults.
@@ -138,6 +141,8 @@ class LockstepSession:
         self.answers = 0
         self.stale_answers = 0
         self.extra_actuator_msgs = 0
+        #: HITL: HIL_SENSOR samples not sent because a later one of the same late tick went instead
+        self.sensors_coalesced = 0
         self.sent = Counter()  # message name -> count
         self.received = Counter()
         #: frames of ids outside the dialect, by id: from the peer / from the ground stations
@@ -418,9 +423,21 @@ class LockstepSession:
                 self.log("tiltsil bridge: simulation fell behind real time; pacing re-anchored")
                 self._behind_logged = True
             self._next_tick = now
+        burst = []
         while now >= self._next_tick:
-            out.to_peer += self._step()
+            burst.append(self._step())
             self._next_tick += period
+        if self.phase == self.HITL_RUN and len(burst) > 1:
+            # late by more than one interval: physics has caught up, but PX4 stamps HIL_SENSOR at
+            # reception, so the older samples of a burst would reach it with the newest one's
+            # stamp (vehicle_imu rejects a repeated timestamp_sample): only the newest HIL_SENSOR
+            # goes; every other frame (HIL_GPS, HEARTBEAT) goes as sampled
+            for frames in burst[:-1]:
+                del frames[0]
+            self.sensors_coalesced += len(burst) - 1
+            self.sent["HIL_SENSOR"] -= len(burst) - 1
+        for frames in burst:
+            out.to_peer += frames
         return out
 
     def _resend_sensor(self) -> bytes:
@@ -459,6 +476,7 @@ class LockstepSession:
             "answers": self.answers,
             "stale_answers": self.stale_answers,
             "extra_actuator_msgs": self.extra_actuator_msgs,
+            "sensors_coalesced": self.sensors_coalesced,
             "lockstep_since_us": self.lockstep_since_us,
             "hil_state_requested": self.hil_state_requested,
             "sent": dict(self.sent),

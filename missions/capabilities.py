@@ -46,6 +46,9 @@ class Capabilities:
     source: str  # how it was found out
     autopilot_version: str
     tiltsil: bool = False  # the autopilot is tiltsil autopilot (it has the TS_FULL_POSE parameter)
+    #: PX4's output functions as read from its parameters ({output n: function}; None: not read)
+    output_functions: dict | None = None
+    output_functions_source: str = "airframe (not read)"
 
     def refusal(self, mission, via: str = "offboard") -> str | None:
         att = attitude_steps(mission)
@@ -71,4 +74,19 @@ async def discover(link, full_pose: str = "auto") -> Capabilities:
         return Capabilities(full_pose == "yes", f"--full-pose {full_pose}", version, tiltsil=v is not None)
     if v is not None:
         return Capabilities(v == 1, f"{FULL_POSE_PARAM} = {v}", version, tiltsil=True)
-    return Capabilities(False, f"no {FULL_POSE_PARAM} parameter", version)
+    caps = Capabilities(False, f"no {FULL_POSE_PARAM} parameter", version)
+    return await with_output_functions(link, caps)
+
+
+async def with_output_functions(link, caps: Capabilities) -> Capabilities:
+    """``caps`` with the output functions read from the autopilot's parameters (PX4 and forks:
+    SERVO_OUTPUT_RAW is mapped by them, :class:`missions.actuator_decode.ActuatorMap`)."""
+    from dataclasses import replace
+
+    from .actuator_decode import read_output_functions
+
+    got = await read_output_functions(link)
+    if got is None:
+        return caps
+    prefix, funcs = got
+    return replace(caps, output_functions=funcs, output_functions_source=f"{prefix}1..{max(funcs)} read from the autopilot")

@@ -160,6 +160,7 @@ async def arun(mission, *, connect: str | None = None, px4: str | None = None, i
             helper_status = await asyncio.to_thread(helpers.stop)
     res.helpers = helper_status
     res.summary["helpers"] = helper_status
+    res.summary["output_functions"] = {"source": caps.output_functions_source, "functions": caps.output_functions}
     return res
 
 
@@ -209,7 +210,7 @@ async def _fly(link, mission, pre, caps, via, out, display, stop_event, link_tim
     cfg = mission.vehicle
     settle_us = s_to_us(effective_settle_s(mission))
     limit_us = s_to_us(mission.duration_limit_s)
-    amap = ActuatorMap(cfg)
+    amap = ActuatorMap(cfg, caps.output_functions)  # PX4's own output functions when read (a fork's may differ)
     exe = MissionExecutor(mission.steps)
     wall0 = time.perf_counter()
     await _wait_ready(link, ready_sim_s=ready_timeout_s, wall_timeout_s=max(120.0, 6 * link_timeout_s))

@@ -123,7 +123,10 @@ def test_hitl_heartbeats_forwarding_and_device_loss(hitl):
     assert "HIL_STATE_QUATERNION" not in board.names()
     sensors = [m for m in board.got if m.get_type() == "HIL_SENSOR"]
     ts = [m.time_usec for m in sensors]
-    assert all(b - a == 4000 for a, b in zip(ts, ts[1:]))  # whole intervals, no waiting for answers
+    # whole intervals, no waiting for answers; an interval missing between two samples is one
+    # the bridge stepped but did not send (a late tick sends only its newest sample)
+    assert all(b > a and (b - a) % 4000 == 0 for a, b in zip(ts, ts[1:]))
+    assert sum((b - a) // 4000 - 1 for a, b in zip(ts, ts[1:])) <= br.session.sensors_coalesced
     # 3. board -> QGC and MAVSDK (all but the HIL actuator stream)
     data, bridge_gcs_addr = qgc.recvfrom(4096)
     m = Parser().feed(data)[0]

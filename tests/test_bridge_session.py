@@ -324,7 +324,11 @@ def test_hitl_heartbeats_until_answered_then_realtime_and_forwarding(make):
     out = sess.receive(board_hb, 1.05)
     assert out.to_gcs == [board_hb]
     msgs = w.decode(sess.tick(1.05 + 0.02 + 1e-9))
-    assert len(_sensors(msgs)) == 6 and sess.phase == sess.HITL_RUN
+    # 20 ms in one late tick: physics steps all 6 intervals (real time), but only the newest
+    # HIL_SENSOR goes (PX4 would stamp a burst of them with one reception time)
+    assert phys.time_us == 6 * 4000 and sess.phase == sess.HITL_RUN
+    assert [s.time_usec for s in _sensors(msgs)] == [6 * 4000] and sess.sensors_coalesced == 5
+    assert w.decode(sess.tick(1.05 + 0.024 + 1e-9)) and sess.sensors_coalesced == 5  # on time: one step, one sample
     # HITL: ground-truth requests are ignored, no lockstep: actuators do not step physics
     sess.receive(w.gt_request(), 1.1)
     t = phys.time_us

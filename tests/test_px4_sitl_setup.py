@@ -196,3 +196,37 @@ def test_actuator_map_inverts_the_output_functions(pil):
     np.testing.assert_allclose(tilt, [0.1, 0.2, 0.3, 0.4])
     assert m.pick({"ACTUATOR_OUTPUT_STATUS": f}, tiltsil_layout=False) is None  # PX4's carries PWM
     assert m.pick({"ACTUATOR_OUTPUT_STATUS": f, "SERVO_OUTPUT_RAW": {}}, True)[0] == "SERVO_OUTPUT_RAW"
+
+
+def test_actuator_map_follows_the_output_functions_read_back(pil):
+    """A fork's airframe with the servos on outputs 1-4 and the motors on 9..: SERVO_OUTPUT_RAW
+    is mapped by the functions PX4 reports, not by tiltsil's generated airframe."""
+    from tiltsil.missions.actuator_decode import ActuatorMap
+
+    funcs = {1: 203, 2: 204, 3: 201, 4: 202, 5: 102, 6: 101, 7: 104, 8: 103}
+    m = ActuatorMap(pil, funcs)
+    f = {f"servo{n}_raw": pwm for n, pwm in zip(range(1, 9), (2000, 1000, 1500, 1750, 2000, 1000, 1500, 1250))}
+    thr, tilt, _ = m.decode("SERVO_OUTPUT_RAW", f)
+    amax = math.radians(min(pil.tilt.range_deg, 180.0))
+    np.testing.assert_allclose(thr, [0.0, 1.0, 0.0625, 0.25], atol=1e-12)  # Motor1 on output 6, ... (u^2)
+    np.testing.assert_allclose(tilt, np.array([0.0, 0.5, 1.0, -1.0]) * amax, atol=1e-12)
+
+
+async def test_output_functions_are_read_by_prefix_in_px4s_order():
+    """read_output_functions asks PX4's parameters: PWM_MAIN_FUNCn on the SITL board, HIL_ACT_FUNCn
+    first on a board with SYS_HITL 1 (a stand-in parameter table answers, as PARAM_REQUEST_READ)."""
+    from tiltsil.missions.actuator_decode import read_output_functions
+
+    class Params:
+        def __init__(self, table):
+            self.table, self.asked = table, []
+
+        async def param_int(self, name):
+            self.asked.append(name)
+            return self.table.get(name)
+
+    sitl = Params({"SYS_HITL": 0, **{f"PWM_MAIN_FUNC{n}": 100 + n for n in range(1, 9)}})
+    assert await read_output_functions(sitl) == ("PWM_MAIN_FUNC", {n: 100 + n for n in range(1, 9)})
+    nuttx = Params({"SYS_HITL": 1, "PWM_MAIN_FUNC1": 0, **{f"HIL_ACT_FUNC{n}": 200 + n for n in range(1, 7)}})
+    assert await read_output_functions(nuttx) == ("HIL_ACT_FUNC", {n: 200 + n for n in range(1, 7)})
+    assert await read_output_functions(Params({})) is None
