@@ -17,7 +17,7 @@ from typing import Callable
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-from tiltsil.bridge.mavlink_io import BadFrame, Parser
+from tiltsil.bridge.mavlink_io import BadFrame, Parser, UnknownFrame
 
 MAV_CMD_SET_MESSAGE_INTERVAL = mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL
 HIL_STATE_QUATERNION_ID = mavlink2.MAVLINK_MSG_ID_HIL_STATE_QUATERNION
@@ -39,6 +39,7 @@ class SimLink:
         self.mav = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=compid)
         self.parser = Parser()  # the bridge's framing: every good frame after damaged bytes
         self.bad_frames = 0
+        self.unknown_frames = 0  # frames of ids outside the dialect (not faults; ignored here)
         self.sock: socket.socket | None = None
         self.rx_messages = 0
         self.tx_actuators = 0
@@ -159,6 +160,8 @@ class SimLink:
             for m in self.parser.feed(data):
                 if isinstance(m, BadFrame):
                     self.bad_frames += 1
+                elif isinstance(m, UnknownFrame):
+                    self.unknown_frames += 1  # an id outside the dialect: nothing the simulator link uses
                 else:
                     out.append(m)
             if len(data) < 65536:

@@ -18,7 +18,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _machine import machine, machine_line  # noqa: E402
 from pymavlink.dialects.v20 import common as M  # noqa: E402
 
-from tiltsil.bridge.mavlink_io import BadFrame, Encoder, Parser  # noqa: E402
+from tiltsil.bridge.mavlink_io import Encoder, Parser  # noqa: E402
 
 
 class PymavlinkStream:
@@ -61,7 +61,7 @@ def damaged_delivery(make, fr, chunk: int = 4096) -> tuple[int, int]:
         stream += f
     p, got = make(), 0
     for i in range(0, len(stream), chunk):
-        got += sum(1 for m in p.feed(bytes(stream[i:i + chunk])) if not isinstance(m, BadFrame))
+        got += sum(1 for m in p.feed(bytes(stream[i:i + chunk])) if hasattr(m, "get_type"))  # messages only
     return got, intact
 
 
