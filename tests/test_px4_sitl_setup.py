@@ -230,3 +230,29 @@ async def test_output_functions_are_read_by_prefix_in_px4s_order():
     nuttx = Params({"SYS_HITL": 1, "PWM_MAIN_FUNC1": 0, **{f"HIL_ACT_FUNC{n}": 200 + n for n in range(1, 7)}})
     assert await read_output_functions(nuttx) == ("HIL_ACT_FUNC", {n: 200 + n for n in range(1, 7)})
     assert await read_output_functions(Params({})) is None
+
+
+def test_hitl_takes_the_non_lockstep_binary_and_refuses_a_lockstep_one(tmp_path):
+    """--hitl runs bin-nolockstep/px4 (or a px4_sitl_nolockstep build beside the build); a
+    lockstep binary alone is refused with the reason (its clock stands still in HITL)."""
+    b = _fake_build(tmp_path / "build" / "px4_sitl_default")
+    (b / "bin" / "px4").write_bytes(b"\x7fELF...px4_lockstep_register_component\x00...")
+    with pytest.raises(TiltsilError, match="lockstep build, whose clock stands still"):
+        Px4Sitl(resolve_build(b), load_vehicle("paper_pil"), hitl=True)
+    (b / "bin-nolockstep").mkdir()
+    (b / "bin-nolockstep" / "px4").write_bytes(b"\x7fELF...nolockstep\x00")
+    s = Px4Sitl(resolve_build(b), load_vehicle("paper_pil"), hitl=True)
+    assert s.px4_binary == b / "bin-nolockstep" / "px4"
+    run = s.prepare()
+    s.instance = 0
+    cmd = s.px4_command()
+    assert cmd[cmd.index("-s") + 1] == str(run / "px4" / "rcS-hitl") and (run / "px4" / "rcS-hitl").is_file()
+    assert (run / "px4" / "bin" / "px4").read_bytes().endswith(b"nolockstep\x00")
+    s.stop()
+    shared = Path(__file__).resolve().parents[2] / "shared" / "px4-sitl"
+    if (shared / "bin-nolockstep" / "px4").is_file():  # the real binaries tell themselves apart
+        from tiltsil.bridge.px4_sitl import is_lockstep
+
+        assert is_lockstep(shared / "bin" / "px4") and not is_lockstep(shared / "bin-nolockstep" / "px4")
+    with pytest.raises(TiltsilError, match="real time"):
+        Px4Sitl(resolve_build(b), load_vehicle("paper_pil"), hitl=True, speed_factor=4)
