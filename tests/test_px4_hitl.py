@@ -151,7 +151,10 @@ def test_waypoint_mission_through_px4_hitl_and_events_reach_the_gcs(tmp_path):
     assert sitl.returncode == 130 and st["hitl"] and st["px4_exit"] == 0 and st["instance"] == 0
     assert Path(st["px4_binary"]).parent.name == "bin-nolockstep"
     console = Path(st["console"]).read_text()
-    assert "Armed by external command" in console and "HITL" not in console.split("Armed")[0] or True
+    assert "Armed by external command" in console
+    # PX4's MAVLink on the serial device at 921600 baud: 46080 B/s (> 5000 B/s: HIL mode on)
+    assert f"data rate: 46080 B/s on {st['null_modem']['a']} @ 921600B" in console
+    assert "Simulator connected" not in console  # no simulator_mavlink: PX4's HITL path, not SITL
     assert st["ulogs"] and all(Path(u).stat().st_size > 0 for u in st["ulogs"])
     b = st["bridge"]
     assert b["mode"] == "hitl" and "unknown_message" not in b["faults"]
