@@ -71,7 +71,8 @@ async def discover(link, full_pose: str = "auto") -> Capabilities:
     version = await link.version_string()
     v = await link.param_int(FULL_POSE_PARAM)
     if full_pose in ("yes", "no"):
-        return Capabilities(full_pose == "yes", f"--full-pose {full_pose}", version, tiltsil=v is not None)
+        caps = Capabilities(full_pose == "yes", f"--full-pose {full_pose}", version, tiltsil=v is not None)
+        return caps if caps.tiltsil else await with_output_functions(link, caps)  # a PX4 fork: its own outputs
     if v is not None:
         return Capabilities(v == 1, f"{FULL_POSE_PARAM} = {v}", version, tiltsil=True)
     caps = Capabilities(False, f"no {FULL_POSE_PARAM} parameter", version)
