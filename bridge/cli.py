@@ -8,12 +8,10 @@ import signal
 import sys
 from urllib.parse import urlparse
 
-import numpy as np
-
 from tiltsil import argtypes
 from tiltsil.errors import TiltsilError
 
-from .sitl import DEFAULT_PORT
+from .px4_instances import SIM_PORT_BASE as DEFAULT_PORT  # (light: numpy and the session load on use)
 
 EPILOG = """\
 links:
@@ -107,6 +105,8 @@ def physics_factory(cfg, seed: int):
     except ImportError as e:  # a checkout without the simulator
         raise TiltsilError(f"the simulator is not available ({e})") from None
 
+    import numpy as np
+
     def make(peer_index: int):
         ss = np.random.SeedSequence([seed, peer_index])
         sim_seed, sens_seed = ss.spawn(2)
@@ -185,6 +185,8 @@ def run(args) -> int:
 
 
 def _jsonable(o):
+    import numpy as np
+
     if isinstance(o, (np.integer,)):
         return int(o)
     if isinstance(o, (np.floating,)):

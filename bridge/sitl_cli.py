@@ -63,6 +63,10 @@ def register(subparsers) -> None:
 
 
 def run(args) -> int:
+    if args.instance is not None:  # a taken instance is refused first, before anything heavy is imported
+        from .px4_instances import ensure_free
+
+        ensure_free(args.instance)
     from tiltsil.config import load_vehicle
 
     from .px4_sitl import Px4Sitl, resolve_build
