@@ -312,7 +312,11 @@ async def _fly(link, mission, pre, caps, via, out, display, stop_event, link_tim
                             # stock PX4 in offboard does not declare a landing while the setpoint
                             # descends into the ground (observed: 30 s on the ground, never
                             # landed); its Land mode does, and auto-disarms
-                            await link.action.land()
+                            try:
+                                await link.action.land()
+                            except ActionError as e:  # e.g. PX4 in a failsafe: reported; the land step then times out
+                                display.event(t, f"Land refused ({getattr(e, 'result', e)}); the autopilot says: "
+                                              + ("; ".join(dict.fromkeys(x for _, x in link.status_texts[-6:])) or "no STATUSTEXT"))
                     rec.event(ev)
                     display.event(ev.time_us, f"steps[{ev.step_index}] {ev.kind}: {ev.event} {ev.detail}".rstrip())
                 n_events = len(exe.events)

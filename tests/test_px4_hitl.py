@@ -142,7 +142,8 @@ def test_waypoint_mission_through_px4_hitl_and_events_reach_the_gcs(tmp_path):
         sitl.wait(timeout=60)
         gcs.done.set()
         gcs.join(5)
-    assert run.returncode == 0, run.stderr[-2000:]
+    events_seen = "\n".join(ln for ln in run.stderr.splitlines() if ln.lstrip().startswith("t ="))
+    assert run.returncode == 0, events_seen + "\n" + run.stderr[-1500:] + "\n" + "".join(x for x in lines.lines[-12:] if x)
     s = json.loads(run.stdout)
     print({k: s.get(k) for k in ("status", "verdict", "steps_completed", "max_thrust_ratio", "autopilot_version")})
     assert s["status"] == "finished" and s["steps_completed"] == 3, (s.get("verdict_reasons"), s.get("statustexts"))
