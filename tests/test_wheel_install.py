@@ -94,6 +94,7 @@ def test_wheel_holds_only_tiltsil(installed):
                  "tiltsil/vehicle_model/__init__.py", "tiltsil/app/cli.py"):
         assert must in names, must
     assert any(n.startswith("tiltsil/bridge/airframes/") for n in names)
+    assert "tiltsil/bridge/px4/rcS-hitl" in names  # tiltsil sitl --hitl's PX4 start-up
     # and nothing else was installed next to it
     installed_tops = {p.name for p in installed["purelib"].iterdir()} - {"tiltsil_test_deps.pth", "__pycache__"}
     assert {t for t in installed_tops if not t.endswith(".dist-info")} == {"tiltsil"}, installed_tops
