@@ -94,7 +94,7 @@ class RunResult:
     events: list = field(default_factory=list)
 
 
-async def arun(mission, *, connect: str | None = None, px4: str | None = None, instance: int = 0,
+async def arun(mission, *, connect: str | None = None, px4: str | None = None, instance: int | None = None,
                speed_factor: float = 1.0, via: str = "offboard", allow_infeasible: bool = False, full_pose: str = "auto",
                out_dir: str | Path | None = None, connect_timeout_s: float = 30.0, link_timeout_s: float = 10.0,
                display=None, stop_event: asyncio.Event | None = None, record: bool = True, on_helpers=None,
@@ -160,6 +160,7 @@ async def arun(mission, *, connect: str | None = None, px4: str | None = None, i
             helper_status = await asyncio.to_thread(helpers.stop)
     res.helpers = helper_status
     res.summary["helpers"] = helper_status
+    res.summary["output_functions"] = {"source": caps.output_functions_source, "functions": caps.output_functions}
     return res
 
 
@@ -209,7 +210,7 @@ async def _fly(link, mission, pre, caps, via, out, display, stop_event, link_tim
     cfg = mission.vehicle
     settle_us = s_to_us(effective_settle_s(mission))
     limit_us = s_to_us(mission.duration_limit_s)
-    amap = ActuatorMap(cfg)
+    amap = ActuatorMap(cfg, caps.output_functions)  # PX4's own output functions when read (a fork's may differ)
     exe = MissionExecutor(mission.steps)
     wall0 = time.perf_counter()
     await _wait_ready(link, ready_sim_s=ready_timeout_s, wall_timeout_s=max(120.0, 6 * link_timeout_s))
@@ -311,7 +312,11 @@ async def _fly(link, mission, pre, caps, via, out, display, stop_event, link_tim
                             # stock PX4 in offboard does not declare a landing while the setpoint
                             # descends into the ground (observed: 30 s on the ground, never
                             # landed); its Land mode does, and auto-disarms
-                            await link.action.land()
+                            try:
+                                await link.action.land()
+                            except ActionError as e:  # e.g. PX4 in a failsafe: reported; the land step then times out
+                                display.event(t, f"Land refused ({getattr(e, 'result', e)}); the autopilot says: "
+                                              + ("; ".join(dict.fromkeys(x for _, x in link.status_texts[-6:])) or "no STATUSTEXT"))
                     rec.event(ev)
                     display.event(ev.time_us, f"steps[{ev.step_index}] {ev.kind}: {ev.event} {ev.detail}".rstrip())
                 n_events = len(exe.events)
