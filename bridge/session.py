@@ -27,13 +27,17 @@ Rules (PX4 v1.15 ``SimulatorMavlink``, see docs/bridge.md):
   is simulated per HIL_SENSOR. Any other stamp (0, the future, the far past) is counted and
   logged (``answer_time_mismatch``) and still steps: peers that do not echo sensor time are
   answered 1:1.
-* Bad input never steps the physics: unparsable bytes, bad CRCs, truncated frames, unknown
-  messages and actuator messages with NaN/inf/out-of-range controls are counted by kind
+* Bad input never steps the physics: unparsable bytes, bad CRCs, truncated frames and actuator messages with NaN/inf/out-of-range controls are counted by kind
   (:class:`~bridge.faults.FaultLog`) and ignored; a rejected actuator message is not an answer.
 * HITL: no lockstep, no HIL_STATE_QUATERNION. Heartbeats every 0.1 s until the board sends
   anything, then physics runs in real time (one interval per 4 ms of wall time) using the
-  latest valid actuator command; every other message is forwarded to the ground stations
-  (``to_gcs``) and their messages to the board.
+  latest valid actuator command; a tick late by more than one interval steps the physics
+  through every missed interval but sends only the newest HIL_SENSOR (PX4 stamps samples at
+  reception: a burst would repeat one stamp), counted as ``sensors_coalesced``; more than
+  0.5 s behind, the pacing re-anchors (logged once); every other message is forwarded to the ground stations
+  (``to_gcs``) and their messages to the board -- also frames of ids outside the dialect
+  (PX4's EVENT, CURRENT_MODE, ...), passed on byte for byte and counted by id
+  (``unknown_ids``), never as faults.
 """
 
 from __future__ import annotations
@@ -53,7 +57,7 @@ from tiltsil.vehicle_model.geodesy import home_from_config, local_frame, ned_to_
 from . import messages
 from .actuators import LOCKSTEP_FLAG, ActuatorCommand, BadControls, decode_controls, idle_command
 from .faults import FaultLog, stderr_log
-from .mavlink_io import BadFrame, Encoder, Parser
+from .mavlink_io import BadFrame, Encoder, Parser, UnknownFrame
 
 INTERVAL_US = 4000  # one HIL_SENSOR per 4 ms of sim time (PX4 IMU_INTEG_RATE 250)
 HEARTBEAT_PERIOD_US = 1_000_000
@@ -94,6 +98,14 @@ class Outbox:
         return self
 
 
+def unknown_totals(sessions: list[dict], key: str = "unknown_ids") -> dict[str, int]:
+    """Frames of ids outside the dialect over all ``sessions`` (their ``status()``), by id."""
+    tot: Counter[str] = Counter()
+    for st in sessions:
+        tot.update(st.get(key, {}))
+    return dict(sorted(tot.items(), key=lambda kv: int(kv[0])))
+
+
 class LockstepSession:
     """One peer's session (a new peer gets a new session with fresh physics)."""
 
@@ -132,8 +144,13 @@ class LockstepSession:
         self.answers = 0
         self.stale_answers = 0
         self.extra_actuator_msgs = 0
+        #: HITL: HIL_SENSOR samples not sent because a later one of the same late tick went instead
+        self.sensors_coalesced = 0
         self.sent = Counter()  # message name -> count
         self.received = Counter()
+        #: frames of ids outside the dialect, by id: from the peer / from the ground stations
+        self.unknown_ids: Counter[int] = Counter()
+        self.gcs_unknown_ids: Counter[int] = Counter()
         self.hil_state_requested = False
         self.peer_heartbeat = None
         self.lockstep_since_us: int | None = None
@@ -245,14 +262,28 @@ class LockstepSession:
     def receive(self, data: bytes, now: float) -> Outbox:
         """Bytes from the peer."""
         items = self.parser.feed(data)
-        if len(items) == 1 and not isinstance(items[0], BadFrame):
+        if len(items) == 1 and not isinstance(items[0], (BadFrame, UnknownFrame)):
             return self._handle(items[0], now)  # the common case: one answer per read
         out = Outbox()
         for item in items:
             if isinstance(item, BadFrame):
                 self.faults.fault(item.kind, item.detail)
                 continue
+            if isinstance(item, UnknownFrame):
+                out.extend(self._on_unknown(item, now))
+                continue
             out.extend(self._handle(item, now))
+        return out
+
+    def _on_unknown(self, item: UnknownFrame, now: float) -> Outbox:
+        """A well-framed frame of an id outside the dialect (PX4's EVENT 410, CURRENT_MODE 436,
+        ...): counted by id, apart from faults; in HITL forwarded to the ground stations as is."""
+        out = Outbox()
+        self.unknown_ids[item.msgid] += 1
+        if self.phase == self.HITL_WAIT:
+            self._board_answered(f"message id {item.msgid}", now)
+        if self.opt.hitl:
+            out.to_gcs.append(item.data)
         return out
 
     def receive_gcs(self, data: bytes, now: float) -> Outbox:
@@ -262,6 +293,10 @@ class LockstepSession:
             if isinstance(item, BadFrame):
                 self.faults.fault("gcs_" + item.kind, item.detail)
                 continue
+            if isinstance(item, UnknownFrame):
+                self.gcs_unknown_ids[item.msgid] += 1
+                out.to_peer.append(item.data)
+                continue
             out.to_peer.append(bytes(item.get_msgbuf()))
         return out
 
@@ -270,11 +305,7 @@ class LockstepSession:
         name = msg.get_type()
         self.received[name] += 1
         if self.phase == self.HITL_WAIT:
-            self.phase = self.HITL_RUN
-            self.log(f"tiltsil bridge: board answered ({name}); streaming sensors in real time")
-            self._next_tick = now
-            self._pace_wall0 = now
-            self._pace_sim0 = self.time_us
+            self._board_answered(name, now)
         if name == "HIL_ACTUATOR_CONTROLS":
             return self._on_actuators(msg, now)
         if self.opt.hitl:
@@ -285,6 +316,13 @@ class LockstepSession:
         elif name == "COMMAND_LONG":
             self._on_command(msg)
         return out
+
+    def _board_answered(self, what: str, now: float) -> None:
+        self.phase = self.HITL_RUN
+        self.log(f"tiltsil bridge: board answered ({what}); streaming sensors in real time")
+        self._next_tick = now
+        self._pace_wall0 = now
+        self._pace_sim0 = self.time_us
 
     def _on_command(self, msg) -> None:
         if msg.command != mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL:
@@ -395,9 +433,21 @@ class LockstepSession:
                 self.log("tiltsil bridge: simulation fell behind real time; pacing re-anchored")
                 self._behind_logged = True
             self._next_tick = now
+        burst = []
         while now >= self._next_tick:
-            out.to_peer += self._step()
+            burst.append(self._step())
             self._next_tick += period
+        if self.phase == self.HITL_RUN and len(burst) > 1:
+            # late by more than one interval: physics has caught up, but PX4 stamps HIL_SENSOR at
+            # reception, so the older samples of a burst would reach it with the newest one's
+            # stamp (vehicle_imu rejects a repeated timestamp_sample): only the newest HIL_SENSOR
+            # goes; every other frame (HIL_GPS, HEARTBEAT) goes as sampled
+            for frames in burst[:-1]:
+                del frames[0]
+            self.sensors_coalesced += len(burst) - 1
+            self.sent["HIL_SENSOR"] -= len(burst) - 1
+        for frames in burst:
+            out.to_peer += frames
         return out
 
     def _resend_sensor(self) -> bytes:
@@ -439,8 +489,11 @@ class LockstepSession:
             "answers": self.answers,
             "stale_answers": self.stale_answers,
             "extra_actuator_msgs": self.extra_actuator_msgs,
+            "sensors_coalesced": self.sensors_coalesced,
             "lockstep_since_us": self.lockstep_since_us,
             "hil_state_requested": self.hil_state_requested,
             "sent": dict(self.sent),
             "received": dict(self.received),
+            "unknown_ids": {str(k): v for k, v in sorted(self.unknown_ids.items())},
+            "gcs_unknown_ids": {str(k): v for k, v in sorted(self.gcs_unknown_ids.items())},
         }
