@@ -180,7 +180,7 @@ async def test_mavsdk_user_flight(stack):
         await link.action.land()
         tel = await link.wait_until(lambda s: s.flight_mode == "LAND", sim_timeout_s=2)
         tel = await link.wait_until(lambda s: not s.armed, sim_timeout_s=30)
-        assert tel.position_ned[2] > -0.1  # on the ground
+        assert tel.position_ned[2] > -0.3  # on the ground (the EKF's height: GPS/baro noise, origin at the first fix)
         assert link.on_ground
     finally:
         await link.close()
