@@ -135,14 +135,14 @@ class ControlOutput:
 class ControllerLimits:
     """Limits that are not in Table II (see module docstring). ``None`` -> vehicle config."""
 
-    velocity_limit_m_s: float | None = None  # default cfg.airframe.max_speed_m_s
+    velocity_limit_m_s: float | None = None  # horizontal; default min(MPC_XY_VEL_MAX, cfg.airframe.max_speed_m_s)
     body_rate_limit_rad_s: float | None = None  # default cfg.airframe.max_body_rate_rad_s
     derivative: str = "model"  # "model" or "measured" (see module docstring)
     derivative_cutoff_hz: float = 20.0
     rate_integrator_limit_nm: float = 1.0
     velocity_integrator_limit_m_s2: float = 3.0
-    # clip the manoeuvring force to +-eps and the moment to +-gamma per body axis (eq. (14))
-    envelope_box: bool = True
+    # the manoeuvring-force limiter (tiltsil.config.FORCE_LIMITS); None: cfg.controller.force_limit
+    force_limit: str | None = None
 
 
 class _AllocatorLike(Protocol):
@@ -185,18 +185,86 @@ K_LPF_HZ = 32  # derivative low-pass cutoff [Hz]
 K_I_RATE_LIM = 33  # rate integrator clamp [N m]
 K_I_VEL_LIM = 34  # velocity integrator clamp [m/s^2]
 K_MEASURED = 35  # derivative mode: 0 "model", 1 "measured"
-K_BOX = 36  # envelope box: 0 off, 1 on
+K_BOX = 36  # force limit: FL_NONE, FL_BOX (eq. (14) envelope box), FL_PX4
 K_EPS = 37  # eq. (14) force margin eps [N]
 K_GAMMA = 38  # eq. (14) moment margin gamma [N m]
-N_PARAM = 39
+K_VUP = 39  # climb velocity-setpoint limit [m/s] (MPC_Z_VEL_MAX_UP)
+K_VDN = 40  # descent velocity-setpoint limit [m/s] (MPC_Z_VEL_MAX_DN)
+K_TMAX = 41  # largest collective thrust [N] (MPC_THR_MAX * 4 F_max)
+K_TMIN = 42  # smallest upward thrust [N] (MPC_THR_MIN * 4 F_max)
+K_XYMARG = 43  # horizontal thrust margin [N] (MPC_THR_XY_MARG * 4 F_max)
+N_PARAM = 44
+#: force-limit codes (K_BOX), by config name (tiltsil.config.FORCE_LIMITS)
+FL_NONE, FL_BOX, FL_PX4 = 0, 1, 2
+FORCE_LIMIT_CODES = {"none": FL_NONE, "envelope_box": FL_BOX, "px4": FL_PX4}
 
 
 @njit(cache=True)
-def _control_law(p, s, dt, pos, vel, q, omega, pos_sp, q_sp, vel_ff, omega_ff, first):
+def _velocity_setpoint(p, pos, pos_sp, vel_ff):
+    """PX4's ``_positionControl``: ``v_sp = v_ff + Kp (p_sp - p)``; horizontally limited to
+    ``K_VMAX`` keeping the P part first and scaling the feed-forward into the remaining speed
+    (``ControlMath::constrainXY``), vertically clamped to [-``K_VUP``, ``K_VDN``] (NED)."""
+    vp = np.empty(3)
+    for i in range(3):
+        vp[i] = p[P_POS_KP + i] * (pos_sp[i] - pos[i])
+    vmax = p[K_VMAX]
+    vx = vp[0] + vel_ff[0]
+    vy = vp[1] + vel_ff[1]
+    if vx * vx + vy * vy > vmax * vmax:
+        n0 = math.sqrt(vp[0] * vp[0] + vp[1] * vp[1])
+        if n0 >= vmax:  # the P part alone is too fast: it, scaled to the limit
+            vx = vp[0] / n0 * vmax
+            vy = vp[1] / n0 * vmax
+        else:  # the largest s in [0, 1] with |v_p + s v_ff| = vmax
+            a = vel_ff[0] * vel_ff[0] + vel_ff[1] * vel_ff[1]
+            b = 2.0 * (vp[0] * vel_ff[0] + vp[1] * vel_ff[1])
+            c = n0 * n0 - vmax * vmax
+            sc = (-b + math.sqrt(b * b - 4.0 * a * c)) / (2.0 * a)
+            vx = vp[0] + sc * vel_ff[0]
+            vy = vp[1] + sc * vel_ff[1]
+    out = np.empty(3)
+    out[0] = vx
+    out[1] = vy
+    out[2] = min(p[K_VDN], max(-p[K_VUP], vp[2] + vel_ff[2]))
+    return out
+
+
+@njit(cache=True)
+def _px4_thrust_limit(f, t_max, t_min, xy_margin):
+    """PX4's thrust saturation (``PositionControl::_velocityControl`` with the thrust floor of
+    ``_accelerationControl``) applied to the world-frame force demand ``f`` [N, NED; hover is
+    (0, 0, -m g)], in place: the upward force at least ``t_min``; the vertical part limited to
+    ``sqrt(t_max^2 - min(|f_xy|, xy_margin)^2)`` (vertical first, a horizontal margin kept);
+    then the horizontal part scaled *along its own direction* to ``sqrt(t_max^2 - f_z^2)``.
+    Returns True if anything was limited."""
+    limited = False
+    if f[2] > -t_min:
+        f[2] = -t_min
+        limited = True
+    nxy = math.sqrt(f[0] * f[0] + f[1] * f[1])
+    held = min(nxy, xy_margin)
+    fz_max = math.sqrt(max(t_max * t_max - held * held, 0.0))
+    if f[2] < -fz_max:
+        f[2] = -fz_max
+        limited = True
+    rem = t_max * t_max - f[2] * f[2]
+    fxy_max = math.sqrt(rem) if rem > 0.0 else 0.0
+    if nxy > fxy_max:
+        sc = fxy_max / nxy
+        f[0] *= sc
+        f[1] *= sc
+        limited = True
+    return limited
+
+
+@njit(cache=True)
+def _control_law(p, s, dt, pos, vel, q, omega, pos_sp, q_sp, vel_ff, omega_ff, first, acc_ff):
     """One control step. Returns (wrench(6), rate_sp(3), vel_sp(3), a_cmd(3), e_att(3),
-    clip(4)): ``clip[0]`` 1 if a force component was clipped by the envelope box, ``clip[1:4]``
-    1 per clipped moment axis; ``a_cmd`` is the (clipped) commanded acceleration. Updates the
-    derivative filters in ``s`` (integrators/observers: :func:`_post_update`)."""
+    clip(4)): ``clip[0]`` 1 if the manoeuvring force was limited (envelope box or PX4
+    limiter), ``clip[1:4]`` 1 per clipped moment axis (envelope box); ``a_cmd`` is the
+    (limited) commanded acceleration. ``acc_ff`` [m/s^2, NED] is the trajectory's acceleration
+    feed-forward (PX4's ``a_ff``; zero for offboard setpoints). Updates the derivative filters
+    in ``s`` (integrators/observers: :func:`_post_update`)."""
     J = p[P_J : P_J + 3]
     m = p[K_MASS]
     g = p[K_G]
@@ -209,12 +277,7 @@ def _control_law(p, s, dt, pos, vel, q, omega, pos_sp, q_sp, vel_ff, omega_ff, f
         r = p[P_ATT_KP + i] * e_att[i] + omega_ff[i]
         rate_sp[i] = min(rmax, max(-rmax, r))
     # ---- position outer loop ----
-    vel_sp = np.empty(3)
-    for i in range(3):
-        vel_sp[i] = p[P_POS_KP + i] * (pos_sp[i] - pos[i]) + vel_ff[i]
-    vn = math.sqrt(vel_sp[0] ** 2 + vel_sp[1] ** 2 + vel_sp[2] ** 2)
-    if vn > p[K_VMAX]:
-        vel_sp *= p[K_VMAX] / vn
+    vel_sp = _velocity_setpoint(p, pos, pos_sp, vel_ff)
     if first:
         for i in range(3):
             s[S_OMEGA_PREV + i] = omega[i]
@@ -245,7 +308,7 @@ def _control_law(p, s, dt, pos, vel, q, omega, pos_sp, q_sp, vel_ff, omega_ff, f
         else:  # de/dt = dOmega_sp/dt - m_pid / J  (model), solved for m_pid
             m_pid = (kp * e + s[S_RATE_I + i] + kd * s[S_DRATE_SP + i]) * J[i] / (J[i] + kd)
         moment[i] = m_pid - gyro[i] - s[S_DM + i]
-    box = p[K_BOX] > 0.5
+    box = p[K_BOX] == FL_BOX
     clip = np.zeros(4)
     if box:  # eq. (14): |M_Bj| <= gamma
         gam = p[K_GAMMA]
@@ -266,7 +329,7 @@ def _control_law(p, s, dt, pos, vel, q, omega, pos_sp, q_sp, vel_ff, omega_ff, f
             a_pid = kp * e + s[S_VEL_I + i] + kd * (s[S_DVSP + i] - s[S_DV + i])
         else:  # de_v/dt = dv_sp/dt - a_pid
             a_pid = (kp * e + s[S_VEL_I + i] + kd * s[S_DVSP + i]) / (1.0 + kd)
-        a_cmd[i] = a_pid - s[S_DF + i] / m
+        a_cmd[i] = a_pid - s[S_DF + i] / m + acc_ff[i]
     R = quat_to_dcm(q)
     if box:  # eq. (14): |F_Bj + W_Bj| <= eps, i.e. the manoeuvring part m R^T a_cmd clipped
         eps = p[K_EPS]
@@ -287,6 +350,11 @@ def _control_law(p, s, dt, pos, vel, q, omega, pos_sp, q_sp, vel_ff, omega_ff, f
             force[i] = dfb[i] - m * g * R[2, i]
     else:
         f_world = np.array([m * a_cmd[0], m * a_cmd[1], m * (a_cmd[2] - g)])
+        if p[K_BOX] == FL_PX4 and _px4_thrust_limit(f_world, p[K_TMAX], p[K_TMIN], p[K_XYMARG]):
+            clip[0] = 1.0
+            a_cmd[0] = f_world[0] / m
+            a_cmd[1] = f_world[1] / m
+            a_cmd[2] = f_world[2] / m + g
         force = R.T @ f_world
     wrench = np.empty(6)
     wrench[0:3] = force
@@ -354,14 +422,14 @@ else:
 
 
 @njit(cache=True)
-def _control_step(out, p, s, dt, pos, vel, q, omega, pos_sp, q_sp, vel_ff, omega_ff, first, hold, policy,
+def _control_step(out, p, s, dt, pos, vel, q, omega, pos_sp, q_sp, vel_ff, omega_ff, first, hold, acc_ff, policy,
                   m_pinv, n_a, n_b, A, B, C, cone, fmax, m, weights, lipschitz, kf):
     """One whole control step with the default allocator, in one compiled call: exactly
     :func:`_control_law`, the ``keep`` wrench, :func:`allocator.minmax.allocate_into` and
     :func:`_post_update` as :meth:`FullPoseController.update` calls them one by one.
     Writes ``out`` (see the ``O_*`` offsets); returns (mode, demand, scale, attitude angle);
     mode -1: the wrench was not finite (integrators and observers not updated)."""
-    wrench, rate_sp, vel_sp, a_cmd, _, clip = _control_law(p, s, dt, pos, vel, q, omega, pos_sp, q_sp, vel_ff, omega_ff, first)
+    wrench, rate_sp, vel_sp, a_cmd, _, clip = _control_law(p, s, dt, pos, vel, q, omega, pos_sp, q_sp, vel_ff, omega_ff, first, acc_ff)
     R = quat_to_dcm(q)
     keep = np.empty(6)
     c = -p[K_MASS] * p[K_G]
@@ -423,7 +491,14 @@ class FullPoseController:
         p[K_MASS] = cfg.airframe.mass_kg
         p[K_G] = cfg.environment.gravity_m_s2
         p[K_TAU] = c.observer_tau_s
-        p[K_VMAX] = lim.velocity_limit_m_s if lim.velocity_limit_m_s is not None else cfg.airframe.max_speed_m_s
+        pc = cfg.position_control
+        p[K_VMAX] = lim.velocity_limit_m_s if lim.velocity_limit_m_s is not None else min(pc.MPC_XY_VEL_MAX, cfg.airframe.max_speed_m_s)
+        p[K_VUP] = pc.MPC_Z_VEL_MAX_UP
+        p[K_VDN] = pc.MPC_Z_VEL_MAX_DN
+        collective = 4.0 * cfg.max_thrust_n  # PX4's normalised thrust 1.0: every rotor at F_max
+        p[K_TMAX] = pc.MPC_THR_MAX * collective
+        p[K_TMIN] = pc.MPC_THR_MIN * collective
+        p[K_XYMARG] = pc.MPC_THR_XY_MARG * collective
         p[K_RATEMAX] = lim.body_rate_limit_rad_s if lim.body_rate_limit_rad_s is not None else cfg.airframe.max_body_rate_rad_s
         p[K_LPF_HZ] = lim.derivative_cutoff_hz
         p[K_I_RATE_LIM] = lim.rate_integrator_limit_nm
@@ -431,7 +506,11 @@ class FullPoseController:
         if lim.derivative not in ("model", "measured"):
             raise ValueError(f"derivative = {lim.derivative!r}: expected 'model' or 'measured'")
         p[K_MEASURED] = 1.0 if lim.derivative == "measured" else 0.0
-        p[K_BOX] = 1.0 if lim.envelope_box else 0.0
+        fl_name = lim.force_limit if lim.force_limit is not None else c.force_limit
+        if fl_name not in FORCE_LIMIT_CODES:
+            raise ValueError(f"force_limit = {fl_name!r}: expected one of {', '.join(FORCE_LIMIT_CODES)}")
+        self.force_limit = fl_name
+        p[K_BOX] = float(FORCE_LIMIT_CODES[fl_name])
         p[K_EPS] = cfg.envelope.force_margin_n
         p[K_GAMMA] = cfg.envelope.moment_margin_nm
         self._p = p
@@ -488,13 +567,16 @@ class FullPoseController:
         self._initialised = True
         vff = setpoint.velocity_ned if setpoint.velocity_ned is not None else _ZERO3
         wff = setpoint.omega_frd if setpoint.omega_frd is not None else _ZERO3
+        aff = getattr(setpoint, "accel_ned", None)
+        aff = _ZERO3 if aff is None else np.asarray(aff, float)
         pos_sp = np.asarray(setpoint.position_ned, dtype=float)
         q_sp = np.asarray(setpoint.quat, dtype=float)
         hold = bool(getattr(estimate, "on_ground", False)) and pos_sp[2] > pos[2] - 0.05
         if self._fused:
-            return self._update_fused(time_us, dt, s, pos, vel, q, om, pos_sp, q_sp, np.asarray(vff, float), np.asarray(wff, float), first, hold)
+            return self._update_fused(time_us, dt, s, pos, vel, q, om, pos_sp, q_sp, np.asarray(vff, float), np.asarray(wff, float), first, hold,
+                                      aff)
         wrench, rate_sp, vel_sp, a_cmd, e_att, clip = _control_law(
-            self._p, s, dt, pos, vel, q, om, pos_sp, q_sp, np.asarray(vff, float), np.asarray(wff, float), first
+            self._p, s, dt, pos, vel, q, om, pos_sp, q_sp, np.asarray(vff, float), np.asarray(wff, float), first, aff
         )
         if self._keep_ok:  # saturation priority: keep gravity compensation and the moment
             keep = np.empty(6)
@@ -521,12 +603,12 @@ class FullPoseController:
         )
 
 
-    def _update_fused(self, time_us, dt, s, pos, vel, q, om, pos_sp, q_sp, vff, wff, first, hold) -> ControlOutput:
+    def _update_fused(self, time_us, dt, s, pos, vel, q, om, pos_sp, q_sp, vff, wff, first, hold, aff) -> ControlOutput:
         """:meth:`update` with the default ``Allocator``: the same computations in one compiled
         call (:func:`_control_step`), the same outputs."""
         al = self.allocator
         out = np.empty(N_OUT)
-        mode, demand, scale, ang = _control_step(out, self._p, s, dt, pos, vel, q, om, pos_sp, q_sp, vff, wff, first, hold, self._policy,
+        mode, demand, scale, ang = _control_step(out, self._p, s, dt, pos, vel, q, om, pos_sp, q_sp, vff, wff, first, hold, aff, self._policy,
                                                  *al.kernel_args)
         wrench = out[O_WRENCH : O_WRENCH + 6]
         if mode < 0:

@@ -42,7 +42,12 @@ from tiltsil.setpoint import PoseSetpoint
 from tiltsil.clock import s_to_us
 from tiltsil.frames import euler_to_quat
 
+from tiltsil.autopilot import setpoint_shaping as _shp
+
 from .schema import AttitudeRamp, AttitudeStep, Goto, Hold, Land, Step, Takeoff
+
+#: setpoint modes of a mission (``setpoints`` key; PX4's AUTO vs OFFBOARD)
+SETPOINT_MODES = ("auto", "offboard")
 
 
 class Telemetry(Protocol):
@@ -128,11 +133,32 @@ class _AttitudeProfile:
 class MissionExecutor:
     """Turns a step list into setpoints; call :meth:`update` once per control tick."""
 
-    def __init__(self, steps: Sequence[Step], rate_feedforward: bool = False):
+    def __init__(self, steps: Sequence[Step], rate_feedforward: bool = False, setpoints: str = "offboard", position_control=None):
         """``rate_feedforward``: attach the ramp's body rates as ``omega_frd`` (off by default,
-        see the module docstring)."""
+        see the module docstring). ``setpoints``: ``"auto"`` shapes every take-off/goto target
+        into PX4's jerk-limited AUTO trajectory (:mod:`autopilot.setpoint_shaping`, limits from
+        ``position_control``, a ``tiltsil.config.PositionControl``; a goto's ``speed_m_s`` is
+        then its cruise speed, as PX4's DO_CHANGE_SPEED); ``"offboard"`` hands the targets to
+        the controller as they are (a step, or the ``speed_m_s`` ramp), as PX4 does offboard."""
+        if setpoints not in SETPOINT_MODES:
+            raise ValueError(f"setpoints = {setpoints!r}: expected one of {', '.join(SETPOINT_MODES)}")
         self.steps = tuple(steps)
         self.rate_feedforward = rate_feedforward
+        self.setpoints = setpoints
+        if setpoints == "auto":
+            if position_control is None:
+                from tiltsil.config import PositionControl
+
+                position_control = PositionControl()
+            self._pc = position_control
+        self._shaping = False  # an AUTO trajectory drives the position setpoint
+        self._traj = np.zeros(_shp.NTRAJ)
+        self._lim = np.zeros(_shp.NLIM)
+        self._auto_target = np.zeros(3)
+        self._takeoff = False
+        self._shape_out = np.zeros(9)
+        self._vel_ff: np.ndarray | None = None
+        self._acc_ff: np.ndarray | None = None
         self.events: list[MissionEvent] = []
         self.failures: list[str] = []
         self._index = -1
@@ -169,12 +195,15 @@ class MissionExecutor:
             return
         st = self.steps[i]
         self.events.append(MissionEvent(t, i, st.kind, "start"))
+        self._takeoff = False
         if isinstance(st, (AttitudeStep, AttitudeRamp)):
             self._att = _AttitudeProfile(st, t, i)
             self.events.append(MissionEvent(t, i, st.kind, "done"))
             self._begin(i + 1, tel)
             return
-        if isinstance(st, Takeoff):
+        if self.setpoints == "auto" and isinstance(st, (Takeoff, Goto)):
+            self._begin_auto(st, tel)
+        elif isinstance(st, Takeoff):
             self._set_target(self._start_pos + np.array([0.0, 0.0, -st.altitude_m]))
         elif isinstance(st, Goto):
             self._goto_from = self._pos_sp.copy()
@@ -182,7 +211,24 @@ class MissionExecutor:
             self._set_target(target if st.speed_m_s is None else self._goto_from.copy())
         elif isinstance(st, Land):
             self._reached_since = None
+            self._shaping = False
+            self._vel_ff = self._acc_ff = None
             self._goto_from = np.array(tel.position_ned, dtype=float)
+
+    def _begin_auto(self, st, tel: Telemetry) -> None:
+        """A take-off or goto in AUTO: the trajectory heads for its target (starting at the
+        current setpoint at rest if no trajectory runs yet, as PX4 starts its AUTO task)."""
+        if not self._shaping:
+            _shp.traj_reset(self._traj, self._pos_sp, _ZERO3, _ZERO3)
+            self._shaping = True
+        if isinstance(st, Takeoff):
+            self._auto_target = self._start_pos + np.array([0.0, 0.0, -st.altitude_m])
+            self._takeoff = True
+        else:
+            self._goto_from = self._pos_sp.copy()
+            self._auto_target = np.array(st.position_ned_m, dtype=float)
+        self._lim = _shp.limits_vector(self._pc, getattr(st, "speed_m_s", None))
+        self._reached_since = None
 
     def _set_target(self, p: np.ndarray) -> None:
         changed = self._pos_sp is None or not np.array_equal(p, self._pos_sp)
@@ -217,14 +263,17 @@ class MissionExecutor:
                     self._tgt_index = self._index
                     self._tgt_timeout_us = s_to_us(st.timeout_s)
                 target = self._tgt
-                if isinstance(st, Goto) and st.speed_m_s is not None:
+                if self._shaping:
+                    pass  # the AUTO trajectory sets the position setpoint below
+                elif isinstance(st, Goto) and st.speed_m_s is not None:
                     d = target - self._goto_from
                     dist = float(np.linalg.norm(d))
                     s = min(1.0, st.speed_m_s * elapsed * 1e-6 / dist) if dist > 0 else 1.0
                     self._set_target(self._goto_from + s * d)
                 e = target - pos
                 err = math.sqrt(e.dot(e))  # == np.linalg.norm (which is sqrt(x.dot(x)))
-                if err <= st.tolerance_m and _norm(tel.velocity_ned) <= st.speed_tolerance_m_s and np.array_equal(self._pos_sp, target):
+                if err <= st.tolerance_m and _norm(tel.velocity_ned) <= st.speed_tolerance_m_s and (
+                        self._shaping or np.array_equal(self._pos_sp, target)):
                     self._reached_since = t
                     self._finish(tel, "done", f"error {err:.3f} m")
                     continue
@@ -245,6 +294,12 @@ class MissionExecutor:
                     self._finish(tel, "timeout", f"{st.timeout_s:g} s")
                     continue
             break
+        if self._shaping:  # PX4's FlightTaskAuto: the trajectory's position/velocity/acceleration
+            o = self._shape_out
+            _shp.auto_setpoint(self._traj, self._lim, self._auto_target, pos, t, self._takeoff, o)
+            self._pos_sp = o[0:3].copy()
+            self._vel_ff = o[3:6].copy()
+            self._acc_ff = o[6:9].copy()
         key = self._att.euler(tel, self.events)
         if key != self._q_key:  # the quaternion of a constant reference is computed once
             self._q_key, self._q = key, euler_to_quat(*key)
@@ -257,7 +312,8 @@ class MissionExecutor:
             omega_ff = _ZERO3
         kind = self.steps[self._index].kind if not self._done else "done"
         # (PoseSetpoint(...) and SetpointInfo(...) through tiltsil.records.fast_instance: every tick)
-        sp = fast_instance(PoseSetpoint, {"position_ned": self._pos_sp.copy(), "quat": q, "velocity_ned": None, "omega_frd": omega_ff})
+        sp = fast_instance(PoseSetpoint, {"position_ned": self._pos_sp.copy(), "quat": q, "velocity_ned": self._vel_ff, "omega_frd": omega_ff,
+                                          "accel_ned": self._acc_ff})
         info = fast_instance(
             SetpointInfo,
             {
@@ -285,7 +341,8 @@ class MissionExecutor:
         from .fast_loop import (AT_CONST, AT_RAMP, AT_WAIT, NSF, NSI, PM_FIXED, PM_GOTO, PM_LAND, PR_HOLD, PR_LAND, PR_NONE, PR_REACH,
                                 SF_BETA, SF_D, SF_DESCENT, SF_DIST, SF_FROM, SF_KEY, SF_POS_SP, SF_QSP, SF_SPEED, SF_STOL, SF_TARGET,
                                 SF_TOL, SF_TRIGGER_Z, SI_ATT, SI_ATT_DUR, SI_ATT_T0, SI_CONST_SINCE, SI_PM, SI_PRED, SI_RATE_FF,
-                                SI_REACHED, SI_STEP, SI_STEP_T0, SI_TIMEOUT)
+                                SI_REACHED, SI_STEP, SI_STEP_T0, SI_TIMEOUT, PM_AUTO, SF_TRAJ, SF_LIM, SI_TKO)
+        from tiltsil.autopilot.setpoint_shaping import NLIM, NTRAJ
 
         if self._index < 0 or self._att is None or self._pos_sp is None:
             return None
@@ -297,6 +354,12 @@ class MissionExecutor:
         i[SI_REACHED] = -1 if self._reached_since is None else self._reached_since
         i[SI_RATE_FF] = 1 if self.rate_feedforward else 0
         i[SI_PM], i[SI_PRED] = PM_FIXED, PR_NONE
+        if self._shaping:
+            i[SI_PM] = PM_AUTO
+            i[SI_TKO] = 1 if self._takeoff else 0
+            f[SF_TARGET : SF_TARGET + 3] = self._auto_target
+            f[SF_TRAJ : SF_TRAJ + NTRAJ] = self._traj
+            f[SF_LIM : SF_LIM + NLIM] = self._lim
         if not self._done:
             st = self.steps[self._index]
             if isinstance(st, (Takeoff, Goto)):
@@ -306,7 +369,9 @@ class MissionExecutor:
                 f[SF_TARGET : SF_TARGET + 3] = self._tgt
                 f[SF_TOL], f[SF_STOL] = st.tolerance_m, st.speed_tolerance_m_s
                 i[SI_TIMEOUT] = self._tgt_timeout_us
-                if isinstance(st, Goto) and st.speed_m_s is not None:
+                if self._shaping:
+                    pass
+                elif isinstance(st, Goto) and st.speed_m_s is not None:
                     d = self._tgt - self._goto_from
                     i[SI_PM] = PM_GOTO
                     f[SF_FROM : SF_FROM + 3] = self._goto_from
@@ -344,9 +409,16 @@ class MissionExecutor:
 
     def apply_quiet(self, seg_f: np.ndarray, seg_i: np.ndarray) -> None:
         """Take back the setpoint state a compiled loop advanced (see :meth:`quiet_segment`)."""
-        from .fast_loop import SF_POS_SP, SI_REACHED
+        from .fast_loop import SF_POS_SP, SF_TRAJ, SI_PM, SI_REACHED, PM_AUTO
+        from tiltsil.autopilot.setpoint_shaping import NTRAJ
 
         self._pos_sp = np.array(seg_f[SF_POS_SP : SF_POS_SP + 3])
+        if seg_i[SI_PM] == PM_AUTO:  # the trajectory the loop advanced, and its last setpoint
+            self._traj[:] = seg_f[SF_TRAJ : SF_TRAJ + NTRAJ]
+            o = self._shape_out
+            _shp.trajectory_outputs(self._traj, o)
+            self._vel_ff = o[3:6].copy()
+            self._acc_ff = o[6:9].copy()
         r = int(seg_i[SI_REACHED])
         self._reached_since = None if r < 0 else r
 

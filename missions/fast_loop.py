@@ -39,6 +39,7 @@ import numpy as np
 from numba import njit
 
 from tiltsil.autopilot.controller import O_DF, O_DM, O_WRENCH, _control_step
+from tiltsil.autopilot.setpoint_shaping import NLIM, NTRAJ, auto_setpoint
 from tiltsil.allocator.minmax import OUT_ACHIEVED, OUT_SPEED, OUT_THRUST, OUT_TILT
 from tiltsil.frames import euler_to_quat, quat_angle, quat_to_euler
 from tiltsil.vehicle_model.actuators import sanitize_into
@@ -61,7 +62,9 @@ SF_KEY = 17  # (3) constant attitude reference (roll, pitch, yaw) [rad]; yaw of 
 SF_BETA = 20  # ramp beta [rad]
 SF_TRIGGER_Z = 21  # ramp trigger altitude z [m, NED]
 SF_QSP = 22  # (4) quaternion of the constant reference
-NSF = 26
+SF_TRAJ = 26  # (NTRAJ) the AUTO trajectory's state (autopilot.setpoint_shaping; advanced by the loop)
+SF_LIM = SF_TRAJ + NTRAJ  # (NLIM) its limits
+NSF = SF_LIM + NLIM
 # ---- seg_i: int64 segment numbers
 SI_PM = 0  # position mode PM_*
 SI_PRED = 1  # completion predicate PR_*
@@ -74,8 +77,9 @@ SI_CONST_SINCE = 7  # attitude reference constant since [us] (-1: moving / not y
 SI_REACHED = 8  # waypoint reached since [us] (-1: not); advanced by the loop
 SI_STEP = 9  # step index
 SI_RATE_FF = 10  # 1: the ramp's body rates as feed-forward
-NSI = 11
-PM_FIXED, PM_GOTO, PM_LAND = 0, 1, 2
+SI_TKO = 11  # 1: the AUTO trajectory uses the take-off climb limits
+NSI = 12
+PM_FIXED, PM_GOTO, PM_LAND, PM_AUTO = 0, 1, 2, 3
 PR_NONE, PR_REACH, PR_HOLD, PR_LAND = 0, 1, 2, 3
 AT_CONST, AT_WAIT, AT_RAMP = 0, 1, 2
 
@@ -157,7 +161,9 @@ def _event_possible(t, x, grounded, sf, si):
             e = sf[SF_TARGET + k] - x[I_POS + k]
             e2 += e * e
             v2 += x[I_VEL + k] * x[I_VEL + k]
-        if si[SI_PM] == PM_GOTO:  # the setpoint this tick would move to
+        if si[SI_PM] == PM_AUTO:  # AUTO: reached on the vehicle's state alone
+            pass
+        elif si[SI_PM] == PM_GOTO:  # the setpoint this tick would move to
             dist = sf[SF_DIST]
             s = min(1.0, sf[SF_SPEED] * elapsed * 1e-6 / dist) if dist > 0 else 1.0
             for k in range(3):
@@ -208,6 +214,9 @@ def run_ticks(n, t0, x, u, prm, dt_phys, grounded, sf_out, wind_tab, rp, cp, cs,
     out = np.empty(51)
     zero3 = np.zeros(3)
     omega_ff = np.zeros(3)
+    vel_ff = np.zeros(3)
+    acc_ff = np.zeros(3)
+    shaped = np.zeros(9)
     pos_sp = np.empty(3)
     eul_ref = np.empty(3)
     q_sp = np.empty(4)
@@ -252,6 +261,12 @@ def run_ticks(n, t0, x, u, prm, dt_phys, grounded, sf_out, wind_tab, rp, cp, cs,
                 sf[SF_POS_SP + k] = v
             if changed:
                 si[SI_REACHED] = -1
+        elif pm == PM_AUTO:
+            auto_setpoint(sf[SF_TRAJ:SF_TRAJ + NTRAJ], sf[SF_LIM:SF_LIM + NLIM], sf[SF_TARGET:SF_TARGET + 3], pos, t, si[SI_TKO] != 0, shaped)
+            for k in range(3):
+                sf[SF_POS_SP + k] = shaped[k]
+                vel_ff[k] = shaped[3 + k]
+                acc_ff[k] = shaped[6 + k]
         elif pm == PM_LAND:
             sf[SF_POS_SP] = sf[SF_FROM]
             sf[SF_POS_SP + 1] = sf[SF_FROM + 1]
@@ -289,8 +304,12 @@ def run_ticks(n, t0, x, u, prm, dt_phys, grounded, sf_out, wind_tab, rp, cp, cs,
         # ---- controller + allocator (the controller's own compiled step)
         dt = (t - last) * 1e-6 if t > last else 1e-6 * ctrl_us
         hold = grounded and pos_sp[2] > pos[2] - 0.05
-        mode, demand, _, _ = _control_step(out, cp, cs, dt, pos, vel, q, om, pos_sp, q_sp, zero3, omega_ff, False, hold, policy, m_pinv, n_a,
-                                           n_b, A, B, C, cone, afmax, M, weights, lipschitz, kf)
+        if pm == PM_AUTO:
+            mode, demand, _, _ = _control_step(out, cp, cs, dt, pos, vel, q, om, pos_sp, q_sp, vel_ff, omega_ff, False, hold, acc_ff, policy,
+                                               m_pinv, n_a, n_b, A, B, C, cone, afmax, M, weights, lipschitz, kf)
+        else:
+            mode, demand, _, _ = _control_step(out, cp, cs, dt, pos, vel, q, om, pos_sp, q_sp, zero3, omega_ff, False, hold, zero3, policy,
+                                               m_pinv, n_a, n_b, A, B, C, cone, afmax, M, weights, lipschitz, kf)
         if mode < 0:  # a non-finite wrench: only from a non-finite state (caught below)
             res[R_REASON] = REASON_DIVERGED
             break

@@ -198,7 +198,7 @@ class _Flight:
         self.sim = Simulator(cfg, rng=rng_sim, wind=_wind_model(mission), physics_rate_hz=rates.physics_hz)
         self.sensors = SensorSuite(cfg, rng_sens)
         self.ctrl = FullPoseController(cfg, allocator=allocator)
-        self.exe = MissionExecutor(mission.steps)
+        self.exe = MissionExecutor(mission.steps, setpoints=getattr(mission, "setpoints", "offboard"), position_control=cfg.position_control)
         self.geom = geometry_from_config(cfg)
         self.fmax, self.kf = cfg.max_thrust_n, cfg.kf
         self.settle_us = s_to_us(effective_settle_s(mission))

@@ -165,6 +165,7 @@ class Mission:
     verdict: VerdictRule = field(default_factory=VerdictRule)
     duration_limit_s: float = 600.0
     description: str = ""
+    setpoints: str = "auto"  # "auto" (PX4 AUTO shaping) or "offboard" (targets as they are)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -218,7 +219,9 @@ _SECTION_FIELDS: dict[str, dict[str, tuple[str, str | None, bool]]] = {
 _SECTION_TYPES = {"wind": Wind, "rates": Rates, "verdict": VerdictRule}
 RATE_HZ_RANGE = (1.0, 1e5)  # loop/record rates [Hz]
 TAU_MAX_S = 1e4  # time constants [s]
-_TOP = {"name", "description", "vehicle", "seed", "duration_limit_s", "wind", "rates", "verdict", "steps"}
+_TOP = {"name", "description", "vehicle", "seed", "duration_limit_s", "wind", "rates", "verdict", "steps", "setpoints", "position_control"}
+#: mission ``setpoints`` values (missions.executor.SETPOINT_MODES)
+SETPOINT_MODES = ("auto", "offboard")
 
 
 def _value(where: str, key: str, value: Any, typ: str, check: str | None) -> Any:
@@ -342,6 +345,11 @@ def mission_from_dict(data: dict, source: str = "<dict>", base_dir: Path | None 
     if not isinstance(raw_steps, list) or not raw_steps:
         raise ConfigError(f"{src}: steps = {raw_steps!r}: expected a non-empty list of [[steps]] tables")
     steps = tuple(_step(src, i, s) for i, s in enumerate(raw_steps))
+    setpoints = _value(f"{src}: ", "setpoints", data.get("setpoints", "auto"), "str", None)
+    if setpoints not in SETPOINT_MODES:
+        raise ConfigError(f"{src}: setpoints = {setpoints!r}: expected one of {', '.join(SETPOINT_MODES)}")
+    if "position_control" in data:  # the mission's overrides of the vehicle's PX4 limits
+        vehicle = _override_position_control(src, vehicle, data["position_control"])
     return Mission(
         name=name,
         source=src,
@@ -354,7 +362,30 @@ def mission_from_dict(data: dict, source: str = "<dict>", base_dir: Path | None 
         verdict=sections["verdict"],
         duration_limit_s=dur,
         description=desc,
+        setpoints=setpoints,
     )
+
+
+def _override_position_control(src: str, vehicle: VehicleConfig, table: Any) -> VehicleConfig:
+    """``vehicle`` with the mission's ``[position_control]`` keys (PX4 names, e.g.
+    ``MPC_XY_CRUISE``) replacing its own, validated as the vehicle config validates them."""
+    import dataclasses
+
+    from tiltsil.config import vehicle_from_dict
+
+    if not isinstance(table, dict):
+        raise ConfigError(f"{src}: position_control = {table!r}: expected a table")
+    merged = {**dataclasses.asdict(vehicle.position_control), **table}
+    probe = {"airframe": dataclasses.asdict(vehicle.airframe), "rotor": dataclasses.asdict(vehicle.rotor),
+             "tilt": dataclasses.asdict(vehicle.tilt), "position_control": merged, "name": vehicle.name}
+    for k, v in probe["airframe"].items():
+        if isinstance(v, tuple):
+            probe["airframe"][k] = list(v)
+    try:
+        pc = vehicle_from_dict(probe, source=src).position_control
+    except ConfigError as e:
+        raise ConfigError(str(e).replace(f"{src}: position_control.", f"{src}: position_control.", 1)) from None
+    return dataclasses.replace(vehicle, position_control=pc)
 
 
 def load_mission(path: str | Path, seed: int | None = None) -> Mission:

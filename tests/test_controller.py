@@ -77,17 +77,17 @@ def test_position_step_with_tilted_attitude(cfg):
     assert np.linalg.norm(sim.state.position_ned - p1) < 0.1
 
 
-@pytest.mark.parametrize("push_n, box", [(0.8, True), (2.0, False)])
+@pytest.mark.parametrize("push_n, box", [(0.8, "envelope_box"), (2.0, "px4"), (2.0, "none")])
 def test_disturbance_observer_rejects_a_constant_force(cfg, push_n, box):
     """A body-frame push: the observer + integrator bring the position back. With the
-    envelope box (default) the push must be within eps = 1 N (the controller's authority is the
-    envelope's margin, eq. (14)); a 2 N push is rejected with the box off."""
+    envelope box the push must be within eps = 1 N (the controller's authority is the
+    envelope's margin, eq. (14)); a 2 N push is rejected with PX4's limiter (the default) or none."""
     sp = PoseSetpoint(np.array([0.0, 0.0, -5.0]), np.array([1.0, 0.0, 0.0, 0.0]))
     sim = Simulator(cfg, rng=np.random.default_rng(0))
     w_hover = math.sqrt(cfg.weight_n / 4.0 / cfg.kf)
     sim.reset(position_ned=(0.0, 0.0, -5.0), rotor_speed_rad_s=(w_hover,) * 4)
     sim.set_disturbance(force_frd_n=(push_n, 0.0, 0.0), moment_frd_nm=(0.0, 0.05, 0.0))
-    ctrl = FullPoseController(cfg, limits=ControllerLimits(envelope_box=box))
+    ctrl = FullPoseController(cfg, limits=ControllerLimits(force_limit=box))
     for _ in range(int(25e6 / CTRL_US)):
         st = sim.state
         out = ctrl.update(st.time_us, st, sp)
@@ -126,7 +126,7 @@ def test_bad_derivative_mode(cfg):
 
 
 def test_envelope_box_never_saturates_a_14m_move(cfg):
-    """ControllerLimits.envelope_box (eq. (14)): at roll = pitch = 45 deg, inside the PIL
+    """force_limit = "envelope_box" (eq. (14)): at roll = pitch = 45 deg, inside the PIL
     vehicle's envelope, a 14 m diagonal position step is flown with the manoeuvring force
     clipped to +-eps and the moment to +-gamma per body axis, so the allocator never saturates;
     without the box the same step saturates it."""
@@ -141,14 +141,14 @@ def test_envelope_box_never_saturates_a_14m_move(cfg):
     def sp(t):
         return PoseSetpoint(p0 if t < 2.0 else p1, q_d)
 
-    sim, log = _fly(cfg, 30.0, sp, quat=q_d)
+    sim, log = _fly(cfg, 30.0, sp, quat=q_d, limits=ControllerLimits(force_limit="envelope_box"))
     gam = cfg.envelope.moment_margin_nm
     assert not any(o.allocation.saturated for *_, o in log)
     assert max(o.allocation.demand_ratio for *_, o in log) <= 1.0
     for _, _, _, o in log:  # the demanded wrench is inside the box of eq. (14)
         assert np.all(np.abs(o.wrench_frd[3:]) <= gam + 1e-12)
     assert np.linalg.norm(sim.state.position_ned - p1) < 3.0  # on its way / arrived
-    _, log_off = _fly(cfg, 6.0, sp, quat=q_d, limits=ControllerLimits(envelope_box=False))
+    _, log_off = _fly(cfg, 6.0, sp, quat=q_d, limits=ControllerLimits(force_limit="none"))
     assert any(o.allocation.saturated for *_, o in log_off)
 
 
@@ -160,3 +160,30 @@ def test_attitude_settling_time_from_the_closed_loop_poles(cfg):
     r = np.roots([0.225, 0.4, 0.4, 0.2])
     assert sorted(np.round(r.real, 2)) == [-0.9, -0.44, -0.44]
     assert attitude_settling_time_s(cfg) == pytest.approx(4.0 / np.min(np.abs(r.real)), rel=1e-9)
+
+
+def test_default_force_limit_is_px4_and_a_bad_one_is_refused(cfg):
+    assert cfg.controller.force_limit == "px4"
+    assert FullPoseController(cfg).force_limit == "px4"
+    with pytest.raises(ValueError, match="force_limit = 'nope'"):
+        FullPoseController(cfg, limits=ControllerLimits(force_limit="nope"))
+
+
+def test_box_bends_a_held_attitude_move_and_px4_does_not(cfg):
+    """The mechanism of the issue-14 altitude swing, on a raw 8 m offboard step at roll = pitch
+    = 45 deg: the per-body-axis clip of eq. (14)'s box turns a horizontal demand into a vertical
+    force (the altitude moves by metres); PX4's world-frame limiter keeps the force's direction
+    and the altitude holds within 0.3 m."""
+    phi = math.radians(45.0)
+    q_d = euler_to_quat(phi, phi, 0.0)
+    p0, p1 = np.array([0.0, 0.0, -5.0]), np.array([8.0, 0.0, -5.0])
+
+    def sp(t):
+        return PoseSetpoint(p0 if t < 1.0 else p1, q_d)
+
+    dev = {}
+    for fl in ("envelope_box", "px4"):
+        _, log = _fly(cfg, 14.0, sp, quat=q_d, limits=ControllerLimits(force_limit=fl))
+        dev[fl] = max(abs(p[2] + 5.0) for _, p, _, _ in log)
+    assert dev["px4"] < 0.3
+    assert dev["envelope_box"] > 3 * dev["px4"]

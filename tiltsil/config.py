@@ -94,7 +94,39 @@ class Controller:
     rate_hz: float = _f("Hz", default=250.0, doc="control loop rate")
     allocation: str = _f(check=None, default="prioritized",
                          doc="allocation policy: 'prioritized' (null space, keep moment and gravity "
-                             "compensation) or 'clip' (pseudo-inverse, per-rotor clipping)")
+                             "compensation), 'clip' (pseudo-inverse, per-rotor clipping, PX4 CA_METHOD 0) or "
+                             "'desaturate' (pseudo-inverse, PX4's sequential desaturation, CA_METHOD 1 = what "
+                             "CA_METHOD 2 picks for a multirotor); docs/flying.md")
+    force_limit: str = _f(check=None, default="px4",
+                          doc="limit of the manoeuvring force before allocation: 'px4' (world frame, direction "
+                              "kept, vertical first then horizontal within MPC_THR_XY_MARG, as PX4's "
+                              "mc_pos_control), 'envelope_box' (eq. (14)'s per-body-axis +-eps/+-gamma clip) "
+                              "or 'none'; docs/flying.md")
+
+
+@dataclass(frozen=True)
+class PositionControl:
+    """PX4 v1.15's position-control and AUTO-shaping parameters (names and defaults of
+    ``multicopter_*_params.c``; ../shared/reference/px4-flight-stack.md §1-2). The thrust
+    limits are fractions of the collective thrust 4 F_max (so the hover thrust, PX4's
+    ``MPC_THR_HOVER``, is m g / (4 F_max): 0.5 for the paper's PIL vehicle)."""
+
+    MPC_XY_CRUISE: float = _f("m/s", default=5.0, doc="AUTO horizontal cruise speed")
+    MPC_XY_VEL_MAX: float = _f("m/s", default=12.0, doc="horizontal velocity-setpoint limit (all modes)")
+    MPC_ACC_HOR: float = _f("m/s^2", default=3.0, doc="AUTO horizontal acceleration limit")
+    MPC_JERK_AUTO: float = _f("m/s^3", default=4.0, doc="AUTO jerk limit")
+    MPC_Z_V_AUTO_UP: float = _f("m/s", default=3.0, doc="AUTO climb speed")
+    MPC_Z_V_AUTO_DN: float = _f("m/s", default=1.5, doc="AUTO descent speed")
+    MPC_Z_VEL_MAX_UP: float = _f("m/s", default=3.0, doc="climb velocity-setpoint limit (offboard)")
+    MPC_Z_VEL_MAX_DN: float = _f("m/s", default=1.5, doc="descent velocity-setpoint limit (offboard)")
+    MPC_ACC_UP_MAX: float = _f("m/s^2", default=4.0, doc="AUTO upward acceleration limit")
+    MPC_ACC_DOWN_MAX: float = _f("m/s^2", default=3.0, doc="AUTO downward acceleration limit")
+    MPC_TKO_SPEED: float = _f("m/s", default=1.5, doc="AUTO take-off climb speed")
+    MPC_TKO_RAMP_T: float = _f("s", default=3.0, doc="take-off ramp time (take-off acceleration <= MPC_TKO_SPEED / MPC_TKO_RAMP_T)")
+    MPC_XY_ERR_MAX: float = _f("m", default=2.0, doc="AUTO trajectory time stretch: the trajectory stops when the vehicle lags it by this much")
+    MPC_THR_MAX: float = _f("", default=1.0, doc="largest collective thrust, fraction of 4 F_max")
+    MPC_THR_MIN: float = _f("", check=_NONNEG, default=0.12, doc="smallest upward thrust, fraction of 4 F_max")
+    MPC_THR_XY_MARG: float = _f("", check=_NONNEG, default=0.3, doc="horizontal thrust margin kept when the vertical thrust is limited, fraction of 4 F_max")
 
 
 @dataclass(frozen=True)
@@ -132,6 +164,7 @@ class VehicleConfig:
     controller: Controller
     sensors: Sensors
     description: str = ""
+    position_control: PositionControl = field(default_factory=lambda: PositionControl())
 
     # ---- derived quantities (never stored twice) ----
     @property
@@ -186,11 +219,14 @@ _SECTIONS: dict[str, type] = {
     "envelope": Envelope,
     "controller": Controller,
     "sensors": Sensors,
+    "position_control": PositionControl,
 }
 _REQUIRED_SECTIONS = ("airframe", "rotor", "tilt")
 _LAYOUTS = ("plus",)
 #: run-time allocation policies (allocator.runtime.POLICIES; docs/flying.md)
-ALLOCATION_POLICIES = ("prioritized", "clip")
+ALLOCATION_POLICIES = ("prioritized", "clip", "desaturate")
+#: manoeuvring-force limiters (autopilot.controller; docs/flying.md)
+FORCE_LIMITS = ("px4", "envelope_box", "none")
 
 
 def _coerce(src: str, key: str, value: Any, typ: Any, meta: dict) -> Any:
@@ -299,6 +335,26 @@ _PLAUSIBLE: dict[str, tuple[float, float, str]] = {
 }
 _PLAUSIBLE.update({f"controller.{k}": (0.0, 1e4, "a Table II gain is O(0.1..10)") for k in (
     "rate_kp", "rate_ki", "rate_kd", "attitude_kp", "velocity_kp", "velocity_ki", "velocity_kd", "position_kp")})
+#: PX4's own parameter ranges (multicopter_*_params.c @min/@max), widened where PX4's are a tuning
+#: choice rather than a physical bound
+_PLAUSIBLE.update({f"position_control.{k}": v for k, v in {
+    "MPC_XY_CRUISE": (0.01, 50.0, "expected m/s (PX4: 3..20)"),
+    "MPC_XY_VEL_MAX": (0.01, 50.0, "expected m/s (PX4: 0..20)"),
+    "MPC_ACC_HOR": (0.01, 50.0, "expected m/s^2 (PX4: 2..15)"),
+    "MPC_JERK_AUTO": (0.01, 200.0, "expected m/s^3 (PX4: 1..80)"),
+    "MPC_Z_V_AUTO_UP": (0.01, 20.0, "expected m/s (PX4: 0.5..8)"),
+    "MPC_Z_V_AUTO_DN": (0.01, 20.0, "expected m/s (PX4: 0.5..4)"),
+    "MPC_Z_VEL_MAX_UP": (0.01, 20.0, "expected m/s (PX4: 0.5..8)"),
+    "MPC_Z_VEL_MAX_DN": (0.01, 20.0, "expected m/s (PX4: 0.5..4)"),
+    "MPC_ACC_UP_MAX": (0.01, 50.0, "expected m/s^2 (PX4: 1..15)"),
+    "MPC_ACC_DOWN_MAX": (0.01, 50.0, "expected m/s^2 (PX4: 1..15)"),
+    "MPC_TKO_SPEED": (0.01, 20.0, "expected m/s (PX4: 1..5)"),
+    "MPC_TKO_RAMP_T": (0.01, 100.0, "expected s (PX4: 0.1..10)"),
+    "MPC_XY_ERR_MAX": (0.01, 100.0, "expected m (PX4: 0.1..10)"),
+    "MPC_THR_MAX": (0.0, 1.0, "a fraction of the collective thrust 4 F_max (PX4: 0..1)"),
+    "MPC_THR_MIN": (0.0, 1.0, "a fraction of the collective thrust 4 F_max (PX4: 0.05..1)"),
+    "MPC_THR_XY_MARG": (0.0, 1.0, "a fraction of the collective thrust 4 F_max (PX4: 0..0.5)"),
+}.items()})
 
 
 def _plausibility(cfg: VehicleConfig) -> None:
@@ -324,6 +380,14 @@ def _cross_check(cfg: VehicleConfig) -> None:
     if cfg.controller.allocation not in ALLOCATION_POLICIES:
         raise ConfigError(f"{src}: controller.allocation = {cfg.controller.allocation!r}: "
                           f"expected one of {', '.join(ALLOCATION_POLICIES)}")
+    if cfg.controller.force_limit not in FORCE_LIMITS:
+        raise ConfigError(f"{src}: controller.force_limit = {cfg.controller.force_limit!r}: "
+                          f"expected one of {', '.join(FORCE_LIMITS)}")
+    pc = cfg.position_control
+    if pc.MPC_XY_CRUISE > pc.MPC_XY_VEL_MAX:
+        raise ConfigError(f"{src}: position_control.MPC_XY_CRUISE = {pc.MPC_XY_CRUISE!r}: above MPC_XY_VEL_MAX = {pc.MPC_XY_VEL_MAX!r}")
+    if pc.MPC_THR_MIN >= pc.MPC_THR_MAX:
+        raise ConfigError(f"{src}: position_control.MPC_THR_MIN = {pc.MPC_THR_MIN!r}: must be below MPC_THR_MAX = {pc.MPC_THR_MAX!r}")
     r = cfg.tilt.range_deg
     if not (r <= 90.0 or r >= 180.0):
         raise ConfigError(

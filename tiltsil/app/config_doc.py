@@ -31,7 +31,9 @@ VEHICLE_SOURCES = {
     "tilt.rate_limit_deg_s": "not in the paper (simulator servo model)",
     "tilt.time_constant_s": "not in the paper (simulator servo model)",
     "controller.*": "Table II (the paper's two-loop controller)",
-    "controller.allocation": "not in the paper (tiltsil's saturation priority; 'clip' as simple firmware does)",
+    "controller.allocation": "not in the paper (tiltsil's saturation priority; 'clip' and 'desaturate' as PX4's CA_METHOD 0 / 1)",
+    "controller.force_limit": "not in the paper (§IV ran PX4: 'px4' is its mc_pos_control; eq. (14)'s box is the analysis' wrench set)",
+    "position_control.*": "not in the paper (§IV's PIL flights ran PX4 v1.15: its parameter, name and default)",
     "controller.observer_tau_s": "Table II / §IV (disturbance observer)",
     "controller.rate_hz": "§IV (PIL loop rate)",
     "sensors.*": "not in the paper (Gazebo-classic noise defaults, PX4 HIL units)",
@@ -44,6 +46,9 @@ MISSION_NOTES = {
     "vehicle": ("vehicle config: a path relative to the mission file, or a shipped name (`paper_pil`)", "—"),
     "seed": ("seed of the sensor noise (numpy Generator)", "—"),
     "duration_limit_s": ("sim-time cap of the whole flight", "—"),
+    "setpoints": ("`auto`: take-off/goto targets become PX4's jerk-limited AUTO trajectory (FlightTaskAuto); `offboard`: "
+                  "targets go to the controller as they are (a step, or the goto's speed_m_s ramp), as PX4 offboard", "§IV (PX4 missions)"),
+    "position_control.*": ("overrides of the vehicle's `[position_control]` PX4 keys for this mission (e.g. MPC_XY_CRUISE)", "—"),
     "rates.physics_hz": ("physics (RK4) rate", "—"),
     "rates.control_hz": ("controller rate (a multiple of the physics period)", "§IV (250 Hz PIL loop)"),
     "rates.record_hz": ("MCAP telemetry rate (a multiple of the control period)", "—"),
@@ -64,7 +69,8 @@ MISSION_NOTES = {
     "step.goto.tolerance_m": ("reached within this distance ...", "—"),
     "step.goto.speed_tolerance_m_s": ("... and slower than this", "—"),
     "step.goto.timeout_s": ("fail the step after this sim time", "—"),
-    "step.goto.speed_m_s": ("move the setpoint at this speed (absent: a step setpoint, as the paper)", "—"),
+    "step.goto.speed_m_s": ("auto: the cruise speed of this leg (PX4's DO_CHANGE_SPEED; absent: MPC_XY_CRUISE); offboard: move "
+                            "the setpoint at this speed (absent: a step setpoint)", "—"),
     "step.attitude_step.roll_deg": ("roll reference (non-blocking)", "§V (±40°)"),
     "step.attitude_step.pitch_deg": ("pitch reference", "§V (±40°)"),
     "step.attitude_step.yaw_deg": ("yaw reference", "—"),
@@ -144,7 +150,7 @@ def _choices(key: str) -> tuple:
     """The allowed values of a string key, from the constants the loader checks against."""
     from tiltsil import config
 
-    names = {"airframe.layout": "_LAYOUTS", "controller.allocation": "ALLOCATION_POLICIES"}
+    names = {"airframe.layout": "_LAYOUTS", "controller.allocation": "ALLOCATION_POLICIES", "controller.force_limit": "FORCE_LIMITS"}
     return tuple(getattr(config, names[key], ())) if key in names else ()
 
 
@@ -155,10 +161,12 @@ def mission_rows() -> list[tuple[str, ...]]:
     rows = []
     top = {"name": ("str", None, False, "the file name"), "description": ("str", None, False, '""'),
            "vehicle": ("str", None, True, "**required**"), "seed": ("int", "nonneg", False, "0"),
-           "duration_limit_s": ("num", "pos", False, "600")}
-    for key in sorted(schema._TOP - {"wind", "rates", "verdict", "steps"}):
+           "duration_limit_s": ("num", "pos", False, "600"), "setpoints": ("str", None, False, "`'auto'`")}
+    for key in sorted(schema._TOP - {"wind", "rates", "verdict", "steps", "position_control"}):
         typ, chk, _req, dflt = top[key]
         rows.append((key, _MISSION_TYPE[typ], _unit_of(key), _MISSION_RANGE.get(chk, chk), dflt, *_note(key)))
+    rows.append(("position_control.*", "table", "—", "as the vehicle's", "the vehicle's",
+                 *_note("position_control.*")))
     for sec, spec in schema._SECTION_FIELDS.items():
         defaults = {f.name: f for f in dataclasses.fields(schema._SECTION_TYPES[sec])}
         for key, (typ, chk, req) in spec.items():
@@ -205,7 +213,7 @@ def render() -> str:
     mis = _table(("key", "type", "unit", "range", "default", "meaning", "paper source"), mission_rows())
     return (f"{head}\n## Vehicle config\n\nSections `[airframe]`, `[rotor]` and `[tilt]` are required; the others "
             f"may be left out (every key of theirs has a default).\n\n{veh}\n\n## Mission file\n\n"
-            f"`[rates]`, `[wind]`, `[verdict]` are optional tables; `[[steps]]` is a non-empty list, each with a "
+            f"`[rates]`, `[wind]`, `[verdict]`, `[position_control]` are optional tables; `[[steps]]` is a non-empty list, each with a "
             f"`kind`.\n\n{mis}\n")
 
 
