@@ -23,7 +23,12 @@ Called by the controller every control step. For a wrench w = [F_B; M_B] (body F
 Allocation policies (``[controller] allocation`` of the vehicle config, :data:`POLICIES`):
 
 * ``"prioritized"`` (default): steps 1-3 above.
-* ``"clip"``: what simple firmware does -- step 1 only, then each rotor is clipped on its own:
+* ``"desaturate"``: PX4's sequential desaturation (``CA_METHOD`` 1; what ``CA_METHOD`` 2 "auto"
+  picks for a multirotor, tilt-rotor included): pseudo-inverse, then the thrust cut along body
+  z (never raised), roll and pitch desaturated, yaw added and desaturated with 15 % headroom,
+  thrust cut again, and the rotors clipped (:func:`desaturate_allocation`); ``"desaturated"``
+  when part of the wrench was given up.
+* ``"clip"``: what simple firmware (PX4's ``CA_METHOD`` 0) does -- step 1 only, then each rotor is clipped on its own:
   thrust F_i to [0, F_max] and tilt alpha_i to the servo range, keeping the other of the two
   (:func:`clip_allocate_into`). No null-space use, no priority: when the wrench is beyond the
   vehicle the produced wrench is whatever the clipped rotors give (moment included), reported as
@@ -49,13 +54,20 @@ from tiltsil.vehicle_model.rotor_geometry import body_wrench
 from .feasibility import model_for
 from .minmax import OUT_ACHIEVED, OUT_F, OUT_N, OUT_RATIO, OUT_SPEED, OUT_THRUST, OUT_TILT, allocate_into, write_outputs
 
-MODES = ("min_norm", "redistributed", "saturated", "least_squares", "clipped")
+MODES = ("min_norm", "redistributed", "saturated", "least_squares", "clipped", "desaturated")
 #: mode index of a clip-policy allocation in which some rotor was clipped
 MODE_CLIPPED = 4
+#: mode index of a desaturate-policy allocation that gave up part of the wrench
+MODE_DESATURATED = 5
 
 #: allocation policies, by config name; the index is the policy code of :func:`allocate_policy_into`
 POLICIES = ALLOCATION_POLICIES
-POLICY_PRIORITIZED, POLICY_CLIP = 0, 1
+POLICY_PRIORITIZED, POLICY_CLIP, POLICY_DESATURATE = 0, 1, 2
+#: PX4's sequential desaturation: actuators whose normalised sensitivity to the control axis
+#: is below this are ignored (ControlAllocationSequentialDesaturation::computeDesaturationGain)
+DESAT_MIN_SENSITIVITY = 0.2
+#: headroom above the actuator maximum while yaw is desaturated (15 % of the range, mixYaw)
+DESAT_YAW_HEADROOM = 0.15
 
 #: Weights of the least-squares fallback on [F_B (1/N); M_B (1/(N m))]: a moment error of
 #: 0.1 N m costs as much as a force error of 1 N (moment first, as the scaling priority).
@@ -79,7 +91,7 @@ class Allocation:
 
     @property
     def saturated(self) -> bool:
-        return self.mode in ("saturated", "least_squares", "clipped")
+        return self.mode in ("saturated", "least_squares", "clipped", "desaturated")
 
     @classmethod
     def _make(cls, fields: dict) -> "Allocation":
@@ -171,7 +183,13 @@ def clip_allocation(wrench, m_pinv, fmax, cone):
     unlimited, inf = |alpha| <= 90 deg, finite = |alpha| <= atan(cone)); the rotor then gives
     (F_i sin alpha_i, F_i cos alpha_i). Returns (f (8,), clipped: bool, peak F_i / fmax before
     clipping)."""
-    f = m_pinv @ wrench
+    return clip_allocation_of(m_pinv @ wrench, fmax, cone)
+
+
+@njit(cache=True)
+def clip_allocation_of(f, fmax, cone):
+    """The per-rotor clipping of :func:`clip_allocation` applied to rotor forces ``f`` (8,), in
+    place. Returns (f, clipped, peak F_i / fmax before clipping)."""
     tol = 1e-9 * fmax
     amax = math.pi if math.isnan(cone) else math.atan(cone)
     clipped = False
@@ -221,7 +239,140 @@ def allocate_policy_into(policy, out, wrench, keep, has_keep, m_pinv, n_a, n_b, 
     null-space arguments are unused by the clip policy). Same ``out`` layout and returns."""
     if policy == POLICY_CLIP:
         return clip_allocate_into(out, wrench, m_pinv, fmax, cone, m, kf)
+    if policy == POLICY_DESATURATE:
+        return desaturate_allocate_into(out, wrench, m_pinv, fmax, cone, m, kf)
     return allocate_into(out, wrench, keep, has_keep, m_pinv, n_a, n_b, A, B, C, cone, fmax, m, weights, lipschitz, kf)
+
+
+@njit(cache=True)
+def _rotor_thrusts(f, fmax):
+    """Normalised rotor thrusts |(f_h, f_v)_i| / F_max (4,)."""
+    n = f.shape[0] // 2
+    t = np.empty(n)
+    for i in range(n):
+        t[i] = math.hypot(f[2 * i], f[2 * i + 1]) / fmax
+    return t
+
+
+@njit(cache=True)
+def _desaturation_gain(f, d, fmax, upper):
+    """PX4's ``computeDesaturationGain`` on the rotor thrusts: for every rotor whose normalised
+    thrust sensitivity along ``d`` (``s_i = (f_i . d_i) / (F_i F_max)``, linearised) is at least
+    :data:`DESAT_MIN_SENSITIVITY` and whose thrust is above ``upper`` (normalised), the gain
+    ``k_i = (upper - t_i) / s_i`` that brings it back; returns ``k_min + k_max`` over them (each
+    starts at 0), so saturation on both sides of the direction is balanced as in PX4."""
+    kmin = 0.0
+    kmax = 0.0
+    n = f.shape[0] // 2
+    for i in range(n):
+        fh, fv = f[2 * i], f[2 * i + 1]
+        t = math.hypot(fh, fv)
+        if t <= 0.0:
+            continue
+        sens = (fh * d[2 * i] + fv * d[2 * i + 1]) / (t * fmax)
+        if abs(sens) < DESAT_MIN_SENSITIVITY:
+            continue
+        tn = t / fmax
+        if tn > upper:
+            k = (upper - tn) / sens
+            kmin = min(kmin, k)
+            kmax = max(kmax, k)
+    return kmin + kmax
+
+
+@njit(cache=True)
+def _desaturate(f, d, fmax, upper, increase_only):
+    """PX4's ``desaturateActuators``: add ``k d`` with the gain of :func:`_desaturation_gain`,
+    then half of a recomputed gain once more (``increase_only``: negative gains are dropped).
+    Returns True if ``f`` changed."""
+    changed = False
+    for it in range(2):
+        k = _desaturation_gain(f, d, fmax, upper)
+        if increase_only and k < 0.0:
+            k = 0.0
+        if k != 0.0:
+            changed = True
+            if it == 1:
+                k *= 0.5
+            for j in range(f.shape[0]):
+                f[j] += k * d[j]
+    return changed
+
+
+@njit(cache=True)
+def _axis_direction(m_pinv, axis, fmax):
+    """Column ``axis`` of M^+ scaled so that the largest normalised rotor-thrust sensitivity
+    it can have (``|d_i| / F_max``) is 1 -- the unit scale PX4's normalised mixer columns have,
+    on which :data:`DESAT_MIN_SENSITIVITY` is defined."""
+    n = m_pinv.shape[0]
+    d = np.empty(n)
+    big = 0.0
+    for i in range(n // 2):
+        big = max(big, math.hypot(m_pinv[2 * i, axis], m_pinv[2 * i + 1, axis]))
+    sc = fmax / big if big > 0.0 else 0.0
+    for j in range(n):
+        d[j] = m_pinv[j, axis] * sc
+    return d
+
+
+@njit(cache=True)
+def desaturate_allocation(wrench, m_pinv, fmax, cone):
+    """PX4's sequential desaturation (``CA_METHOD`` 1, ``MC_AIRMODE`` 0, *mixAirmodeDisabled*;
+    ``CA_METHOD`` 2 picks it for multirotors, tilt-rotor multirotors included), on this
+    vehicle's rotor forces ``f`` (8,) with the rotor thrusts |f_i| <= F_max as the actuator
+    limits:
+
+    1. ``f = M^+ [F_B; M_x; M_y; 0]`` (no yaw);
+    2. desaturate along the body-z thrust column of M^+ (increase F_z only, i.e. *reduce* the
+       upward thrust, never add to it);
+    3. desaturate along roll (M_x), then along pitch (M_y);
+    4. add yaw ``M^+ [0; 0; 0; 0; 0; M_z]`` and desaturate along yaw with the upper limit
+       raised by 15 % of the range; then reduce thrust again along body z;
+    5. clip each rotor as :func:`clip_allocation` does (thrust to [0, F_max], tilt to range).
+
+    Net priority (PX4's): thrust is cut first, roll/pitch before yaw, yaw sacrificed first; the
+    body x/y force columns are never desaturated (they are cut only by the final clip). The
+    desaturation gains are linearised in the thrust magnitudes |f_i| (PX4's actuators are
+    linear; ours are 2-D force vectors). Returns (f, changed: the wrench was not produced
+    as requested, peak min-norm F_i / F_max)."""
+    n = m_pinv.shape[0]
+    f = np.zeros(n)  # M^+ [F_B; M_x; M_y; 0] and its yaw column, summed in a fixed order
+    f_yaw = np.zeros(n)
+    for j in range(n):
+        acc = 0.0
+        for r in range(5):
+            acc += m_pinv[j, r] * wrench[r]
+        f[j] = acc
+        f_yaw[j] = m_pinv[j, 5] * wrench[5]
+    peak = 0.0
+    for i in range(n // 2):
+        peak = max(peak, math.hypot(f[2 * i] + f_yaw[2 * i], f[2 * i + 1] + f_yaw[2 * i + 1]))
+    d_thr = _axis_direction(m_pinv, 2, fmax)
+    d_roll = _axis_direction(m_pinv, 3, fmax)
+    d_pitch = _axis_direction(m_pinv, 4, fmax)
+    d_yaw = _axis_direction(m_pinv, 5, fmax)
+    c1 = _desaturate(f, d_thr, fmax, 1.0, True)
+    c2 = _desaturate(f, d_roll, fmax, 1.0, False)
+    c3 = _desaturate(f, d_pitch, fmax, 1.0, False)
+    for j in range(f.shape[0]):
+        f[j] += f_yaw[j]
+    c4 = _desaturate(f, d_yaw, fmax, 1.0 + DESAT_YAW_HEADROOM, False)
+    c5 = _desaturate(f, d_thr, fmax, 1.0, True)
+    fc, clipped, _ = clip_allocation_of(f, fmax, cone)
+    return fc, c1 or c2 or c3 or c4 or c5 or clipped, peak / fmax
+
+
+@njit(cache=True)
+def desaturate_allocate_into(out, wrench, m_pinv, fmax, cone, m, kf):
+    """:func:`desaturate_allocation` with the outputs of :func:`clip_allocate_into` (same layout);
+    mode 0 (``min_norm``) when the wrench was produced as asked, ``MODE_DESATURATED`` when part of
+    it was given up; demand = the min-norm peak F_i / F_max."""
+    for i in range(6):
+        if not math.isfinite(wrench[i]):
+            return -1, 0.0, 0.0
+    f, changed, demand = desaturate_allocation(wrench, m_pinv, fmax, cone)
+    write_outputs(out, f, m, fmax, kf)
+    return (MODE_DESATURATED if changed else 0), demand, 1.0
 
 
 def policy_code(name: str) -> int:
@@ -250,7 +401,31 @@ class ClipAllocator(Allocator):
         return Allocation.from_outputs(out, w, mode, demand, scale)
 
 
+class DesaturateAllocator(Allocator):
+    """The ``desaturate`` policy (PX4's sequential desaturation, :func:`desaturate_allocation`)
+    with :class:`Allocator`'s interface (``keep`` is accepted and ignored: PX4's priorities are
+    fixed by the method)."""
+
+    policy = "desaturate"
+
+    def allocate(self, wrench_frd: np.ndarray, keep: np.ndarray | None = None) -> Allocation:
+        w = np.asarray(wrench_frd, dtype=float)
+        if w.shape != (6,):
+            raise ValueError(f"wrench must be 6 finite numbers, got {w!r}")
+        out = np.empty(OUT_N)
+        a = self._args
+        mode, demand, scale = desaturate_allocate_into(out, w, a[0], a[7], a[6], a[8], self._kf)
+        if mode < 0:
+            raise ValueError(f"wrench must be 6 finite numbers, got {w!r}")
+        return Allocation.from_outputs(out, w, mode, demand, scale)
+
+
 def allocator_for(cfg: VehicleConfig) -> Allocator:
     """The run-time allocator of the config's policy (``cfg.controller.allocation``)."""
     name = getattr(cfg.controller, "allocation", "prioritized")
-    return ClipAllocator(cfg) if policy_code(name) == POLICY_CLIP else Allocator(cfg)
+    code = policy_code(name)
+    if code == POLICY_CLIP:
+        return ClipAllocator(cfg)
+    if code == POLICY_DESATURATE:
+        return DesaturateAllocator(cfg)
+    return Allocator(cfg)

@@ -118,6 +118,9 @@ class Autopilot:
             self.params.set("COM_OF_LOSS_T", float(self.params["COM_OF_LOSS_T"]) * speed_factor)
         self.estimator = Estimator()
         self.commander = Commander(self.params)
+        from .auto_shaping import AutoShaper
+
+        self._auto_shaper = AutoShaper(cfg, self.params)
         self._controller_factory = controller_factory or _default_controller_factory
         self.controller = None  # built when first needed (the allocator may be costly to set up)
         self._gains_dirty = True
@@ -199,6 +202,8 @@ class Autopilot:
     def _control_step(self, t: int) -> None:
         cmd, est = self.commander, self.estimator
         sp = cmd.step(t, est.state)
+        if est.have_state:  # PX4's per-mode setpoint shaping (AUTO: FlightTaskAuto; OFFBOARD: as is)
+            sp = self._auto_shaper.apply(t, cmd, est.state, sp)
         if cmd.flying and not self._was_flying:
             if self._gains_dirty or self.controller is None:
                 self.controller = self._controller_factory(self.params.controller_config(self.cfg))
@@ -245,7 +250,8 @@ class Autopilot:
 
         est = self.estimator
         try:
-            out = self.controller.update(t, est.state, PoseSetpoint(sp.position_ned, sp.quat, sp.velocity_ned))
+            out = self.controller.update(t, est.state, PoseSetpoint(sp.position_ned, sp.quat, sp.velocity_ned,
+                                                                    accel_ned=getattr(sp, "accel_ned", None)))
             controls = np.zeros(16)
             controls[0:4] = control_from_motor_speed(self.cfg, out.motor_speed_rad_s)
             controls[4:8] = control_from_tilt(self.cfg, out.tilt_rad)

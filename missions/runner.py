@@ -65,6 +65,68 @@ _O_EUL = SLICES["euler"].start
 _C_AIRBORNE = SLICES["airborne"].start
 _C_POS = SLICES["pos"].start
 _C_VEL = SLICES["vel"].start
+_C_CMD = SLICES["cmd_ratio"].start
+_C_ATT_ERR = SLICES["att_err"].start
+#: a saturation episode ends this long after the last tick with a rotor at its limit [us]; the
+#: attitude error over that time is "what the attitude does next"
+SAT_AFTER_US = 2_000_000
+
+
+class _SaturationWatch:
+    """Rotor-saturation episodes as mission events (``/mission/events`` and ``/log`` in the MCAP,
+    ``FlightResult.events``): ``rotor_limit`` when a rotor's commanded thrust reaches
+    ``SAT_LEVEL`` F_max (which rotors, the attitude error then); ``rotor_limit_end``
+    :data:`SAT_AFTER_US` after the last such tick (episodes closer than that merge), with the
+    rotors that were at the limit, for how long, and the attitude error at the start, its peak
+    during the episode and its peak in the time after."""
+
+    def __init__(self):
+        self.events: list = []
+        self._start_us: int | None = None
+        self._last_us = 0
+        self._rotors: set[int] = set()
+        self._att0 = self._att_during = self._att_after = 0.0
+
+    def tick(self, t: int, row, step_index: int) -> list:
+        from .executor import MissionEvent
+
+        out = []
+        at = [i for i in range(4) if row[_C_CMD + i] >= SAT_LEVEL]
+        att = float(row[_C_ATT_ERR])
+        if at:
+            if self._start_us is None:
+                self._start_us, self._rotors, self._att0, self._att_during, self._att_after = t, set(), att, att, 0.0
+                names = " ".join(f"F{i + 1}" for i in at)
+                out.append(MissionEvent(t, step_index, "saturation", "rotor_limit",
+                                        f"{names} at F_max (commanded {max(row[_C_CMD + i] for i in at):.3f}); attitude error {att:.2f} deg"))
+            self._rotors.update(at)
+            self._last_us = t
+            self._att_during = max(self._att_during, att)
+            self._att_after = 0.0
+        elif self._start_us is not None:
+            self._att_after = max(self._att_after, att)
+            if t - self._last_us >= SAT_AFTER_US:
+                out.append(self._end(t, step_index))
+        self.events.extend(out)
+        return out
+
+    def _end(self, t: int, step_index: int):
+        from .executor import MissionEvent
+
+        names = " ".join(f"F{i + 1}" for i in sorted(self._rotors))
+        ev = MissionEvent(t, step_index, "saturation", "rotor_limit_end",
+                          f"{names} at F_max from t = {self._start_us * 1e-6:.2f} to {self._last_us * 1e-6:.2f} s; attitude error "
+                          f"{self._att0:.2f} deg at the start, peak {self._att_during:.2f} deg during, peak {self._att_after:.2f} deg in the "
+                          f"{SAT_AFTER_US * 1e-6:g} s after")
+        self._start_us = None
+        return ev
+
+    def finish(self, t: int, step_index: int) -> list:
+        if self._start_us is None:
+            return []
+        ev = self._end(t, step_index)
+        self.events.append(ev)
+        return [ev]
 
 
 @dataclass
@@ -211,6 +273,7 @@ class _Flight:
                                  control_period_us=self.ctrl_us, record_every=self.rec_every)
             self._cmd_m, self._cmd_t = self.rec.command_sinks()  # this tick's actuator command, every tick
         self.margins = _MarginBatch(cfg, self.data, self.rec)
+        self.saturation = _SaturationWatch()
         self.fast = bool(fast) and self.ctrl.compiled and self.sim.wind_position_free
         self.phase = "pre"  # pre -> air (after the first take-off completes) -> landing
         self.crashed = False
@@ -269,6 +332,9 @@ class _Flight:
             if self.diverged_at_us is not None:
                 break
         self.margins.flush()
+        for ev in self.saturation.finish(sim.time_us, self.exe.step_index):
+            if self.rec is not None:
+                self.rec.event(ev)
 
     def _python_tick(self, smp, progress) -> None:
         """One tick as the executor, controller and simulator objects compute it."""
@@ -364,6 +430,9 @@ class _Flight:
         if row[_C_AIRBORNE] > 0.5 and self.k % self.margin_every == 0:
             self.margins.add(ri, t, float(row[_O_EUL]), float(row[_O_EUL + 1]))
         rec = self.rec
+        for ev in self.saturation.tick(t, row, step_index):
+            if rec is not None:
+                rec.event(ev)
         if rec is not None:
             if smp is not None:
                 rec.sensors(t, smp)
@@ -406,7 +475,8 @@ class _Flight:
             attitude_settle_s=self.settle_us * 1e-6,
             **fig,
         )
-        return FlightResult(mission=mission, summary=summary, data=self.data, preflight=self.pre, events=list(exe.events))
+        events = sorted(list(exe.events) + self.saturation.events, key=lambda e: e.time_us)  # stable: same-time order kept
+        return FlightResult(mission=mission, summary=summary, data=self.data, preflight=self.pre, events=events)
 
 
 _PHASES = {"pre": fl.PHASE_PRE, "air": fl.PHASE_AIR, "landing": fl.PHASE_LANDING}

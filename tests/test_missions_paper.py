@@ -38,8 +38,25 @@ def test_pil_beta61_flight_tracks_with_rotors_at_the_limit(tmp_path):
     assert s.verdict == "tracked", s.verdict_reasons
     assert s.max_attitude_error_deg < 5.0
     assert s.max_position_error_m < 0.3
-    # the move drives rotors close to their limit (Fig. 9); with the controller's envelope box
-    # (eq. (14)) the demand stays inside what the envelope guarantees, so nothing saturates
-    assert s.max_thrust_ratio > 0.95
-    assert s.max_demand_ratio <= 1.0
-    assert s.saturated_s == 0.0
+    # Fig. 9: during the move the two loaded rotors reach their limit (here F1 and F2, the rotors
+    # carrying the body-x force at 61 deg; the paper numbers them F3/F4), for about a second and
+    # a half, and the attitude holds (PX4's world-frame force limit + the prioritized allocator)
+    import numpy as np
+
+    d = res.data
+    goto = [i for i, st in enumerate(res.mission.steps) if st.kind == "goto"][0]
+    at = (d["cmd_ratio"] >= 0.995) & (d["airborne"] > 0.5)[:, None]
+    assert s.max_thrust_ratio > 0.995 and s.saturated_s > 0.5
+    assert set(np.where(at.any(axis=0))[0]) == {0, 1}
+    assert (d["step"][at.any(axis=1)] == goto).all()  # only during the move
+    sat = [e for e in res.events if e.kind == "saturation"]
+    assert sat and sat[0].event == "rotor_limit" and sat[-1].event == "rotor_limit_end"
+    # independence (issue 14): the altitude holds during the held-61-deg move, no overshoot
+    mv = d["step"] == goto
+    tgt = np.array(res.mission.steps[goto].position_ned_m)
+    pos = d["pos"]
+    assert np.abs(pos[mv, 2] - tgt[2]).max() <= 0.3
+    start = pos[np.where(mv)[0][0]]
+    u = (tgt - start) / np.linalg.norm(tgt - start)
+    after = d["step"] >= goto
+    assert ((pos[after] - start) @ u).max() - np.linalg.norm(tgt - start) <= 0.10 * np.linalg.norm(tgt - start)

@@ -183,3 +183,44 @@ def test_held_attitude_move_keeps_its_altitude_on_another_vehicle(tmp_path):
     box = dataclasses.replace(m, vehicle=dataclasses.replace(m.vehicle, controller=dataclasses.replace(m.vehicle.controller, force_limit="envelope_box")))
     _, alt_box, _ = figures(box)
     assert alt_box > 2 * alt
+
+
+def test_autopilot_hook_shapes_auto_modes_and_passes_offboard_through():
+    """tiltsil autopilot (autopilot.auto_shaping): a take-off in AUTO becomes PX4's take-off
+    trajectory (climb <= MPC_TKO_SPEED, accel <= MPC_TKO_SPEED / MPC_TKO_RAMP_T, with
+    velocity/acceleration feed-forwards); an offboard position step reaches the controller as
+    sent (PX4 runs no flight task in OFFBOARD)."""
+    from tiltsil.autopilot import commander as cm
+    from tiltsil.autopilot.auto_shaping import AutoShaper
+    from tiltsil.autopilot.estimate import StateEstimate
+    from tiltsil.autopilot.params import ParamStore
+    from tiltsil.config import load_vehicle
+
+    cfg = load_vehicle("paper_pil")
+    p = ParamStore(cfg)
+    p.set("MIS_TAKEOFF_ALT", 5.0)
+    c = cm.Commander(p)
+    hook = AutoShaper(cfg, p)
+    e = StateEstimate()
+    e.position_ned, e.velocity_ned, e.quat, e.on_ground = np.array([1.0, 2.0, 0.0]), np.zeros(3), np.array([1.0, 0, 0, 0]), True
+    assert c.arm(0, e, ready=True) == cm.ACCEPTED
+    assert c.takeoff(4000, e) == cm.ACCEPTED
+    vz, az = [], []
+    for k in range(2, 3000):
+        t = k * 4000
+        sp = hook.apply(t, c, e, c.step(t, e))
+        if sp is None:
+            continue
+        e.position_ned = sp.position_ned.copy()  # a vehicle on its setpoint
+        e.on_ground = False
+        vz.append(sp.velocity_ned[2])
+        az.append(sp.accel_ned[2])
+    assert min(vz) >= -p["MPC_TKO_SPEED"] * 1.005 and min(vz) < -0.9 * p["MPC_TKO_SPEED"]
+    assert min(az) >= -p["MPC_TKO_SPEED"] / cfg.position_control.MPC_TKO_RAMP_T - 1e-9
+    assert abs(e.position_ned[2] + 5.0) < 0.05 and np.allclose(e.position_ned[:2], [1.0, 2.0])
+    # offboard: the step as sent, no feed-forwards added
+    c.offboard_position(t + 4000, pos=[9.0, -3.0, -6.0], yaw=0.0)
+    assert c.set_mode(t + 4000, e, cm.MAIN_OFFBOARD, 0) == cm.ACCEPTED
+    raw = c.step(t + 8000, e)
+    sp = hook.apply(t + 8000, c, e, raw)
+    assert sp is raw and np.allclose(sp.position_ned, [9.0, -3.0, -6.0]) and getattr(sp, "accel_ned", None) is None
