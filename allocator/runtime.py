@@ -281,29 +281,33 @@ def _desaturation_gain(f, d, fmax, upper):
 
 
 @njit(cache=True)
-def _desaturate(f, d, fmax, upper, increase_only):
+def _desaturate(f, d, fmax, upper, increase_only, k_cap):
     """PX4's ``desaturateActuators``: add ``k d`` with the gain of :func:`_desaturation_gain`,
-    then half of a recomputed gain once more (``increase_only``: negative gains are dropped).
-    Returns True if ``f`` changed."""
+    then half of a recomputed gain once more (``increase_only``: negative gains are dropped;
+    the total gain is at most ``k_cap``). Returns (``f`` changed, the total gain)."""
     changed = False
+    total = 0.0
     for it in range(2):
         k = _desaturation_gain(f, d, fmax, upper)
         if increase_only and k < 0.0:
             k = 0.0
+        if it == 1:
+            k *= 0.5
+        if total + k > k_cap:
+            k = k_cap - total
+        total += k
         if k != 0.0:
             changed = True
-            if it == 1:
-                k *= 0.5
             for j in range(f.shape[0]):
                 f[j] += k * d[j]
-    return changed
+    return changed, total
 
 
 @njit(cache=True)
 def _axis_direction(m_pinv, axis, fmax):
     """Column ``axis`` of M^+ scaled so that the largest normalised rotor-thrust sensitivity
     it can have (``|d_i| / F_max``) is 1 -- the unit scale PX4's normalised mixer columns have,
-    on which :data:`DESAT_MIN_SENSITIVITY` is defined."""
+    on which :data:`DESAT_MIN_SENSITIVITY` is defined. Returns (d, the scale)."""
     n = m_pinv.shape[0]
     d = np.empty(n)
     big = 0.0
@@ -312,7 +316,7 @@ def _axis_direction(m_pinv, axis, fmax):
     sc = fmax / big if big > 0.0 else 0.0
     for j in range(n):
         d[j] = m_pinv[j, axis] * sc
-    return d
+    return d, sc
 
 
 @njit(cache=True)
@@ -324,7 +328,7 @@ def desaturate_allocation(wrench, m_pinv, fmax, cone):
 
     1. ``f = M^+ [F_B; M_x; M_y; 0]`` (no yaw);
     2. desaturate along the body-z thrust column of M^+ (increase F_z only, i.e. *reduce* the
-       upward thrust, never add to it);
+       upward thrust, never add to it, and at most to zero: PX4's motors cannot reverse);
     3. desaturate along roll (M_x), then along pitch (M_y);
     4. add yaw ``M^+ [0; 0; 0; 0; 0; M_z]`` and desaturate along yaw with the upper limit
        raised by 15 % of the range; then reduce thrust again along body z;
@@ -347,17 +351,21 @@ def desaturate_allocation(wrench, m_pinv, fmax, cone):
     peak = 0.0
     for i in range(n // 2):
         peak = max(peak, math.hypot(f[2 * i] + f_yaw[2 * i], f[2 * i + 1] + f_yaw[2 * i + 1]))
-    d_thr = _axis_direction(m_pinv, 2, fmax)
-    d_roll = _axis_direction(m_pinv, 3, fmax)
-    d_pitch = _axis_direction(m_pinv, 4, fmax)
-    d_yaw = _axis_direction(m_pinv, 5, fmax)
-    c1 = _desaturate(f, d_thr, fmax, 1.0, True)
-    c2 = _desaturate(f, d_roll, fmax, 1.0, False)
-    c3 = _desaturate(f, d_pitch, fmax, 1.0, False)
+    d_thr, sc_thr = _axis_direction(m_pinv, 2, fmax)
+    d_roll, _ = _axis_direction(m_pinv, 3, fmax)
+    d_pitch, _ = _axis_direction(m_pinv, 4, fmax)
+    d_yaw, _ = _axis_direction(m_pinv, 5, fmax)
+    # the thrust is cut at most to zero, never reversed (PX4's motors stop at their minimum;
+    # these rotors could tilt past it): M d_thr = sc_z e_z, so the body-z force after a cut k is
+    # F_z + k sc_z, and k <= -F_z / sc_z over both cuts
+    cap = max(-wrench[2] / sc_thr, 0.0) if sc_thr > 0.0 else 0.0
+    c1, k1 = _desaturate(f, d_thr, fmax, 1.0, True, cap)
+    c2, _ = _desaturate(f, d_roll, fmax, 1.0, False, math.inf)
+    c3, _ = _desaturate(f, d_pitch, fmax, 1.0, False, math.inf)
     for j in range(f.shape[0]):
         f[j] += f_yaw[j]
-    c4 = _desaturate(f, d_yaw, fmax, 1.0 + DESAT_YAW_HEADROOM, False)
-    c5 = _desaturate(f, d_thr, fmax, 1.0, True)
+    c4, _ = _desaturate(f, d_yaw, fmax, 1.0 + DESAT_YAW_HEADROOM, False, math.inf)
+    c5, _ = _desaturate(f, d_thr, fmax, 1.0, True, max(cap - k1, 0.0))
     fc, clipped, _ = clip_allocation_of(f, fmax, cone)
     return fc, c1 or c2 or c3 or c4 or c5 or clipped, peak / fmax
 

@@ -28,8 +28,14 @@ def register(subparsers) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON object (summary) on stdout, nothing else")
     p.add_argument("--seed", type=argtypes.seed("--seed"), default=None, help="override the mission's seed")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
-    p.add_argument("--allocation", choices=("prioritized", "clip"), default=None,
+    from tiltsil.config import ALLOCATION_POLICIES, FORCE_LIMITS
+
+    p.add_argument("--allocation", choices=ALLOCATION_POLICIES, default=None,
                    help="override the vehicle's allocation policy (controller.allocation; docs/flying.md)")
+    p.add_argument("--force-limit", choices=FORCE_LIMITS, default=None,
+                   help="override the vehicle's manoeuvring-force limiter (controller.force_limit; docs/flying.md)")
+    p.add_argument("--setpoints", choices=("auto", "offboard"), default=None,
+                   help="override the mission's setpoint mode: PX4 AUTO shaping or offboard steps (docs/flying.md)")
     p.set_defaults(func=_fly)
 
     r = subparsers.add_parser(
@@ -90,12 +96,18 @@ def _fly(args) -> int:
         _check_out_dir(out)
         # the attached files, extracted beside the new log (which attaches them in turn)
         mission = _mission_from_log(args.from_log, args.seed, extract_dir=out / "from-log")
-    if getattr(args, "allocation", None):
-        import dataclasses
+    import dataclasses
 
+    if getattr(args, "allocation", None):
         v = mission.vehicle
         v = dataclasses.replace(v, controller=dataclasses.replace(v.controller, allocation=args.allocation))
         mission = dataclasses.replace(mission, vehicle=v)
+    if getattr(args, "force_limit", None):
+        v = mission.vehicle
+        v = dataclasses.replace(v, controller=dataclasses.replace(v.controller, force_limit=args.force_limit))
+        mission = dataclasses.replace(mission, vehicle=v)
+    if getattr(args, "setpoints", None):
+        mission = dataclasses.replace(mission, setpoints=args.setpoints)
     stop_event = signals.active().use_event()  # the loop stops at a tick; see tiltsil.signals
     err = sys.stderr
     from .precheck import preflight_check
