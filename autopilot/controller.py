@@ -15,27 +15,39 @@ Structure (the paper's, after its ref. [43]):
 
       M_B = Kp e + Ki int(e) - Kd dOmega/dt - (J Omega) x Omega - d_m_hat,   e = Omega_sp - Omega
 
-* Position, outer loop: P on the position error, ``v_sp = Kp2_pos (p_d - p) + v_ff``, with the
-  norm clamped to ``velocity_limit_m_s`` (default Table I's maximum vehicle speed, 12 m/s).
+* Position, outer loop: P on the position error, ``v_sp = Kp2_pos (p_d - p) + v_ff`` (limits
+  below).
 * Position, inner loop: PID on the velocity error plus a first-order disturbance observer::
 
-      a_cmd = Kp e_v + Ki int(e_v) - Kd dv/dt - d_f_hat / m,      e_v = v_sp - v
+      a_cmd = Kp e_v + Ki int(e_v) - Kd dv/dt - d_f_hat / m + a_ff,      e_v = v_sp - v
       F_B  = m R^T (a_cmd - g e_z)        (NED: gravity is +g e_z, so this compensates it)
 
   and the wrench ``[F_B; M_B]`` goes to ``allocator.runtime.Allocator.allocate``.
-* Envelope box (``ControllerLimits.envelope_box``, default on): before allocation the
-  *manoeuvring* part of the force, ``dF_B = F_B - m R^T (-g e_z) = m R^T a_cmd`` (body axes,
-  disturbance compensation included), is clipped to ``|dF_Bj| <= eps`` and the moment demand
-  (gyroscopic compensation and observer included) to ``|M_Bj| <= gamma``, j = 1..3, with
-  ``eps = cfg.envelope.force_margin_n`` and ``gamma = cfg.envelope.moment_margin_nm``. That is
-  exactly the box of the paper's eq. (14) (``-eps <= F_Bj + W_Bj <= eps``, ``-gamma <= M_Bj <=
-  gamma``, with ``W_B = m R^T g e_z`` of eq. (12)): whenever the current roll/pitch is inside the
-  envelope (chi(phi, theta) <= F_max / (m g)), every demanded wrench is producible by eq. (14)'s
-  guarantee and the allocator does not saturate. It is a design rule (the envelope's eps and
-  gamma are the controller's authority), not a tuning: a large position step then gives an
-  acceleration-limited move (``eps / m`` per body axis) instead of a saturated one. While a
-  component is clipped the loop behind it is treated as saturated (anti-windup below).
-  ``envelope_box=False`` restores the unclipped demand.
+* Position outer loop as PX4's ``_positionControl``: ``v_sp = v_ff + Kp2_pos (p_d - p)``,
+  horizontally limited to ``MPC_XY_VEL_MAX`` (and Table I's maximum speed) keeping the P part
+  first and scaling the feed-forward into the remaining speed (``constrainXY``), vertically
+  clamped to ``[-MPC_Z_VEL_MAX_UP, MPC_Z_VEL_MAX_DN]`` (:func:`_velocity_setpoint`). AUTO
+  trajectories (``autopilot.setpoint_shaping``) add an acceleration feed-forward ``a_ff``
+  (``PoseSetpoint.accel_ned``) to ``a_cmd``; offboard setpoints carry none.
+* Limit of the manoeuvring force (``controller.force_limit`` of the vehicle config, or
+  ``ControllerLimits.force_limit``; docs/flying.md has the figures that chose the default):
+
+  - ``"px4"`` (default): PX4's thrust saturation in the *world* frame on the force demand
+    ``F = m (a_cmd - g e_z)`` (:func:`_px4_thrust_limit`): at least ``MPC_THR_MIN`` upward;
+    the vertical part first, limited so that a horizontal margin ``MPC_THR_XY_MARG`` stays;
+    then the horizontal part scaled along its own direction into what is left of
+    ``MPC_THR_MAX``. Thrusts are fractions of the collective thrust 4 F_max (PX4's normalised
+    1.0 = every rotor at F_max). The direction of the horizontal force is kept, so a held
+    attitude cannot turn a horizontal demand into a vertical one. While it limits, the velocity
+    integrator is frozen (PX4 instead winds the horizontal error back, ``MPC_XY_VEL_P_ACC``
+    tracking anti-windup; with conditional integration the integrator cannot wind up either).
+  - ``"envelope_box"``: eq. (14)'s box as a clip, per *body* axis: the manoeuvring part
+    ``dF_B = m R^T a_cmd`` to ``|dF_Bj| <= eps`` and the moment demand to ``|M_Bj| <= gamma``
+    (``cfg.envelope``). Whenever the attitude is inside the envelope every demanded wrench is
+    producible (eq. (14)'s guarantee) and the allocator never saturates; but clipping each
+    body axis on its own bends the force's direction at a tilted attitude, and the vertical
+    component that appears moves the altitude during a held-attitude move (metres at 61 deg).
+  - ``"none"``: the demand goes to the allocator as computed.
 
 Interpretation of Table II (the paper gives bare numbers; these are tiltsil's readings, also in
 ``tiltsil.config.Controller``):
@@ -74,8 +86,8 @@ Choices that are not in the paper (documented, not tuned to match any figure):
   ``derivative="measured"`` differentiates the measurements instead (through a first-order
   low-pass at ``derivative_cutoff_hz``; only for gains with Kd/J << 1).
 * Anti-windup: integrators freeze while the allocator reports saturation (conditional
-  integration) -- the velocity integrator also while any body force component is clipped by the
-  envelope box, the rate integrator of axis j while ``M_Bj`` is clipped; both observers are
+  integration) -- the velocity integrator also while the force limit (PX4's or the envelope
+  box) limits, the rate integrator of axis j while ``M_Bj`` is clipped by the box; both observers are
   driven by the wrench actually achieved (below), which is the clipped one, so neither
   saturation nor the clip is mistaken for a disturbance. The integrators are also clamped to
   ``integrator_limit`` (N m for the rate loop, m/s^2 for the velocity loop).

@@ -31,7 +31,7 @@ def _with(cfg, policy):
 
 def test_config_key_default_and_validation(tmp_path):
     cfg = load_vehicle("paper_pil")
-    assert cfg.controller.allocation == "prioritized" and POLICIES == ("prioritized", "clip")
+    assert cfg.controller.allocation == "prioritized" and POLICIES == ("prioritized", "clip", "desaturate")
     import tomllib
 
     data = tomllib.loads((ROOT / "configs" / "paper_pil.toml").read_text())
@@ -131,16 +131,19 @@ def beta63():
     return {p: _fly(mission, p) for p in POLICIES}
 
 
-def test_pil_beta63_both_policies_track_identically(beta63):
-    """Measured (docs/flying.md): at 63 deg the minimum-norm thrusts peak at 0.987 F_max, so
-    there is nothing to clip: both policies fly the same flight and track it (the paper loses
-    attitude here; tiltsil's controller does not, with either policy)."""
-    p, c = beta63["prioritized"], beta63["clip"]
-    for s in (p, c):
-        assert s["verdict"] == "tracked" and s["max_attitude_error_deg"] < 2.0 and s["saturated_s"] == 0.0
-        assert 0.98 < s["max_demand_ratio"] < 1.0
-    for k in ("max_attitude_error_deg", "max_position_error_m", "max_thrust_ratio", "max_demand_ratio"):
-        assert p[k] == c[k], k
+def test_pil_beta63_prioritized_tracks_clip_and_desaturate_lose_attitude(beta63):
+    """Measured (docs/flying.md, campaigns/paper/fig7_10.toml): with PX4's setpoint shaping and
+    world-frame force limit the 14 m move at 63 deg drives the two loaded rotors to F_max.
+    prioritized keeps gravity compensation and the moment and tracks; clip (PX4 CA_METHOD 0)
+    clips those rotors, the moment goes with them and the attitude is lost (Fig. 10's outcome);
+    desaturate (PX4's sequential desaturation) gives up roll/pitch after the thrust cut and
+    leaves the 5 deg bound too."""
+    p, c, d = beta63["prioritized"], beta63["clip"], beta63["desaturate"]
+    assert p["verdict"] == "tracked" and p["max_attitude_error_deg"] < 2.0
+    assert p["max_demand_ratio"] > 1.0 and p["saturated_s"] > 0.5  # the rotors reached F_max
+    for s in (c, d):
+        assert s["verdict"] == "not_tracked" and s["max_attitude_error_deg"] > 5.0
+        assert s["saturated_s"] > 0.0
 
 
 def test_beyond_63_deg_clip_loses_attitude_prioritized_does_not(tmp_path):
@@ -178,9 +181,9 @@ def settled_attitude_error_deg(flight, mission) -> float:
 @pytest.mark.parametrize("policy", ["clip"])
 async def test_pil_beta63_over_mavlink_with_the_autopilot_policy(policy, tmp_path):
     """pil_beta63 flown through MAVSDK against ``tiltsil autopilot --param TS_ALLOC=1`` (clip):
-    the same outcome as in process (tracked: attitude within 2 deg of 63/63 deg once settled, the
-    move included; measured 0.9 deg, docs/flying.md). The prioritized run
-    is the same flight (docs/flying.md); tests/test_lockstep_flight.py covers that path."""
+    the same outcome as in process -- the attitude is lost once the move saturates the loaded
+    rotors (docs/flying.md). Over MAVLink the mission is flown in OFFBOARD (PX4: no setpoint
+    shaping), so the move's demand is larger than in process, not smaller."""
     import importlib.util
 
     from tiltsil.missions.mavsdk_link import MavsdkLink, fly_mission
@@ -203,4 +206,4 @@ async def test_pil_beta63_over_mavlink_with_the_autopilot_policy(policy, tmp_pat
     assert flight.done and not flight.failures, flight.failures
     assert br.get("timeouts") == 0 and ap.get("offboard_losses") == 0
     err = settled_attitude_error_deg(flight, mission)
-    assert err < 2.0, err
+    assert err > 5.0, err

@@ -48,12 +48,15 @@ def test_paper_flights_bit_identical_to_per_tick_path(path, tmp_path):
     assert _messages(slow.mcap_path) == _messages(quick.mcap_path)  # the log too, message by message
 
 
-def test_gusts_goto_at_speed_and_land_bit_identical(tmp_path):
+@pytest.mark.parametrize("setpoints", ["auto", "offboard"])
+def test_gusts_goto_at_speed_and_land_bit_identical(tmp_path, setpoints):
     """Turbulent wind (drawn ahead of the physics and rewound on an early return), a goto at a
-    set speed (the setpoint moves every tick), an attitude step, a landing with touchdown."""
+    set speed (auto: the leg's cruise speed of PX4's shaped trajectory; offboard: a setpoint
+    that moves every tick), an attitude step, a landing with touchdown."""
     p = tmp_path / "m.toml"
     p.write_text(f'''vehicle = "{PIL}"
 name = "mixed"
+setpoints = "{setpoints}"
 seed = 5
 duration_limit_s = 40
 [wind]

@@ -2,8 +2,9 @@
 say about it (pil_beta61 is flown in tests/test_missions_paper.py and tests/test_reproduce.py).
 
 The paper is the truth for the verdicts it reports (Figs. 11-13, 17-22: tracked); for pil_beta63
-the paper lost the attitude (Fig. 10) and tiltsil documents why it tracks here (the controller's
-envelope box). Numeric bounds are the README's figures with room for a different seed-independent
+the paper lost the attitude (Fig. 10) and tiltsil documents why it tracks here with the default
+prioritized allocator and loses it with PX4's clip allocation (docs/flying.md, the fig7_10
+campaign). Numeric bounds are the README's figures with room for a different seed-independent
 machine (the flights are deterministic: same code, same numbers), not tuned to pass.
 """
 
@@ -54,12 +55,12 @@ def test_pil_beta63_is_flagged_outside_yet_tracks(flights):
     s = r.summary
     # README: pre-flight "outside (-0.0074)": 63 deg is beyond the 61.18 deg diagonal limit
     assert not r.preflight.feasible and -0.02 < r.preflight.margin_min < 0.0
-    # README: tracked (the paper lost it, Fig. 10): the envelope box keeps the allocator out of
-    # saturation, and holding 63 deg needs chi = 0.452 < 0.5
+    # tracked (the paper lost it, Fig. 10): holding 63 deg needs chi = 0.452 < 0.5, and when the
+    # shaped move drives the loaded rotors to F_max the prioritized allocator keeps gravity
+    # compensation and the moment and gives up lateral force (docs/flying.md: 1.2 deg, 1.7 s)
     assert s.verdict == "tracked", s.verdict_reasons
     assert s.max_attitude_error_deg < 2.0 and s.max_position_error_m < 0.3
-    # README: rotors reach ~0.99 of their limit, not 1.0; no saturation
-    assert 0.95 < s.max_thrust_ratio <= 1.0 and s.max_demand_ratio <= 1.0 and s.saturated_s == 0.0
+    assert s.max_thrust_ratio > 0.995 and s.max_demand_ratio > 1.0 and 0.5 < s.saturated_s < 5.0
     # README: the loaded rotors are F1/F2 (the y-arm rotors carrying the body-x force at 63 deg)
     peak = np.nanmax(r.data["thrust_ratio"], axis=0)
     assert set(np.argsort(peak)[-2:]) == {0, 1}, peak
@@ -70,7 +71,7 @@ def test_min_thrust_beta90_tracks_the_ramp_to_90_deg(flights):
     s = r.summary
     assert r.preflight.feasible and 0.0 < r.preflight.margin_min < 0.02  # README: inside (0.0085)
     assert s.verdict == "tracked", s.verdict_reasons  # paper: tracked (Figs. 11-13)
-    assert s.max_attitude_error_deg < 4.0 and s.max_position_error_m < 0.3  # README: 2.8 deg, 0.14 m
+    assert s.max_attitude_error_deg < 4.0 and s.max_position_error_m < 0.3  # docs/flying.md: 2.5 deg, 0.08 m
     assert 0.85 < s.max_thrust_ratio <= 1.0 and s.saturated_s == 0.0  # README: 0.92, 0.00 s
     # README: after the 90 deg ramp the error is 6.7-7.5 deg for a few seconds (Table II's slow
     # attitude loop; here: its largest value from 2 s after the ramp's end until the loop's
@@ -91,7 +92,7 @@ def test_hardware_40_deg_flights_track_in_wind(flights, name, pos_err_max):
     # the paper's hardware flew them (Figs. 17-22); the envelope is sufficient, not necessary
     assert s.verdict == "tracked", s.verdict_reasons
     assert s.max_attitude_error_deg < 1.5 and s.max_position_error_m < pos_err_max  # README: 0.5 deg
-    assert 0.7 < s.max_thrust_ratio < 0.9 and s.saturated_s == 0.0  # README: 0.80 / 0.79, 0.00 s
+    assert 0.7 < s.max_thrust_ratio < 0.995 and s.saturated_s == 0.0  # docs/flying.md: 0.96 / 0.97, 0.00 s
     # the peak during transients is the step itself: at the step the error is the rotation from
     # level to roll = pitch = +-40 deg
     sign = 1.0 if name.endswith("pos40") else -1.0
@@ -101,4 +102,8 @@ def test_hardware_40_deg_flights_track_in_wind(flights, name, pos_err_max):
     ref = r.data["euler_ref"][:, 0]
     t_step = float(r.data["t"][np.argmax(np.abs(ref) > 0.1)])
     assert 6.0 < _error_after(r, t_step + 2.0, t_step + s.attitude_settle_s).max() < 8.0
-    assert _error_after(r, t_step + s.attitude_settle_s, t_step + 2 * s.attitude_settle_s).max() < 1.5
+    # (until the reference next changes: the shaped move is over sooner than two settling times)
+    t = r.data["t"]
+    later = np.where((t > t_step + 1.0) & (np.abs(ref - ref[np.argmax(t >= t_step + 1.0)]) > 1e-9))[0]
+    t_next = float(t[later[0]]) if later.size else t_step + 2 * s.attitude_settle_s
+    assert _error_after(r, t_step + s.attitude_settle_s, min(t_next, t_step + 2 * s.attitude_settle_s)).max() < 1.5
