@@ -6,8 +6,10 @@
   ``Simulator.command``). For an in-process flight this reproduces the trajectory; the
   departure measures determinism and the log's fidelity.
 * Closed loop (``closed_loop=True``): the logged setpoints (``/setpoint/pose`` at the record rate,
-  each held until the next) go through a fresh :class:`autopilot.controller.FullPoseController`
-  driving the simulator: how the controller flies the same references.
+  each held until the next; for a mission flown with PX4's AUTO shaping, linear between samples
+  with the velocity and acceleration feed-forwards rebuilt by differences, as the log does not
+  carry them) go through a fresh :class:`autopilot.controller.FullPoseController` driving the
+  simulator: how the controller flies the same references.
 * PX4 ULog (:func:`resimulate_ulog`): the simulator driven by the logged motor and servo
   outputs (through :mod:`vehicle_model.actuator_map`), from the logged state at the first
   armed motor output: a model check -- how well the vehicle config explains the real flight.
@@ -138,6 +140,7 @@ def resimulate_tiltsil(log: dict, *, closed_loop: bool = False, vehicle=None) ->
             raise LogError("the log has no /setpoint/pose messages: cannot re-simulate closed loop")
         ctrl = FullPoseController(cfg)
         ctrl_us = rate_to_period_us(mission.rates.control_hz)
+        auto = getattr(mission, "setpoints", "offboard") == "auto"
         t_sp = np.array([s[0] for s in sp])
         end_us = int(round(t_ref[-1] * 1e6))
         j = 0
@@ -147,11 +150,21 @@ def resimulate_tiltsil(log: dict, *, closed_loop: bool = False, vehicle=None) ->
             while j + 1 < len(sp) and t_sp[j + 1] <= t:
                 j += 1
             pos, q = sp[j][1], sp[j][2]
+            vff = aff = None
+            if auto and j + 1 < len(sp) and t_sp[j + 1] > t_sp[j]:
+                # an AUTO flight's setpoint is PX4's smooth trajectory with velocity and
+                # acceleration feed-forwards (autopilot.setpoint_shaping), which the log does not
+                # carry: rebuilt from the logged track (linear between samples, differences)
+                h = (t_sp[j + 1] - t_sp[j]) * 1e-6
+                vff = (sp[j + 1][1] - sp[j][1]) / h
+                pos = sp[j][1] + vff * ((t - t_sp[j]) * 1e-6)
+                if j > 0 and t_sp[j] > t_sp[j - 1]:
+                    aff = (vff - (sp[j][1] - sp[j - 1][1]) / ((t_sp[j] - t_sp[j - 1]) * 1e-6)) / h
             ts.append(t * 1e-6)
             ps.append(st.position_ned)
             w = st.rotor_speed_rad_s
             thr.append(kf * w * w / fmax)
-            out = ctrl.update(t, st, PoseSetpoint(position_ned=pos, quat=q))
+            out = ctrl.update(t, st, PoseSetpoint(position_ned=pos, quat=q, velocity_ned=vff, accel_ned=aff))
             sim.command(out.motor_speed_rad_s, out.tilt_rad)
             sim.advance(ctrl_us)
         mode = "closed_loop"

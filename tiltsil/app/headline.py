@@ -67,8 +67,9 @@ PAPER_FLIGHTS = {
 
 #: Why a flight's verdict differs from the paper's (shown only when it does).
 FLIGHT_REASONS = {
-    "pil_beta63": "the controller clips its manoeuvring wrench to the envelope's ±ε, ±γ box, so the allocator "
-                  "never saturates; merely holding 63° needs χ = 0.452 < 0.5 (the envelope is a design reserve)",
+    "pil_beta63": "holding 63° needs χ = 0.452 < 0.5 (the envelope is a design reserve); when the move drives F1/F2 "
+                  "to F_max the default prioritized allocator keeps the moment, while PX4's clip allocation loses 63° "
+                  "(docs/flying.md, Figs. 7-10 matrix)",
 }
 
 
