@@ -8,8 +8,8 @@ filter is the same at 90 deg pitch, inverted or at any yaw.
 
 Propagation from each IMU sample (gyro omega_m, specific force f_m, interval dt)::
 
-    omega = mean(omega_prev, omega_m) - b_g,  q1 = q (x) Exp(omega dt),  a = f_m - b_a
-    a_N = R_mid a + g e_D        (f_m: the specific force over the interval; R_mid mid-interval)
+    omega = omega_m - b_g,  q1 = q (x) Exp(omega dt),  a = f_m - b_a    (omega_m, f_m: the mean
+    a_N = R_mid a + g e_D        body rate and specific force over the interval; R_mid mid-interval)
     p += v dt + a_N dt^2 / 2,  v += a_N dt,  q = q1,  R = R_mid
     Phi = I + F dt with  dtheta' = -[omega]x dtheta - db_g,  dv' = -R [a]x dtheta - R db_a,
                          dp' = dv,  biases: random walks
@@ -35,11 +35,12 @@ P -= K (H P) (symmetrised).
   nu = phi_D - m_D (m_N phi_N + m_E phi_E) / |m_h|^2 (the field's inclination couples tilt
   errors into the measured heading; the exact Jacobian keeps that consistent).
 
-Alignment: while ``MODE_ALIGN``, accelerometer and magnetometer samples are averaged (restarted
-if the vehicle moves: |f| not within ``EP_STILL_ACC`` of g or |omega| > ``EP_STILL_GYRO``, 0.5
-m/s^2 and 0.2 rad/s plus 6 sigma of the sensor noise) and the attitude is the TRIAD of the mean
-specific force (down) and mean field; after ``align_us`` the filter
-starts (``MODE_RUN``). The first GPS fix then sets position and velocity, the first baro
+Alignment: while ``MODE_ALIGN``, accelerometer and magnetometer samples are averaged and the
+attitude is the TRIAD of the mean specific force (down) and mean field; it ends after
+``align_us``, or earlier when the vehicle starts moving (|f| not within ``EP_STILL_ACC`` of g or
+|omega| > ``EP_STILL_GYRO``: 0.5 m/s^2 and 0.2 rad/s plus 6 sigma of the sensor noise) with the
+still samples it has (a flight that takes off at once aligns on its first samples). Then the
+filter runs (``MODE_RUN``): the first GPS fix then sets position and velocity, the first baro
 sample the baro offset. ``ES_READY`` becomes 1 once aligned, position set, and the attitude
 and horizontal position standard deviations are below ``EP_READY_ATT``/``EP_READY_POS``
 (PX4's pre-arm "EKF not ready").
@@ -201,14 +202,14 @@ def _mid(q0, q1):
 
 @njit(cache=True)
 def predict(xn, P, es, ep, gyro, acc, dt):
-    """Propagate the nominal state and the covariance over ``dt`` [s] to this IMU sample: the
-    attitude with the mean of this and the previous gyro sample (in ``es``), the velocity with
-    this accelerometer sample (the specific force over the interval, as the sensor model gives
-    it) rotated by the mid-interval attitude."""
+    """Propagate the nominal state and the covariance over ``dt`` [s] to this IMU sample, whose
+    gyro and accelerometer values are the body rate and specific force over the interval (as
+    the sensor model gives them: delta-angle/delta-velocity semantics): q (x) Exp(omega dt), the
+    specific force rotated by the mid-interval attitude."""
     w = np.empty(3)
     a = np.empty(3)
     for k in range(3):
-        w[k] = 0.5 * (gyro[k] + es[ES_PREV_GYRO + k]) - xn[X_BG + k]
+        w[k] = gyro[k] - xn[X_BG + k]
         a[k] = acc[k] - xn[X_BA + k]
     q0 = xn[X_Q:X_Q + 4].copy()
     q = quat_normalize(quat_multiply(q0, _exp_quat(w[0] * dt, w[1] * dt, w[2] * dt)))
@@ -317,18 +318,15 @@ def _init_cov(P, ep):
 
 @njit(cache=True)
 def _align_sample(xn, es, ep, so_acc, so_gyro, so_mag, has_imu, has_mag, t):
+    """Average a still vehicle's specific force and field; True when the vehicle starts moving
+    after some still samples (the alignment then ends with what it has)."""
     g = ep[EP_G]
     if has_imu:
         fa = math.sqrt(so_acc @ so_acc)
         wa = math.sqrt(so_gyro @ so_gyro)
-        if abs(fa - g) > ep[EP_STILL_ACC] or wa > ep[EP_STILL_GYRO]:  # moving: start again
-            es[ES_N_ACC] = 0.0
-            es[ES_N_MAG] = 0.0
-            for k in range(3):
-                es[ES_ACC_SUM + k] = 0.0
-                es[ES_MAG_SUM + k] = 0.0
-            es[ES_T_ALIGN0] = t
-            return
+        if abs(fa - g) > ep[EP_STILL_ACC] or wa > ep[EP_STILL_GYRO]:  # moving
+            if es[ES_N_ACC] > 0.0 and es[ES_N_MAG] > 0.0:
+                return True
         if es[ES_N_ACC] == 0.0:
             es[ES_T_ALIGN0] = t
         es[ES_N_ACC] += 1.0
@@ -343,6 +341,7 @@ def _align_sample(xn, es, ep, so_acc, so_gyro, so_mag, has_imu, has_mag, t):
         q = triad(es[ES_ACC_SUM:ES_ACC_SUM + 3] / es[ES_N_ACC], es[ES_MAG_SUM:ES_MAG_SUM + 3] / es[ES_N_MAG], ep[EP_MAG_NED:EP_MAG_NED + 3])
         for k in range(4):
             xn[X_Q + k] = q[k]
+    return False
 
 
 @njit(cache=True)
@@ -485,8 +484,8 @@ def ekf_step(xn, P, es, ep, eh, t, has_imu, acc, gyro, has_mag, mag, has_baro, b
     """Feed the samples of one instant ``t`` [us] (IMU first, then mag, baro, GPS): alignment
     while ``MODE_ALIGN``, else propagation and updates (see the module docstring)."""
     if es[ES_MODE] == MODE_ALIGN:
-        _align_sample(xn, es, ep, acc, gyro, mag, has_imu, has_mag, t)
-        if es[ES_N_MAG] > 0.0 and t - es[ES_T_ALIGN0] >= ep[EP_ALIGN_US]:
+        moved = _align_sample(xn, es, ep, acc, gyro, mag, has_imu, has_mag, t)
+        if es[ES_N_MAG] > 0.0 and (moved or t - es[ES_T_ALIGN0] >= ep[EP_ALIGN_US]):
             es[ES_MODE] = MODE_RUN
             es[ES_T_IMU] = t
             for k in range(3):

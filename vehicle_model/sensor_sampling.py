@@ -11,8 +11,10 @@ from another kernel), in a fixed order: IMU bias kicks (6, if a bias is modelled
 Models (see :mod:`vehicle_model.sensors` for units and sources):
 
 * IMU: accel = specific force [m/s^2, FRD] over the interval since the previous IMU sample
-  (R^T (dv/dt - g e_D), as a delta-velocity IMU integrates it) + bias + white noise, gyro = body
-  rate [rad/s] + bias + white noise; biases are first-order Gauss-Markov (b <- phi b + kick n).
+  (R_mid^T (dv/dt - g e_D), as a delta-velocity IMU integrates it), gyro = the body rate over
+  the interval (Log(q_prev^-1 q)/dt, as a delta-angle gyro integrates it), each + bias + white
+  noise; biases are first-order Gauss-Markov (b <- phi b + kick n). (The first sample:
+  the instantaneous specific force and rate.)
 * Magnetometer [gauss, FRD]: R(q)^T m_NED + white noise.
 * Barometer: ISA troposphere at the true altitude (geodetic height of the NED position,
   WGS-84, :func:`vehicle_model.geodesy.ecef_to_geodetic`), abs pressure [hPa] with white noise,
@@ -90,6 +92,35 @@ def _due(si, k, t):
 
 
 @njit(cache=True)
+def _mean_body_rate(t, q, omega, sb):
+    """The body rate [rad/s FRD] over the IMU interval ending at ``t``: Log(q_prev^-1 q)/dt (what
+    a delta-angle gyro integrates; the ground contact's instant levelling shows as the rotation
+    it is); the instantaneous ``omega`` at the first sample. Reads the previous attitude before
+    :func:`_mean_specific_force` stores this one."""
+    w = np.empty(3)
+    if sb[SB_T_PREV] < 0.0 or t <= sb[SB_T_PREV]:
+        for k in range(3):
+            w[k] = omega[k]
+        return w
+    dt = (t - sb[SB_T_PREV]) * 1e-6
+    a0, a1, a2, a3 = sb[SB_Q_PREV], -sb[SB_Q_PREV + 1], -sb[SB_Q_PREV + 2], -sb[SB_Q_PREV + 3]  # conj(q_prev)
+    b0, b1, b2, b3 = q[0], q[1], q[2], q[3]
+    r0 = a0 * b0 - a1 * b1 - a2 * b2 - a3 * b3
+    r1 = a0 * b1 + a1 * b0 + a2 * b3 - a3 * b2
+    r2 = a0 * b2 - a1 * b3 + a2 * b0 + a3 * b1
+    r3 = a0 * b3 + a1 * b2 - a2 * b1 + a3 * b0
+    if r0 < 0.0:
+        r0, r1, r2, r3 = -r0, -r1, -r2, -r3
+    sn = math.sqrt(r1 * r1 + r2 * r2 + r3 * r3)
+    ang = 2.0 * math.atan2(sn, r0)
+    c = ang / (sn * dt) if sn > 1e-15 else 2.0 / dt
+    w[0] = c * r1
+    w[1] = c * r2
+    w[2] = c * r3
+    return w
+
+
+@njit(cache=True)
 def _mean_specific_force(t, vel, q, sf, sp, sb):
     """The specific force [m/s^2 FRD] over the IMU interval ending at ``t``: R_mid^T (dv/dt - g e_D)
     from the velocity change since the previous sample, R_mid the mid-interval attitude (what a
@@ -158,8 +189,9 @@ def sample_into(out, t, pos, vel, q, omega, sf, sp, si, sb, hist, rng):
                 sb[k] = sp[SP_GPHI] * sb[k] + sp[SP_GKICK] * rng.standard_normal()
             for k in range(3):
                 sb[3 + k] = sp[SP_APHI] * sb[3 + k] + sp[SP_AKICK] * rng.standard_normal()
+        w = _mean_body_rate(t, q, omega, sb)
         for k in range(3):
-            out[SO_GYRO + k] = omega[k] + sb[k] + sp[SP_GYRO_SIG] * rng.standard_normal()
+            out[SO_GYRO + k] = w[k] + sb[k] + sp[SP_GYRO_SIG] * rng.standard_normal()
         f = _mean_specific_force(t, vel, q, sf, sp, sb)
         for k in range(3):
             out[SO_ACC + k] = f[k] + sb[3 + k] + sp[SP_ACC_SIG] * rng.standard_normal()
