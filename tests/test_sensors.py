@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from tiltsil.config import load_vehicle
-from tiltsil.frames import euler_to_quat
+from tiltsil.frames import euler_to_quat, quat_to_dcm
 from tiltsil.vehicle_model.geodesy import (
     Home,
     decimal_year,
@@ -193,10 +193,15 @@ def test_imu_noise_statistics(cfg):
     rate = cfg.sensors.imu_rate_hz
     w_true = np.array([0.1, -0.2, 0.3])
     gy, ac = [], []
+    a = float(np.linalg.norm(w_true))
     for k in range(20000):
-        s = suite.sample(state(4000 * k, omega=w_true))
+        # a consistent rotation at w_true (the gyro reads the rotation over each interval)
+        ang = a * 0.004 * k
+        q = np.concatenate([[math.cos(ang / 2)], math.sin(ang / 2) * w_true / a])
+        f = quat_to_dcm(q).T @ np.array([0.0, 0.0, -cfg.environment.gravity_m_s2])
+        s = suite.sample(state(4000 * k, omega=w_true, quat=q, sf=f))
         gy.append(s.gyro)
-        ac.append(s.accel)
+        ac.append(s.accel - f)  # the noise (gravity at the mid-interval attitude differs by < 0.01 m/s^2: < 0.5 % of the std)
     gy, ac = np.array(gy), np.array(ac)
     # 20000 samples: the std's standard error is 1/sqrt(2n) = 0.5 %; 3 % is a 6-sigma band
     np.testing.assert_allclose(gy.std(axis=0), cfg.sensors.gyro_noise_density * math.sqrt(rate), rtol=0.03)
