@@ -71,7 +71,7 @@ def test_ekf_flight_bit_identical_and_tracks_on_own_config(tmp_path):
     # 10 mg accelerometer bias: at rest a tilt of |b_a|/g (0.8 deg) that no filter can tell from
     # the bias until the vehicle rotates (the paper's vehicle and sensors: < 1 deg, docs/estimator.md)
     assert s.est_attitude_rms_deg < 2.0 and s.est_position_rms_m < 0.5
-    assert s.ekf_counts["gps_fused"] > 100 and s.ekf_counts["gps_resets"] == 0
+    assert s.ekf_counts["gps_fused"] > 50 and s.ekf_counts["gps_resets"] == 0  # 5 Hz GPS
     # the log: the estimate beside the truth, every record tick, with declared fields
     with open(quick.mcap_path, "rb") as f:
         reader = make_reader(f)
