@@ -191,8 +191,13 @@ def test_short_flight_and_determinism(tmp_path):
     assert np.array_equal(a.data.array, b.data.array, equal_nan=True)
     assert sa["verdict"] == "tracked", sa
     assert sa["max_attitude_error_deg"] < 5.0 and sa["steps_completed"] == 3
-    # a different seed changes the sensor noise (recorded), not the truth-fed flight
-    c = fly(load_mission(p, seed=4), tmp_path / "c", plots=False)
+    # a different seed changes the sensor noise (recorded), not a truth-fed flight
+    # (estimator = "truth"; on the default EKF the seed changes the flight too: tests/test_ekf_loop.py)
+    import dataclasses
+
+    a = fly(dataclasses.replace(load_mission(p), estimator="truth"), tmp_path / "at", plots=False)
+    b = fly(dataclasses.replace(load_mission(p), estimator="truth"), tmp_path / "bt", plots=False)
+    c = fly(dataclasses.replace(load_mission(p, seed=4), estimator="truth"), tmp_path / "c", plots=False)
     ia, ib, ic = (_imu_accel(r.mcap_path) for r in (a, b, c))
     assert np.array_equal(ia, ib)  # same seed, same noise
     n = min(len(ia), len(ic))
