@@ -36,12 +36,10 @@ from pymavlink.dialects.v20 import common as M
 
 from tiltsil.clock import s_to_us, us_to_s
 from tiltsil.frames import euler_to_quat, quat_to_euler
-from tiltsil.vehicle_model.geodesy import Home, geodetic_to_ned
 
+from .mission_items import NAV_POSITION as _NAV_POSITION
+from .mission_items import item_ned
 from .mission_protocol import Item, MissionStore
-
-_NAV_POSITION = (M.MAV_CMD_NAV_WAYPOINT, M.MAV_CMD_NAV_LOITER_TIME, M.MAV_CMD_NAV_LOITER_UNLIM, M.MAV_CMD_NAV_LAND,
-                 M.MAV_CMD_NAV_TAKEOFF)
 
 
 def _hold_us(seconds: float) -> int:
@@ -81,22 +79,8 @@ class AutoMission:
 
     # ------------------------------------------------------------------ geometry
     def item_ned(self, it: Item, est_origin, position_ned) -> np.ndarray:
-        """NED [m] about home of an item's point; NaN/0 lat-lon (PX4: "current position") ->
-        the current horizontal position."""
-        cur = np.asarray(position_ned, dtype=float)
-        if it.frame == M.MAV_FRAME_LOCAL_NED:
-            return np.array([it.x * 1e-4, it.y * 1e-4, float(it.z)])
-        if est_origin is None:
-            return cur.copy()
-        home = Home(*est_origin)
-        alt = float(it.z)
-        alt_amsl = home.alt_m + alt if it.relative_alt else alt
-        if it.x == 0 and it.y == 0:
-            lat, lon = home.lat_deg, home.lon_deg
-            ned = np.asarray(geodetic_to_ned(home, lat, lon, alt_amsl), dtype=float)
-            ned[:2] = cur[:2]
-            return ned
-        return np.asarray(geodetic_to_ned(home, it.x * 1e-7, it.y * 1e-7, alt_amsl), dtype=float)
+        """NED [m] about home of an item's point (:func:`autopilot.mission_items.item_ned`)."""
+        return item_ned(it, est_origin, position_ned)
 
     # ------------------------------------------------------------------ control
     def start(self, t: int, est) -> bool:
@@ -104,7 +88,8 @@ class AutoMission:
         if not self.store.mission:
             return False
         if self._version != self.store.version or self.finished:
-            self.index = max(0, self.store.current_seq) if not self.finished else 0
+            n = len(self.store.mission)
+            self.index = min(max(0, self.store.current_seq), n - 1) if not self.finished else 0
             self._version = self.store.version
             self.finished = False
         self.active = True
@@ -116,6 +101,27 @@ class AutoMission:
 
     def stop(self) -> None:
         self.active = False
+
+    @property
+    def stale(self) -> bool:
+        """The stored mission changed (cleared, replaced) since this flight logic set it up."""
+        return self._version != self.store.version
+
+    def resync(self, t: int, est) -> bool:
+        """The mission was replaced while flying (PX4's *onMissionUpdate*): continue from the
+        item the upload flagged ``current``, else from the old index clamped to the new count.
+        False when the new list is empty (the caller falls back, as PX4 does)."""
+        n = len(self.store.mission)
+        self._version = self.store.version
+        if n == 0:
+            self.active = False
+            return False
+        cur = self.store.current_seq
+        self.index = cur if 0 <= cur < n else min(self.index, n - 1)
+        self.finished = False
+        self._leg_from = None
+        self._begin(t, est)
+        return True
 
     def _begin(self, t: int, est) -> None:
         """Set up the current item (or an implicit take-off)."""
@@ -188,8 +194,9 @@ class AutoMission:
         self._begin(t, est)
 
     def jump(self, t: int, est, seq: int) -> None:
-        """MISSION_SET_CURRENT while flying."""
-        self.index = int(seq)
+        """MISSION_SET_CURRENT while flying (``seq`` checked against the list by the protocol;
+        clamped here all the same)."""
+        self.index = min(max(0, int(seq)), max(0, len(self.store.mission) - 1))
         self.finished = False
         self._begin(t, est)
 
@@ -199,6 +206,8 @@ class AutoMission:
         dt = us_to_s(max(0, t - self._t_last))
         self._t_last = t
         pos = np.asarray(est.position_ned, dtype=float)
+        if self.index >= len(self.store.mission) and self._phase not in ("done", "landed"):
+            self._begin(t, est)  # the list shrank under us (the commander resyncs first): done
         for _ in range(len(self.store.mission) + 1):  # DO items finish in the same step
             if self._phase != "do":
                 break

@@ -47,6 +47,11 @@ from pymavlink.dialects.v20 import common as M
 from tiltsil.clock import s_to_us, us_to_s
 from tiltsil.frames import euler_to_quat, quat_normalize, quat_to_euler
 from tiltsil.setpoint import PoseSetpoint
+from tiltsil.vehicle_model.geodesy import Home
+
+from . import geofence as gf
+from .mission_feasibility import NO_MISSION, START_DENIED, Feasibility, check_mission
+from .rtl import Rtl
 
 # PX4 custom main modes / AUTO sub modes
 MAIN_MANUAL, MAIN_ALTCTL, MAIN_POSCTL, MAIN_AUTO, MAIN_ACRO, MAIN_OFFBOARD, MAIN_STABILIZED = 1, 2, 3, 4, 5, 6, 7
@@ -71,6 +76,8 @@ FENCE_BELOW_HOME_M = 1.0
 VELOCITY_ABSURD_M_S = 100.0
 #: A second controller failure within this time of the first one's Hold turns it into Land [us].
 FAILSAFE_ESCALATE_US = 2_000_000
+#: events kept for the status (the oldest are dropped; ``events_total`` counts them all)
+EVENTS_KEPT = 1000
 
 FORCE_MAGIC = 21196
 
@@ -103,7 +110,15 @@ class Commander:
         self.flying = False  # controller engaged (take-off started / offboard while armed)
         self.auto = None  # autopilot.auto_mission.AutoMission: AUTO.MISSION (None: mode refused)
         self.events: list[tuple[int, str]] = []
+        self.events_total = 0
         self.time_us = 0
+        self.origin_fn = lambda: None  # -> home (lat deg, lon deg, alt m AMSL) or None, set by the runner
+        self.rtl = Rtl(params)
+        self.fence_breach: str | None = None  # the breach kind of the last fence check
+        self.fence_breaches = 0
+        self._fence_key = None
+        self._fence: gf.Geofence | None = None
+        self._fence_next_us = 0
         # hold
         self._hold_pos: np.ndarray | None = None
         self._hold_yaw = 0.0
@@ -136,6 +151,73 @@ class Commander:
     # ------------------------------------------------------------------ helpers
     def _event(self, text: str) -> None:
         self.events.append((self.time_us, text))
+        self.events_total += 1
+        if len(self.events) > 2 * EVENTS_KEPT:
+            del self.events[:-EVENTS_KEPT]
+
+    # ------------------------------------------------------------------ fence, mission validity
+    @property
+    def store(self):
+        return self.auto.store if self.auto is not None else None
+
+    def geofence(self) -> gf.Geofence:
+        """The geofence now: GF_MAX_* and the uploaded fence about home (cached)."""
+        origin = self.origin_fn()
+        st = self.store
+        key = (float(self.p["GF_MAX_HOR_DIST"]), float(self.p["GF_MAX_VER_DIST"]), origin,
+               st.fence_version if st is not None else 0)
+        if key != self._fence_key:
+            items = st.lists.get(1, []) if st is not None else []
+            self._fence = gf.Geofence.from_params(self.p, items, Home(*origin) if origin else None)
+            self._fence_key = key
+        return self._fence
+
+    def mission_feasibility(self, est) -> Feasibility:
+        """PX4's feasibility check of the stored mission now (autopilot.mission_feasibility)."""
+        if self.auto is None:
+            return Feasibility(False, NO_MISSION)
+        landed = not self.armed or not self.flying or bool(est.on_ground)
+        return check_mission(self.store.mission, self.origin_fn(), est.position_ned, landed, self.p, self.geofence())
+
+    def rally_ned(self) -> list:
+        """The rally points, NED [m] about home (RTL destinations)."""
+        from .mission_items import item_ned
+
+        origin, st = self.origin_fn(), self.store
+        if origin is None or st is None:
+            return []
+        return [item_ned(it, origin, np.zeros(3)) for it in st.lists.get(2, [])]
+
+    def _fence_check(self, t: int, est) -> None:
+        """Every 200 ms of sim time (GEOFENCE_CHECK_INTERVAL_US), when GF_ACTION != 0 and home is
+        known: a new breach triggers GF_ACTION once (PX4's failsafe: not deferrable; Hold / RTL
+        are left by a mode switch, Terminate never)."""
+        if t < self._fence_next_us:
+            return
+        self._fence_next_us = t + gf.CHECK_INTERVAL_US
+        action = int(self.p["GF_ACTION"])
+        if action == gf.ACTION_NONE or self.origin_fn() is None:
+            self.fence_breach = None
+            return
+        kind = self.geofence().breach(est.position_ned)
+        new = kind is not None and kind != self.fence_breach
+        self.fence_breach = kind
+        if not new:
+            return
+        self.fence_breaches += 1
+        self._event(gf.BREACH_TEXT[kind])
+        if not (self.armed and self.flying):
+            return
+        if action == gf.ACTION_HOLD:
+            self._enter_hold(est, "geofence")
+        elif action == gf.ACTION_RTL:
+            self.return_to_launch(t, est, reason="geofence")
+        elif action == gf.ACTION_LAND:
+            self.land(t, est)
+            self._event("failsafe: land (geofence)")
+        elif action == gf.ACTION_TERMINATE:
+            self._event("Flight termination active (geofence)")
+            self._disarm("flight termination (geofence)")
 
     @property
     def custom_mode(self) -> int:
@@ -185,6 +267,14 @@ class Commander:
         if not (self.main == MAIN_OFFBOARD or (self.main == MAIN_AUTO and self.sub in (SUB_LOITER, SUB_TAKEOFF, SUB_READY, SUB_MISSION))):
             self._event(f"arm denied in mode {self.mode_name}")
             return DENIED
+        if int(self.p["GF_ACTION"]) != gf.ACTION_NONE and self.origin_fn() is not None:
+            kind = self.geofence().breach(est.position_ned)
+            if kind is not None:  # PX4: a breach is an arming failure in every mode
+                self._event(f"arm denied: {gf.BREACH_TEXT[kind]}"[:50])
+                return DENIED
+        if self.main == MAIN_AUTO and self.sub == SUB_MISSION and not self.mission_feasibility(est).valid:
+            self._event(f"arm denied: {NO_MISSION}")
+            return DENIED
         self.armed = True
         self.flying = self.main == MAIN_OFFBOARD
         self._landed_at = None
@@ -213,7 +303,7 @@ class Commander:
         self._landed_at = None
         self._event(f"disarmed, {why}")
 
-    def set_mode(self, t: int, est, main: int, sub: int) -> int:
+    def set_mode(self, t: int, est, main: int, sub: int, mission_start: bool = False) -> int:
         self.time_us = t
         if main == MAIN_OFFBOARD:
             if not self._offboard_fresh(t):
@@ -236,7 +326,12 @@ class Commander:
             return ACCEPTED
         if main == MAIN_AUTO and sub == SUB_MISSION:  # autopilot.auto_mission
             if self.auto is None or not self.auto.store.mission:
-                self._event("mission denied: no mission uploaded")
+                self._event(f"mission denied: {NO_MISSION}" if not mission_start else START_DENIED)
+                return DENIED
+            feas = self.mission_feasibility(est)
+            if not feas.valid:  # PX4: the mission is stored, the mode is not available
+                self._event(feas.reason[:50])
+                self._event(START_DENIED if mission_start else f"mission denied: {NO_MISSION}")
                 return DENIED
             if self.armed and not (self.main == MAIN_AUTO and self.sub == SUB_MISSION):
                 self.auto.start(t, est)
@@ -244,6 +339,8 @@ class Commander:
                 self._landed_at = None
             self._set_mode(MAIN_AUTO, SUB_MISSION)
             return ACCEPTED
+        if main == MAIN_AUTO and sub == SUB_RTL:
+            return self.return_to_launch(t, est)
         if main == MAIN_AUTO and sub == SUB_TAKEOFF:
             return self.takeoff(t, est)
         if main == MAIN_AUTO and sub == SUB_LAND:
@@ -271,6 +368,17 @@ class Commander:
         self.flying = True
         self._landed_at = None
         self._set_mode(MAIN_AUTO, SUB_TAKEOFF, f"to {-self._tko_target_z:.2f} m")
+        return ACCEPTED
+
+    def return_to_launch(self, t: int, est, reason: str = "") -> int:
+        """AUTO.RTL (autopilot.rtl): to the closest of home and the rally points, land there.
+        DENIED without home (PX4: "Return mode not available, no home position")."""
+        self.time_us = t
+        if self.origin_fn() is None:
+            self._event("RTL denied: no home position")
+            return DENIED
+        self.rtl.start(t, est, self.rally_ned(), on_ground=not (self.armed and self.flying) or bool(est.on_ground))
+        self._set_mode(MAIN_AUTO, SUB_RTL, reason)
         return ACCEPTED
 
     def land(self, t: int, est) -> int:
@@ -349,8 +457,9 @@ class Commander:
         return None
 
     def controller_failure(self, t: int, est, why: str) -> None:
-        """The controller produced no finite output at ``t``: failsafe Hold at the current
-        position, or Land if it failed again within ``FAILSAFE_ESCALATE_US`` of the Hold."""
+        """A stage of the tick (the controller, or any other: :meth:`Autopilot._stage_failure`)
+        failed at ``t``: failsafe Hold at the current position, or Land if it failed again within
+        ``FAILSAFE_ESCALATE_US`` of the Hold (PX4's Hold-then-Land failsafe)."""
         self.time_us = max(self.time_us, t)
         self.controller_failures += 1
         if not self.armed:
@@ -403,6 +512,11 @@ class Commander:
                 return None
         else:
             self._ground_since = None
+        self._fence_check(t, est)
+        if not self.armed:
+            return None
+        if self.main == MAIN_AUTO and self.sub == SUB_MISSION and self.auto.stale:
+            self._mission_changed(t, est)
         sp: Setpoint | None = None
         if self.main == MAIN_AUTO and self.sub == SUB_TAKEOFF:
             v = float(self.p["MPC_TKO_SPEED"])
@@ -441,17 +555,16 @@ class Commander:
                     self.flying = False
                 return None
             sp = Setpoint(r[0], r[2], r[1])
+        elif self.main == MAIN_AUTO and self.sub == SUB_RTL:
+            r = self.rtl.step(t, est)
+            while self.rtl.events:
+                self._event(self.rtl.events.pop(0))
+            if r is None:  # landed (or entered on the ground): motors idle, the auto-disarm follows
+                self.flying = False
+                return None
+            sp = Setpoint(r[0], r[2], r[1])
         elif self.main == MAIN_OFFBOARD:
-            last = self._ob_last_step if self._ob_last_step is not None else t
-            step_dt = us_to_s(max(0, t - last))
-            self._ob_last_step = t
-            if self._ob_vel is not None and self._ob_pos is not None:
-                self._ob_pos = self._clamp_to_fence(self._ob_pos + self._ob_vel * step_dt)
-            pos = self._ob_pos if self._ob_pos is not None else np.array(est.position_ned, dtype=float)
-            yaw = self._ob_yaw if self._ob_yaw is not None else float(quat_to_euler(est.quat)[2])
-            q = self._ob_q if self._ob_q is not None else level_quat(yaw)
-            sp = Setpoint(np.array(pos, dtype=float), np.array(q, dtype=float),
-                          None if self._ob_vel is None else np.array(self._ob_vel))
+            sp = self._offboard_setpoint(t, est)
         else:  # Hold (and POSCTL mapped to Hold)
             if not self.flying:
                 return None
@@ -459,6 +572,36 @@ class Commander:
         if not self.flying:
             return None
         return sp
+
+    def _mission_changed(self, t: int, est) -> None:
+        """The mission was cleared or replaced during AUTO.MISSION (PX4 v1.15, §4 of the
+        reference): a list that is empty or not feasible -> "No valid mission available,
+        loitering", then PX4's mode fallback (RTL, Hold without home); else continue from the
+        flagged or the clamped index."""
+        feas = self.mission_feasibility(est) if self.store.mission else Feasibility(False, NO_MISSION)
+        if feas.valid and self.auto.resync(t, est):
+            self._event(f"mission changed: continuing at item {self.auto.index}")
+            return
+        self.auto.resync(t, est)
+        self.auto.stop()
+        if feas.reason and feas.reason != NO_MISSION:
+            self._event(feas.reason[:50])
+        self._event(f"{NO_MISSION}, loitering")
+        if self.return_to_launch(t, est, reason="no valid mission") != ACCEPTED:
+            self._enter_hold(est, "no valid mission")
+
+    def _offboard_setpoint(self, t: int, est) -> Setpoint:
+        """OFFBOARD: the setpoint from the last targets (see the module doc)."""
+        last = self._ob_last_step if self._ob_last_step is not None else t
+        step_dt = us_to_s(max(0, t - last))
+        self._ob_last_step = t
+        if self._ob_vel is not None and self._ob_pos is not None:
+            self._ob_pos = self._clamp_to_fence(self._ob_pos + self._ob_vel * step_dt)
+        pos = self._ob_pos if self._ob_pos is not None else np.array(est.position_ned, dtype=float)
+        yaw = self._ob_yaw if self._ob_yaw is not None else float(quat_to_euler(est.quat)[2])
+        q = self._ob_q if self._ob_q is not None else level_quat(yaw)
+        return Setpoint(np.array(pos, dtype=float), np.array(q, dtype=float),
+                        None if self._ob_vel is None else np.array(self._ob_vel))
 
     def status(self) -> dict:
         return {

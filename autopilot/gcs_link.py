@@ -99,6 +99,9 @@ _PT_VEL = (M.POSITION_TARGET_TYPEMASK_VX_IGNORE | M.POSITION_TARGET_TYPEMASK_VY_
 _PT_YAW = M.POSITION_TARGET_TYPEMASK_YAW_IGNORE
 _AT_ATT_IGNORE = M.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE
 STATUSTEXT_EVERY_S = 1.0  # at most one STATUSTEXT of each kind per wall-clock second
+POLL_BUDGET = 50  # messages handled per poll() when the caller gives no budget
+MAX_MSGS_PER_DATAGRAM = 64  # a datagram is parsed up to this many messages (PX4 bundles < MTU)
+DRAIN_MAX = 4096  # datagrams read and dropped per poll() once the budget is spent
 
 
 @dataclass
@@ -135,6 +138,8 @@ class GcsLink:
         self.mav = M.MAVLink(None, srcSystem=sysid, srcComponent=1)
         self.mav.robust_parsing = True
         self.rx_errors = 0  # datagrams / messages that could not be handled (counted, logged once)
+        self.handled = 0  # messages handled
+        self.dropped = 0  # datagrams read and dropped (over the input budget) and messages cut off
         self._statustext_wall: dict[str, float] = {}
         self.log = log or (lambda line: None)
         self.endpoints: list[Endpoint] = []
@@ -189,27 +194,57 @@ class GcsLink:
             except OSError:  # nobody listening (ECONNREFUSED on loopback) or buffer full
                 pass
 
-    def poll(self) -> int:
-        """Read and handle every datagram waiting on every endpoint; returns how many."""
+    def poll(self, budget: int = POLL_BUDGET, drain_params: bool = True) -> int:
+        """Handle at most ``budget`` messages from the datagrams waiting on the endpoints (in
+        turn, so one flooded endpoint cannot starve the other); once the budget is spent, read
+        and drop what is still waiting (at most ``DRAIN_MAX`` datagrams, counted in
+        ``dropped``). Returns the number of messages handled."""
         n = 0
-        for e in self.endpoints:
-            while True:
+        live = list(self.endpoints)
+        while live and n < budget:
+            for e in list(live):
                 try:
                     data, addr = e.sock.recvfrom(65536)
                 except (BlockingIOError, InterruptedError):
-                    break
+                    live.remove(e)
+                    continue
                 except OSError:  # ICMP port unreachable surfaced on a UDP socket
                     continue
-                n += 1
                 e.rx += 1
-                for m in parse_datagram(data):
+                msgs = parse_datagram(data, MAX_MSGS_PER_DATAGRAM)
+                if len(msgs) > budget - n:
+                    self.dropped += len(msgs) - (budget - n)
+                    msgs = msgs[:budget - n]
+                for m in msgs:
                     e.peer = addr  # answer whoever last sent a valid message (PX4 does too)
+                    n += 1
                     try:
                         self.handle(m, e)
                     except Exception as exc:  # noqa: BLE001 - no datagram may end the autopilot
                         self._rx_error(m, exc)
-        self._drain_param_stream()
+                if n >= budget:
+                    break
+        self.handled += n
+        if n >= budget:
+            self.drop_waiting()
+        if drain_params:
+            self._drain_param_stream()
         return n
+
+    def drop_waiting(self, limit: int = DRAIN_MAX) -> int:
+        """Read and drop up to ``limit`` waiting datagrams (the input budget is spent)."""
+        k = 0
+        for e in self.endpoints:
+            while k < limit:
+                try:
+                    e.sock.recv(1)  # a datagram is consumed whole whatever the size asked
+                except (BlockingIOError, InterruptedError):
+                    break
+                except OSError:
+                    continue
+                k += 1
+        self.dropped += k
+        return k
 
     def _rx_error(self, m, exc: Exception) -> None:
         self.rx_errors += 1
@@ -351,7 +386,9 @@ class GcsLink:
             return cm.ACCEPTED, "HOME_POSITION"
         if c == M.MAV_CMD_MISSION_START:
             return self._mission_start(p1), None
-        if c in (CMD_PREFLIGHT_REBOOT_SHUTDOWN, CMD_NAV_RETURN_TO_LAUNCH, CMD_DO_SET_HOME):
+        if c == CMD_NAV_RETURN_TO_LAUNCH:
+            return self.cmd.return_to_launch(t, est), None
+        if c in (CMD_PREFLIGHT_REBOOT_SHUTDOWN, CMD_DO_SET_HOME):
             return cm.DENIED, None
         return cm.UNSUPPORTED, None
 
@@ -359,7 +396,7 @@ class GcsLink:
         """MAV_CMD_MISSION_START: AUTO.MISSION, from item ``first`` (param1) when it is one."""
         if math.isfinite(first) and 0 < int(first) < self.missions.count(0):
             self.missions.current_seq = int(first)
-        return self.cmd.set_mode(self.now_us, self.est.state, cm.MAIN_AUTO, cm.SUB_MISSION)
+        return self.cmd.set_mode(self.now_us, self.est.state, cm.MAIN_AUTO, cm.SUB_MISSION, mission_start=True)
 
     def _set_interval(self, msg_id: int, interval: float) -> int:
         name = NAME_OF_ID.get(msg_id)
@@ -562,10 +599,10 @@ def _int_param(name: str, x: float, lo: int, hi: int, nan_ok: bool = False) -> i
     return int(round(x))
 
 
-def parse_datagram(data: bytes) -> list:
-    """Every valid MAVLink message in one UDP datagram. Each datagram is parsed on its own (a
-    fresh pymavlink parser), so a damaged or partial frame in one datagram can never hold back
-    the next datagram's messages."""
+def parse_datagram(data: bytes, max_msgs: int | None = None) -> list:
+    """Every valid MAVLink message in one UDP datagram (the first ``max_msgs`` of them). Each
+    datagram is parsed on its own (a fresh pymavlink parser), so a damaged or partial frame in
+    one datagram can never hold back the next datagram's messages."""
     p = M.MAVLink(None)
     p.robust_parsing = True
     out = []
@@ -580,6 +617,8 @@ def parse_datagram(data: bytes) -> list:
             break
         if m is not p and m.get_type() != "BAD_DATA" and not m.get_type().startswith("UNKNOWN"):
             out.append(m)
+            if max_msgs is not None and len(out) >= max_msgs:
+                break
     return out
 
 

@@ -58,6 +58,16 @@ def pwm_of_controls(controls, armed: bool) -> list[int]:
     return out
 
 
+_CRITICAL_WORDS = ("Geofence", "failsafe", "Failsafe", "termination", "No valid mission", "rejected", "too far")
+
+
+def _severity(text: str) -> int:
+    """STATUSTEXT severity of a commander event (PX4 sends these as mavlink_log_critical)."""
+    if any(w in text for w in _CRITICAL_WORDS):
+        return M.MAV_SEVERITY_CRITICAL
+    return M.MAV_SEVERITY_WARNING if "denied" in text or "lost" in text else M.MAV_SEVERITY_INFO
+
+
 class Streams:
     """The extra streams and the mission outputs of one :class:`autopilot.gcs_link.GcsLink`."""
 
@@ -104,12 +114,12 @@ class Streams:
         if key != self._last_current:
             self._last_current = key
             link.send(self._mission_current())
-        ev = link.cmd.events
-        while self._n_events < len(ev):
-            text = ev[self._n_events][1]
-            self._n_events += 1
-            sev = M.MAV_SEVERITY_WARNING if "denied" in text or "lost" in text else M.MAV_SEVERITY_INFO
-            link.send(M.MAVLink_statustext_message(sev, text.encode()[:50], 0, 0))
+        cmd = link.cmd
+        new = cmd.events_total - self._n_events
+        if new > 0:  # the commander keeps the last EVENTS_KEPT events: send what is still there
+            self._n_events = cmd.events_total
+            for _, text in cmd.events[-min(new, len(cmd.events)):]:
+                link.send(M.MAVLink_statustext_message(_severity(text), text.encode()[:50], 0, 0))
 
     def build(self, name: str):
         link = self.link

@@ -169,6 +169,40 @@ def parse_item(m, mission_type: int, int_mode: bool) -> Item | int:
     return M.MAV_MISSION_UNSUPPORTED_FRAME
 
 
+#: altitudes beyond this magnitude [m] are refused at upload (a stated bound; the geofence,
+#: checked after upload, is the real limit)
+ALT_LIMIT_M = 100_000.0
+_GLOBAL_FRAMES = (M.MAV_FRAME_GLOBAL, M.MAV_FRAME_GLOBAL_RELATIVE_ALT, M.MAV_FRAME_GLOBAL_INT,
+                  M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)
+
+
+def coordinate_refusal(m) -> tuple[int, str] | None:
+    """Beyond PX4 (which stores lat 214 deg): the MAV_MISSION_RESULT and a one-line reason
+    refusing an item whose latitude, longitude or altitude is not finite or out of range, or
+    None. Items without coordinates (``MAV_FRAME_MISSION``) are not checked here."""
+    frame = int(m.frame)
+    seq = int(m.seq)
+    z = float(m.z)
+    if frame in _GLOBAL_FRAMES:
+        if m.get_type() == "MISSION_ITEM_INT":
+            lat, lon = int(m.x) * 1e-7, int(m.y) * 1e-7
+        else:
+            lat, lon = float(m.x), float(m.y)
+        if not (math.isfinite(lat) and -90.0 <= lat <= 90.0):
+            return M.MAV_MISSION_INVALID_PARAM5_X, f"item {seq}: latitude {lat:.7g} not in [-90, 90]"
+        if not (math.isfinite(lon) and -180.0 <= lon <= 180.0):
+            return M.MAV_MISSION_INVALID_PARAM6_Y, f"item {seq}: longitude {lon:.7g} not in [-180, 180]"
+    elif frame == M.MAV_FRAME_LOCAL_NED:
+        for code, v in ((M.MAV_MISSION_INVALID_PARAM5_X, float(m.x)), (M.MAV_MISSION_INVALID_PARAM6_Y, float(m.y))):
+            if not math.isfinite(v):
+                return code, f"item {seq}: x/y {v} not finite"
+    else:
+        return None
+    if not (math.isfinite(z) and abs(z) <= ALT_LIMIT_M):
+        return M.MAV_MISSION_INVALID_PARAM7, f"item {seq}: altitude {z:.4g} m not in +-{ALT_LIMIT_M:.0f}"
+    return None
+
+
 @dataclass
 class MissionStore:
     """What PX4 keeps once per vehicle: the three lists and the current mission item.
@@ -178,6 +212,7 @@ class MissionStore:
     current_seq: int = 0
     transfer_in_progress: bool = False  # an upload on some link (PX4's static flag)
     version: int = 0
+    fence_version: int = 0  # counts changes of the fence and rally lists
     set_current_requests: list[int] = field(default_factory=list)  # for the flight logic
 
     def count(self, mtype: int) -> int:
@@ -188,6 +223,8 @@ class MissionStore:
         if mtype == M.MAV_MISSION_TYPE_MISSION:  # PX4: the uploaded item marked current, else -1
             self.current_seq = current if 0 <= current < len(items) else (-1 if items else 0)
             self.version += 1
+        else:
+            self.fence_version += 1
 
     @property
     def mission(self) -> list[Item]:
@@ -363,6 +400,12 @@ class MissionLink:
             return [self._text("IGN MISSION_ITEM: No transfer\t"), self._ack(self.partner, M.MAV_MISSION_ERROR)]
         else:
             return [self._text("IGN MISSION_ITEM: Busy\t"), self._ack(self.partner, M.MAV_MISSION_ERROR)]
+        bad_coord = coordinate_refusal(m)
+        if bad_coord is not None:  # beyond PX4 (docs/autopilot.md): the old list is kept
+            self.state = IDLE
+            self.store.transfer_in_progress = False
+            return [self._text("IGN MISSION_ITEM: Invalid item\t"), self._text(bad_coord[1][:50]),
+                    self._ack(self.partner, bad_coord[0])]
         it = parse_item(m, self.mtype, self.int_mode)
         if isinstance(it, int):
             self.state = IDLE

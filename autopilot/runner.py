@@ -7,6 +7,23 @@ One thread, one ``select`` loop over the simulator TCP socket and the UDP endpoi
   controller (``autopilot.controller.FullPoseController``) -> ``vehicle_model.actuator_map`` ->
   exactly one HIL_ACTUATOR_CONTROLS, then the telemetry due at that sim time.
 
+**One fault boundary per tick.** Every stage of the step (:data:`STAGES`: the estimator, the
+commander and what it runs -- AUTO.MISSION, RTL, offboard --, the controller, the allocator /
+actuator map, the GCS streams, the trace) runs inside its own ``try``; the step always answers
+HIL_ACTUATOR_CONTROLS. A failed stage is counted (``stage_failures`` in the JSON stats), told in
+a STATUSTEXT ("Failsafe: <stage> error, Hold") and, for a flight stage, is PX4's failsafe: Hold at
+the current position, Land on a repeat within 2 s (:meth:`Commander.controller_failure`). If the
+commander itself cannot run, the runner flies its own emergency setpoint (hold 2 s, then descend
+at ``MPC_LAND_SPEED``, motors off on the ground). A failure of the GCS streams or the trace is
+counted and told only: to the vehicle it is a data-link loss, whose PX4 default action
+(``NAV_DLL_ACT`` 0) is none.
+
+**Simulator first, GCS on a budget.** When the simulator socket and GCS sockets are readable
+together the simulator is served first; GCS input gets at most ``GCS_BUDGET_PER_STEP`` messages
+per HIL_SENSOR step (and per loop pass before the lockstep starts). What exceeds the budget is
+read and dropped, counted in ``gcs_dropped`` (``GcsLink.poll``), so a flood can neither starve the
+lockstep nor queue stale commands.
+
 Messages that arrive in the same read as a HIL_SENSOR are applied before it is answered (the
 bridge sends a step's HIL_SENSOR / HIL_GPS / HIL_STATE_QUATERNION together), so the state used is
 the one of the step being answered.
@@ -23,15 +40,24 @@ from typing import Callable
 
 import numpy as np
 
-from tiltsil.clock import us_to_s
+from tiltsil.clock import s_to_us, us_to_s
 from tiltsil.config import VehicleConfig
 from tiltsil.vehicle_model.actuator_map import control_from_motor_speed, control_from_tilt
 
-from .commander import Commander
+from .commander import FAILSAFE_ESCALATE_US, Commander
 from .estimate import Estimator
 from .gcs_link import GcsLink
 from .params import ParamStore
 from .sim_link import SimLink, SimLinkClosed
+
+
+#: the stages of one tick, each inside the fault boundary (module doc)
+STAGES = ("estimator", "commander", "auto_mission", "rtl", "offboard", "controller", "allocator", "gcs_streams", "trace")
+#: stages whose failure is no flight failsafe (a telemetry failure is a data-link loss: NAV_DLL_ACT 0)
+TELEMETRY_STAGES = ("gcs_streams", "trace")
+#: GCS messages handled per HIL_SENSOR step (12 500/s at 250 Hz; PX4's receiver reads one
+#: datagram per poll wake-up); the rest is dropped and counted
+GCS_BUDGET_PER_STEP = 50
 
 
 @dataclass
@@ -91,6 +117,9 @@ class RunStats:
     gc_collections: int = 0  # full (generation 2) collections during the run
     gc_max_ms: float = 0.0
     controller_failures: int = 0  # updates that raised or gave a non-finite output (failsafe)
+    stage_failures: dict = field(default_factory=dict)  # stage -> count (the tick's fault boundary)
+    emergency_steps: int = 0  # steps flown on the runner's emergency setpoint (commander down)
+    sim_reconnects: int = 0  # simulator connections that closed before the first HIL_SENSOR
 
 
 _ZERO4 = np.zeros(4)
@@ -134,6 +163,7 @@ class Autopilot:
 
         self.commander.auto = AutoMission(self.params, self.gcs.missions)
         self.commander.auto.origin_fn = lambda: self.estimator.origin
+        self.commander.origin_fn = lambda: self.estimator.origin
         self.stats = RunStats()
         self.trace: list[TracePoint] = []
         self.trace_every = trace_every
@@ -146,6 +176,11 @@ class Autopilot:
         self._log = log or (lambda s: None)
         self._wake_r, self._wake_w = None, None
         self._last_controls: np.ndarray | None = None
+        self._emergency: list | None = None  # [t0, position, yaw, ramp_z, ground_since] (commander down)
+        self._stage_log_n = 0
+        self.gcs_budget_per_step = GCS_BUDGET_PER_STEP
+        self._gcs_left = GCS_BUDGET_PER_STEP
+        self._gcs_refill_ns = 0
 
     # ------------------------------------------------------------------ control
     def stop(self) -> None:
@@ -164,6 +199,8 @@ class Autopilot:
     # ------------------------------------------------------------------ the step
     def _on_sensor(self, msg, t_read_ns: int | None = None) -> None:
         w0 = time.perf_counter_ns()
+        self._gcs_left = self.gcs_budget_per_step  # GCS input budget of this step (module doc)
+        self._gcs_refill_ns = w0
         try:
             self._on_sensor_inner(msg)
         finally:
@@ -193,20 +230,30 @@ class Autopilot:
             st.first_time_us = t
         st.last_time_us = t
         st.sensor_steps += 1
-        self.estimator.on_hil_sensor(msg)
+        try:
+            self.estimator.on_hil_sensor(msg)
+        except Exception as e:  # noqa: BLE001 - the fault boundary (module doc)
+            self._stage_failure("estimator", t, e)
         self._control_step(t)
 
     def _control_step(self, t: int) -> None:
         cmd, est = self.commander, self.estimator
-        sp = cmd.step(t, est.state)
+        try:
+            sp = cmd.step(t, est.state)
+            self._emergency = None
+        except Exception as e:  # noqa: BLE001 - the fault boundary (module doc)
+            sp = self._commander_failed(t, e)
         if cmd.flying and not self._was_flying:
-            if self._gains_dirty or self.controller is None:
-                self.controller = self._controller_factory(self.params.controller_config(self.cfg))
-                self._gains_dirty = False
-            self.controller.reset()
+            try:
+                if self._gains_dirty or self.controller is None:
+                    self.controller = self._controller_factory(self.params.controller_config(self.cfg))
+                    self._gains_dirty = False
+                self.controller.reset()
+            except Exception as e:  # noqa: BLE001
+                self._stage_failure("controller", t, e)
         self._was_flying = cmd.flying
         outputs = self.gcs.outputs
-        if cmd.armed and sp is not None and est.have_state:
+        if cmd.armed and sp is not None and est.have_state and self.controller is not None:
             _w = time.perf_counter()
             out, controls = self._safe_update(t, sp)
             _w = time.perf_counter() - _w
@@ -215,12 +262,14 @@ class Autopilot:
             self._answer_ready_ns = time.perf_counter_ns()
             self.sim.send_actuators(t, controls, cmd.armed)
             self._answer_sent_ns = time.perf_counter_ns()
-            if out is not None:
-                outputs.thrust_n = np.asarray(getattr(out.allocation, "thrust_n", self.cfg.kf * out.motor_speed_rad_s ** 2), float)
-                outputs.tilt_rad = np.asarray(out.tilt_rad, float)
-            outputs.controls = controls
-
-            outputs.rate_sp = getattr(out, "rate_setpoint_frd", None)  # ATTITUDE_TARGET (gcs_streams)
+            try:
+                if out is not None:
+                    outputs.thrust_n = np.asarray(getattr(out.allocation, "thrust_n", self.cfg.kf * out.motor_speed_rad_s ** 2), float)
+                    outputs.tilt_rad = np.asarray(out.tilt_rad, float)
+                outputs.controls = controls
+                outputs.rate_sp = getattr(out, "rate_setpoint_frd", None)  # ATTITUDE_TARGET (gcs_streams)
+            except Exception as e:  # noqa: BLE001
+                self._stage_failure("gcs_streams", t, e)
             self.stats.control_steps += 1
         else:
             self._answer_ready_ns = time.perf_counter_ns()
@@ -229,11 +278,104 @@ class Autopilot:
             if outputs.controls is not _ZERO16:
                 outputs.thrust_n, outputs.tilt_rad, outputs.controls = _ZERO4, _ZERO4, _ZERO16
         self.stats.answered += 1
-        self.gcs.tick(t)
+        try:
+            self.gcs.tick(t)
+        except Exception as e:  # noqa: BLE001
+            self._stage_failure("gcs_streams", t, e)
         if self.trace_every and est.have_state and self.stats.sensor_steps % self.trace_every == 0:
-            s = est.state
-            self.trace.append(TracePoint(t, s.position_ned.copy(), s.velocity_ned.copy(), s.quat.copy(),
-                                         cmd.mode_name, cmd.armed))
+            try:
+                s = est.state
+                self.trace.append(TracePoint(t, s.position_ned.copy(), s.velocity_ned.copy(), s.quat.copy(),
+                                             cmd.mode_name, cmd.armed))
+            except Exception as e:  # noqa: BLE001
+                self._stage_failure("trace", t, e)
+
+    # ------------------------------------------------------------------ the fault boundary
+    @staticmethod
+    def _stage_of(e: BaseException) -> str:
+        """Which stage inside ``Commander.step`` raised ``e`` (from its traceback)."""
+        stage = "commander"
+        tb = e.__traceback__
+        while tb is not None:
+            code = tb.tb_frame.f_code
+            fn = code.co_filename
+            if fn.endswith("auto_mission.py"):
+                stage = "auto_mission"
+            elif fn.endswith("rtl.py"):
+                stage = "rtl"
+            elif code.co_name == "_offboard_setpoint":
+                stage = "offboard"
+            tb = tb.tb_next
+        return stage
+
+    def _stage_failure(self, stage: str, t: int, e: BaseException, failsafe: bool = True) -> None:
+        """Count, log (rate-limited), tell (STATUSTEXT) and, for a flight stage, fail safe."""
+        st = self.stats
+        st.stage_failures[stage] = st.stage_failures.get(stage, 0) + 1
+        st.errors.append(f"{stage} at {t}: {type(e).__name__}: {e}")
+        del st.errors[:-100]
+        self._stage_log_n += 1
+        if self._stage_log_n <= 10 or self._stage_log_n % 1000 == 0:
+            self._log(f"{stage} failure at sim t = {t * 1e-6:.3f} s ({type(e).__name__}: {e}); "
+                      f"{sum(st.stage_failures.values())} stage failures so far")
+        telemetry = stage in TELEMETRY_STAGES
+        try:
+            from pymavlink.dialects.v20 import common as M
+
+            self.gcs.statustext(f"Failsafe: {stage} error" + ("" if telemetry else ", Hold"),
+                                M.MAV_SEVERITY_CRITICAL, kind=f"stage:{stage}")
+        except Exception:  # noqa: BLE001 - the GCS link may be the failing stage
+            pass
+        if failsafe and not telemetry:
+            try:
+                self.commander.controller_failure(t, self.estimator.state, f"{stage}: {type(e).__name__}")
+            except Exception:  # noqa: BLE001 - the commander is down: _commander_failed flies on
+                pass
+
+    def _commander_failed(self, t: int, e: BaseException):
+        """``Commander.step`` raised: fail safe (Hold) and ask it again once; if it cannot run
+        at all, the runner's emergency setpoint (hold 2 s, then land) keeps the vehicle flying."""
+        self._stage_failure(self._stage_of(e), t, e)
+        cmd = self.commander
+        try:
+            sp = cmd.step(t, self.estimator.state)
+            self._emergency = None
+            return sp
+        except Exception:  # noqa: BLE001
+            pass
+        self.stats.emergency_steps += 1
+        return self._emergency_setpoint(t)
+
+    def _emergency_setpoint(self, t: int):
+        """Hold where the vehicle is for ``FAILSAFE_ESCALATE_US``, then descend at
+        ``MPC_LAND_SPEED`` (the setpoint 0.5 m below the vehicle at most); 1 s on the ground ->
+        disarmed (motors off). From the estimate only: nothing of the commander is used."""
+        from tiltsil.frames import euler_to_quat, quat_to_euler
+        from tiltsil.setpoint import PoseSetpoint
+
+        s = self.estimator.state
+        cmd = self.commander
+        if self._emergency is None:
+            yaw = float(quat_to_euler(s.quat)[2])
+            self._emergency = [t, np.array(s.position_ned, dtype=float), yaw, float(s.position_ned[2]), None, t]
+        t0, pos, yaw, ramp, ground_since, t_last = self._emergency
+        self._emergency[5] = t
+        if not cmd.armed:
+            return None
+        if t - t0 >= FAILSAFE_ESCALATE_US:
+            v = float(self.params["MPC_LAND_SPEED"])
+            ramp = min(ramp + v * us_to_s(max(0, t - t_last)), float(s.position_ned[2]) + 0.5)
+            self._emergency[3] = ramp
+            if s.on_ground:
+                ground_since = t if ground_since is None else ground_since
+                self._emergency[4] = ground_since
+                if t - ground_since >= s_to_us(1.0):
+                    cmd.armed = False
+                    cmd.flying = False
+                    return None
+            else:
+                self._emergency[4] = None
+        return PoseSetpoint(np.array([pos[0], pos[1], ramp]), euler_to_quat(0.0, 0.0, yaw), None)
 
     def _safe_update(self, t: int, sp):
         """One controller update that never raises: (output or None, the 16 controls to send).
@@ -244,19 +386,25 @@ class Autopilot:
         from .controller import PoseSetpoint
 
         est = self.estimator
+        stage = "controller"
         try:
             out = self.controller.update(t, est.state, PoseSetpoint(sp.position_ned, sp.quat, sp.velocity_ned))
+            stage = "allocator"
             controls = np.zeros(16)
             controls[0:4] = control_from_motor_speed(self.cfg, out.motor_speed_rad_s)
             controls[4:8] = control_from_tilt(self.cfg, out.tilt_rad)
             if not np.all(np.isfinite(controls)):
                 raise FloatingPointError("non-finite actuator output")
         except Exception as e:  # noqa: BLE001 - the controller must never end a flight
+            self._stage_failure(stage, t, e, failsafe=False)  # the failsafe is the one below
             self.stats.controller_failures += 1
             if self.stats.controller_failures == 1 or self.stats.controller_failures % 250 == 0:
                 self._log(f"controller failure at sim t = {t * 1e-6:.3f} s ({type(e).__name__}: {e}); failsafe "
                           f"({self.stats.controller_failures} so far)")
-            self.commander.controller_failure(t, est.state, f"controller: {type(e).__name__}")
+            try:
+                self.commander.controller_failure(t, est.state, f"{stage}: {type(e).__name__}")
+            except Exception:  # noqa: BLE001 - the commander's own failure is caught at its stage
+                pass
             try:
                 self.controller.reset()
             except Exception:  # noqa: BLE001
@@ -333,41 +481,23 @@ class Autopilot:
             gc.collect()
             gc.freeze()
             gc.callbacks.append(self._gc_callback)
-            if not self.sim.connect(self._stop.is_set, on_wait=service_gcs, log=self._log):
-                return self.stats
-            self.stats.sim_connected = True
-            self.sim.send_hello(self.commander.armed)
-            sel = selectors.DefaultSelector()
-            sel.register(self.sim.sock, selectors.EVENT_READ, "sim")
-            for e in self.gcs.endpoints:
-                sel.register(e.sock, selectors.EVENT_READ, "gcs")
-            sel.register(self._wake_r, selectors.EVENT_READ, "wake")
             while not self._stop.is_set():
-                events = sel.select(timeout=0.2)
-                for key, _ in events:
-                    if key.data == "sim":
-                        try:
-                            t_read = time.perf_counter_ns()
-                            self._handle_sim_messages(self.sim.read(), t_read)
-                        except SimLinkClosed as e:
-                            self._log(f"simulator link closed: {e}")
-                            self.stats.sim_disconnected = True
-                            return self.stats
-                        except Exception as e:  # noqa: BLE001 - bad simulator input must not end the flight
-                            self.stats.errors.append(f"{type(e).__name__}: {e}")
-                            del self.stats.errors[:-100]
-                            self._log(f"ignored simulator input that could not be handled ({type(e).__name__}: {e})")
-                    elif key.data == "gcs":
-                        try:
-                            self.gcs.poll()
-                        except Exception as e:  # noqa: BLE001 - no datagram may end the flight
-                            self._log(f"GCS link error ({type(e).__name__}: {e})")
-                    else:
-                        try:
-                            self._wake_r.recv(64)
-                        except OSError:
-                            pass
-                self.gcs.keepalive()
+                if not self.sim.connect(self._stop.is_set, on_wait=service_gcs, log=self._log):
+                    return self.stats
+                self.stats.sim_connected = True
+                steps0 = self.stats.sensor_steps
+                why = self._serve()
+                if why is None:  # stopped
+                    return self.stats
+                if self.stats.sensor_steps > steps0:
+                    self._log(f"simulator link closed: {why}")
+                    self.stats.sim_disconnected = True
+                    return self.stats
+                # closed before the first HIL_SENSOR (a simulator whose only PX4 slot was taken,
+                # or one restarting): back to PX4's connect loop, as simulator_mavlink waits
+                self.stats.sim_reconnects += 1
+                self._log(f"simulator closed the connection before the first HIL_SENSOR ({why}); retrying")
+                self.sim.close()
             return self.stats
         finally:
             if self._gc_callback in gc.callbacks:
@@ -378,6 +508,55 @@ class Autopilot:
                 if s is not None:
                     s.close()
             self._wake_r = self._wake_w = None
+
+    def _serve(self) -> str | None:
+        """Serve the connected simulator and the GCS link until :meth:`stop` (None) or the
+        simulator closes (the reason)."""
+        self.sim.send_hello(self.commander.armed)
+        sel = selectors.DefaultSelector()
+        try:
+            sel.register(self.sim.sock, selectors.EVENT_READ, "sim")
+            for e in self.gcs.endpoints:
+                sel.register(e.sock, selectors.EVENT_READ, "gcs")
+            sel.register(self._wake_r, selectors.EVENT_READ, "wake")
+            while not self._stop.is_set():
+                kinds = {key.data for key, _ in sel.select(timeout=0.2)}
+                if "sim" in kinds:  # the simulator first (module doc)
+                    try:
+                        t_read = time.perf_counter_ns()
+                        self._handle_sim_messages(self.sim.read(), t_read)
+                    except SimLinkClosed as e:
+                        return str(e)
+                    except Exception as e:  # noqa: BLE001 - bad simulator input must not end the flight
+                        self.stats.errors.append(f"{type(e).__name__}: {e}")
+                        del self.stats.errors[:-100]
+                        self._log(f"ignored simulator input that could not be handled ({type(e).__name__}: {e})")
+                if "gcs" in kinds:
+                    try:
+                        self._serve_gcs()
+                    except Exception as e:  # noqa: BLE001 - no datagram may end the flight
+                        self._log(f"GCS link error ({type(e).__name__}: {e})")
+                if "wake" in kinds:
+                    try:
+                        self._wake_r.recv(64)
+                    except OSError:
+                        pass
+                self.gcs.keepalive()
+            return None
+        finally:
+            sel.close()
+
+    def _serve_gcs(self) -> None:
+        """GCS input within its budget: refilled at every HIL_SENSOR step and, when the
+        simulator is slow or not stepping, every 4 ms of wall time; over it, dropped."""
+        now = time.perf_counter_ns()
+        if now - self._gcs_refill_ns >= 4_000_000:
+            self._gcs_left = self.gcs_budget_per_step
+            self._gcs_refill_ns = now
+        if self._gcs_left > 0:
+            self._gcs_left -= self.gcs.poll(self._gcs_left, drain_params=False)
+        else:
+            self.gcs.drop_waiting()
 
     def start_thread(self) -> threading.Thread:
         th = threading.Thread(target=self.run, name="tiltsil-autopilot", daemon=True)
@@ -418,6 +597,11 @@ class Autopilot:
             "gc_full_max_ms": round(st.gc_max_ms, 3),
             "non_monotonic_sensor_times": st.non_monotonic,
             "controller_failures": st.controller_failures,
+            "stage_failures": dict(st.stage_failures),
+            "emergency_steps": st.emergency_steps,
+            "gcs_handled": self.gcs.handled,
+            "gcs_dropped": self.gcs.dropped,
+            "sim_reconnects": st.sim_reconnects,
             "rejected_sim_messages": dict(est.rejected),
             "gcs_rx_errors": self.gcs.rx_errors,
             "sim_time_s": us_to_s(st.last_time_us) if st.last_time_us is not None else None,

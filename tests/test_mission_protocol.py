@@ -454,8 +454,10 @@ def test_mission_mode_and_mission_start_through_the_gcs_face():
 
     assert command(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, MAIN_AUTO, SUB_MISSION) == M.MAV_RESULT_DENIED
     assert command(M.MAV_CMD_MISSION_START, 0, 0) == M.MAV_RESULT_DENIED
-    _upload(MissionLink(g.missions, SYS), [_item(i, 16, 1, 2, 3.0) for i in range(3)])
+    _upload(MissionLink(g.missions, SYS), [_item(i, 16, 473977420 + 100 * i, 85455940, 3.0) for i in range(3)])
     assert g.missions.count(0) == 3
+    # PX4's feasibility check needs home (a position lock): stored, but not startable yet
+    cmd.origin_fn = cmd.auto.origin_fn = lambda: (47.397742, 8.545594, 488.0)
     assert command(M.MAV_CMD_MISSION_START, 2, 0) == M.MAV_RESULT_ACCEPTED
     assert (cmd.main, cmd.sub) == (MAIN_AUTO, SUB_MISSION) and g.missions.current_seq == 2
     hb = [m for m in sent if m.get_type() == "HEARTBEAT"]
