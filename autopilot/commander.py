@@ -119,6 +119,7 @@ class Commander:
         self._fence_key = None
         self._fence: gf.Geofence | None = None
         self._fence_next_us = 0
+        self._checked_key = None  # (mission version, fence version, home) last checked for feasibility
         # hold
         self._hold_pos: np.ndarray | None = None
         self._hold_yaw = 0.0
@@ -168,7 +169,12 @@ class Commander:
                st.fence_version if st is not None else 0)
         if key != self._fence_key:
             items = st.lists.get(1, []) if st is not None else []
-            self._fence = gf.Geofence.from_params(self.p, items, Home(*origin) if origin else None)
+            fence = gf.Geofence.from_params(self.p, items, Home(*origin) if origin else None)
+            kept = [z for z in fence.zones if z.contains(0.0, 0.0) == z.inclusion]
+            if len(kept) != len(fence.zones):  # PX4's _updateFence: the upload stays ACCEPTED
+                self._event("Geofence invalid, doesn't contain Home position")
+                fence.zones = kept
+            self._fence = fence
             self._fence_key = key
         return self._fence
 
@@ -270,7 +276,8 @@ class Commander:
         if int(self.p["GF_ACTION"]) != gf.ACTION_NONE and self.origin_fn() is not None:
             kind = self.geofence().breach(est.position_ned)
             if kind is not None:  # PX4: a breach is an arming failure in every mode
-                self._event(f"arm denied: {gf.BREACH_TEXT[kind]}"[:50])
+                self._event(gf.BREACH_TEXT[kind])
+                self._event("arm denied: geofence breached")
                 return DENIED
         if self.main == MAIN_AUTO and self.sub == SUB_MISSION and not self.mission_feasibility(est).valid:
             self._event(f"arm denied: {NO_MISSION}")
@@ -495,6 +502,14 @@ class Commander:
         if self._hold_pos is None:
             self._hold_pos = np.array(est.position_ned, dtype=float)
             self._hold_yaw = float(quat_to_euler(est.quat)[2])
+        st = self.store
+        if st is not None and st.mission:
+            key = (st.version, st.fence_version, self.origin_fn() is not None)
+            if key != self._checked_key and not (self.main == MAIN_AUTO and self.sub == SUB_MISSION):
+                self._checked_key = key  # PX4 re-checks on a new mission, fence or home, and says why
+                feas = self.mission_feasibility(est)
+                if not feas.valid:
+                    self._event(feas.reason[:50])
         # offboard loss failsafe
         if self.main == MAIN_OFFBOARD and not self._offboard_fresh(t):
             if self.armed:  # counted as a failsafe only when armed (a GCS that closes after the
