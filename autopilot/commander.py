@@ -111,6 +111,7 @@ class Commander:
         self.auto = None  # autopilot.auto_mission.AutoMission: AUTO.MISSION (None: mode refused)
         self.events: list[tuple[int, str]] = []
         self.events_total = 0
+        self.stage = "commander"  # the part of step() running (the runner names a failure by it)
         self.time_us = 0
         self.origin_fn = lambda: None  # -> home (lat deg, lon deg, alt m AMSL) or None, set by the runner
         self.rtl = Rtl(params)
@@ -499,6 +500,7 @@ class Commander:
         (disarmed, or armed on the ground: motors idle)."""
         dt = us_to_s(max(0, t - self.time_us)) if self.time_us else 0.0
         self.time_us = t
+        self.stage = "commander"
         if self._hold_pos is None:
             self._hold_pos = np.array(est.position_ned, dtype=float)
             self._hold_yaw = float(quat_to_euler(est.quat)[2])
@@ -564,14 +566,18 @@ class Commander:
                     self._disarm("auto-disarm after landing")
                 return None
         elif self.main == MAIN_AUTO and self.sub == SUB_MISSION:
+            self.stage = "auto_mission"
             r = self.auto.step(t, est) if self.auto.active else None
+            self.stage = "commander"
             if r is None:  # landed by the mission (the auto-disarm follows) or not started
                 if self.auto.landed:
                     self.flying = False
                 return None
             sp = Setpoint(r[0], r[2], r[1])
         elif self.main == MAIN_AUTO and self.sub == SUB_RTL:
+            self.stage = "rtl"
             r = self.rtl.step(t, est)
+            self.stage = "commander"
             while self.rtl.events:
                 self._event(self.rtl.events.pop(0))
             if r is None:  # landed (or entered on the ground): motors idle, the auto-disarm follows
@@ -579,7 +585,9 @@ class Commander:
                 return None
             sp = Setpoint(r[0], r[2], r[1])
         elif self.main == MAIN_OFFBOARD:
+            self.stage = "offboard"
             sp = self._offboard_setpoint(t, est)
+            self.stage = "commander"
         else:  # Hold (and POSCTL mapped to Hold)
             if not self.flying:
                 return None

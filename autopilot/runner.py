@@ -291,23 +291,6 @@ class Autopilot:
                 self._stage_failure("trace", t, e)
 
     # ------------------------------------------------------------------ the fault boundary
-    @staticmethod
-    def _stage_of(e: BaseException) -> str:
-        """Which stage inside ``Commander.step`` raised ``e`` (from its traceback)."""
-        stage = "commander"
-        tb = e.__traceback__
-        while tb is not None:
-            code = tb.tb_frame.f_code
-            fn = code.co_filename
-            if fn.endswith("auto_mission.py"):
-                stage = "auto_mission"
-            elif fn.endswith("rtl.py"):
-                stage = "rtl"
-            elif code.co_name == "_offboard_setpoint":
-                stage = "offboard"
-            tb = tb.tb_next
-        return stage
-
     def _stage_failure(self, stage: str, t: int, e: BaseException, failsafe: bool = True) -> None:
         """Count, log (rate-limited), tell (STATUSTEXT) and, for a flight stage, fail safe."""
         st = self.stats
@@ -335,7 +318,7 @@ class Autopilot:
     def _commander_failed(self, t: int, e: BaseException):
         """``Commander.step`` raised: fail safe (Hold) and ask it again once; if it cannot run
         at all, the runner's emergency setpoint (hold 2 s, then land) keeps the vehicle flying."""
-        self._stage_failure(self._stage_of(e), t, e)
+        self._stage_failure(getattr(self.commander, "stage", "commander"), t, e)
         cmd = self.commander
         try:
             sp = cmd.step(t, self.estimator.state)

@@ -35,11 +35,14 @@ def lat_lon_e7(n: float, e: float) -> tuple[int, int]:
 class StandInController:
     def __init__(self, cfg):
         self.cfg = cfg
+        self.last_sp = None  # what the kinematic vehicle follows
 
     def reset(self):
         pass
 
     def update(self, t, est, sp):
+        self.last_sp = sp
+
         class Out:
             pass
 
@@ -105,9 +108,10 @@ class Harness:
         for _ in range(n):
             self.t += STEP_US
             dt = STEP_US * 1e-6
-            sp = cmd.last_setpoint
+            ctl = self.ap.controller
+            sp = ctl.last_sp if ctl is not None else None
             old = self.pos.copy()
-            if cmd.armed and sp is not None:
+            if cmd.armed and sp is not None and self.answers and self.answers[-1][1]:
                 d = np.asarray(sp.position_ned, dtype=float) - self.pos
                 L = float(np.linalg.norm(d))
                 if L > 0 and np.all(np.isfinite(d)):
