@@ -495,7 +495,10 @@ class Autopilot:
     def _serve(self) -> str | None:
         """Serve the connected simulator and the GCS link until :meth:`stop` (None) or the
         simulator closes (the reason)."""
-        self.sim.send_hello(self.commander.armed)
+        try:
+            self.sim.send_hello(self.commander.armed)
+        except SimLinkClosed as e:
+            return str(e)
         sel = selectors.DefaultSelector()
         try:
             sel.register(self.sim.sock, selectors.EVENT_READ, "sim")

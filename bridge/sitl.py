@@ -10,6 +10,12 @@ after ``REFUSE_AFTER_S``: a PX4 that closes and reconnects at once has its new c
 waiting in the backlog while the old one's EOF is read, and is then accepted, not refused.
 A peer that has sent no valid MAVLink frame within ``idle_timeout_s`` of wall time after it
 connected (a port scanner, a wrong protocol) is dropped, so it cannot hold the port.
+
+The one PX4 slot cannot be held by a peer that is not a PX4 (slowloris, many connections at
+once, a half-open socket): a new connection *replaces* the current peer when that peer has sent
+no valid MAVLink frame yet, or no HIL_ACTUATOR_CONTROLS for ``PREEMPT_AFTER_S`` (a PX4 answers
+every HIL_SENSOR within milliseconds); the replaced session is counted (``preempted_peers``,
+fault ``preempted_peer``). Only a peer that behaves as a PX4 keeps the slot against newcomers.
 """
 
 from __future__ import annotations
@@ -29,6 +35,7 @@ from .session import LockstepSession, Outbox, SessionOptions
 DEFAULT_PORT = 4560
 REFUSE_AFTER_S = 0.5  # a second connection waits this long for the current peer's EOF
 IDLE_TIMEOUT_S = 20.0  # PX4 sends HEARTBEAT + SET_MESSAGE_INTERVAL at once on connect
+PREEMPT_AFTER_S = 5.0  # a peer without HIL_ACTUATOR_CONTROLS for this long yields to a newcomer
 
 
 class SitlServer:
@@ -65,6 +72,9 @@ class SitlServer:
         self.sessions: list[dict] = []  # status of finished sessions
         self.peers = 0
         self.refused_peers = 0
+        self.preempted_peers = 0
+        self._live_at = 0.0  # wall time of the current peer's connect / last HIL_ACTUATOR_CONTROLS
+        self._acts_seen = 0
         self._listener: socket.socket | None = None
         self._peer: socket.socket | None = None
         self._last_status = time.monotonic()
@@ -155,7 +165,8 @@ class SitlServer:
         gc.collect()
         gc.freeze()
         self._reset_wall_stats()
-        self._connected_at = time.monotonic()
+        self._connected_at = self._live_at = time.monotonic()
+        self._acts_seen = 0
         self._extra_since = None
         self.log(f"tiltsil bridge: peer {self.peers} connected from {addr[0]}:{addr[1]} (fresh simulation, sim time 0)")
         self._send(self.session.start(time.monotonic()))
@@ -185,6 +196,13 @@ class SitlServer:
             self._end_session("socket error")
             return
         if self._listener in r:
+            if self._preemptable(now):
+                self.preempted_peers += 1
+                why = ("sent no valid MAVLink" if not sess.received else
+                       f"no HIL_ACTUATOR_CONTROLS for {now - self._live_at:.1f} s")
+                self.faults.fault("preempted_peer", f"a new connection replaced a peer that {why}")
+                self._end_session(f"replaced by a new connection ({why})")
+                return
             self._extra_since = now  # decided after the peer's own events (its EOF may be next)
         if self._peer in r:
             t0 = time.perf_counter_ns()
@@ -197,6 +215,10 @@ class SitlServer:
                 return
             answers = sess.answers
             out = sess.receive(data, time.monotonic())
+            acts = sess.received.get("HIL_ACTUATOR_CONTROLS", 0)
+            if acts != self._acts_seen:
+                self._acts_seen = acts
+                self._live_at = time.monotonic()
             t1 = time.perf_counter_ns()
             if not self._send(out):
                 return
@@ -224,6 +246,11 @@ class SitlServer:
                 f"{st['steps']} steps, {st['timeouts']} timeouts"
             )
             self.faults.maybe_summarise()
+
+    def _preemptable(self, now: float) -> bool:
+        """The current peer is not (or no longer) behaving as a PX4 (module doc)."""
+        sess = self.session
+        return sess is not None and (not sess.received or now - self._live_at >= PREEMPT_AFTER_S)
 
     def _send(self, out: Outbox) -> bool:
         if not out.to_peer or self._peer is None:
@@ -268,6 +295,7 @@ class SitlServer:
             "link": f"tcp://{self.host}:{self.port}",
             "peers": self.peers,
             "refused_peers": self.refused_peers,
+            "preempted_peers": self.preempted_peers,
             "idle_peers": self.idle_peers,
             "steps": sum(s["steps"] for s in sessions),
             "timeouts": sum(s["timeouts"] for s in sessions),
