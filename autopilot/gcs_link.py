@@ -100,6 +100,9 @@ _PT_YAW = M.POSITION_TARGET_TYPEMASK_YAW_IGNORE
 _AT_ATT_IGNORE = M.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE
 STATUSTEXT_EVERY_S = 1.0  # at most one STATUSTEXT of each kind per wall-clock second
 POLL_BUDGET = 50  # messages handled per poll() when the caller gives no budget
+#: PARAM_VALUEs sent per step / poll while a PARAM_REQUEST_LIST is answered (PX4 streams the
+#: list at a bounded rate too; a new request restarts it, as in PX4): 2 000/s at 250 Hz
+PARAM_STREAM_PER_CALL = 8
 MAX_MSGS_PER_DATAGRAM = 64  # a datagram is parsed up to this many messages (PX4 bundles < MTU)
 DRAIN_MAX = 4096  # datagrams read and dropped per poll() once the budget is spent
 
@@ -464,7 +467,7 @@ class GcsLink:
         idx = self.params.index(p.name)
         self.send(self.mav.param_value_encode(p.name.encode(), self.params.wire_value(p), p.type, len(self.params), idx), ep)
 
-    def _drain_param_stream(self, budget: int = 64) -> None:
+    def _drain_param_stream(self, budget: int = PARAM_STREAM_PER_CALL) -> None:
         while self._param_stream and budget > 0:
             ep, i = self._param_stream.pop(0)
             self._send_param(self.params.by_index(i), ep)

@@ -55,9 +55,9 @@ from .sim_link import SimLink, SimLinkClosed
 STAGES = ("estimator", "commander", "auto_mission", "rtl", "offboard", "controller", "allocator", "gcs_streams", "trace")
 #: stages whose failure is no flight failsafe (a telemetry failure is a data-link loss: NAV_DLL_ACT 0)
 TELEMETRY_STAGES = ("gcs_streams", "trace")
-#: GCS messages handled per HIL_SENSOR step (12 500/s at 250 Hz; PX4's receiver reads one
-#: datagram per poll wake-up); the rest is dropped and counted
-GCS_BUDGET_PER_STEP = 50
+#: GCS messages handled per HIL_SENSOR step (5 000/s at 250 Hz: MAVSDK's offboard stream at
+#: 50 Hz, heartbeats and a mission transfer need a few hundred); the rest is dropped and counted
+GCS_BUDGET_PER_STEP = 20
 
 
 @dataclass

@@ -557,7 +557,7 @@ def test_bridge_connect_kill_cycles_reconnect_idle_and_second_peer(bridge_proc):
         peers.append(p)
     # an idle peer (never a valid frame) is dropped after --idle-timeout-s
     idle = socket.create_connection(("127.0.0.1", port), timeout=10)
-    b.wait_line("no valid MAVLink", 30)
+    b.wait_line("no valid MAVLink within", 30)
     idle.close()
     # a second PX4 while one is active is refused; the first keeps stepping
     p1 = Px4TestPeer(port=port)
