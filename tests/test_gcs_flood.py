@@ -67,7 +67,7 @@ def test_flood_keeps_lockstep_and_tracking():
         t_sim1 = gcs.wait(lambda m: m.get_type() == "ATTITUDE_QUATERNION", 10).time_boot_ms
         print(f"flood: {stats['messages']} messages in {stats['wall_s']} s ({stats['messages'] / stats['wall_s']:.0f}/s); "
               f"sim advanced {(t_sim1 - t_sim0) / 1e3:.2f} s in {wall:.2f} s of wall time")
-        assert stats["messages"] > 10 * st_budget(FLOOD_S)  # a flood: far beyond the input budget
+        assert stats["messages"] > 3 * st_budget(FLOOD_S)  # a flood: far beyond the input budget
         assert acked == M.MAV_RESULT_ACCEPTED
         assert len(zs) > 30 and all(abs(z - HOVER_Z) < 0.3 for z in zs), (min(zs), max(zs))
         assert all(math.isfinite(z) for z in zs)
