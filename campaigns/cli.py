@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import signal
 import sys
 import time
 from pathlib import Path
@@ -72,14 +71,11 @@ def _run(args) -> int:
         raise TiltsilError(f"--scheduler {args.scheduler}: cannot connect ({e})") from None
     cb, stop = _progress(not args.json and err.isatty(), len(c.cases), 0)
 
-    def _term(signum, frame):  # SIGTERM as Ctrl-C: finished cases are kept (run_cases writes them)
-        raise KeyboardInterrupt
-
-    old = signal.signal(signal.SIGTERM, _term)
+    # SIGINT / SIGTERM: tiltsil.signals raises KeyboardInterrupt here (finished cases are kept:
+    # run_cases writes them); the exit code names the signal (130 / 143)
     try:
         stats = run_cases(c.cases, out, client=client, retry_failed=args.retry_failed, on_row=cb)
     finally:
-        signal.signal(signal.SIGTERM, old)
         stop()
         client.close()
         if cluster is not None:
@@ -98,4 +94,8 @@ def _run(args) -> int:
         print(f"{stats.done} cases run ({stats.failed} failed), {stats.skipped} skipped, in {stats.wall_s:.1f} s on {stats.workers} workers",
               file=err)
         print(f"results: {merged}\nsummary: {rep['summary']}", file=err)
-    return 130 if stats.interrupted else 0
+    if stats.interrupted:
+        from tiltsil import signals
+
+        return signals.active().exit_code or 130
+    return 0

@@ -87,3 +87,52 @@ def test_signal_mid_flight_stops_within_2_s_with_a_finished_log(tmp_path):
     code, _ = p.stop()
     assert took < 2.0 and code == 130, (took, code, p.stderr)
     assert (out / "pil_beta61.mcap").exists() and not (out / "pil_beta61.mcap.part").exists()
+
+
+_BUSY = """
+import sys, threading
+from tiltsil.signals import StopSignals
+with StopSignals("probe") as stop:
+    print("ready", flush=True)
+    try:
+        while True:  # bytecode in the main thread: the KeyboardInterrupt lands here
+            pass
+    except KeyboardInterrupt:
+        print("interrupted by", stop.signum, flush=True)
+        sys.exit(stop.exit_code)
+"""
+
+
+@pytest.mark.parametrize("sig, code", [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
+def test_one_signal_is_one_signal_named_by_its_own_name(sig, code):
+    """Reproducer: one SIGTERM exited 130 printing "SIGINT: stopped (second signal)" -- the
+    SIGINT that interrupt_main() trips to raise KeyboardInterrupt was taken for a second signal."""
+    import subprocess
+    import sys
+
+    p = subprocess.Popen([sys.executable, "-c", _BUSY], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    assert p.stdout.readline().strip() == "ready"
+    p.send_signal(sig)
+    out, err = p.communicate(timeout=30)
+    assert p.returncode == code, (out, err)
+    assert f"interrupted by {int(sig)}" in out and "second signal" not in err, (out, err)
+
+
+def test_campaign_run_sigterm_exits_143_naming_sigterm(tmp_path):
+    """The reproducer itself: one SIGTERM to ``campaign run`` -> 143, SIGTERM named."""
+    from test_campaign import _campaign
+
+    c = _campaign(tmp_path, "seed = { values = [1, 2, 3, 4] }", hold_s=30.0)
+    out = tmp_path / "out"
+    p = Proc(["campaign", "run", str(c), "--out", str(out), "--workers", "1"])
+    try:
+        p.wait_line("campaign t:", 120)
+        _wait(lambda: _llvm_loaded(p.p.pid) or not p.alive(), 120, "flights starting")
+        p.p.send_signal(signal.SIGTERM)
+        p.p.wait(timeout=60)
+    finally:
+        p.kill()
+    code, _ = p.stop()
+    assert code == 143, p.stderr
+    assert "second signal" not in p.stderr and "SIGINT" not in p.stderr, p.stderr
+    assert "Traceback" not in p.stderr, p.stderr

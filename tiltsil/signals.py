@@ -27,7 +27,10 @@ takes it with :func:`active` and says how it wants to be stopped::
 or ``event = stop.use_event()`` for a loop that polls an event. A command that registers
 nothing gets a :class:`KeyboardInterrupt` in its main thread (and the deadline).
 
-The command decides its own exit code from ``stop.signum``. Outside the main thread (a test
+The command decides its own exit code from ``stop.signum``; a :class:`KeyboardInterrupt` that
+reaches ``tiltsil``'s entry point exits with :func:`exit_code` of the signal that caused it
+(130 for SIGINT, 143 for SIGTERM), naming it. The SIGINT that :func:`_thread.interrupt_main`
+trips to deliver that KeyboardInterrupt is not counted as a second signal. Outside the main thread (a test
 calling a command function in a thread) nothing is installed and ``stop.event`` never fires.
 """
 
@@ -48,6 +51,14 @@ GRACE_S = 1.5
 def exit_code(signum: int) -> int:
     """The shell's convention: 128 + signal number (130 for SIGINT, 143 for SIGTERM)."""
     return 128 + int(signum)
+
+
+def signal_name(signum: int) -> str:
+    """``SIGTERM``, ``SIGINT``, ... (the number as text when it has no name)."""
+    try:
+        return signal.Signals(signum).name
+    except ValueError:
+        return str(signum)
 
 
 _ACTIVE: list["StopSignals"] = []
@@ -79,6 +90,8 @@ class StopSignals:
         self._done = threading.Event()
         self._count = 0
         self._lock = threading.Lock()
+        self._raise_pending = False  # the next Python-level handler call raises KeyboardInterrupt
+        self._echoes = 0  # SIGINT bytes our own interrupt_main() writes to the wakeup fd
 
     # ---------------------------------------------------------------- registration
     def on_stop(self, cb: Callable[[], None]) -> None:
@@ -140,8 +153,11 @@ class StopSignals:
     def _python_handler(self, signum, frame) -> None:
         # The watcher thread does the work (it sees the signal even while this handler is held
         # back by C code); this handler exists so that the default action (exit / raise) is off
-        # and the wakeup fd is written.
-        pass
+        # and the wakeup fd is written. When the watcher asked for it (a command that registered
+        # no callback), it raises KeyboardInterrupt in the main thread, once.
+        if self._raise_pending:
+            self._raise_pending = False
+            raise KeyboardInterrupt
 
     def _watch(self) -> None:
         while not self._done.is_set():
@@ -152,6 +168,9 @@ class StopSignals:
             if not data:
                 return
             for b in data:
+                if b == signal.SIGINT and self._echoes > 0:
+                    self._echoes -= 1  # written by our own interrupt_main(): not a second signal
+                    continue
                 if b in SIGNALS and not self._done.is_set():
                     self._on_signal(b)
 
@@ -172,6 +191,8 @@ class StopSignals:
             except Exception:  # noqa: BLE001 - a stop callback must not kill the watcher
                 pass
         if (self._interrupt_main is None and not cbs) or self._interrupt_main:
+            self._raise_pending = True
+            self._echoes += 1  # interrupt_main() trips SIGINT, which writes the wakeup fd too
             _thread.interrupt_main()
         t = threading.Timer(self.grace_s, self._deadline, args=(signum,))
         t.daemon = True
@@ -182,10 +203,7 @@ class StopSignals:
             self._force_exit(signum, f"still busy {self.grace_s:g} s after the signal")
 
     def _force_exit(self, signum: int, why: str) -> None:
-        try:
-            name = signal.Signals(signum).name
-        except ValueError:
-            name = str(signum)
+        name = signal_name(signum)
         try:
             sys.stderr.write(f"{self.name}: {name}: stopped ({why})\n")
             sys.stderr.flush()

@@ -63,8 +63,12 @@ def main(argv: list[str] | None = None) -> int:
             print(f"tiltsil: error: {e}", file=sys.stderr)
             return 2
         except KeyboardInterrupt:
-            print("tiltsil: interrupted", file=sys.stderr)
-            return 130
+            from tiltsil import signals
+
+            signum = signals.active().signum
+            name = signals.signal_name(signum) if signum is not None else "SIGINT"
+            print(f"tiltsil: {name}: interrupted", file=sys.stderr)
+            return signals.exit_code(signum) if signum is not None else 130
         except BrokenPipeError:
             return 0
 
