@@ -4,8 +4,11 @@ here, ``runner`` calls :meth:`Commander.step` once per control step and hands th
 :class:`~autopilot.controller.PoseSetpoint` to the controller (``None``: motors idle / off).
 
 Modes are PX4's custom modes (``px4_custom_mode.h``): ``custom_mode = main << 16 | sub << 24``.
-Supported: AUTO.LOITER (Hold, the boot mode as in PX4), AUTO.TAKEOFF, AUTO.LAND, OFFBOARD.
-Others are DENIED (PX4 denies a mode it cannot run the same way).
+Supported: AUTO.LOITER (Hold, the boot mode as in PX4), AUTO.TAKEOFF, AUTO.LAND, AUTO.MISSION
+(:mod:`autopilot.auto_mission`, gated by PX4's feasibility check :mod:`autopilot.mission_feasibility`),
+AUTO.RTL (:mod:`autopilot.rtl`), OFFBOARD. Others are DENIED (PX4 denies a mode it cannot run the
+same way). The geofence (:mod:`autopilot.geofence`) is checked every 200 ms of sim time while
+armed; a breach triggers ``GF_ACTION`` and blocks arming.
 
 Behaviour, PX4's where PX4 defines it:
 

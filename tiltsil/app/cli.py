@@ -3,7 +3,7 @@
 Each package that offers commands has a ``cli`` module with ``register(subparsers)``; it adds
 its sub-parser(s) and sets ``func`` (called with the parsed args, returning an exit code).
 User errors (:class:`~tiltsil.errors.TiltsilError`) print one line, exit code 2; Ctrl-C exits
-130 after the command's own clean-up has run.
+130 (SIGTERM 143, named) after the command's own clean-up has run.
 """
 
 from __future__ import annotations
