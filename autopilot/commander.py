@@ -189,6 +189,10 @@ class Commander:
         landed = not self.armed or not self.flying or bool(est.on_ground)
         return check_mission(self.store.mission, self.origin_fn(), est.position_ned, landed, self.p, self.geofence())
 
+    def _feasibility_key(self):
+        st = self.store
+        return (st.version, st.fence_version, self.origin_fn() is not None) if st is not None else None
+
     def rally_ned(self) -> list:
         """The rally points, NED [m] about home (RTL destinations)."""
         from .mission_items import item_ned
@@ -341,7 +345,10 @@ class Commander:
                 return DENIED
             feas = self.mission_feasibility(est)
             if not feas.valid:  # PX4: the mission is stored, the mode is not available
-                self._event(feas.reason[:50])
+                key = self._feasibility_key()
+                if key != self._checked_key:  # the reason was not said yet (PX4 says it once)
+                    self._checked_key = key
+                    self._event(feas.reason[:50])
                 self._event(START_DENIED if mission_start else f"mission denied: {NO_MISSION}")
                 return DENIED
             if self.armed and not (self.main == MAIN_AUTO and self.sub == SUB_MISSION):
@@ -509,7 +516,7 @@ class Commander:
             self._hold_yaw = float(quat_to_euler(est.quat)[2])
         st = self.store
         if st is not None and st.mission:
-            key = (st.version, st.fence_version, self.origin_fn() is not None)
+            key = self._feasibility_key()
             if key != self._checked_key and not (self.main == MAIN_AUTO and self.sub == SUB_MISSION):
                 self._checked_key = key  # PX4 re-checks on a new mission, fence or home, and says why
                 feas = self.mission_feasibility(est)
@@ -577,6 +584,10 @@ class Commander:
                     self.flying = False
                 return None
             sp = Setpoint(r[0], r[2], r[1])
+            if self.auto.finished:  # PX4: "Mission finished, loitering" -> Hold at the last setpoint
+                self._event("Mission finished, loitering")
+                self._enter_hold(est, "mission finished", position=sp.position_ned)
+                self._hold_yaw = float(quat_to_euler(sp.quat)[2])
         elif self.main == MAIN_AUTO and self.sub == SUB_RTL:
             self.stage = "rtl"
             r = self.rtl.step(t, est)
@@ -601,9 +612,9 @@ class Commander:
 
     def _mission_changed(self, t: int, est) -> None:
         """The mission was cleared or replaced during AUTO.MISSION (PX4 v1.15, §4 of the
-        reference): a list that is empty or not feasible -> "No valid mission available,
-        loitering", then PX4's mode fallback (RTL, Hold without home); else continue from the
-        flagged or the clamped index."""
+        reference, and what the real PX4 SITL does: tests/gcs_probe_missions.py): a list that is
+        empty or not feasible -> "No valid mission available, loitering" and Hold where the
+        vehicle is; else continue from the flagged or the clamped index."""
         feas = self.mission_feasibility(est) if self.store.mission else Feasibility(False, NO_MISSION)
         if feas.valid and self.auto.resync(t, est):
             self._event(f"mission changed: continuing at item {self.auto.index}")
@@ -613,8 +624,7 @@ class Commander:
         if feas.reason and feas.reason != NO_MISSION:
             self._event(feas.reason[:50])
         self._event(f"{NO_MISSION}, loitering")
-        if self.return_to_launch(t, est, reason="no valid mission") != ACCEPTED:
-            self._enter_hold(est, "no valid mission")
+        self._enter_hold(est, "no valid mission")  # real PX4 v1.15 SITL: Hold (docs/autopilot.md)
 
     def _offboard_setpoint(self, t: int, est) -> Setpoint:
         """OFFBOARD: the setpoint from the last targets (see the module doc)."""

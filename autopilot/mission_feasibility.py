@@ -20,7 +20,9 @@ MAV_CMD_MISSION_START are denied ("Mission start denied! No valid mission"), as 
   "Mission rejected: Landing waypoint/pattern required." / "Mission rejected: Takeoff or
   Landing item missing.";
 * any positioned item outside the geofence (:class:`autopilot.geofence.Geofence`: max distance,
-  max height, polygons, circles) -> "Geofence violation for waypoint <n>" (1-based, as PX4).
+  max height, polygons, circles) -> "Geofence violation for waypoint <n>" (1-based, as PX4);
+  checked before the others (the real PX4 SITL reports a waypoint 2 km out, beyond
+  GF_MAX_HOR_DIST 1000 m, as a geofence violation).
 """
 
 from __future__ import annotations
@@ -56,6 +58,9 @@ def check_mission(items, origin, position_ned, landed: bool, params, fence) -> F
     if origin is None:
         return Feasibility(False, "Not yet ready for mission, no position lock")
     pos = np.asarray(position_ned, dtype=float)
+    for i, it in enumerate(items):  # the geofence first (real PX4 says it first for a far waypoint)
+        if it.command in _POSITIONED and fence.breach(item_ned(it, origin, pos)) is not None:
+            return Feasibility(False, f"Geofence violation for waypoint {i + 1}")
     first_pos_seen = False
     has_takeoff = has_land = False
     for i, it in enumerate(items):
@@ -81,8 +86,6 @@ def check_mission(items, origin, position_ned, landed: bool, params, fence) -> F
                 if lim > 0 and not d <= lim:
                     return Feasibility(False, f"First waypoint too far away: {d:.0f}m, {lim:.0f} max")
             first_pos_seen = True
-            if fence.breach(ned) is not None:
-                return Feasibility(False, f"Geofence violation for waypoint {i + 1}")
     req = int(params["MIS_TKO_LAND_REQ"])
     tko_txt, land_txt = "Mission rejected: Takeoff waypoint required.", "Mission rejected: Landing waypoint/pattern required."
     either = "Mission rejected: Takeoff or Landing item missing."

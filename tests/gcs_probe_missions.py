@@ -87,6 +87,7 @@ def fly_to_leg1(g: Gcs, lat: int, lon: int) -> dict:
     items = [wp(lat, lon, 5.0, M.MAV_CMD_NAV_TAKEOFF), wp(lat + 3 * D, lon, 5.0), wp(lat + 3 * D, lon + 3 * D, 5.0),
              wp(lat, lon, 5.0)]
     out = {"upload": upload(g, 0, items)["ack"]}
+    command(g, M.MAV_CMD_DO_SET_MODE, 1, 4, 3)  # Hold first (after a landing both stay in Land)
     end = time.monotonic() + 60
     arm = None
     while time.monotonic() < end:  # PX4 needs its EKF and pre-arm checks: retry arming

@@ -2,8 +2,8 @@
 ``tiltsil autopilot``, loopback, free ports): a MISSION_CLEAR_ALL while leg 1 of AUTO.MISSION is
 flown, and the two missions that used to be ACCEPTED and flown (a waypoint at 1e38 m, latitude
 2^31 - 1). Asserted on what a ground station sees: sim time keeps advancing (telemetry flows),
-PX4's texts and codes, the vehicle back on the ground at home; and in the JSON stats every
-step answered and no stage of the tick failed."""
+PX4's texts and codes, Hold as the real PX4, then RTL on command back to the ground at home; and
+in the JSON stats every step answered and no stage of the tick failed."""
 
 from __future__ import annotations
 
@@ -93,8 +93,10 @@ def test_clear_all_during_leg_1_keeps_time_flowing_and_returns_home(stack):
     gcs.send(gcs.mav.mission_clear_all_encode(1, 1, 0))
     t0 = _sim_s(gcs)
     _said(gcs, "No valid mission available, loitering")
-    gcs.wait(lambda m: m.get_type() == "HEARTBEAT" and _heartbeat_mode(m) == (4, 5), 20, "RTL")
+    gcs.wait(lambda m: m.get_type() == "HEARTBEAT" and _heartbeat_mode(m) == (4, 3), 20, "Hold, as real PX4")
     assert _sim_s(gcs) > t0 + 0.5  # sim time moves (it froze before)
+    assert gcs.command(M.MAV_CMD_NAV_RETURN_TO_LAUNCH) == M.MAV_RESULT_ACCEPTED  # the GCS brings it home
+    gcs.wait(lambda m: m.get_type() == "HEARTBEAT" and _heartbeat_mode(m) == (4, 5), 20, "RTL")
     gcs.wait(lambda m: m.get_type() == "HEARTBEAT" and not m.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED, 240, "landed, disarmed")
     lp = gcs.wait(lambda m: m.get_type() == "LOCAL_POSITION_NED", 10)
     assert math.hypot(lp.x, lp.y) < 1.0 and abs(lp.z) < 0.3, (lp.x, lp.y, lp.z)

@@ -38,10 +38,10 @@ def _three_wps():
 
 
 # ---------------------------------------------------------------------------- the reproducers
-def test_clear_all_mid_mission_loiters_then_falls_back_to_rtl_and_lands_at_home():
+def test_clear_all_mid_mission_loiters_where_it_is():
     """Reproducer: MISSION_CLEAR_ALL while leg 1 is flown raised IndexError in AutoMission.step
-    on every HIL_SENSOR and froze sim time. Now: PX4's "No valid mission available,
-    loitering", then its mode fallback (RTL), home, landed, disarmed."""
+    on every HIL_SENSOR and froze sim time. Now as the real PX4 SITL: "No valid mission
+    available, loitering" and Hold where the vehicle is (then a Land is the GCS's call)."""
     h = Harness()
     _fly_mission(h, _three_wps())
     h.run_until(lambda: h.ap.gcs.missions.current_seq == 2, 60, "on leg 2")
@@ -49,9 +49,12 @@ def test_clear_all_mid_mission_loiters_then_falls_back_to_rtl_and_lands_at_home(
     assert [m.type for m in out if m.get_type() == "MISSION_ACK"] == [ACCEPTED]
     h.step(2)
     assert h.said("No valid mission available, loitering")
-    assert h.mode == "RTL"
+    assert h.mode == "HOLD"
+    here = h.pos.copy()
+    h.step(500)  # 2 s of sim time: it holds there
+    assert np.linalg.norm(h.pos - here) < 0.5 and h.ap.commander.armed
+    assert h.command(M.MAV_CMD_NAV_LAND) == M.MAV_RESULT_ACCEPTED
     h.run_until(lambda: not h.ap.commander.armed, 120, "landed and disarmed")
-    assert np.hypot(*h.pos[:2]) < 0.5 and h.pos[2] > -0.1  # at home, on the ground
     _healthy(h)
 
 
@@ -65,6 +68,8 @@ def test_one_item_reupload_mid_leg_continues_from_the_clamped_index():
     h.step(2)
     assert h.mode == "MISSION" and h.ap.commander.auto.index == 0
     h.run_until(lambda: np.linalg.norm(h.pos - np.array([-30, -30, -15])) < 0.3, 60, "at the new item")
+    h.run_until(lambda: h.mode == "HOLD", 10, "the mission finished")
+    assert h.said("Mission finished, loitering")  # and Hold, as the real PX4 SITL
     _healthy(h)
 
 
@@ -86,7 +91,7 @@ def test_replacement_that_is_not_feasible_is_no_valid_mission():
     assert h.upload([wp(0, 10, 0, 800)]) == ACCEPTED  # above GF_MAX_VER_DIST 500: stored, infeasible
     h.step(2)
     assert h.said("Geofence violation for waypoint 1") and h.said("No valid mission available, loitering")
-    assert h.mode == "RTL"
+    assert h.mode == "HOLD"
     _healthy(h)
 
 
@@ -140,7 +145,8 @@ def test_format_errors_keep_px4_codes():
 # ---------------------------------------------------------------------------- feasibility
 @pytest.mark.parametrize("params, items, text", [
     ({}, [wp(0, 10, 0, 1380)], "Geofence violation for waypoint 1"),
-    ({}, [wp(0, 2000, 0, 10)], "Geofence violation for waypoint 1" if False else "First waypoint too far away: 2000m, 900 max"),
+    ({}, [wp(0, 2000, 0, 10)], "Geofence violation for waypoint 1"),  # beyond GF_MAX_HOR_DIST: the fence first
+    ({}, [wp(0, 950, 0, 10)], "First waypoint too far away: 950m, 900 max"),
     ({"MIS_TKO_LAND_REQ": 1}, [wp(0, 10, 0, 10)], "Mission rejected: Takeoff waypoint required."),
     ({"MIS_TKO_LAND_REQ": 2}, [wp(0, 10, 0, 10)], "Mission rejected: Landing waypoint/pattern required."),
     ({"MIS_TKO_LAND_REQ": 4}, [wp(0, 0, 0, 10, cmd=22), wp(1, 10, 0, 10)], "Mission rejected: Takeoff or Landing item missing."),
