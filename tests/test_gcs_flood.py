@@ -60,7 +60,7 @@ def test_flood_keeps_lockstep_and_tracking():
             for m in gcs.recv(0.2):
                 if m.get_type() == "LOCAL_POSITION_NED":
                     zs.append(m.z)
-            if acked is None and len(zs) > 60:  # mid-flood: a command on the other link is answered
+            if acked is None and len(zs) > 5:  # mid-flood: a command on the other link is answered
                 acked = gcs.command(M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, 1, timeout=10)
         stats = json.loads(flooder.stdout.read())
         wall = time.monotonic() - w0
