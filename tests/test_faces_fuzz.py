@@ -299,6 +299,18 @@ def _holds_altitude(gcs: Gcs, ap: Proc, n: int = 60, tol: float = 0.5) -> None:
     assert all(abs(z - HOVER_Z) < tol for z in zs), zs
 
 
+def _param_set(gcs: Gcs, pid: str, value: float, wire_type: int, what: str):
+    """PARAM_SET and its PARAM_VALUE echo, re-sent when no echo comes within 2 s (the MAVLink
+    parameter protocol's rule: a datagram may be dropped in a full receive buffer)."""
+    for _ in range(5):
+        gcs.send(gcs.mav.param_set_encode(1, 1, pid.encode(), value, wire_type))
+        try:
+            return gcs.wait(lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == pid, 2, f"{what} of {pid}")
+        except AssertionError:
+            continue
+    raise AssertionError(f"no {what} of {pid} after 5 PARAM_SETs")
+
+
 def test_parameter_abuse_in_flight_is_refused_with_the_current_value(flight):
     bridge, ap, gcs = flight
     _take_off(gcs)
@@ -312,20 +324,17 @@ def test_parameter_abuse_in_flight_is_refused_with_the_current_value(flight):
         else:
             bads = [(x, kind) for x in BAD_FLOATS + (-5.0,) if not (pid.startswith("COM_DISARM") and x == -5.0)]
         for value, wire_type in bads:
-            gcs.send(gcs.mav.param_set_encode(1, 1, pid.encode(), value, wire_type))
-            echo = gcs.wait(lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == pid, 10, f"echo of {pid}")
+            echo = _param_set(gcs, pid, value, wire_type, "echo")
             refused = echo.param_value == pv.param_value or (math.isnan(echo.param_value) and math.isnan(pv.param_value))
             # a finite value inside a parameter's range is legal (CAL_* ids take any int32)
             if not refused:
                 assert math.isfinite(value) and abs(value) < 1e38 and kind == M.MAV_PARAM_TYPE_REAL32, (pid, value, echo)
-                gcs.send(gcs.mav.param_set_encode(1, 1, pid.encode(), pv.param_value, kind))  # restore
-                gcs.wait(lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == pid, 10, f"restore of {pid}")
+                _param_set(gcs, pid, pv.param_value, kind, "restore")
             abused += 1
     assert abused > 100
     # the examples of the issue: refused, value kept
     for pid, value in (("MIS_TAKEOFF_ALT", 1e30), ("MPC_TKO_SPEED", -5.0), ("COM_OF_LOSS_T", -1.0)):
-        gcs.send(gcs.mav.param_set_encode(1, 1, pid.encode(), value, M.MAV_PARAM_TYPE_REAL32))
-        echo = gcs.wait(lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == pid, 10, pid)
+        echo = _param_set(gcs, pid, value, M.MAV_PARAM_TYPE_REAL32, "echo")
         assert echo.param_value == pytest.approx(table[pid].param_value), pid
     _holds_altitude(gcs, ap)
 
