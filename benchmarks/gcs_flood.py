@@ -3,7 +3,8 @@
 Starts ``tiltsil bridge`` (speed factor 1, the default 100 ms lockstep bound) and ``tiltsil
 autopilot`` on loopback, takes off, then measures sim seconds per wall second for ``--seconds``
 without a flood and for ``--seconds`` under a flood of ``--rate`` messages/s on the autopilot's
-GCS link (tests/flood.py). Prints the machine line and one JSON object: both rates, the flood's
+GCS link (tests/flood.py), and for ``--seconds`` with the same flood sent to a port nobody reads
+(the control: what the flooder's own CPU costs on this machine). Prints the machine line and one JSON object: both rates, the flood's
 achieved rate, the bridge's lockstep timeouts over the whole run, the autopilot's gcs_dropped.
 """
 
@@ -60,6 +61,11 @@ def main(argv=None) -> int:
                                str(a.seconds)], stdout=subprocess.PIPE, text=True)
         flooded = sim_rate(gcs, a.seconds)
         fstats = json.loads(fl.communicate(timeout=60)[0])
+        # control: the same flood to a port nobody reads (the flooder's own CPU, not the autopilot's work)
+        ctl = subprocess.Popen([sys.executable, str(HERE.parent / "tests" / "flood.py"), str(free_port(socket.SOCK_DGRAM)),
+                                str(a.rate), str(a.seconds)], stdout=subprocess.PIPE, text=True)
+        control = sim_rate(gcs, a.seconds)
+        ctl.communicate(timeout=60)
     finally:
         _, out = ap.stop()
         _, bout = bridge.stop()
@@ -68,6 +74,7 @@ def main(argv=None) -> int:
     st, bst = json.loads(out), json.loads(bout)
     print(machine_line(m))
     print(json.dumps({"machine": m, "sim_per_wall_quiet": round(quiet, 3), "sim_per_wall_flood": round(flooded, 3),
+                      "sim_per_wall_flood_elsewhere": round(control, 3),
                       "flood_msgs_per_s": round(fstats["messages"] / fstats["wall_s"]), "flood": fstats,
                       "lockstep_timeouts_100ms": bst["timeouts"], "gcs_dropped": st["gcs_dropped"],
                       "gcs_handled": st["gcs_handled"], "stage_failures": st["stage_failures"],

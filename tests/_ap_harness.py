@@ -81,8 +81,14 @@ class TruthEstimator:
         return float(-self.state.position_ned[2])
 
 
+#: brisker than the defaults (the kinematic stand-in follows any setpoint): shorter sim time per case
+FAST = {"MPC_XY_CRUISE": 10.0, "MPC_ACC_HOR": 5.0, "MPC_TKO_SPEED": 4.0, "MPC_LAND_SPEED": 3.0,
+        "MPC_Z_VEL_MAX_UP": 6.0, "MPC_Z_VEL_MAX_DN": 4.0, "COM_DISARM_LAND": 0.5}
+
+
 class Harness:
-    def __init__(self, speed_m_s: float = 12.0, **params):
+    def __init__(self, speed_m_s: float = 15.0, **params):
+        params = {**FAST, **params}
         ports = Ports(instance=0, sim_port=free_port(), mavsdk_port=free_port(socket.SOCK_DGRAM),
                       mavsdk_local_port=free_port(socket.SOCK_DGRAM), qgc_port=0)
         self.ap = Autopilot(CFG, ports, controller_factory=StandInController)

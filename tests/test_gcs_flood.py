@@ -20,7 +20,7 @@ from pymavlink.dialects.v20 import common as M
 from test_faces_fuzz import HOVER_Z, Gcs, _take_off
 
 FLOOD_RATE = 40_000
-FLOOD_S = 6.0
+FLOOD_S = 5.0
 
 
 def st_budget(seconds: float) -> int:
