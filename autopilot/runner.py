@@ -8,8 +8,8 @@ One thread, one ``select`` loop over the simulator TCP socket and the UDP endpoi
   exactly one HIL_ACTUATOR_CONTROLS, then the telemetry due at that sim time.
 
 **One fault boundary per tick.** Every stage of the step (:data:`STAGES`: the estimator, the
-commander and what it runs -- AUTO.MISSION, RTL, offboard --, the controller, the allocator /
-actuator map, the GCS streams, the trace) runs inside its own ``try``; the step always answers
+commander and what it runs -- AUTO.MISSION, RTL, offboard --, the AUTO setpoint shaping, the
+controller, the allocator / actuator map, the GCS streams, the trace) runs inside its own ``try``; the step always answers
 HIL_ACTUATOR_CONTROLS. A failed stage is counted (``stage_failures`` in the JSON stats), told in
 a STATUSTEXT ("Failsafe: <stage> error, Hold") and, for a flight stage, is PX4's failsafe: Hold at
 the current position, Land on a repeat within 2 s (:meth:`Commander.controller_failure`). If the
@@ -52,7 +52,8 @@ from .sim_link import SimLink, SimLinkClosed
 
 
 #: the stages of one tick, each inside the fault boundary (module doc)
-STAGES = ("estimator", "commander", "auto_mission", "rtl", "offboard", "controller", "allocator", "gcs_streams", "trace")
+STAGES = ("estimator", "commander", "auto_mission", "rtl", "offboard", "setpoint_shaping", "controller", "allocator",
+          "gcs_streams", "trace")
 #: stages whose failure is no flight failsafe (a telemetry failure is a data-link loss: NAV_DLL_ACT 0)
 TELEMETRY_STAGES = ("gcs_streams", "trace")
 #: GCS messages handled per HIL_SENSOR step (5 000/s at 250 Hz: MAVSDK's offboard stream at
@@ -147,6 +148,9 @@ class Autopilot:
             self.params.set("COM_OF_LOSS_T", float(self.params["COM_OF_LOSS_T"]) * speed_factor)
         self.estimator = Estimator()
         self.commander = Commander(self.params)
+        from .auto_shaping import AutoShaper
+
+        self._auto_shaper = AutoShaper(cfg, self.params)
         self._controller_factory = controller_factory or _default_controller_factory
         self.controller = None  # built when first needed (the allocator may be costly to set up)
         self._gains_dirty = True
@@ -243,6 +247,15 @@ class Autopilot:
             self._emergency = None
         except Exception as e:  # noqa: BLE001 - the fault boundary (module doc)
             sp = self._commander_failed(t, e)
+        if est.have_state and self._emergency is None:  # PX4's per-mode setpoint shaping (AUTO:
+            try:  # FlightTaskAuto; OFFBOARD: as is)
+                sp = self._auto_shaper.apply(t, cmd, est.state, sp)
+            except Exception as e:  # noqa: BLE001 - the fault boundary: the unshaped setpoint this step
+                self._stage_failure("setpoint_shaping", t, e)
+                try:
+                    self._auto_shaper.reset()
+                except Exception:  # noqa: BLE001
+                    pass
         if cmd.flying and not self._was_flying:
             try:
                 if self._gains_dirty or self.controller is None:
@@ -371,7 +384,8 @@ class Autopilot:
         est = self.estimator
         stage = "controller"
         try:
-            out = self.controller.update(t, est.state, PoseSetpoint(sp.position_ned, sp.quat, sp.velocity_ned))
+            out = self.controller.update(t, est.state, PoseSetpoint(sp.position_ned, sp.quat, sp.velocity_ned,
+                                                                    accel_ned=getattr(sp, "accel_ned", None)))
             stage = "allocator"
             controls = np.zeros(16)
             controls[0:4] = control_from_motor_speed(self.cfg, out.motor_speed_rad_s)
