@@ -1,6 +1,6 @@
 """One fault boundary per tick (issue 16 §1): an exception injected into each stage of the
-autopilot's step in turn -- estimator, commander, AUTO.MISSION, RTL, offboard, controller,
-allocator, GCS streams, trace -- never leaves a HIL_SENSOR unanswered. A flight stage's failure
+autopilot's step in turn -- estimator, commander, AUTO.MISSION, RTL, offboard, setpoint
+shaping, controller, allocator, GCS streams, trace -- never leaves a HIL_SENSOR unanswered. A flight stage's failure
 is PX4's failsafe (Hold; a repeat within 2 s: Land), told in a STATUSTEXT and counted in the
 JSON stats; telemetry keeps flowing. On the in-process rig (tests/_ap_harness.py)."""
 
@@ -68,6 +68,8 @@ def _inject(h: Harness, stage: str, n: int, monkeypatch):
         cmd.rtl.step = _flaky(cmd.rtl.step, n)
     elif stage == "offboard":
         cmd._offboard_setpoint = _flaky(cmd._offboard_setpoint, n)
+    elif stage == "setpoint_shaping":
+        ap._auto_shaper.apply = _flaky(ap._auto_shaper.apply, n)
     elif stage == "controller":
         ap.controller.update = _flaky(ap.controller.update, n)
     elif stage == "allocator":
@@ -80,7 +82,7 @@ def _inject(h: Harness, stage: str, n: int, monkeypatch):
 
 
 CASES = [("estimator", "HOLD"), ("commander", "HOLD"), ("auto_mission", "MISSION"), ("rtl", "RTL"),
-         ("offboard", "OFFBOARD"), ("controller", "HOLD"), ("allocator", "HOLD"), ("gcs_streams", "HOLD"),
+         ("offboard", "OFFBOARD"), ("setpoint_shaping", "HOLD"), ("controller", "HOLD"), ("allocator", "HOLD"), ("gcs_streams", "HOLD"),
          ("trace", "HOLD")]
 
 
