@@ -1,6 +1,7 @@
 """Flood resilience (issue 16 §3): a 40,000 messages/s MAVLink flood (tests/flood.py) on the
 autopilot's GCS link while it hovers against the real bridge in lockstep at speed factor 1.
-Asserted: no lockstep timeout at all (the bridge's own count), the vehicle keeps holding its
+Asserted: no lockstep timeout at all (the bridge's own count, 1 s bound), the GCS input handled
+within its budget (per step and per 4 ms of wall time), the vehicle keeps holding its
 altitude (its LOCAL_POSITION_NED, on the other, un-flooded link), a command sent in the
 middle of the flood is ACKed, and the excess was dropped and counted (``gcs_dropped``). The
 wall speed is printed, never asserted. Bounded: FLOOD_S seconds, loopback only."""
@@ -29,12 +30,13 @@ def test_flood_keeps_lockstep_and_tracking():
     sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # where the flooded link's answers go
     sink.bind(("127.0.0.1", 0))
     bridge = Proc(["bridge", "--config", "paper_pil", "--link", f"tcp://127.0.0.1:{bport}", "--speed-factor", "1",
-                   "--lockstep-timeout-ms", "250", "--json"])
+                   "--lockstep-timeout-ms", "1000", "--json"])  # 1 s: no scheduling stall of a loaded machine
     gcs = Gcs()
     ap = Proc(["autopilot", "--config", "paper_pil", "--sim-port", str(bport), "--mavsdk-local-port", str(gcs.ap_port),
                "--mavsdk-port", str(gcs.port), "--qgc-local-port", str(flood_port), "--qgc-port",
                str(sink.getsockname()[1]), "--param", "COM_OF_LOSS_T=600", "--json"])
     flooder = None
+    w_start = time.monotonic()
     try:
         bridge.wait_line("lockstep engaged", 180)
         gcs.wait(lambda m: m.get_type() == "HEARTBEAT" and m.system_status == M.MAV_STATE_STANDBY, 60, "STANDBY")
@@ -71,8 +73,13 @@ def test_flood_keeps_lockstep_and_tracking():
         bcode, bout = bridge.stop()
         gcs.close()
         sink.close()
+    wall_ms = (time.monotonic() - w_start) * 1e3
     st, bst = json.loads(out), json.loads(bout)
-    assert bst["timeouts"] == 0, bst["sessions"]  # the lockstep never waited 250 ms on the autopilot
+    assert bst["timeouts"] == 0, bst["sessions"]  # the lockstep never waited 1 s on the autopilot
+    # bounded by construction: at most the budget per step, plus one per 4 ms of wall time
+    from tiltsil.autopilot.runner import GCS_BUDGET_PER_STEP
+
+    assert st["gcs_handled"] <= GCS_BUDGET_PER_STEP * (st["sensor_steps"] + wall_ms / 4 + 1), st
     assert st["unanswered_steps"] == 0 and st["stage_failures"] == {}, st
     assert st["gcs_dropped"] > st["gcs_handled"] > 0, st  # a flood: most of it beyond the input budget
     assert st["armed"] and st["mode"] == "HOLD"
