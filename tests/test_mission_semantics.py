@@ -214,7 +214,7 @@ def _hover_then_offboard_to(h: Harness, target):
 
 @pytest.mark.parametrize("action, mode", [(2, "HOLD"), (3, "RTL"), (5, "LAND"), (1, "OFFBOARD")])
 def test_polygon_breach_triggers_gf_action(action, mode):
-    h = Harness(GF_ACTION=action, COM_OF_LOSS_T=600)
+    h = Harness(GF_ACTION=action, COM_OF_LOSS_T=600, RTL_RETURN_ALT=5, RTL_DESCEND_ALT=3)
     assert h.upload(_square(0, 0, 40), mtype=1) == ACCEPTED
     sp = _hover_then_offboard_to(h, (80.0, 0.0, -2.5))
     h.run_until(lambda: h.ap.commander.fence_breach is not None, 30, "breach")
@@ -287,18 +287,18 @@ def _rally(seq, n, e, alt):
 
 
 def test_rtl_climbs_returns_descends_and_lands_at_the_closest_rally_point():
-    h = Harness(COM_OF_LOSS_T=600, RTL_RETURN_ALT=30, RTL_DESCEND_ALT=10, RTL_LAND_DELAY=2)
-    assert h.upload([_rally(0, 100, 0, 0), _rally(1, 5, 0, 0), _rally(2, -300, 0, 0)], mtype=2) == ACCEPTED
-    _hover_then_offboard_to(h, (120.0, 10.0, -5.0))
-    h.run_until(lambda: np.linalg.norm(h.pos - np.array([120, 10, -5])) < 0.2, 60, "out there")
+    h = Harness(COM_OF_LOSS_T=600, RTL_RETURN_ALT=15, RTL_DESCEND_ALT=6, RTL_LAND_DELAY=1)
+    assert h.upload([_rally(0, 50, 0, 0), _rally(1, 5, 0, 0), _rally(2, -300, 0, 0)], mtype=2) == ACCEPTED
+    _hover_then_offboard_to(h, (60.0, 10.0, -5.0))
+    h.run_until(lambda: np.linalg.norm(h.pos - np.array([60, 10, -5])) < 0.2, 60, "out there")
     assert h.command(M.MAV_CMD_NAV_RETURN_TO_LAUNCH) == M.MAV_RESULT_ACCEPTED
     assert h.mode == "RTL" and h.ap.commander.rtl.dest_name == "rally point 0"
     h.run_until(lambda: h.ap.commander.rtl.state == rtl_mod.MOVE, 30, "climbed")
-    assert abs(h.pos[2] + 30) < 0.5  # RTL_RETURN_ALT above the destination
+    assert abs(h.pos[2] + 15) < 0.5  # RTL_RETURN_ALT above the destination
     h.run_until(lambda: h.ap.commander.rtl.state == rtl_mod.LOITER, 60, "descended")
-    assert abs(h.pos[2] + 10) < 0.6 and np.hypot(h.pos[0] - 100, h.pos[1]) < 1.0
+    assert abs(h.pos[2] + 6) < 0.6 and np.hypot(h.pos[0] - 50, h.pos[1]) < 1.0
     h.run_until(lambda: not h.ap.commander.armed, 120, "landed, disarmed")
-    assert np.hypot(h.pos[0] - 100, h.pos[1]) < 0.5 and h.pos[2] > -0.1
+    assert np.hypot(h.pos[0] - 50, h.pos[1]) < 0.5 and h.pos[2] > -0.1
     assert h.said("RTL: land at destination")
     _healthy(h)
 
