@@ -88,7 +88,11 @@ def flights(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("lockstep")
     mpath = tmp / "mission.toml"
     mpath.write_text(MISSION)
-    mission = load_mission(mpath)
+    import dataclasses
+
+    # MAVSDK drives the autopilot with offboard setpoints (PX4: no shaping), so the in-process
+    # reference flies the mission's targets unshaped too (setpoints = "offboard")
+    mission = dataclasses.replace(load_mission(mpath), setpoints="offboard")
     ref = fly(mission, out_dir=None, plots=False, record=False)
 
     trace = tmp / "trace.jsonl"
