@@ -46,6 +46,7 @@ SMOKE_ARGS = {
     "campaign.py": ["--smoke"],
     "replay.py": lambda mission: [str(mission), "--repeat", "1"],
     "mission.py": lambda mission: [str(mission), "--speed-factor", "0"],
+    "hitl_jitter.py": ["--seconds", "2"],
 }
 
 
