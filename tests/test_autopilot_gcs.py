@@ -384,8 +384,10 @@ def test_controller_failure_in_flight_is_a_failsafe_hold_then_land():
         events = [e for _, e in r.ap.commander.events]
         assert any("failsafe" in e and "HOLD" in e for e in events) and any("failsafe: land" in e for e in events)
         assert r.thread.is_alive() and r.ap.stats.controller_failures > 1
+        r.ap.stop()
+        r.thread.join(10)  # the counts of a stopped loop (not of a step half done)
         st = r.ap.status()
-        assert st["unanswered_steps"] == 0
+        assert st["unanswered_steps"] == 0 and st["stage_failures"].get("controller", 0) > 1
     finally:
         FailingController.failing = False
         r.close()
