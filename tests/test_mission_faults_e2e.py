@@ -94,7 +94,8 @@ def test_clear_all_during_leg_1_keeps_time_flowing_and_returns_home(stack):
     t0 = _sim_s(gcs)
     _said(gcs, "No valid mission available, loitering")
     gcs.wait(lambda m: m.get_type() == "HEARTBEAT" and _heartbeat_mode(m) == (4, 3), 20, "Hold, as real PX4")
-    assert _sim_s(gcs) > t0 + 0.5  # sim time moves (it froze before)
+    gcs.wait(lambda m: m.get_type() == "ATTITUDE_QUATERNION" and m.time_boot_ms * 1e-3 > t0 + 1.0, 30,
+             "sim time moving on")  # it froze before
     assert gcs.command(M.MAV_CMD_NAV_RETURN_TO_LAUNCH) == M.MAV_RESULT_ACCEPTED  # the GCS brings it home
     gcs.wait(lambda m: m.get_type() == "HEARTBEAT" and _heartbeat_mode(m) == (4, 5), 20, "RTL")
     gcs.wait(lambda m: m.get_type() == "HEARTBEAT" and not m.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED, 240, "landed, disarmed")

@@ -93,8 +93,8 @@ _BUSY = """
 import sys, threading
 from tiltsil.signals import StopSignals
 with StopSignals("probe") as stop:
-    print("ready", flush=True)
     try:
+        print("ready", flush=True)
         while True:  # bytecode in the main thread: the KeyboardInterrupt lands here
             pass
     except KeyboardInterrupt:
