@@ -85,6 +85,7 @@ def run(args) -> int:
     log = (lambda s: None) if args.quiet else (lambda s: print(f"tiltsil autopilot: {s}", file=sys.stderr, flush=True))
     try:
         ap = Autopilot(cfg, ports, speed_factor=args.speed_factor, trace_every=5 if args.trace else 0, log=log)
+        ap.observer = getattr(args, "live_observer", None)  # (--foxglove: the live view)
     except OSError as e:
         raise TiltsilError(f"cannot open the MAVLink UDP endpoints: {e}") from None
     for name, value in params:

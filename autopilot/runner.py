@@ -146,6 +146,9 @@ class Autopilot:
         self._log = log or (lambda s: None)
         self._wake_r, self._wake_w = None, None
         self._last_controls: np.ndarray | None = None
+        #: called every control step with (time_us, estimate, setpoint, outputs): the live view
+        #: (``--foxglove``); it must not raise
+        self.observer: Callable | None = None
 
     # ------------------------------------------------------------------ control
     def stop(self) -> None:
@@ -230,6 +233,8 @@ class Autopilot:
                 outputs.thrust_n, outputs.tilt_rad, outputs.controls = _ZERO4, _ZERO4, _ZERO16
         self.stats.answered += 1
         self.gcs.tick(t)
+        if self.observer is not None and est.have_state:
+            self.observer(t, est.state, sp, outputs)
         if self.trace_every and est.have_state and self.stats.sensor_steps % self.trace_every == 0:
             s = est.state
             self.trace.append(TracePoint(t, s.position_ned.copy(), s.velocity_ned.copy(), s.quat.copy(),

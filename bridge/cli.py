@@ -134,6 +134,7 @@ def run(args) -> int:
             speed_factor=1.0 if kind == "serial" else args.speed_factor,
             timeout_s=args.lockstep_timeout_ms / 1000.0,
             record_actuators=args.record_actuators,
+            observer=getattr(args, "live_observer", None),
         )
     except ValueError as e:
         raise TiltsilError(str(e)) from None

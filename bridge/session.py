@@ -72,6 +72,9 @@ class SessionOptions:
     #: driven controls, the rotor thrust ratios F_i/F_max the command asks for) -- the bridge's
     #: own record of a flight, to check a PX4 log against (tests/test_ulog_sitl.py)
     record_actuators: str | None = None
+    #: called after every physics step with (time_us, VehicleState, ActuatorCommand): the live
+    #: view (``--foxglove``); it must not raise
+    observer: Callable | None = None
 
     def __post_init__(self):
         if not (math.isfinite(self.speed_factor) and self.speed_factor >= 0):
@@ -198,6 +201,8 @@ class LockstepSession:
     def _sample_frames(self) -> list[bytes]:
         state = self.physics.state
         t = self.time_us
+        if self.opt.observer is not None:
+            self.opt.observer(t, state, self.cmd)
         sample = self.sensors.sample(state)
         frames = []
         frame, _fields = messages.hil_sensor(self.enc, t, sample)

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
 from tiltsil.paths import check_out_dir
@@ -26,6 +27,8 @@ def _ulog2mcap(args) -> int:
     if args.out is not None:
         check_out_dir(Path(args.out).parent)
     res = convert(args.ulog, args.out, config=args.config)
+    for line in res.get("warnings", ()):
+        print(f"tiltsil ulog2mcap: warning: {line}", file=sys.stderr)
     if args.json:
         print(json.dumps(clean(res)))
     else:

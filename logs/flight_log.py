@@ -94,7 +94,10 @@ class FlightLog:
         md = {"tiltsil.flight": {"mission": mission.name, "vehicle": cfg.name, "seed": str(mission.seed), "git_commit": git_commit(),
                                  "source": "tiltsil"},
               "tiltsil.versions": library_versions()}
-        self.rec = McapRecorder(path, fast=fast, epoch_ns=int(epoch_us) * 1000, attachments=mission_files(mission), metadata=md)
+        from .log_schemas import mission_schema
+
+        self.rec = McapRecorder(path, fast=fast, epoch_ns=int(epoch_us) * 1000, attachments=mission_files(mission), metadata=md,
+                                schemas={"/mission": mission_schema(mission)})
         self.path = self.rec.path
         self.fmax = cfg.max_thrust_n
         self.dt_us = int(control_period_us)
@@ -119,6 +122,9 @@ class FlightLog:
         w, x, y, z = NED_IN_ENU_QUAT_WXYZ
         self.rec.write("/tf_static", 0, {"timestamp": self.rec.stamp(0), "parent_frame_id": "map", "child_frame_id": "world",
                                          "translation": {"x": 0.0, "y": 0.0, "z": 0.0}, "rotation": {"x": x, "y": y, "z": z, "w": w}})
+        # the GPS fix's frame (foxglove.LocationFix frame_id "gps"): the antenna at the centre of gravity
+        self.rec.write("/tf_static", 0, {"timestamp": self.rec.stamp(0), "parent_frame_id": "body", "child_frame_id": "gps",
+                                         "translation": {"x": 0.0, "y": 0.0, "z": 0.0}, "rotation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}})
         self.rec.write("/log", 0, log_message(self.rec.stamp(0), "info", f"mission {mission.name} on {cfg.name}, seed {mission.seed}"))
 
     # ------------------------------------------------------------- per control tick

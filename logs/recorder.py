@@ -50,70 +50,15 @@ from mcap.writer import CompressionType, IndexType, Writer
 
 from . import foxglove_schemas
 
-#: a number in a tiltsil channel: finite JSON number, or "nan" / "inf" / "-inf"
-NUMBER = {"anyOf": [{"type": "number"}, {"enum": ["nan", "inf", "-inf"]}]}
-_NUMS = {"type": "array", "items": NUMBER}
-_INT = {"type": "integer"}
-_STR = {"type": "string"}
-_TIME = foxglove_schemas.json_schema("Log")["properties"]["timestamp"]
+from .log_schemas import NUMBER  # noqa: F401 - (re-exported: the one representation of a number in a tiltsil channel)
 
 
-def _obj(title: str, description: str, required: tuple = (), **props) -> dict:
-    return {
-        "$schema": "https://json-schema.org/draft/2020-12/schema",
-        "title": title,
-        "description": description,
-        "type": "object",
-        "properties": {"timestamp": _TIME, **props},
-        "required": ["timestamp", *required],
-    }
+def _custom_schemas() -> dict:
+    from .log_schemas import custom_schemas
+
+    return custom_schemas()
 
 
-def _vec(unit: str) -> dict:
-    return {"type": "object", "description": unit, "properties": {k: NUMBER for k in "xyz"}, "required": ["x", "y", "z"]}
-
-
-#: tiltsil's own channels: topic -> JSON Schema
-CUSTOM = {
-    "/attitude": _obj(
-        "tiltsil.Attitude",
-        "Attitude in degrees (all fields): ZYX Euler angles of body FRD in world NED, the angle of the body z axis from "
-        "the vertical, and the rotation angle to the reference attitude",
-        ("roll_deg", "pitch_deg", "yaw_deg", "tilt_from_vertical_deg", "attitude_error_deg"),
-        roll_deg=NUMBER, pitch_deg=NUMBER, yaw_deg=NUMBER, tilt_from_vertical_deg=NUMBER, attitude_error_deg=NUMBER,
-        roll_ref_deg=NUMBER, pitch_ref_deg=NUMBER, yaw_ref_deg=NUMBER,
-    ),
-    "/velocity": _obj("tiltsil.Velocity", "Velocity of the centre of gravity in m/s (all fields), world NED",
-                      ("ned",), ned=_vec("m/s, NED")),
-    "/rotors": _obj(
-        "tiltsil.Rotors",
-        "Per rotor (1..4): thrust N, thrust ratios F/F_max, speeds rad/s, tilts deg, saturated 0/1, demand ratio",
-        (), thrust_n=_NUMS, thrust_ratio=_NUMS, thrust_cmd_ratio=_NUMS, speed_rad_s=_NUMS, speed_cmd_rad_s=_NUMS, tilt_deg=_NUMS,
-        tilt_cmd_deg=_NUMS, saturated=_NUMS, demand_ratio=NUMBER,
-    ),
-    "/actuators": _obj(
-        "tiltsil.ActuatorCommands",
-        "The actuator commands of every control tick since the previous message: tick k at sim time t0_us + k dt_us; "
-        "motor speed commands rad/s and tilt commands rad, 4 per tick (the simulator's command() inputs)",
-        ("t0_us", "dt_us", "motor_speed_rad_s", "tilt_rad"), t0_us=_INT, dt_us=_INT,
-        motor_speed_rad_s={"type": "array", "items": _NUMS}, tilt_rad={"type": "array", "items": _NUMS},
-    ),
-    "/wrench": _obj("tiltsil.Wrench", "Wrenches [Fx,Fy,Fz N, Mx,My,Mz N m] FRD; force disturbance N NED; moment disturbance N m FRD",
-                    (), requested_frd=_NUMS, achieved_frd=_NUMS, force_disturbance_ned=_NUMS, moment_disturbance_frd=_NUMS),
-    "/envelope": _obj("tiltsil.EnvelopeMargin", "Envelope margin F_max/(m g) - chi(roll, pitch) at the flown attitude (deg); -inf: not holdable",
-                      ("margin",), roll_deg=NUMBER, pitch_deg=NUMBER, chi=NUMBER, limit=NUMBER, margin=NUMBER),
-    "/telemetry": _obj("tiltsil.TelemetryRow", "One control-rate row of the flight record at the record rate; columns (first message and "
-                       "/mission telemetry_fields) name the entries of row; t is sim time in s",
-                       ("row",), sim_time_us=_INT, columns={"type": "array", "items": _STR}, row=_NUMS),
-    "/sensors/imu": _obj("tiltsil.Imu", "IMU sample: specific force m/s^2 FRD, angular rate rad/s FRD", (), accel_m_s2=_NUMS, gyro_rad_s=_NUMS),
-    "/sensors/mag": _obj("tiltsil.Mag", "Magnetometer sample, gauss FRD", (), mag_gauss=_NUMS),
-    "/sensors/baro": _obj("tiltsil.Baro", "Barometer sample", (), abs_pressure_hpa=NUMBER, pressure_alt_m=NUMBER, temperature_c=NUMBER),
-    "/preflight": _obj("tiltsil.Preflight", "Pre-flight envelope check of the mission"),
-    "/mission": _obj("tiltsil.Mission", "The mission flown (parsed), its rates and the telemetry columns", ("name",)),
-    "/mission/events": _obj("tiltsil.MissionEvent", "A mission step event (sim time_us)", ("event",)),
-    "/mission/status": _obj("tiltsil.MissionStatus", "How the log ended: finished / interrupted / error", ("status",)),
-    "/summary": _obj("tiltsil.Summary", "The flight's summary figures and verdict"),
-}
 #: Foxglove well-known channels: topic -> foxglove schema name
 FOXGLOVE_TOPICS = {
     "/tf_static": "FrameTransform",
@@ -413,11 +358,17 @@ class McapRecorder:
     ``epoch_ns``: UTC time [ns] of sim time 0 (log time = epoch_ns + time_us * 1000).
     ``attachments``: {name: bytes} written first (media type from the suffix).
     ``metadata``: {record name: {str: str}} written first.
+    ``schemas``: {topic: JSON Schema} replacing the default schema of a tiltsil channel (the
+    flight log declares its mission's own fields, :func:`logs.log_schemas.mission_schema`), or
+    adding a channel.
+    ``live``: a :class:`logs.live_view.LiveView` that gets every message too; default: the
+    process's active view (``--foxglove``, :func:`logs.live_view.active`), None: no view.
     ``fast=False`` writes every message through ``mcap.writer.Writer.add_message`` (the
     reference path; the default appends the same bytes directly, see ``_FastMessages``)."""
 
     def __init__(self, path: str | Path, *, library: str = "tiltsil", fast: bool = True, epoch_ns: int = 0,
-                 attachments: dict[str, bytes] | None = None, metadata: dict[str, dict[str, str]] | None = None):
+                 attachments: dict[str, bytes] | None = None, metadata: dict[str, dict[str, str]] | None = None,
+                 schemas: dict[str, dict] | None = None, live="active"):
         self.path = Path(path)
         if self.path.suffix != ".mcap":
             self.path = self.path.with_name(self.path.name + ".mcap")
@@ -441,6 +392,8 @@ class McapRecorder:
             mt = "application/toml" if name.endswith(".toml") else "application/octet-stream"
             self._w.add_attachment(create_time=self.epoch_ns, log_time=self.epoch_ns, name=name, media_type=mt, data=data)
         self._foxglove_ch: set[int] = set()
+        self._stamped: set[int] = set()  # channels whose schema has a top-level timestamp
+        self.schemas: dict[str, tuple[str, bytes]] = {}  # topic -> (schema name, JSON Schema bytes)
         sids: dict[str, int] = {}
         for topic, schema_name in FOXGLOVE_TOPICS.items():
             if schema_name not in sids:
@@ -449,9 +402,23 @@ class McapRecorder:
             ch = self._w.register_channel(topic=topic, message_encoding="json", schema_id=sids[schema_name])
             self._channels[topic] = ch
             self._foxglove_ch.add(ch)
-        for topic, schema in CUSTOM.items():
-            sid = self._w.register_schema(name=schema["title"], encoding="jsonschema", data=json.dumps(schema).encode())
-            self._channels[topic] = self._w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
+            self.schemas[topic] = ("foxglove." + schema_name, foxglove_schemas.json_schema_bytes(schema_name))
+            if "timestamp" in foxglove_schemas.json_schema(schema_name)["properties"]:
+                self._stamped.add(ch)
+        for topic, schema in {**_custom_schemas(), **(schemas or {})}.items():
+            data = json.dumps(schema).encode()
+            sid = self._w.register_schema(name=schema["title"], encoding="jsonschema", data=data)
+            self._channels[topic] = ch = self._w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
+            self.schemas[topic] = (schema["title"], data)
+            if "timestamp" in schema.get("properties", {}):
+                self._stamped.add(ch)
+        if isinstance(live, str):
+            from .live_view import active
+
+            live = active()
+        self.live = live
+        if live is not None:
+            live.open(self.schemas, self._channels, self.epoch_ns)
         self._fast = _FastMessages.attach(self._w, chunk_size) if fast else None
         self._add = self._fast.add if self._fast is not None else self._add_message
 
@@ -464,11 +431,12 @@ class McapRecorder:
 
     def write(self, topic: str, time_us: int, msg: dict) -> None:
         """Write ``msg`` (a dict; numpy values allowed) at sim time ``time_us``; adds
-        ``timestamp`` when absent (except to ``foxglove.FrameTransforms``, which has none)."""
+        ``timestamp`` when absent and the channel's schema has one (``foxglove.FrameTransforms``
+        and ``foxglove.SceneUpdate`` have none)."""
         if self._closed:
             return
         ch = self._channels[topic]
-        if "timestamp" not in msg and topic != "/tf":
+        if "timestamp" not in msg and ch in self._stamped:
             msg = {"timestamp": self.stamp(time_us), **msg}
         data, finite = encode(msg)
         if not finite and ch in self._foxglove_ch:
@@ -485,7 +453,10 @@ class McapRecorder:
     def _put(self, topic: str, ch: int, time_us: int, data: bytes) -> None:
         seq = self._seq.get(ch, 0)
         self._seq[ch] = seq + 1
-        self._add(ch, self.epoch_ns + int(time_us) * 1000, data, seq)
+        t_ns = self.epoch_ns + int(time_us) * 1000
+        self._add(ch, t_ns, data, seq)
+        if self.live is not None:
+            self.live.publish(ch, t_ns, data)
         if time_us > self.last_time_us:
             self.last_time_us = int(time_us)
 
@@ -505,6 +476,8 @@ class McapRecorder:
                 seq = self._seq.get(ch, 0)
                 self._seq[ch] = seq + 1
                 self._add_message(ch, t_ns, data, seq)
+        if self.live is not None:
+            self.live.publish_many(t_ns, items)
         if time_us > self.last_time_us:
             self.last_time_us = int(time_us)
 
@@ -527,6 +500,17 @@ class McapRecorder:
             self._f.close()
             os.replace(self.part, self.path)
         return self.path
+
+    def discard(self) -> None:
+        """Close without finishing and delete the ``.part``: nothing is left under either name
+        (a conversion that failed half-way, ``tiltsil ulog2mcap``)."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._f.close()
+        finally:
+            self.part.unlink(missing_ok=True)
 
     def __enter__(self) -> "McapRecorder":
         return self

@@ -33,6 +33,14 @@ _TILTSIL_TOPICS = ("/mission", "/preflight", "/summary", "/mission/status", "/mi
 _READ_TOPICS = _TILTSIL_TOPICS + ("/telemetry", "/envelope", "/actuators", "/setpoint/pose")
 
 
+class _ConvertedULog(Exception):
+    """The MCAP is a ``tiltsil ulog2mcap`` conversion (no /mission): replayed by its channels."""
+
+    def __init__(self, metadata: dict):
+        super().__init__("ulog2mcap log")
+        self.metadata = metadata
+
+
 def is_ulog(path: Path) -> bool:
     try:
         with open(path, "rb") as f:
@@ -105,6 +113,8 @@ def read_log(path: str | Path) -> dict:
                 out["status"] = m
             else:
                 out["events"].append(m)
+    if out["mission"] is None and "tiltsil.ulog" in c.metadata:
+        raise _ConvertedULog(c.metadata["tiltsil.ulog"])
     if out["mission"] is None:
         why = f" ({c.damage})" if c.damage else ""
         raise LogError(f"{p}: no /mission message (not a tiltsil flight log, or cut off before it){why}")
@@ -258,7 +268,25 @@ def _plot_departure(r: dict, od: Path, name: str) -> list[str]:
     return [str(path)]
 
 
-def _ulog_replay(p: Path, out_dir, plots: bool, config, resim: bool = False, resimulator=None) -> dict:
+def attitude_error_deg(att_t_us: np.ndarray, q: np.ndarray, sp_t_us: np.ndarray, q_sp: np.ndarray) -> np.ndarray:
+    """Rotation angle [deg] from each attitude sample to the attitude setpoint held at its time
+    (the latest setpoint at or before it; NaN before the first or where either is not finite)."""
+    from tiltsil.frames import quat_angle
+
+    k = np.searchsorted(sp_t_us, att_t_us, side="right") - 1
+    out = np.full(len(att_t_us), np.nan)
+    for i in np.flatnonzero(k >= 0).tolist():
+        a, b = q[i], q_sp[k[i]]
+        if np.isfinite(a).all() and np.isfinite(b).all() and abs(np.linalg.norm(b) - 1.0) < 1e-3:
+            out[i] = np.degrees(quat_angle(np.ascontiguousarray(a), np.ascontiguousarray(b)))
+    return out
+
+
+def _ulog_replay(p: Path, out_dir, plots: bool, config, resim: bool = False, resimulator=None, thrust_model: bool = False) -> dict:
+    """A PX4 ULog: PX4's own mapping and motor commands, the attitude against its setpoint, the
+    envelope of the ``--config`` vehicle; its thrust model only when ``thrust_model``."""
+    import datetime
+
     from tiltsil.config import load_vehicle
     from tiltsil.frames import quat_to_euler
 
@@ -270,28 +298,40 @@ def _ulog_replay(p: Path, out_dir, plots: bool, config, resim: bool = False, res
     cfg = load_vehicle(config)
     tr = read_ulog(p)
     q = tr.attitude.v
-    eul = np.array([quat_to_euler(np.ascontiguousarray(r)) for r in q]) if len(q) else np.zeros((0, 3))
-    t0 = tr.attitude.t_us[0] if len(tr.attitude.t_us) else 0
+    eul = np.array([quat_to_euler(np.ascontiguousarray(r)) for r in q]).reshape(-1, 3)
+    t0 = tr.attitude.t_us[0]
     att_t = (tr.attitude.t_us - t0) * 1e-6
-    if tr.motors is not None:
+    hover = tr.hover_columns[:4]
+    cmd = tr.motors.v[:, tr.hover_columns] if tr.motors is not None and tr.hover_columns else None
+    if cmd is not None:
         thr_t = (tr.motors.t_us - t0) * 1e-6
-        thr = thrust_ratio_from_motor_outputs(cfg, tr.motors.v)
+        # saturation and the plot: V's thrust ratios when asked, else PX4's own commands
+        thr = thrust_ratio_from_motor_outputs(cfg, tr.motor_output.v[:, hover]) if thrust_model else cmd
     else:
         thr_t, thr = np.zeros(0), np.zeros((0, 4))
     tilt_t = tilt = None
     if tr.servos is not None:
         tilt_t = (tr.servos.t_us - t0) * 1e-6
-        tilt = tilt_deg_from_servo_outputs(cfg, tr.servos.v)
+        tilt = tilt_deg_from_servo_outputs(cfg, tr.servos.v[:, :4])
     env = check(cfg, att_t, eul[:, 0], eul[:, 1], thr_t, thr, tilt_t_s=tilt_t, tilt_deg=tilt)
+    thrust_src = (tr.topics["motors"] + (f" through {cfg.name}'s thrust model" if thrust_model else " (PX4's normalised command)")) if cmd is not None else None
     used = {
         "attitude": tr.topics["attitude"],
         "margin": f"solved from {tr.topics['attitude']} with {config}",
-        "thrust": tr.topics["motors"],
+        "thrust": thrust_src,
         "tilt": tr.topics["tilts"],
         "position": tr.topics["position"],
-        "setpoint": tr.topics["position_setpoint"] or tr.topics["attitude_setpoint"],
+        "setpoint": tr.topics["position_setpoint"],
+        "attitude_setpoint": tr.topics["attitude_setpoint"],
     }
     absent = [k for k, v in tr.topics.items() if v is None]
+    err = (attitude_error_deg(tr.attitude.t_us, q, tr.attitude_sp.t_us, tr.attitude_sp.v) if tr.attitude_sp is not None
+           else np.full(len(att_t), np.nan))
+    ok = np.isfinite(err)
+    date = None
+    if tr.utc_epoch_us is not None:
+        date = datetime.datetime.fromtimestamp((tr.utc_epoch_us + int(t0)) * 1e-6, tz=datetime.timezone.utc).isoformat()
+    mot_all = tr.motors.v if tr.motors is not None else None
     res = {
         "log": str(p),
         "source": "px4-ulog",
@@ -299,14 +339,27 @@ def _ulog_replay(p: Path, out_dir, plots: bool, config, resim: bool = False, res
         "vehicle": cfg.name,
         "px4": {k: tr.info.get(k) for k in ("ver_hw", "sys_name", "ver_sw", "ver_sw_release") if k in tr.info},
         "airframe": tr.parameters.get("SYS_AUTOSTART"),
+        "start_utc": date,
+        "mapping": tr.mapping.as_dict() if tr.mapping else None,
         "topics_used": used,
         "topics_absent": absent,
         "samples": {"attitude": len(att_t), "motors": len(thr_t), "tilts": 0 if tilt_t is None else len(tilt_t),
                     "position": 0 if tr.position is None else len(tr.position.t_us)},
+        "rows": tr.rows,
+        "events": tr.events,
+        "warnings": tr.warnings,
         "log_messages": len(tr.messages),
+        "px4_motor_command_max": float(np.max(mot_all)) if mot_all is not None and mot_all.size else None,
+        "px4_motor_command_max_by_motor": mot_all.max(axis=0).tolist() if mot_all is not None and len(mot_all) else None,
+        "attitude_error_deg_max": float(np.max(err[ok])) if ok.any() else None,
+        "attitude_error_deg_median": float(np.median(err[ok])) if ok.any() else None,
+        "attitude_error_samples": int(ok.sum()),
+        "thrust_model": cfg.name if thrust_model else None,
         "plots": [],
     }
     _figures_into(res, env)
+    ratio = res.pop("max_thrust_ratio")
+    res["tiltsil_thrust_ratio_max"] = ratio if thrust_model else None
     od = Path(out_dir) if out_dir is not None else p.parent
     if resim:
         r = resimulator.resimulate_ulog(tr, cfg)
@@ -318,10 +371,83 @@ def _ulog_replay(p: Path, out_dir, plots: bool, config, resim: bool = False, res
     return res
 
 
+def _converted_replay(p: Path, log_md: dict, out_dir, plots: bool, config, thrust_model: bool = False) -> dict:
+    """An MCAP that ``tiltsil ulog2mcap`` wrote: the same figures as the ULog's replay, from
+    its channels (``/attitude``, ``/px4/actuators``, ``/rotors``, ``/envelope``)."""
+    from tiltsil.config import load_vehicle
+
+    from .envelope_check import check, plot_check
+
+    c = read_mcap(p, topics=("/attitude", "/px4/actuators", "/rotors", "/envelope"))
+    ep = 0
+    att_t, roll, pitch, err, act_t, cmd, rot_t, ratio, env_t, env_m = ([] for _ in range(10))
+    for topic, rows in ((t, c.topic_messages(t)) for t in ("/attitude", "/px4/actuators", "/rotors", "/envelope")):
+        for t_ns, data in rows:
+            m = _loads(data, str(p))
+            ts = (t_ns - ep) * 1e-9
+            if topic == "/attitude":
+                att_t.append(ts)
+                roll.append(np.radians(from_log_number(m.get("roll_deg"))))
+                pitch.append(np.radians(from_log_number(m.get("pitch_deg"))))
+                err.append(from_log_number(m.get("attitude_error_deg")))
+            elif topic == "/px4/actuators":
+                act_t.append(ts)
+                cmd.append([from_log_number(x) for x in m.get("motor_command", [])])
+            elif topic == "/rotors":
+                rot_t.append(ts)
+                ratio.append([from_log_number(x) for x in m.get("thrust_ratio", [])])
+            else:
+                env_t.append(ts)
+                env_m.append(from_log_number(m.get("margin")))
+    if not att_t:
+        raise LogError(f"{p}: a ulog2mcap log without /attitude messages{f' ({c.damage})' if c.damage else ''}")
+    t0 = att_t[0]
+    cfg = load_vehicle(config) if config is not None else None
+    use_model = thrust_model and ratio
+    thr_t = np.array(rot_t if use_model else act_t) - t0
+    thr = np.array(ratio if use_model else cmd, dtype=float) if (ratio if use_model else cmd) else np.zeros((0, 4))
+    own = cfg is None
+    env = check(cfg, np.array(att_t) - t0, np.array(roll), np.array(pitch), thr_t, thr,
+                margin_t_s=(np.array(env_t) - t0) if own else None, margin=np.array(env_m) if own else None)
+    e = np.array(err, dtype=float)
+    ok = np.isfinite(e)
+    cmd_a = np.array(cmd, dtype=float) if cmd else None
+    res = {
+        "log": str(p),
+        "source": "px4-ulog (ulog2mcap)",
+        "ulog": log_md.get("ulog"),
+        "vehicle": log_md.get("vehicle") or None,
+        "config": str(config) if config is not None else None,
+        "mapping": log_md.get("mapping"),
+        "vehicle_type": log_md.get("vehicle_type"),
+        "date": log_md.get("date"),
+        "topics": c.topic_counts(),
+        "topics_used": {"attitude": "/attitude", "margin": "/envelope" if own else f"solved from /attitude with {config}",
+                        "thrust": ("/rotors (thrust_ratio)" if use_model else "/px4/actuators (motor_command)") if len(thr) else None},
+        "topics_absent": [x for x in ("/attitude", "/px4/actuators", "/rotors", "/envelope") if x not in c.topic_counts()],
+        "cut_off": bool(c.damage),
+        "damage": c.damage or None,
+        "px4_motor_command_max": float(np.nanmax(cmd_a)) if cmd_a is not None and cmd_a.size else None,
+        "attitude_error_deg_max": float(np.max(e[ok])) if ok.any() else None,
+        "attitude_error_deg_median": float(np.median(e[ok])) if ok.any() else None,
+        "plots": [],
+    }
+    _figures_into(res, env)
+    r = res.pop("max_thrust_ratio")
+    res["tiltsil_thrust_ratio_max"] = r if use_model else None
+    if plots:
+        od = Path(out_dir) if out_dir is not None else p.parent
+        res["plots"] = [str(x) for x in plot_check(env, od, p.stem, cfg.rotor.max_thrust_to_weight if cfg else 1.0, res["topics_used"])]
+    return res
+
+
 def replay(path: str | Path, out_dir: str | Path | None = None, plots: bool = True, config: str | Path | None = None,
-           resimulate: bool = False, closed_loop: bool = False, resimulator=None) -> dict:
+           resimulate: bool = False, closed_loop: bool = False, resimulator=None, thrust_model: bool = False) -> dict:
     """Summary and envelope check of a log (+ plots into ``out_dir``, default next to the log);
     ``resimulate``: also re-simulate it (open loop; ``closed_loop``: through the controller).
+    ``thrust_model`` (PX4 logs): also put the motor commands through the ``config`` vehicle's
+    thrust model (``tiltsil_thrust_ratio_max``); without it only PX4's own normalised commands
+    are reported (``px4_motor_command_max``).
 
     Re-simulation flies the log, which is the missions wing's job: ``resimulator`` is the module
     that does it (``tiltsil.missions.resimulate``: ``resimulate_tiltsil``, ``resimulate_ulog``,
@@ -333,5 +459,10 @@ def replay(path: str | Path, out_dir: str | Path | None = None, plots: bool = Tr
     if (resimulate or closed_loop) and resimulator is None:
         raise ValueError("re-simulation needs resimulator=tiltsil.missions.resimulate")
     if is_ulog(p):
-        return _ulog_replay(p, out_dir, plots, config, resimulate or closed_loop, resimulator)
-    return _tiltsil_replay(p, out_dir, plots, config, resimulate, closed_loop, resimulator)
+        return _ulog_replay(p, out_dir, plots, config, resimulate or closed_loop, resimulator, thrust_model)
+    try:
+        return _tiltsil_replay(p, out_dir, plots, config, resimulate, closed_loop, resimulator)
+    except _ConvertedULog as c:
+        if resimulate or closed_loop:
+            raise LogError(f"{p}: a ulog2mcap log has no actuator record to re-simulate from: replay the .ulg itself with --resimulate") from None
+        return _converted_replay(p, c.metadata, out_dir, plots, config, thrust_model)

@@ -43,6 +43,8 @@ def register(subparsers) -> None:
                    help="vehicle to check against (required for a ULog; default for an MCAP: the vehicle attached to the log)")
     r.add_argument("--resimulate", action="store_true", help="re-simulate open loop from the logged actuator commands and report the departure")
     r.add_argument("--closed-loop", action="store_true", help="with --resimulate: fly the logged setpoints through the controller instead")
+    r.add_argument("--thrust-model", action="store_true",
+                   help="PX4 logs: also put PX4's motor commands through the --config vehicle's thrust model (tiltsil_thrust_ratio_max)")
     r.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     r.add_argument("--out", default=None, help="where to write the plots (default: next to the log)")
     r.add_argument("--no-plots", action="store_true")
@@ -184,13 +186,15 @@ def _replay(args) -> int:
     from . import resimulate as resimulator
 
     res = replay(args.log, out_dir=args.out, plots=not args.no_plots, config=args.config, resimulate=args.resimulate or args.closed_loop,
-                 closed_loop=args.closed_loop, resimulator=resimulator)
+                 closed_loop=args.closed_loop, resimulator=resimulator, thrust_model=args.thrust_model)
+    for line in res.get("warnings") or ():
+        print(f"tiltsil replay: warning: {line}", file=sys.stderr)
     if args.json:
         res = dict(res)
         res.pop("events", None)
         print(json.dumps(_jsonable(res)))
         return 0
-    if res["source"] == "px4-ulog":
+    if res["source"].startswith("px4-ulog"):
         return _print_ulog(res)
     from rich.console import Console
 
@@ -307,7 +311,9 @@ def _mission_run(args) -> int:
 
 def _print_check(c, res: dict) -> None:
     c.print(f"envelope check ({res.get('config') or 'the log'}):")
-    for k in ("duration_s", "envelope_margin_min", "outside_envelope_s", "saturated_s", "max_thrust_ratio"):
+    keys = ("duration_s", "envelope_margin_min", "outside_envelope_s", "saturated_s")
+    keys += ("px4_motor_command_max", "tiltsil_thrust_ratio_max", "attitude_error_deg_max") if res["source"].startswith("px4") else ("max_thrust_ratio",)
+    for k in keys:
         c.print(f"  {k}: {_fmt(res.get(k))}")
     for k, v in (res.get("topics_used") or {}).items():
         c.print(f"  {k} from: {v}")
@@ -322,7 +328,16 @@ def _print_ulog(res: dict) -> int:
     from rich.console import Console
 
     c = Console()
-    c.print(f"[bold]{res['log']}[/] (PX4 ULog {res.get('px4', {}).get('ver_hw', '')}, airframe {res.get('airframe')}) vs {res['vehicle']}")
+    c.print(f"[bold]{res['log']}[/] (PX4 ULog {(res.get('px4') or {}).get('ver_hw', '')}, airframe {res.get('airframe')}) vs {res['vehicle']}")
+    mp = res.get("mapping")
+    if isinstance(mp, dict):
+        c.print(f"  PX4 mapping ({mp['vehicle']}): {mp['source']}")
+        for m in mp["motors"]:
+            c.print(f"    Motor{m['number']} ({m['role']}): {', '.join(m['outputs']) or '-'}")
+        for sv in mp["servos"]:
+            c.print(f"    Servo{sv['number']} ({sv['role']}): {', '.join(sv['outputs']) or '-'}")
+        for u in mp["unknown"]:
+            c.print(f"    unknown: {u}")
     _print_check(c, res)
     for p in res["plots"]:
         c.print(f"plot: {p}")

@@ -173,7 +173,10 @@ def resimulate_ulog(trace, cfg, control_hz: float = 250.0) -> dict:
 
     if trace.motors is None or trace.position is None:
         raise LogError(f"{trace.path}: needs motor outputs and vehicle_local_position to re-simulate")
-    mt, mu = trace.motors.t_us, trace.motors.v
+    # the motor signal after PX4's thrust curve, of the lift motors by PX4's own mapping
+    out = getattr(trace, "motor_output", None) or trace.motors
+    cols = list(getattr(trace, "hover_columns", None) or range(out.v.shape[1]))[:4]  # (the vehicle model has four rotors)
+    mt, mu = out.t_us, out.v[:, cols]
     armed = np.flatnonzero(mu.max(axis=1) > 0.0)
     if not len(armed):
         raise LogError(f"{trace.path}: the motors never run in this log: nothing to re-simulate")

@@ -107,8 +107,10 @@ def test_derived_schemas_match_foxglove_protobuf_definitions():
 
 
 def test_map_enu_to_world_ned_static_transform(messages):
-    (t, tf), = messages["/tf_static"]["msgs"]
-    assert tf["parent_frame_id"] == "map" and tf["child_frame_id"] == "world"
+    static = {m["child_frame_id"]: m for _, m in messages["/tf_static"]["msgs"]}
+    assert set(static) == {"world", "gps"} and static["gps"]["parent_frame_id"] == "body"  # (LocationFix's frame)
+    tf = static["world"]
+    assert tf["parent_frame_id"] == "map"
     r = tf["rotation"]
     R = quat_to_dcm(np.array([r["w"], r["x"], r["y"], r["z"]]))
     # NED north/east/down seen in ENU: (0,1,0), (1,0,0), (0,0,-1) -- the vehicle flies above the grid
@@ -260,7 +262,8 @@ def test_non_finite_values_are_valid_json_with_one_representation(tmp_path):
     strings "inf"/"-inf"/"nan", which every tiltsil schema declares; Foxglove-schema messages
     with a non-finite number are dropped (counted), never written invalid."""
     from tiltsil.logs.flight_log import _TELEMETRY_FMT, TELEMETRY_COLS
-    from tiltsil.logs.recorder import CUSTOM, format_row
+    from tiltsil.logs.log_schemas import custom_schemas
+    from tiltsil.logs.recorder import format_row
 
     row = [0.5] * len(TELEMETRY_COLS)
     row[3], row[4], row[5] = math.inf, -math.inf, math.nan
@@ -281,10 +284,18 @@ def test_non_finite_values_are_valid_json_with_one_representation(tmp_path):
     assert got["/telemetry"]["row"][3:6] == ["inf", "-inf", "nan"]
     assert got["/rotors"]["demand_ratio"] == "inf" and got["/envelope"]["margin"] == "-inf"
     assert "/setpoint/pose" not in got
-    for topic, s in CUSTOM.items():  # every tiltsil number is declared the same way
-        for k, v in s["properties"].items():
-            if v.get("type") == "number":
-                raise AssertionError(f"{topic}.{k}: a bare number type (non-finite values would not validate)")
+    def walk(where, v):
+        if not isinstance(v, dict):
+            return
+        if v.get("type") == "number" or v.get("type") == ["number"]:
+            raise AssertionError(f"{where}: a bare number type (non-finite values would not validate)")
+        for k, x in v.get("properties", {}).items():
+            walk(f"{where}.{k}", x)
+        if isinstance(v.get("items"), dict):
+            walk(f"{where}[]", v["items"])
+
+    for topic, s in custom_schemas().items():  # every tiltsil number is declared the same way, nested too
+        walk(topic, s)
 
 
 def test_nanmax_keeps_an_infinite_demand():

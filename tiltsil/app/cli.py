@@ -33,6 +33,9 @@ def build_parser() -> argparse.ArgumentParser:
                 continue
             raise
         mod.register(sub)
+    from tiltsil.logs.live_cli import add_live_flags
+
+    add_live_flags(sub)  # --foxglove on fly, mission run, bridge, autopilot (the live view, docs/logs.md)
     _mark_required(parser)
     return parser
 
