@@ -81,6 +81,7 @@ class LiveView:
         self._live: dict[int, object] = {}  # recorder channel id -> Channel, only while subscribed
         self._rec_of_fg: dict[int, int] = {}  # foxglove channel id -> recorder channel id
         self._topic_of_rec: dict[int, str] = {}
+        self._schema_of: dict[str, tuple] = {}
         self.any = False  # some channel has a subscriber (the hot path's one test)
         self.published = 0
         self._latched_rec: set[int] = set()  # recorder channel ids of LATCHED topics
@@ -110,17 +111,23 @@ class LiveView:
             self._topic_of_rec = {rid: t for t, rid in channels.items()}
             for topic, (name, data) in schemas.items():
                 ch = self._by_topic.get(topic)
+                if ch is not None and self._schema_of.get(topic) != (name, data):  # (another mission's /mission schema)
+                    ch.close()
+                    self._by_fg.pop(ch.id(), None)
+                    self._subs.pop(ch.id(), None)
+                    ch = None
                 if ch is None:
                     ch = self._fg.Channel(topic, schema=self._fg.Schema(name=name, encoding="jsonschema", data=data), message_encoding="json",
                                           context=self.ctx)
                     self._by_topic[topic] = ch
                     self._by_fg[ch.id()] = ch
+                    self._schema_of[topic] = (name, data)
                 rid = channels.get(topic)
                 if rid is not None:
                     self._rec_of_fg[ch.id()] = rid
                     if self._subs.get(ch.id(), 0) > 0:
                         self._live[rid] = ch
-            self.any = bool(self._live)
+            self.any = bool(self._live) or any(v > 0 for v in self._subs.values())
 
     def channel(self, topic: str):
         """The view's channel of ``topic`` (None: not advertised)."""
@@ -194,6 +201,17 @@ class LiveView:
             self.published += 1
 
     def close(self) -> None:
+        """Close the channels, then stop the server (the channels are closed here, not whenever
+        the garbage collector gets to them: a later view of the same process reuses their topics)."""
+        self.any = False
+        self._live = {}
+        for ch in list(self._by_topic.values()):
+            try:
+                ch.close()
+            except Exception:  # noqa: BLE001 - already closed
+                pass
+        self._by_topic.clear()
+        self._by_fg.clear()
         try:
             self.server.stop()
         except Exception:  # noqa: BLE001 - stopping twice / at interpreter exit

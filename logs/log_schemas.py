@@ -182,14 +182,6 @@ STATIC = {
         saturated=nums("1: commanded thrust at or above the saturation level, else 0 [-]"),
         demand_ratio=num("T*(w)/F_max: least achievable largest thrust over F_max; > 1 infeasible [-]"),
     ),
-    "/px4/actuators": obj(
-        "tiltsil.Px4Actuators",
-        "A PX4 flight's actuator commands by PX4's own mapping (output functions, control allocation): the normalised motor "
-        "command of each motor and the command of each servo, as PX4 logged them",
-        ("motor_command",), motor_command=nums("PX4's normalised motor command per motor, actuator_motors.control or the "
-                                                "normalised PWM output (mixer era), in [0, 1]; 0: stopped [-]"),
-        servo_command=nums("PX4's servo command per servo (actuator_servos.control) in [-1, 1] [-]"),
-    ),
     "/actuators": obj(
         "tiltsil.ActuatorCommands",
         "The actuator commands of every control tick since the previous message: tick k at sim time t0_us + k dt_us; "
@@ -226,6 +218,17 @@ STATIC = {
     "/mission/status": obj("tiltsil.MissionStatus", "How the log ended", ("status",),
                            status=field(_STR, "finished / interrupted / error / ..."), detail=field(_STR, "free text")),
 }
+
+#: ``/px4/actuators`` (``ulog2mcap`` only): a PX4 flight's actuators by PX4's own mapping
+PX4_ACTUATORS = obj(
+    "tiltsil.Px4Actuators",
+    "A PX4 flight's actuator commands by PX4's own mapping (output functions, control allocation): the normalised motor "
+    "command of each motor and the command of each servo, as PX4 logged them",
+    ("motor_command",), motor_command=nums("PX4's normalised motor command per motor, actuator_motors.control or the "
+                                            "normalised PWM output (mixer era), in [0, 1]; 0: stopped [-]"),
+    servo_command=nums("PX4's servo command per servo (actuator_servos.control) in [-1, 1] [-]"),
+)
+
 
 #: what a MAVLink flight's summary (``tiltsil mission run``) carries beside :class:`logs.flight_data.Summary`
 RUN_SUMMARY_EXTRA = {

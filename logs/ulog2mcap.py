@@ -66,7 +66,10 @@ def convert(path: str | Path, out: str | Path | None = None, config: str | Path 
           "tiltsil.versions": library_versions(),
           "px4.info": {k: v for k, v in tr.info.items() if k.startswith(("ver_", "sys_"))}}
     att = {"vehicle.toml": Path(cfg.source).read_bytes()} if cfg is not None and Path(cfg.source).is_file() else {}
-    rec = McapRecorder(dst, epoch_ns=epoch_us * 1000, metadata=md, attachments=att, library="tiltsil ulog2mcap", live=None)
+    from .log_schemas import PX4_ACTUATORS
+
+    rec = McapRecorder(dst, epoch_ns=epoch_us * 1000, metadata=md, attachments=att, library="tiltsil ulog2mcap", live=None,
+                       schemas={"/px4/actuators": PX4_ACTUATORS})
     try:
         counts, dropped = _write_all(rec, tr, cfg, t0)
         rec.close("finished")
