@@ -346,7 +346,7 @@ def _ulog_replay(p: Path, out_dir, plots: bool, config, resim: bool = False, res
         "samples": {"attitude": len(att_t), "motors": len(thr_t), "tilts": 0 if tilt_t is None else len(tilt_t),
                     "position": 0 if tr.position is None else len(tr.position.t_us)},
         "rows": tr.rows,
-        "events": tr.events,
+        "px4_events": tr.events,
         "warnings": tr.warnings,
         "log_messages": len(tr.messages),
         "px4_motor_command_max": float(np.max(mot_all)) if mot_all is not None and mot_all.size else None,

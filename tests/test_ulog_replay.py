@@ -65,11 +65,12 @@ def test_logged_messages_match_pyulogs_golden_output(name):
 def test_replay_of_each_ulog_names_its_topics(name, tmp_path):
     r = replay(ULOGS / f"{name}.ulg", out_dir=tmp_path, config=PIL)
     assert r["source"] == "px4-ulog"
-    for k in ("duration_s", "envelope_margin_min", "outside_envelope_s", "saturated_s", "max_thrust_ratio"):
+    for k in ("duration_s", "envelope_margin_min", "outside_envelope_s", "saturated_s", "px4_motor_command_max"):
         assert isinstance(r[k], float), k
+    assert "max_thrust_ratio" not in r and r["tiltsil_thrust_ratio_max"] is None  # the vehicle's thrust model only when asked
     u = r["topics_used"]
     assert u["attitude"] == "vehicle_attitude"
-    assert u["thrust"] == ("actuator_motors" if name == "sample_px4_events" else "actuator_outputs")
+    assert u["thrust"].startswith("actuator_motors" if name == "sample_px4_events" else "actuator_outputs")
     assert "tilts" in r["topics_absent"]  # none of these quads has tilt servos
     assert u["tilt"] is None
     assert r["duration_s"] > 5.0 and r["samples"]["attitude"] > 100
@@ -103,8 +104,8 @@ def test_motor_outputs_two_px4_topics_agree_and_thrust_model():
     assert np.max(np.abs((pwm[on] - 1000.0) / 1000.0 - c[on])) < 1.5e-3  # PWM is whole microseconds
     cfg = load_vehicle(PIL)
     tr = read_ulog(path)
-    thr = thrust_ratio_from_motor_outputs(cfg, tr.motors.v)
-    w = tr.motors.v * cfg.rotor.max_speed_rad_s
+    thr = thrust_ratio_from_motor_outputs(cfg, tr.motor_output.v)
+    w = tr.motor_output.v * cfg.rotor.max_speed_rad_s
     assert np.allclose(thr, cfg.kf * w * w / cfg.max_thrust_n)
 
 

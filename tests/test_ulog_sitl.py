@@ -122,14 +122,14 @@ def test_px4_sitl_ulog_thrust_ratios_match_the_bridge_record(tmp_path):
                 except subprocess.TimeoutExpired:
                     os.killpg(p.pid, signal.SIGKILL)
     ulg = max(logs, key=lambda p: p.stat().st_size)
-    res = replay(ulg, out_dir=tmp_path / "out", config=ROOT / "configs" / "paper_pil.toml")
-    assert res["source"] == "px4-ulog" and res["topics_used"]["thrust"] in ("actuator_motors", "actuator_outputs")
+    res = replay(ulg, out_dir=tmp_path / "out", config=ROOT / "configs" / "paper_pil.toml", thrust_model=True)
+    assert res["source"] == "px4-ulog" and res["topics_used"]["thrust"].split()[0] in ("actuator_motors", "actuator_outputs")
     tr = read_ulog(ulg)
     from tiltsil.config import load_vehicle
     from tiltsil.logs.envelope_check import thrust_ratio_from_motor_outputs
 
     cfg = load_vehicle(ROOT / "configs" / "paper_pil.toml")
-    ratio_log = thrust_ratio_from_motor_outputs(cfg, tr.motors.v)
+    ratio_log = thrust_ratio_from_motor_outputs(cfg, tr.motor_output.v[:, tr.hover_columns])
     with open(rec) as f:
         rows = [r for r in csv.DictReader(f) if r["armed"] == "1"]
     t_b = np.array([int(r["time_usec"]) for r in rows])
@@ -149,4 +149,4 @@ def test_px4_sitl_ulog_thrust_ratios_match_the_bridge_record(tmp_path):
     print(f"PX4 SITL flight: {flying.sum()} samples compared, thrust ratio |log - bridge| / bridge: median {np.median(rel):.2e}, "
           f"90th percentile {np.percentile(rel, 90):.2e}, max {rel.max():.2e}; source {res['topics_used']['thrust']}")
     # the figure replay reports is the log's (PX4 logs actuator_motors below the 250 Hz the bridge sees)
-    assert res["max_thrust_ratio"] == pytest.approx(float(ratio_b[k[ok & (ratio_log.max(axis=1) > 0)]].max()), rel=0.02)
+    assert res["tiltsil_thrust_ratio_max"] == pytest.approx(float(ratio_b[k[ok & (ratio_log.max(axis=1) > 0)]].max()), rel=0.02)
