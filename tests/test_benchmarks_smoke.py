@@ -44,6 +44,7 @@ SMOKE_ARGS = {
     "sim.py": ["--smoke"],
     "parser.py": ["--smoke"],
     "campaign.py": ["--smoke"],
+    "live_view.py": ["--smoke"],
     "replay.py": lambda mission: [str(mission), "--repeat", "1"],
     "mission.py": lambda mission: [str(mission), "--speed-factor", "0"],
 }
