@@ -81,7 +81,7 @@ def convert(path: str | Path, out: str | Path | None = None, config: str | Path 
     return {"mcap": str(rec.path), "source": "px4-ulog", "channels": counts, "topics_used": tr.topics,
             "topics_absent": [k for k, v in tr.topics.items() if v is None], "epoch_us": epoch_us if tr.utc_epoch_us is not None else None,
             "date": "gps" if tr.utc_epoch_us is not None else "absent", "mapping": tr.mapping.as_dict() if tr.mapping else None,
-            "rows": tr.rows, "dropped": dropped, "events": tr.events, "warnings": tr.warnings, "dropped_nonfinite": rec.dropped_nonfinite}
+            "rows": tr.rows, "dropped": dropped, "px4_events": tr.events, "warnings": tr.warnings, "dropped_nonfinite": rec.dropped_nonfinite}
 
 
 def _write_all(rec: McapRecorder, tr, cfg, t0: int) -> tuple[dict, dict]:

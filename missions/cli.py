@@ -329,7 +329,11 @@ def _print_ulog(res: dict) -> int:
     from rich.console import Console
 
     c = Console()
-    c.print(f"[bold]{res['log']}[/] (PX4 ULog {(res.get('px4') or {}).get('ver_hw', '')}, airframe {res.get('airframe')}) vs {res['vehicle']}")
+    if res["source"] == "px4-ulog":
+        c.print(f"[bold]{res['log']}[/] (PX4 ULog {(res.get('px4') or {}).get('ver_hw', '')}, airframe {res.get('airframe')}) vs {res['vehicle']}")
+    else:
+        c.print(f"[bold]{res['log']}[/] (ulog2mcap of {res.get('ulog')}: {res.get('vehicle_type') or 'vehicle type unknown'}; "
+                f"mapping: {res.get('mapping') or 'not recorded'})")
     mp = res.get("mapping")
     if isinstance(mp, dict):
         c.print(f"  PX4 mapping ({mp['vehicle']}): {mp['source']}")
