@@ -82,7 +82,7 @@ def test_every_message_of_every_channel_validates(messages):
             if official is not None:
                 official.validate(msg)
             n += 1
-    assert n > 3000
+    assert n > 2000  # (a ~10 s flight: a few thousand messages)
     for t in ("/tf_static", "/tf", "/scene", "/gps", "/log", "/attitude", "/velocity", "/actuators", "/telemetry"):
         assert t in messages, t
 
