@@ -359,7 +359,8 @@ def _ulog_replay(p: Path, out_dir, plots: bool, config, resim: bool = False, res
     }
     _figures_into(res, env)
     ratio = res.pop("max_thrust_ratio")
-    res["tiltsil_thrust_ratio_max"] = ratio if thrust_model else None
+    # (None also when the log has no lift motor to put through the model: a fixed wing)
+    res["tiltsil_thrust_ratio_max"] = ratio if thrust_model and cmd is not None and np.isfinite(ratio) else None
     od = Path(out_dir) if out_dir is not None else p.parent
     if resim:
         r = resimulator.resimulate_ulog(tr, cfg)
