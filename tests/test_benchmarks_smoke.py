@@ -47,6 +47,7 @@ SMOKE_ARGS = {
     "live_view.py": ["--smoke"],
     "replay.py": lambda mission: [str(mission), "--repeat", "1"],
     "mission.py": lambda mission: [str(mission), "--speed-factor", "0"],
+    "hitl_jitter.py": ["--seconds", "2"],
 }
 
 
