@@ -9,12 +9,12 @@ One thread, one ``select`` loop over the simulator TCP socket and the UDP endpoi
 
 **One fault boundary per tick.** Every stage of the step (:data:`STAGES`: the estimator, the
 commander and what it runs -- AUTO.MISSION, RTL, offboard --, the AUTO setpoint shaping, the
-controller, the allocator / actuator map, the GCS streams, the trace) runs inside its own ``try``; the step always answers
+controller, the allocator / actuator map, the GCS streams, the live-view observer, the trace) runs inside its own ``try``; the step always answers
 HIL_ACTUATOR_CONTROLS. A failed stage is counted (``stage_failures`` in the JSON stats), told in
 a STATUSTEXT ("Failsafe: <stage> error, Hold") and, for a flight stage, is PX4's failsafe: Hold at
 the current position, Land on a repeat within 2 s (:meth:`Commander.controller_failure`). If the
 commander itself cannot run, the runner flies its own emergency setpoint (hold 2 s, then descend
-at ``MPC_LAND_SPEED``, motors off on the ground). A failure of the GCS streams or the trace is
+at ``MPC_LAND_SPEED``, motors off on the ground). A failure of the GCS streams, the observer or the trace is
 counted and told only: to the vehicle it is a data-link loss, whose PX4 default action
 (``NAV_DLL_ACT`` 0) is none.
 
@@ -53,9 +53,9 @@ from .sim_link import SimLink, SimLinkClosed
 
 #: the stages of one tick, each inside the fault boundary (module doc)
 STAGES = ("estimator", "commander", "auto_mission", "rtl", "offboard", "setpoint_shaping", "controller", "allocator",
-          "gcs_streams", "trace")
+          "gcs_streams", "observer", "trace")
 #: stages whose failure is no flight failsafe (a telemetry failure is a data-link loss: NAV_DLL_ACT 0)
-TELEMETRY_STAGES = ("gcs_streams", "trace")
+TELEMETRY_STAGES = ("gcs_streams", "observer", "trace")
 #: GCS messages handled per HIL_SENSOR step (5 000/s at 250 Hz: MAVSDK's offboard stream at
 #: 50 Hz, heartbeats and a mission transfer need a few hundred); the rest is dropped and counted
 GCS_BUDGET_PER_STEP = 20
@@ -185,6 +185,9 @@ class Autopilot:
         self.gcs_budget_per_step = GCS_BUDGET_PER_STEP
         self._gcs_left = GCS_BUDGET_PER_STEP
         self._gcs_refill_ns = 0
+        #: called every control step with (time_us, estimate, setpoint, outputs): the live view
+        #: (``--foxglove``); inside the fault boundary (a stage of its own, telemetry)
+        self.observer: Callable | None = None
 
     # ------------------------------------------------------------------ control
     def stop(self) -> None:
@@ -295,6 +298,11 @@ class Autopilot:
             self.gcs.tick(t)
         except Exception as e:  # noqa: BLE001
             self._stage_failure("gcs_streams", t, e)
+        if self.observer is not None and est.have_state:
+            try:
+                self.observer(t, est.state, sp, outputs)
+            except Exception as e:  # noqa: BLE001
+                self._stage_failure("observer", t, e)
         if self.trace_every and est.have_state and self.stats.sensor_steps % self.trace_every == 0:
             try:
                 s = est.state
