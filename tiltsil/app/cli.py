@@ -3,7 +3,7 @@
 Each package that offers commands has a ``cli`` module with ``register(subparsers)``; it adds
 its sub-parser(s) and sets ``func`` (called with the parsed args, returning an exit code).
 User errors (:class:`~tiltsil.errors.TiltsilError`) print one line, exit code 2; Ctrl-C exits
-130 after the command's own clean-up has run.
+130 (SIGTERM 143, named) after the command's own clean-up has run.
 """
 
 from __future__ import annotations
@@ -66,8 +66,12 @@ def main(argv: list[str] | None = None) -> int:
             print(f"tiltsil: error: {e}", file=sys.stderr)
             return 2
         except KeyboardInterrupt:
-            print("tiltsil: interrupted", file=sys.stderr)
-            return 130
+            from tiltsil import signals
+
+            signum = signals.active().signum
+            name = signals.signal_name(signum) if signum is not None else "SIGINT"
+            print(f"tiltsil: {name}: interrupted", file=sys.stderr)
+            return signals.exit_code(signum) if signum is not None else 130
         except BrokenPipeError:
             return 0
 
