@@ -82,12 +82,16 @@ def test_fly_is_served_live_to_a_foxglove_client(view, tmp_path):
     try:
         # the flight's channels are advertised when its recorder opens: a first flight makes the
         # client subscribe, the second is the one checked (subscribed from its first message on)
-        _fly(tmp_path / "a")
+        _fly(tmp_path / "a", name="warmup")
         _until(lambda: all(view.subscribed(t) for t in TOPICS) or c.error is not None, 60, "the client's subscriptions")
-        n0 = len(c.messages)
         res = _fly(tmp_path / "b")
-        c.wait_for(lambda cl: any(tp == "/mission/status" for tp, _, _ in cl.messages[n0:]), 60)
-        c.messages[:] = c.messages[n0:]
+
+        def start_of_b(cl):  # the second flight opens with its /mission message (the first flight's tail may still arrive before it)
+            return next((i for i, (tp, _, d) in enumerate(cl.messages) if tp == "/mission" and b'"live"' in d), None)
+
+        c.wait_for(lambda cl: start_of_b(cl) is not None
+                   and any(tp == "/mission/status" for tp, _, _ in cl.messages[start_of_b(cl):]), 60)
+        c.messages[:] = c.messages[start_of_b(c):]
     finally:
         c.stop()
     assert c.error is None, c.error
