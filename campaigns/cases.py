@@ -2,7 +2,9 @@
 
 * ``flight``: the mission with the case's overrides flown in-process
   (:func:`missions.runner.fly`, no log, no plots); the row carries every key of the flight's
-  summary (the keys ``tiltsil fly --json`` prints; lists as JSON text).
+  summary (the keys ``tiltsil fly --json`` prints; lists as JSON text) and, when the mission
+  declares ``[uncertainty]``, the TRUE vehicle drawn for the case (``true.mass_kg``,
+  ``true.inertia_kg_m2[0]``, ..., :mod:`vehicle_model.uncertainty`).
 * ``envelope``: for the case's vehicle, ``max_attitude_deg`` (the largest roll = pitch on the
   diagonal, eq. (50), :func:`allocator.envelope.diagonal_limit_deg`), ``chi1`` (the required
   per-rotor thrust-to-weight chi at roll = pitch = ``beta_deg``, eqs. (20)-(22); 0 deg if the
@@ -130,6 +132,11 @@ def _flight(mission, cfg, policy: str, timeout_s: float, pre_key: str) -> tuple[
         timer.cancel()
     s = res.summary.to_dict()
     s["tracked"] = 1.0 if s["verdict"] == "tracked" else 0.0
+    for k, v in getattr(res, "true_vehicle", {}).items():  # the drawn TRUE vehicle, one column per number
+        if isinstance(v, (list, tuple)):
+            s.update({f"{k}[{i}]": float(x) for i, x in enumerate(v)})
+        else:
+            s[k] = float(v)
     return "ok", s
 
 

@@ -23,9 +23,25 @@ def register(subparsers) -> None:
                    "(default: an embedded local cluster)")
     r.add_argument("--workers", type=int, default=None, help="local cluster: worker processes (default: one per core)")
     r.add_argument("--retry-failed", action="store_true", help="re-run cases recorded as error/timeout")
+    r.add_argument("--max-cases", type=_max_cases, default=None, metavar="N",
+                   help="allow a campaign of up to N cases (default: refuse more than 100,000; see docs/campaigns.md)")
     r.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     r.add_argument("--json", action="store_true", help="print one JSON object on stdout, nothing else")
     r.set_defaults(func=_run)
+
+
+def _max_cases(text: str) -> int:
+    import argparse
+
+    from .spec import HARD_MAX_CASES
+
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--max-cases = {text!r}: expected an integer") from None
+    if not 1 <= n <= HARD_MAX_CASES:
+        raise argparse.ArgumentTypeError(f"--max-cases = {text}: expected 1..{HARD_MAX_CASES}")
+    return n
 
 
 def _progress(enabled: bool, total: int, skipped: int):
@@ -51,51 +67,71 @@ def _progress(enabled: bool, total: int, skipped: int):
 def _run(args) -> int:
     from tiltsil.errors import TiltsilError
 
-    from .engine import finished_rows, merge_results, open_client, run_cases
-    from .report import write_outputs
-    from .spec import load_campaign
-
     from .cases import build_inputs
+    from .engine import RunStats, finished_rows, merge_results, open_client, run_cases, todo_count
+    from .report import write_outputs
+    from .spec import MAX_CASES, check_axes, load_campaign
 
-    c = load_campaign(args.campaign)
-    for case in c.cases[:1]:  # fail early (exit 2) on an override the schemas reject
-        build_inputs(case)
+    c = load_campaign(args.campaign, max_cases=args.max_cases or MAX_CASES)  # refuses beyond the maximum, stating the count
+    check_axes(c, build_inputs)  # every axis's extreme values through the schemas: exit 2 before anything runs
     if args.workers is not None and args.workers < 1:
         raise TiltsilError(f"--workers = {args.workers}: expected >= 1")
     out = Path(args.out) if args.out else Path("tiltsil-campaigns") / c.name
     err = sys.stderr
+    todo, done_before = todo_count(c.cases, out, args.retry_failed)
     if not args.json:
-        print(f"campaign {c.name}: {len(c.cases)} {c.kind} cases ({c.design}) -> {out}", file=err)
+        print(f"campaign {c.name}: {len(c.cases):,} {c.kind} cases ({c.design}), {todo:,} to run, {done_before:,} finished -> {out}",
+              file=err)
+    if todo == 0:  # a resume with nothing left: no cluster at all
+        stats = RunStats(total=len(c.cases), skipped=len(c.cases))
+    else:
+        stats = _run_on_cluster(args, c, out, err, done_before, run_cases, open_client)
+    merged = merge_results(out)
+    keys = {x.key for x in c.cases}
+    rows = [r for r in finished_rows(out) if r["key"] in keys]
+    rep = write_outputs(c, rows, out, stats, plots=not args.no_plots)
+    failed = [r for r in rows if r.get("status") != "ok"]
+    res = {"campaign": c.name, "source": c.source, "kind": c.kind, "cases": len(c.cases), "finished": len(rows), "ran": stats.done,
+           "skipped": stats.skipped, "failed": stats.failed, "failed_total": len(failed), "wall_s": stats.wall_s, "workers": stats.workers,
+           "interrupted": stats.interrupted, "results": str(merged), "errors": [_err_line(r) for r in failed[:20]], **rep}
+    if args.json:
+        print(json.dumps(res))
+    else:
+        print(f"{stats.done} cases run ({stats.failed} failed), {stats.skipped} skipped, in {stats.wall_s:.1f} s on {stats.workers} workers",
+              file=err)
+        for r in failed[:5]:
+            print(f"failed: {_err_line(r)}", file=err)
+        if len(failed) > 5:
+            print(f"... {len(failed) - 5} more failed cases in {rep['summary']}", file=err)
+        print(f"results: {merged}\nsummary: {rep['summary']}", file=err)
+    if stats.interrupted:
+        return 130
+    return 1 if failed else 0  # a case that failed is the campaign's failure: exit 1 (docs/campaigns.md)
+
+
+def _err_line(r: dict) -> str:
+    e = " ".join(str(r.get("error") or "(no error text)").split())
+    return f"case {r.get('case')} ({r.get('status')}): {e[:300]}"
+
+
+def _run_on_cluster(args, c, out, err, done_before, run_cases, open_client):
+    from tiltsil.errors import TiltsilError
+
     try:
         client, cluster = open_client(args.scheduler, args.workers)
     except OSError as e:
         raise TiltsilError(f"--scheduler {args.scheduler}: cannot connect ({e})") from None
-    cb, stop = _progress(not args.json and err.isatty(), len(c.cases), 0)
+    cb, stop = _progress(not args.json and err.isatty(), len(c.cases), done_before)
 
     def _term(signum, frame):  # SIGTERM as Ctrl-C: finished cases are kept (run_cases writes them)
         raise KeyboardInterrupt
 
     old = signal.signal(signal.SIGTERM, _term)
     try:
-        stats = run_cases(c.cases, out, client=client, retry_failed=args.retry_failed, on_row=cb)
+        return run_cases(c.cases, out, client=client, retry_failed=args.retry_failed, on_row=cb)
     finally:
         signal.signal(signal.SIGTERM, old)
         stop()
         client.close()
         if cluster is not None:
             cluster.close()
-    merged = merge_results(out)
-    rows = finished_rows(out)
-    keys = {x.key for x in c.cases}
-    rows = [r for r in rows if r["key"] in keys]
-    rep = write_outputs(c, rows, out, stats, plots=not args.no_plots)
-    res = {"campaign": c.name, "source": c.source, "kind": c.kind, "cases": len(c.cases), "finished": len(rows), "ran": stats.done,
-           "skipped": stats.skipped, "failed": stats.failed, "wall_s": stats.wall_s, "workers": stats.workers, "interrupted": stats.interrupted,
-           "results": str(merged), **rep}
-    if args.json:
-        print(json.dumps(res))
-    else:
-        print(f"{stats.done} cases run ({stats.failed} failed), {stats.skipped} skipped, in {stats.wall_s:.1f} s on {stats.workers} workers",
-              file=err)
-        print(f"results: {merged}\nsummary: {rep['summary']}", file=err)
-    return 130 if stats.interrupted else 0

@@ -141,19 +141,34 @@ def open_client(scheduler: str | None, workers: int | None):
     return Client(cluster), cluster
 
 
+def todo_count(cases, out: Path, retry_failed: bool = False) -> tuple[int, int]:
+    """(cases still to run, cases finished in ``out``) without any cluster: a resume with
+    nothing left starts none."""
+    keep = _keep(out, retry_failed)
+    todo = sum(1 for c in cases if c.key not in keep)
+    return todo, len(cases) - todo
+
+
+def _keep(out: Path, retry_failed: bool) -> set:
+    return {k for k, r in ((r["key"], r) for r in finished_rows(out)) if r.get("status") == "ok" or not retry_failed}
+
+
 def run_cases(cases, out: Path, *, client, retry_failed: bool = False, on_row: Callable | None = None, batch_s: float = 2.0,
-              extra: dict | None = None) -> RunStats:
+              extra: dict | None = None, window: int | None = None) -> RunStats:
     """Submit the cases not finished in ``out`` to ``client``; write rows as they arrive.
-    ``extra``: per-case-index extra payload keys (tests: ``{"crash": "..."}``)."""
+    ``cases`` is any sequence (a lazy :class:`campaigns.spec.CaseList`): it is streamed, with
+    at most ``window`` cases (default 8 per worker, at least 32) submitted and not yet back, so
+    memory does not grow with the campaign. ``extra``: per-case-index extra payload keys
+    (tests: ``{"crash": "..."}``)."""
+    import itertools
+
     from distributed import as_completed
 
     from .cases import run_case
 
     out.mkdir(parents=True, exist_ok=True)
-    have = {r["key"]: r for r in finished_rows(out)}
-    keep = {k for k, r in have.items() if r.get("status") == "ok" or not retry_failed}
-    todo = [c for c in cases if c.key not in keep]
-    stats = RunStats(total=len(cases), skipped=len(cases) - len(todo))
+    keep = _keep(out, retry_failed)
+    stats = RunStats(total=len(cases), skipped=0)
     client.wait_for_workers(1, timeout=600)
     try:
         client.register_plugin(_plugin(), name=WarmUp.name)
@@ -163,20 +178,36 @@ def run_cases(cases, out: Path, *, client, retry_failed: bool = False, on_row: C
 
         raise TiltsilError(f"worker warm-up failed ({type(e).__name__}: {e}); is tiltsil installed on every worker?") from None
     stats.workers = len(client.scheduler_info().get("workers", {}))
+    window = window or max(32, 8 * max(1, stats.workers))
     t0 = time.perf_counter()
     seq = len(list((out / PARTS).glob("part-*.parquet"))) if (out / PARTS).is_dir() else 0
     pending: list[dict] = []
     last_write = time.perf_counter()
-    futs = {}
-    for c in todo:
+    live: dict = {}  # future key -> (future, case): the cases in flight only
+
+    def todo():
+        for c in cases:
+            if c.key in keep:
+                stats.skipped += 1
+                continue
+            yield c
+
+    def submit(c):
         p = c.payload()
         if extra and c.index in extra:
             p.update(extra[c.index])
         f = client.submit(run_case, p, key=f"tiltsil-case-{c.key}", pure=False)
-        futs[f.key] = (f, c)
+        live[f.key] = (f, c)
+        return f
+
+    it = todo()
+    ac = as_completed([submit(c) for c in itertools.islice(it, window)])
     try:
-        for fut in as_completed([f for f, _ in futs.values()]):
-            c = futs[fut.key][1]
+        for fut in ac:
+            c = live.pop(fut.key)[1]
+            nxt = next(it, None)
+            if nxt is not None:
+                ac.add(submit(nxt))
             try:
                 row = fut.result()
             except Exception as e:  # KilledWorker after repeated worker deaths, lost scheduler state
@@ -200,5 +231,7 @@ def run_cases(cases, out: Path, *, client, retry_failed: bool = False, on_row: C
             _write_part(out, pending, seq)
         stats.wall_s = time.perf_counter() - t0
         if stats.interrupted:
-            client.cancel([f for f, _ in futs.values()])
+            client.cancel([f for f, _ in live.values()])
+    if not stats.interrupted:
+        stats.skipped = stats.total - stats.done
     return stats

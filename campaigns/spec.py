@@ -39,6 +39,16 @@ Named axes (all map onto the mission / vehicle TOML tables the case is built fro
   ``[controller] allocation``, left unset for the default ``prioritized``);
 * ``mission.KEY.SUB`` / ``vehicle.SECTION.KEY``: any mission or vehicle key by dotted name.
 
+A campaign may carry an ``[uncertainty]`` table (the mission schema's, see
+:mod:`vehicle_model.uncertainty`): it replaces the base mission's, so every seed flies its own
+drawn TRUE vehicle while the controller keeps the nominal one.
+
+Bounds (issue 16 §4): every number is checked before anything runs (``samples``, ``seed``,
+``timeout_s``, axis ``start/stop/step/low/high``; each axis's extreme values are applied to the
+base mission and vehicle and checked by their schemas, :func:`check_axes`). A campaign has at
+most :data:`MAX_CASES` cases unless ``max_cases`` is raised (``campaign run --max-cases``); its
+cases are a lazy sequence (:class:`CaseList`: a case is built when it is read, never all in memory).
+
 Each case is keyed by a hash of its full inputs (the mission and vehicle tables after the
 overrides, the kind, the policy and the tiltsil version), so a re-run skips finished cases.
 """
@@ -53,6 +63,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from tiltsil.bounds import MAX_NAME, MAX_PATH, MAX_TEXT, SEED, Bound, check_text, positive, show
 from tiltsil.config import read_toml
 from tiltsil.errors import ConfigError
 
@@ -62,13 +73,51 @@ KINDS = ("flight", "envelope")
 DESIGNS = ("grid", "random", "lhs")
 NAMED_AXES = ("seed", "wind_mean_m_s", "wind_gust_m_s", "beta_deg", "mass_kg", "arm_length_m", "km_over_kf_m", "tilt_range_deg",
               "force_margin_n", "moment_margin_nm", "thrust_limit", "policy")
-_TOP = {"name", "description", "kind", "mission", "vehicle", "design", "samples", "seed", "timeout_s", "axes", "plots"}
+_TOP = {"name", "description", "kind", "mission", "vehicle", "design", "samples", "seed", "timeout_s", "axes", "plots", "uncertainty"}
+#: the largest campaign run without ``--max-cases`` (docs/campaigns.md)
+MAX_CASES = 100_000
+#: the largest campaign at all (a resume reads every case key; LHS holds its n x d design)
+HARD_MAX_CASES = 100_000_000
+#: declared ranges of the campaign file's own numbers
+SAMPLES = Bound(1, HARD_MAX_CASES, integer=True, hint=f"at most {MAX_CASES} cases without --max-cases")
+TIMEOUT_S = positive(86_400.0, "s", "a case's wall-clock timeout is at most a day (milliseconds?)")
+#: axis numbers (start/stop/step/low/high): finite and at most a 64-bit seed in size; the values
+#: then meet the mission/vehicle schemas' own ranges (check_axes)
+AXIS_NUMBER = Bound(-float(2**64), float(2**64), hint="axis values are checked by the mission/vehicle schemas")
+
+
+class ValueRange:
+    """The values ``start + i step`` (i < n) of a start/stop/step axis, as a lazy sequence."""
+
+    def __init__(self, start, step, n: int, ints: bool):
+        self.start, self.step, self.n, self.ints = start, step, int(n), ints
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __getitem__(self, i):
+        if isinstance(i, slice):
+            return [self[j] for j in range(*i.indices(self.n))]
+        if i < 0:
+            i += self.n
+        if not 0 <= i < self.n:
+            raise IndexError(i)
+        return (self.start + i * self.step) if self.ints else round(self.start + i * self.step, 12)
+
+    def __iter__(self):
+        return (self[i] for i in range(self.n))
+
+    def __eq__(self, other):
+        return list(self) == list(other) if len(self) == len(other) else False
+
+    def __repr__(self) -> str:
+        return f"ValueRange(start={self.start!r}, step={self.step!r}, n={self.n})"
 
 
 @dataclass(frozen=True)
 class Axis:
     name: str
-    values: tuple | None = None  # grid / random / lhs over a list
+    values: tuple | ValueRange | None = None  # grid / random / lhs over a list (a ValueRange: start/stop/step)
     low: float | None = None  # random / lhs over a range
     high: float | None = None
     integer: bool = False
@@ -91,7 +140,9 @@ class Campaign:
     heatmap: tuple[str, str] | None = None
     value: str = "tracked"
     description: str = ""
-    cases: list = field(default_factory=list, compare=False)
+    uncertainty: dict | None = None  # replaces the base mission's [uncertainty] table
+    max_cases: int = MAX_CASES
+    cases: Any = field(default=None, compare=False)  # CaseList
 
 
 def _err(src, key, value, why) -> ConfigError:
@@ -111,21 +162,33 @@ def _axis(src: str, name: str, t: Any) -> Axis:
         v = t["values"]
         if not isinstance(v, list) or not v:
             raise _err(src, f"axes.{name}.values", v, "expected a non-empty list")
+        if len(v) > HARD_MAX_CASES:
+            raise _err(src, f"axes.{name}.values", f"<{len(v)} values>", f"at most {HARD_MAX_CASES} values")
+        for i, x in enumerate(v):
+            if isinstance(x, (int, float)) and not isinstance(x, bool):
+                AXIS_NUMBER.check(f"{src}: axes.{name}.values[{i}]", x)
+            elif not isinstance(x, str):
+                raise _err(src, f"axes.{name}.values[{i}]", x, "expected a number or a string")
+            else:
+                check_text(f"{src}: axes.{name}.values[{i}]", x, MAX_PATH)
         return Axis(name, values=tuple(v))
     if "start" in t:
         a, b, s = t.get("start"), t.get("stop"), t.get("step", 1)
         for k, x in (("start", a), ("stop", b), ("step", s)):
-            if not isinstance(x, (int, float)) or isinstance(x, bool) or not math.isfinite(x):
-                raise _err(src, f"axes.{name}.{k}", x, "expected a finite number")
+            AXIS_NUMBER.check(f"{src}: axes.{name}.{k}", x)
         if s <= 0 or b < a:
             raise _err(src, f"axes.{name}", t, "expected stop >= start and step > 0")
-        n = int(math.floor((b - a) / s + 1e-9)) + 1
+        nf = math.floor((b - a) / s + 1e-9) + 1  # a float: (1e19 - 0) / 1e-300 is inf, never an int overflow
+        if not nf <= HARD_MAX_CASES:
+            raise _err(src, f"axes.{name}", t, f"{nf:.3g} values, at most {HARD_MAX_CASES} (and {MAX_CASES} cases without --max-cases)")
         ints = all(isinstance(x, int) for x in (a, b, s))
-        return Axis(name, values=tuple((a + i * s) if ints else round(a + i * s, 12) for i in range(n)))
+        return Axis(name, values=ValueRange(a, s, int(nf), ints))
     if "low" in t and "high" in t:
         lo, hi = t["low"], t["high"]
-        if not all(isinstance(x, (int, float)) and math.isfinite(x) for x in (lo, hi)) or hi < lo:
-            raise _err(src, f"axes.{name}", t, "expected finite low <= high")
+        for k, x in (("low", lo), ("high", hi)):
+            AXIS_NUMBER.check(f"{src}: axes.{name}.{k}", x)
+        if hi < lo:
+            raise _err(src, f"axes.{name}", t, "expected low <= high")
         return Axis(name, low=float(lo), high=float(hi), integer=bool(t.get("integer", False)))
     raise _err(src, f"axes.{name}", t, "give values = [...], start/stop/step, or low/high")
 
@@ -140,9 +203,10 @@ def _load_table(name: str, kind: str, base: Path | None) -> tuple[dict, str]:
     return read_toml(path, kind), str(path)
 
 
-def load_campaign(path: str | Path) -> Campaign:
+def load_campaign(path: str | Path, max_cases: int = MAX_CASES) -> Campaign:
     """Read and validate a campaign TOML file (a path, or a shipped campaign named as in the
-    repository, ``campaigns/paper/beta_sweep.toml``, or bare, ``beta_sweep``)."""
+    repository, ``campaigns/paper/beta_sweep.toml``, or bare, ``beta_sweep``). A campaign of
+    more than ``max_cases`` cases is refused (one ConfigError line stating the count)."""
     p = _resolve_campaign(path)
     src = str(p)
     data = read_toml(p, "campaign")
@@ -155,20 +219,25 @@ def load_campaign(path: str | Path) -> Campaign:
     design = data.get("design", "grid")
     if design not in DESIGNS:
         raise _err(src, "design", design, f"expected one of {', '.join(DESIGNS)}")
-    samples = data.get("samples", 16)
-    if not isinstance(samples, int) or isinstance(samples, bool) or samples < 1:
-        raise _err(src, "samples", samples, "expected an integer >= 1")
-    seed = data.get("seed", 0)
-    if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
-        raise _err(src, "seed", seed, "expected an integer >= 0")
-    timeout = data.get("timeout_s", 900.0)
-    if not isinstance(timeout, (int, float)) or isinstance(timeout, bool) or not timeout > 0:
-        raise _err(src, "timeout_s", timeout, "expected a number > 0")
+    samples = SAMPLES.check(f"{src}: samples", data.get("samples", 16))
+    seed = SEED.check(f"{src}: seed", data.get("seed", 0))
+    timeout = TIMEOUT_S.check(f"{src}: timeout_s", data.get("timeout_s", 900.0))
+    cname = check_text(f"{src}: name", data.get("name", p.stem), MAX_NAME, empty=False)
+    desc = check_text(f"{src}: description", data.get("description", ""), MAX_TEXT)
+    unc = data.get("uncertainty")
+    if unc is not None:
+        from tiltsil.vehicle_model.uncertainty import parse_uncertainty
+
+        parse_uncertainty(f"{src}: uncertainty", unc)  # checked here; applied to every case's mission
+        if kind != "flight":
+            raise _err(src, "uncertainty", unc, "only a flight campaign flies a drawn vehicle")
     mission = mission_base = None
     if kind == "flight":
         if "mission" not in data:
             raise _err(src, "mission", None, "a flight campaign names its base mission")
-        mission, msrc = _load_table(str(data["mission"]), "mission", p.parent)
+        mission, msrc = _load_table(check_text(f"{src}: mission", data["mission"], MAX_PATH, empty=False), "mission", p.parent)
+        if unc is not None:
+            mission = {**mission, "uncertainty": unc}
         mission_base = str(Path(msrc).parent)
         vname = data.get("vehicle", mission.get("vehicle"))
         vbase = p.parent if "vehicle" in data else Path(msrc).parent
@@ -188,6 +257,8 @@ def load_campaign(path: str | Path) -> Campaign:
             if a.values is None:
                 raise _err(src, f"axes.{a.name}", {"low": a.low, "high": a.high}, "a grid needs values or start/stop/step")
     plots = data.get("plots", {})
+    if not isinstance(plots, dict):
+        raise _err(src, "plots", plots, "expected a table")
     hm = plots.get("heatmap")
     if hm is not None:
         if not (isinstance(hm, list) and len(hm) == 2 and all(h in axes_t for h in hm)):
@@ -195,12 +266,16 @@ def load_campaign(path: str | Path) -> Campaign:
         hm = (hm[0], hm[1])
     elif len(axes) >= 2:
         hm = (axes[0].name, axes[1].name)
+    value = check_text(f"{src}: plots.value", plots.get("value", "tracked" if kind == "flight" else "max_attitude_deg"), MAX_NAME)
     c = Campaign(
-        name=str(data.get("name", p.stem)), kind=kind, source=src, mission=mission, mission_base=mission_base, vehicle=vehicle,
+        name=cname, kind=kind, source=src, mission=mission, mission_base=mission_base, vehicle=vehicle,
         vehicle_source=vsrc, design=design, samples=samples, seed=seed, timeout_s=float(timeout), axes=axes, heatmap=hm,
-        value=str(plots.get("value", "tracked" if kind == "flight" else "max_attitude_deg")), description=str(data.get("description", "")),
+        value=value, description=desc, uncertainty=unc, max_cases=int(max_cases),
     )
-    c.cases.extend(expand(c))
+    n = case_count(c)
+    if n > max_cases:
+        raise ConfigError(f"{src}: {n:,} cases, more than the maximum of {max_cases:,} (campaign run --max-cases N to allow more)")
+    object.__setattr__(c, "cases", CaseList(c))
     return c
 
 
@@ -219,31 +294,71 @@ def _resolve_campaign(path) -> Path:
 
 
 # ------------------------------------------------------------------------------ designs
-def design_points(c: Campaign) -> list[dict]:
-    """The campaign's points: {axis name: value}, in a stable order."""
+def case_count(c: Campaign) -> int:
+    """How many cases the design has (without building any)."""
     if c.design == "grid":
-        names = [a.name for a in c.axes]
-        return [dict(zip(names, combo)) for combo in itertools.product(*(a.values for a in c.axes))]
+        return math.prod(len(a.values) for a in c.axes)
+    return c.samples
+
+
+def _unit_rows(c: Campaign, i: int, n: int):
+    """Rows i..i+n of the design's unit-cube samples (random: the seed's PCG64 stream advanced to
+    row i, the same numbers as one ``default_rng(seed).random((samples, d))``; lhs: scipy's
+    LatinHypercube, built once for the whole design: 8 d bytes per case)."""
     import numpy as np
 
-    n, d = c.samples, len(c.axes)
+    d = len(c.axes)
     if c.design == "random":
-        u = np.random.default_rng(c.seed).random((n, d))
-    else:
+        bg = np.random.PCG64(np.random.SeedSequence(c.seed))
+        bg.advance(i * d)  # one 64-bit draw per double
+        return np.random.Generator(bg).random((n, d))
+    u = _LHS.get(id(c))
+    if u is None or u[0] is not c:
         from scipy.stats import qmc
 
-        u = qmc.LatinHypercube(d=d, seed=np.random.default_rng(c.seed)).random(n)
-    pts = []
-    for row in u:
+        _LHS.clear()
+        u = _LHS[id(c)] = (c, qmc.LatinHypercube(d=d, seed=np.random.default_rng(c.seed)).random(c.samples))
+    return u[1][i: i + n]
+
+
+_LHS: dict = {}
+
+
+def design_point(c: Campaign, i: int) -> dict:
+    """Point ``i`` of the design: {axis name: value} (grid: the last axis varies fastest, as
+    ``itertools.product``)."""
+    if c.design == "grid":
         pt = {}
-        for a, x in zip(c.axes, row):
-            if a.values is not None:
-                pt[a.name] = a.values[min(len(a.values) - 1, int(x * len(a.values)))]
-            else:
-                v = a.low + float(x) * (a.high - a.low)
-                pt[a.name] = int(round(v)) if a.integer else v
-        pts.append(pt)
-    return pts
+        for a in reversed(c.axes):
+            i, j = divmod(i, len(a.values))
+            pt[a.name] = a.values[j]
+        return {a.name: pt[a.name] for a in c.axes}
+    row = _unit_rows(c, i, 1)[0]
+    return _from_unit(c, row)
+
+
+def _from_unit(c: Campaign, row) -> dict:
+    pt = {}
+    for a, x in zip(c.axes, row):
+        if a.values is not None:
+            pt[a.name] = a.values[min(len(a.values) - 1, int(x * len(a.values)))]
+        else:
+            v = a.low + float(x) * (a.high - a.low)
+            pt[a.name] = int(round(v)) if a.integer else v
+    return pt
+
+
+def design_points(c: Campaign):
+    """The campaign's points: {axis name: value}, in a stable order (a generator)."""
+    if c.design == "grid":
+        names = [a.name for a in c.axes]
+        for combo in itertools.product(*(a.values for a in c.axes)):
+            yield dict(zip(names, combo))
+        return
+    block = 4096
+    for i in range(0, c.samples, block):
+        for row in _unit_rows(c, i, min(block, c.samples - i)):
+            yield _from_unit(c, row)
 
 
 @dataclass(frozen=True)
@@ -276,9 +391,61 @@ def case_key(kind: str, mission: dict | None, vehicle: dict, policy: str, beta: 
     return hashlib.sha256(blob.encode()).hexdigest()[:20]
 
 
+def make_case(c: Campaign, i: int, pt: dict) -> Case:
+    m, v, pol, beta = apply_point(c.kind, c.mission, c.vehicle, pt)
+    return Case(i, pt, c.kind, c.mission, c.mission_base, c.vehicle, c.timeout_s, case_key(c.kind, m, v, pol, beta))
+
+
+class CaseList:
+    """The campaign's cases as a lazy sequence: ``len``, iteration (streamed in design order),
+    ``cases[i]`` and slices build :class:`Case` objects when read; nothing holds them all."""
+
+    def __init__(self, c: Campaign):
+        self._c = c
+        self._n = case_count(c)
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __iter__(self):
+        for i, pt in enumerate(design_points(self._c)):
+            yield make_case(self._c, i, pt)
+
+    def __getitem__(self, i):
+        if isinstance(i, slice):
+            return [self[j] for j in range(*i.indices(self._n))]
+        if i < 0:
+            i += self._n
+        if not 0 <= i < self._n:
+            raise IndexError(i)
+        return make_case(self._c, i, design_point(self._c, i))
+
+
 def expand(c: Campaign) -> list[Case]:
-    out = []
-    for i, pt in enumerate(design_points(c)):
-        m, v, pol, beta = apply_point(c.kind, c.mission, c.vehicle, pt)
-        out.append(Case(i, pt, c.kind, c.mission, c.mission_base, c.vehicle, c.timeout_s, case_key(c.kind, m, v, pol, beta)))
-    return out
+    """Every case as a list (small campaigns and tests; the engine streams :class:`CaseList`)."""
+    return list(CaseList(c))
+
+
+def check_axes(c: Campaign, build) -> None:
+    """Apply each axis's extreme values (first, last, smallest, largest; every value of a short
+    list) to the first point and check the result with ``build(case)`` (the schemas: one
+    ConfigError line, before anything runs)."""
+    first = design_point(c, 0)
+    seen = set()
+    for a in c.axes:
+        if a.values is not None:
+            vals = list(a.values) if len(a.values) <= 64 else [a.values[0], a.values[-1]]
+            nums = [v for v in vals if isinstance(v, (int, float)) and not isinstance(v, bool)]
+            cand = vals if len(a.values) <= 64 else vals + ([min(nums), max(nums)] if nums else [])
+        else:
+            cand = [a.low, a.high] if not a.integer else [int(round(a.low)), int(round(a.high))]
+        for v in cand:
+            k = (a.name, repr(v))
+            if k in seen:
+                continue
+            seen.add(k)
+            pt = {**first, a.name: v}
+            try:
+                build(make_case(c, 0, pt))
+            except ConfigError as e:
+                raise ConfigError(f"{c.source}: axes.{a.name} = {show(v)}: {e}") from None

@@ -83,7 +83,19 @@ def mission_message(mission) -> dict:
         "telemetry_fields": {f: FIELDS[f] for f in TELEMETRY_FIELDS},
         "max_thrust_to_weight": mission.vehicle.rotor.max_thrust_to_weight,
         "duration_limit_s": mission.duration_limit_s,
+        **_true_vehicle(mission),
     }
+
+
+def _true_vehicle(mission) -> dict:
+    """The mission's declared parameter uncertainty and the TRUE vehicle drawn from its seed
+    (``missions.schema.Mission.true_vehicle``), when it declares one."""
+    unc = getattr(mission, "uncertainty", None)
+    if not unc:
+        return {}
+    from tiltsil.vehicle_model.uncertainty import spec_to_dict
+
+    return {"uncertainty": spec_to_dict(unc), "true_vehicle": mission.true_vehicle()[1]}
 
 
 class FlightLog:

@@ -76,6 +76,7 @@ class FlightResult:
     events: list
     mcap_path: Path | None = None
     plot_paths: list = field(default_factory=list)
+    true_vehicle: dict = field(default_factory=dict)  # the drawn TRUE parameters (``true.*``; empty: nominal)
 
 
 class _MarginBatch:
@@ -146,9 +147,12 @@ class _MarginBatch:
 
 
 def _wind_model(mission):
-    from tiltsil.vehicle_model.wind import ConstantWind, TurbulentWind
+    from tiltsil.vehicle_model.wind import ConstantWind, DrydenWind, TurbulentWind
 
     w = mission.wind
+    if w.turbulence == "dryden":
+        return DrydenWind(np.random.default_rng(w.seed), mean_ned=w.velocity_ned_m_s, w20_m_s=w.dryden_w20_m_s,
+                          altitude_m=w.dryden_altitude_m, airspeed_m_s=w.dryden_airspeed_m_s)
     if w.gust_std_m_s > 0:
         s = w.gust_std_m_s
         return TurbulentWind(np.random.default_rng(w.seed), mean_ned=w.velocity_ned_m_s, sigma_m_s=(s, s, 0.5 * s), tau_s=w.gust_tau_s)
@@ -195,7 +199,10 @@ class _Flight:
         self.margin_every = max(1, int(round(rates.control_hz / MARGIN_RATE_HZ)))
         rng_sim, rng_sens = (np.random.default_rng(s) for s in np.random.SeedSequence(mission.seed).spawn(2))
         self.pre = preflight if preflight is not None else preflight_check(mission)
-        self.sim = Simulator(cfg, rng=rng_sim, wind=_wind_model(mission), physics_rate_hz=rates.physics_hz)
+        # the simulator flies the TRUE vehicle (a draw of the mission's [uncertainty], else the nominal
+        # one); the controller, allocator and margins keep the nominal config
+        true_cfg, self.true_vehicle = mission.true_vehicle()
+        self.sim = Simulator(true_cfg, rng=rng_sim, wind=_wind_model(mission), physics_rate_hz=rates.physics_hz)
         self.sensors = SensorSuite(cfg, rng_sens)
         self.ctrl = FullPoseController(cfg, allocator=allocator)
         self.exe = MissionExecutor(mission.steps)
@@ -406,7 +413,8 @@ class _Flight:
             attitude_settle_s=self.settle_us * 1e-6,
             **fig,
         )
-        return FlightResult(mission=mission, summary=summary, data=self.data, preflight=self.pre, events=list(exe.events))
+        return FlightResult(mission=mission, summary=summary, data=self.data, preflight=self.pre, events=list(exe.events),
+                            true_vehicle=dict(self.true_vehicle))
 
 
 _PHASES = {"pre": fl.PHASE_PRE, "air": fl.PHASE_AIR, "landing": fl.PHASE_LANDING}

@@ -63,8 +63,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from tiltsil.bounds import MAX_NAME, MAX_PATH, SEED, Bound, check_text, nonneg, positive, show, symmetric
 from tiltsil.config import VehicleConfig, load_vehicle, read_toml
 from tiltsil.errors import ConfigError, TiltsilError
+from tiltsil.vehicle_model.uncertainty import Distribution, draw_true_vehicle, parse_uncertainty
+from tiltsil.vehicle_model.wind import DRYDEN_H_MAX_M, DRYDEN_W20_M_S
 from tiltsil.paths import safe_name
 
 
@@ -126,15 +129,28 @@ class Wind:
     gust_std_m_s: float = 0.0
     gust_tau_s: float = 2.0
     seed: int = 0
+    turbulence: str = "gauss_markov"  # or "dryden" (vehicle_model.wind.DrydenWind)
+    dryden_w20_m_s: float = DRYDEN_W20_M_S["light"]  # wind at 20 ft: MIL-F-8785C's light turbulence (15 kt)
+    dryden_altitude_m: float = 5.0  # where the scale lengths and intensities are evaluated (the paper's hover)
+    dryden_airspeed_m_s: float | None = None  # None: the mean wind speed, at least 1 m/s
 
     @property
     def mean_speed_m_s(self) -> float:
         return math.sqrt(sum(v * v for v in self.velocity_ned_m_s))
 
     @property
+    def turbulence_std_m_s(self) -> float:
+        """The largest per-axis turbulence std [m/s] (Gauss-Markov's gust_std_m_s, or Dryden's sigma_u)."""
+        if self.turbulence == "dryden":
+            from tiltsil.vehicle_model.wind import dryden_low_altitude
+
+            return max(dryden_low_altitude(self.dryden_altitude_m, self.dryden_w20_m_s)[1])
+        return self.gust_std_m_s
+
+    @property
     def design_speed_m_s(self) -> float:
         """Speed used by the pre-flight disturbance check: |mean| + 2 sigma (~97.7 % of gusts)."""
-        return self.mean_speed_m_s + 2.0 * self.gust_std_m_s
+        return self.mean_speed_m_s + 2.0 * self.turbulence_std_m_s
 
 
 @dataclass(frozen=True)
@@ -165,6 +181,23 @@ class Mission:
     verdict: VerdictRule = field(default_factory=VerdictRule)
     duration_limit_s: float = 600.0
     description: str = ""
+    uncertainty: dict[str, Distribution] = field(default_factory=dict)  # vehicle_model.uncertainty
+
+    def true_vehicle(self) -> tuple[VehicleConfig, dict]:
+        """(the vehicle the simulator flies, {``true.*``: drawn value}): ``vehicle`` itself without
+        an ``[uncertainty]`` table, else one draw from the seed's parameter stream
+        (:data:`PARAMETER_STREAM`; the controller keeps ``vehicle``)."""
+        if not self.uncertainty:
+            return self.vehicle, {}
+        import numpy as np
+
+        rng = np.random.default_rng(np.random.SeedSequence(self.seed, spawn_key=(PARAMETER_STREAM,)))
+        return draw_true_vehicle(self.vehicle, self.uncertainty, rng)
+
+
+#: spawn key of the seed's parameter stream (the flight's own streams are SeedSequence(seed).spawn(n),
+#: keys 0, 1, ...: this one never collides with them)
+PARAMETER_STREAM = 0x7A11
 
 
 # ---------------------------------------------------------------------------------------------
@@ -178,83 +211,94 @@ _STEP_TYPES: dict[str, type] = {
     "land": Land,
 }
 
-# field -> (type, check, required): type one of "num", "vec3", "int", "str"; check names a range
-# rule of _value below ("pos", "nonneg", "angle", ...; None: any finite value)
-_FIELDS: dict[str, dict[str, tuple[str, str | None, bool]]] = {
-    "takeoff": {
-        "altitude_m": ("num", "pos", True),
-        "tolerance_m": ("num", "pos", False),
-        "speed_tolerance_m_s": ("num", "pos", False),
-        "timeout_s": ("num", "pos", False),
-    },
-    "goto": {
-        "position_ned_m": ("vec3", None, True),
-        "tolerance_m": ("num", "pos", False),
-        "speed_tolerance_m_s": ("num", "pos", False),
-        "timeout_s": ("num", "pos", False),
-        "speed_m_s": ("num", "pos", False),
-    },
-    "attitude_step": {"roll_deg": ("num", "angle", False), "pitch_deg": ("num", "angle", False), "yaw_deg": ("num", "angle", False)},
-    "attitude_ramp": {
-        "beta_deg": ("num", "beta", True),
-        "trigger_z_m": ("num", None, False),
-        "duration_s": ("num", "pos", False),
-        "yaw_deg": ("num", "angle", False),
-    },
-    "hold": {"seconds": ("num", "nonneg", True)},
-    "land": {"descent_speed_m_s": ("num", "pos", False), "timeout_s": ("num", "pos", False)},
-}
-
-_SECTION_FIELDS: dict[str, dict[str, tuple[str, str | None, bool]]] = {
-    "wind": {
-        "velocity_ned_m_s": ("vec3", None, False),
-        "gust_std_m_s": ("num", "nonneg", False),
-        "gust_tau_s": ("num", "tau", False),
-        "seed": ("int", "nonneg", False),
-    },
-    "rates": {"physics_hz": ("num", "rate", False), "control_hz": ("num", "rate", False), "record_hz": ("num", "rate", False), "sensor_hz": ("num", "rate", False)},
-    "verdict": {"attitude_tol_deg": ("num", "pos", False), "position_tol_m": ("num", "pos", False), "settle_s": ("num", "nonneg", False)},
-}
-_SECTION_TYPES = {"wind": Wind, "rates": Rates, "verdict": VerdictRule}
+# field -> (type, bound, required): type one of "num", "vec3", "int", "str"; bound the declared
+# range (tiltsil.bounds.Bound; a vec3 may give one per axis), None for strings. Every numeric key
+# has one (tests/test_bounds_fuzz.py feeds each NaN, inf, 1e308 and huge integers).
+#: the longest flight, and so every duration and timeout [s] (FlightData grows with the flight:
+#: an hour at 250 Hz is ~450 MB)
+MAX_FLIGHT_S = 3600.0
+#: the stated bound of every position (no geofence in a mission file): within 10 km of the start
+#: horizontally, at most 1 km above it and never below the ground plane (NED z <= 0) [m]
+MAX_HORIZONTAL_M, MAX_ALTITUDE_M = 10_000.0, 1_000.0
 RATE_HZ_RANGE = (1.0, 1e5)  # loop/record rates [Hz]
 TAU_MAX_S = 1e4  # time constants [s]
-_TOP = {"name", "description", "vehicle", "seed", "duration_limit_s", "wind", "rates", "verdict", "steps"}
+_DUR = positive(MAX_FLIGHT_S, "s", "at most an hour of sim time (minutes? milliseconds?)")
+_DUR0 = nonneg(MAX_FLIGHT_S, "s", "at most an hour of sim time (minutes? milliseconds?)")
+_TOL = positive(100.0, "m", "expected m (centimetres? millimetres?)")
+_SPEED_TOL = positive(50.0, "m/s", "expected m/s")
+_ANGLE = symmetric(180.0, "deg", "radians?")
+_BETA = Bound(-90.0, 90.0, unit="deg", hint="the diagonal attitude roll = pitch = beta must be within [-90, 90] deg (radians?)")
+_Z = Bound(-MAX_ALTITUDE_M, 0.0, unit="m", hint=f"NED z: at most {MAX_ALTITUDE_M:g} m above the start, not below the ground")
+_NE = symmetric(MAX_HORIZONTAL_M, "m", f"within {MAX_HORIZONTAL_M:g} m of the start (kilometres? millimetres?)")
+_RATE = Bound(*RATE_HZ_RANGE, unit="Hz", hint="a period in s?")
+_TAU = Bound(0.0, TAU_MAX_S, lo_open=True, unit="s", hint="implausible time constant (milliseconds?)")
+_WIND = symmetric(50.0, "m/s", "a wind over 50 m/s (a hurricane is 33) flies nothing (km/h? knots?)")
+
+_FIELDS: dict[str, dict[str, tuple[str, Any, bool]]] = {
+    "takeoff": {
+        "altitude_m": ("num", positive(MAX_ALTITUDE_M, "m", "at most 1 km above the start (millimetres? feet?)"), True),
+        "tolerance_m": ("num", _TOL, False),
+        "speed_tolerance_m_s": ("num", _SPEED_TOL, False),
+        "timeout_s": ("num", _DUR, False),
+    },
+    "goto": {
+        "position_ned_m": ("vec3", (_NE, _NE, _Z), True),
+        "tolerance_m": ("num", _TOL, False),
+        "speed_tolerance_m_s": ("num", _SPEED_TOL, False),
+        "timeout_s": ("num", _DUR, False),
+        "speed_m_s": ("num", positive(100.0, "m/s", "expected m/s (km/h?)"), False),
+    },
+    "attitude_step": {"roll_deg": ("num", _ANGLE, False), "pitch_deg": ("num", _ANGLE, False), "yaw_deg": ("num", _ANGLE, False)},
+    "attitude_ramp": {
+        "beta_deg": ("num", _BETA, True),
+        "trigger_z_m": ("num", _Z, False),
+        "duration_s": ("num", _DUR, False),
+        "yaw_deg": ("num", _ANGLE, False),
+    },
+    "hold": {"seconds": ("num", _DUR0, True)},
+    "land": {"descent_speed_m_s": ("num", positive(20.0, "m/s", "expected m/s"), False), "timeout_s": ("num", _DUR, False)},
+}
+
+_SECTION_FIELDS: dict[str, dict[str, tuple[str, Any, bool]]] = {
+    "wind": {
+        "velocity_ned_m_s": ("vec3", _WIND, False),
+        "gust_std_m_s": ("num", nonneg(30.0, "m/s", "a gust std over 30 m/s is not turbulence (km/h? knots?)"), False),
+        "gust_tau_s": ("num", _TAU, False),
+        "seed": ("int", SEED, False),
+        "turbulence": ("str", None, False),
+        "dryden_w20_m_s": ("num", nonneg(50.0, "m/s", "MIL-F-8785C's severe turbulence is W20 = 23 m/s (45 kt; knots?)"), False),
+        "dryden_altitude_m": ("num", nonneg(DRYDEN_H_MAX_M, "m", "the low-altitude Dryden model holds below 1000 ft (feet?)"), False),
+        "dryden_airspeed_m_s": ("num", positive(100.0, "m/s", "expected m/s (km/h?)"), False),
+    },
+    "rates": {"physics_hz": ("num", _RATE, False), "control_hz": ("num", _RATE, False), "record_hz": ("num", _RATE, False),
+              "sensor_hz": ("num", _RATE, False)},
+    "verdict": {"attitude_tol_deg": ("num", positive(180.0, "deg", "radians?"), False),
+                "position_tol_m": ("num", positive(MAX_HORIZONTAL_M, "m"), False), "settle_s": ("num", _DUR0, False)},
+}
+_SECTION_TYPES = {"wind": Wind, "rates": Rates, "verdict": VerdictRule}
+#: the top-level numeric keys: (type, bound, default)
+_TOP_FIELDS: dict[str, tuple[str, Any, Any]] = {"seed": ("int", SEED, 0), "duration_limit_s": ("num", _DUR, 600.0)}
+TURBULENCE = ("gauss_markov", "dryden")
+_CHOICES = {"wind.turbulence": TURBULENCE}
+_TOP = {"name", "description", "vehicle", "seed", "duration_limit_s", "wind", "rates", "verdict", "uncertainty", "steps"}
+#: at most this many steps in a mission
+MAX_STEPS = 10_000
 
 
-def _value(where: str, key: str, value: Any, typ: str, check: str | None) -> Any:
-    loc = f"{where}{key} = {value!r}"
+def _value(where: str, key: str, value: Any, typ: str, bound: Any) -> Any:
     if typ == "str":
-        if not isinstance(value, str) or not value:
-            raise ConfigError(f"{loc}: expected a non-empty string")
-        return value
-    if typ == "int":
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{loc}: expected an integer")
-        if check == "nonneg" and value < 0:
-            raise ConfigError(f"{loc}: must be >= 0")
-        return value
+        limit = MAX_PATH if key == "vehicle" else MAX_NAME
+        v = check_text(f"{where}{key}", value, limit, empty=False)
+        choices = _CHOICES.get(f"{where.split(': ')[-1]}{key}")
+        if choices is not None and v not in choices:
+            raise ConfigError(f"{where}{key} = {show(v)}: expected one of {', '.join(choices)}")
+        return v
     if typ == "vec3":
         if not isinstance(value, list) or len(value) != 3:
-            raise ConfigError(f"{loc}: expected a list of 3 numbers")
-        return tuple(_value(where, f"{key}[{i}]", v, "num", check) for i, v in enumerate(value))
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ConfigError(f"{loc}: expected a number")
-    v = float(value)
-    if not math.isfinite(v):
-        raise ConfigError(f"{loc}: must be finite")
-    if check == "pos" and v <= 0:
-        raise ConfigError(f"{loc}: must be > 0")
-    if check == "nonneg" and v < 0:
-        raise ConfigError(f"{loc}: must be >= 0")
-    if check == "angle" and abs(v) > 180.0:
-        raise ConfigError(f"{loc}: must be within [-180, 180] deg")
-    if check == "beta" and abs(v) > 90.0:
-        raise ConfigError(f"{loc}: the diagonal attitude roll = pitch = beta must be within [-90, 90] deg (radians?)")
-    if check == "rate" and not RATE_HZ_RANGE[0] <= v <= RATE_HZ_RANGE[1]:
-        raise ConfigError(f"{loc}: implausible, outside [{RATE_HZ_RANGE[0]:g}, {RATE_HZ_RANGE[1]:g}] Hz (a period in s?)")
-    if check == "tau" and not 0 < v <= TAU_MAX_S:
-        raise ConfigError(f"{loc}: implausible time constant, outside (0, {TAU_MAX_S:g}] s (milliseconds?)")
-    return v
+            raise ConfigError(f"{where}{key} = {show(value)}: expected a list of 3 numbers")
+        bs = bound if isinstance(bound, tuple) else (bound,) * 3
+        return tuple(_value(where, f"{key}[{i}]", v, "num", b) for i, (v, b) in enumerate(zip(value, bs)))
+    return bound.check(f"{where}{key}", value)
 
 
 def _table(where: str, table: Any, spec: dict[str, tuple[str, str | None, bool]], ignore: tuple[str, ...] = ()) -> dict:
@@ -266,8 +310,8 @@ def _table(where: str, table: Any, spec: dict[str, tuple[str, str | None, bool]]
             continue
         if key not in spec:
             raise ConfigError(f"{where}{key} = {val!r}: unknown field (known: {', '.join(spec)})")
-        typ, check, _ = spec[key]
-        out[key] = _value(where, key, val, typ, check)
+        typ, bound, _ = spec[key]
+        out[key] = _value(where, key, val, typ, bound)
     for key, (_, _, required) in spec.items():
         if required and key not in table:
             raise ConfigError(f"{where}{key} is missing")
@@ -280,8 +324,8 @@ def _step(src: str, i: int, raw: Any) -> Step:
     kind = raw.get("kind")
     if kind is None:
         raise ConfigError(f"{src}: steps[{i}]: kind is missing (one of {', '.join(_STEP_TYPES)})")
-    if kind not in _STEP_TYPES:
-        raise ConfigError(f"{src}: steps[{i}]: kind = {kind!r}: unknown step kind (one of {', '.join(_STEP_TYPES)})")
+    if not isinstance(kind, str) or kind not in _STEP_TYPES:  # a list or table is not hashable: never a TypeError
+        raise ConfigError(f"{src}: steps[{i}]: kind = {show(kind)}: unknown step kind (one of {', '.join(_STEP_TYPES)})")
     where = f"{src}: steps[{i}] ({kind}): "
     kw = _table(where, raw, _FIELDS[kind], ignore=("kind",))
     return _STEP_TYPES[kind](**kw)
@@ -298,9 +342,7 @@ def mission_from_dict(data: dict, source: str = "<dict>", base_dir: Path | None 
         safe_name(name)  # the log and plots are <out>/<name>.*: never outside --out
     except TiltsilError as e:
         raise ConfigError(f"{src}: {e}") from None
-    desc = data.get("description", "")
-    if not isinstance(desc, str):
-        raise ConfigError(f"{src}: description = {desc!r}: expected a string")
+    desc = check_text(f"{src}: description", data.get("description", ""))
     if "vehicle" not in data:
         raise ConfigError(f"{src}: vehicle is missing (path of a vehicle config, relative to the mission file)")
     vpath = _value(f"{src}: ", "vehicle", data["vehicle"], "str", None)
@@ -314,8 +356,8 @@ def mission_from_dict(data: dict, source: str = "<dict>", base_dir: Path | None 
             vehicle = load_vehicle(p)
         except ConfigError as e:
             raise ConfigError(f"{src}: vehicle = {vpath!r}: {e}") from None
-    seed = _value(f"{src}: ", "seed", data.get("seed", 0), "int", "nonneg")
-    dur = _value(f"{src}: ", "duration_limit_s", data.get("duration_limit_s", 600.0), "num", "pos")
+    seed = _value(f"{src}: ", "seed", data.get("seed", 0), "int", SEED)
+    dur = _value(f"{src}: ", "duration_limit_s", data.get("duration_limit_s", 600.0), "num", _DUR)
     sections = {}
     for sec, cls in _SECTION_TYPES.items():
         if sec in data:
@@ -340,8 +382,15 @@ def mission_from_dict(data: dict, source: str = "<dict>", base_dir: Path | None 
     if raw_steps is None:
         raise ConfigError(f"{src}: steps is missing (a list of [[steps]] tables)")
     if not isinstance(raw_steps, list) or not raw_steps:
-        raise ConfigError(f"{src}: steps = {raw_steps!r}: expected a non-empty list of [[steps]] tables")
+        raise ConfigError(f"{src}: steps = {show(raw_steps)}: expected a non-empty list of [[steps]] tables")
+    if len(raw_steps) > MAX_STEPS:
+        raise ConfigError(f"{src}: steps: {len(raw_steps)} steps, at most {MAX_STEPS}")
     steps = tuple(_step(src, i, s) for i, s in enumerate(raw_steps))
+    wind: Wind = sections["wind"]
+    if wind.turbulence == "dryden" and wind.gust_std_m_s > 0:
+        raise ConfigError(f"{src}: wind.gust_std_m_s = {wind.gust_std_m_s!r}: a Dryden wind takes its intensities from "
+                          "wind.dryden_w20_m_s (MIL-F-8785C); leave gust_std_m_s out")
+    unc = parse_uncertainty(f"{src}: uncertainty", data["uncertainty"]) if "uncertainty" in data else {}
     return Mission(
         name=name,
         source=src,
@@ -354,6 +403,7 @@ def mission_from_dict(data: dict, source: str = "<dict>", base_dir: Path | None 
         verdict=sections["verdict"],
         duration_limit_s=dur,
         description=desc,
+        uncertainty=unc,
     )
 
 
@@ -371,5 +421,5 @@ def load_mission(path: str | Path, seed: int | None = None) -> Mission:
     if seed is not None:
         import dataclasses
 
-        m = dataclasses.replace(m, seed=int(seed))
+        m = dataclasses.replace(m, seed=SEED.check("--seed", seed))
     return m

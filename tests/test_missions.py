@@ -74,7 +74,7 @@ def test_paper_mission_contents():
         ('[[steps]]\nkind = "takeoff"\naltitude_m = -1\n', r"steps\[0\] \(takeoff\): altitude_m = -1: must be > 0"),
         ('[[steps]]\nkind = "hold"\nseconds = "x"\n', r"steps\[0\] \(hold\): seconds = 'x': expected a number"),
         ('[[steps]]\nkind = "hold"\nseconds = 1\nspeed = 3\n', r"steps\[0\] \(hold\): speed = 3: unknown field"),
-        ('[[steps]]\nkind = "attitude_step"\nroll_deg = 200\n', r"roll_deg = 200: must be within"),
+        ('[[steps]]\nkind = "attitude_step"\nroll_deg = 200\n', r"roll_deg = 200: outside \[-180, 180\] deg"),
         ('[[steps]]\nhold = 1\n', r"steps\[0\]: kind is missing"),
         ("[wind]\ngust_std_m_s = -1\n[[steps]]\nkind = 'hold'\nseconds = 1\n", r"wind\.gust_std_m_s = -1: must be >= 0"),
         ("[rates]\ncontrol_hz = 300\n[[steps]]\nkind = 'hold'\nseconds = 1\n", r"rates\.control_hz = 300"),

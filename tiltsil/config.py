@@ -13,19 +13,29 @@ from __future__ import annotations
 import dataclasses
 import math
 import tomllib
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, get_type_hints
 
+from .bounds import MAX_DEPTH, MAX_FILE_BYTES, MAX_NAME, MAX_TEXT, Bound, check_depth, check_text, show
 from .errors import ConfigError
 
 _POS = "positive"  # value > 0
 _NONNEG = "nonneg"  # value >= 0
 
 
-def _f(unit: str = "", check: str | None = _POS, default: Any = dataclasses.MISSING, doc: str = ""):
-    """A config field: ``unit`` for messages, ``check`` in {positive, nonneg, None}."""
-    meta = {"unit": unit, "check": check, "doc": doc}
+def _f(unit: str = "", check: str | None = _POS, default: Any = dataclasses.MISSING, doc: str = "",
+       bounds: tuple | Bound | None = None):
+    """A config field: ``unit`` for messages, ``check`` in {positive, nonneg, None}, ``bounds``
+    the declared range ``(lo, hi)`` or ``(lo, hi, hint)`` (hint: the likely mistake of a value
+    outside, e.g. a unit slip) or a :class:`~tiltsil.bounds.Bound`. Every numeric key declares
+    one (``tests/test_bounds_fuzz.py`` feeds each NaN, inf, 1e308 and huge integers)."""
+    b = bounds
+    if isinstance(b, tuple):
+        lo, hi, hint = (*b, "") if len(b) == 2 else b
+        b = Bound(float(lo), float(hi), lo_open=(check == _POS and lo == 0), unit=unit, hint=hint)
+    meta = {"unit": unit, "check": check, "doc": doc, "bound": b}
     if default is dataclasses.MISSING:
         return field(metadata=meta)
     if isinstance(default, (list, tuple)):
@@ -33,48 +43,67 @@ def _f(unit: str = "", check: str | None = _POS, default: Any = dataclasses.MISS
     return field(default=default, metadata=meta)
 
 
+_HZ = (1.0, 1e5, "expected Hz (a period in s?)")
+_GAIN = (0.0, 1e4, "a Table II gain is O(0.1..10)")
+
+
 @dataclass(frozen=True)
 class Environment:
-    gravity_m_s2: float = _f("m/s^2", default=9.8, doc="g of Table I")
-    air_density_kg_m3: float = _f("kg/m^3", default=1.225, doc="rho of Table I")
-    home_lat_deg: float = _f("deg", check=None, default=47.397742, doc="home latitude (PX4 SITL default)")
-    home_lon_deg: float = _f("deg", check=None, default=8.545594, doc="home longitude (PX4 SITL default)")
-    home_alt_m: float = _f("m", check=None, default=488.0, doc="home altitude above MSL")
+    gravity_m_s2: float = _f("m/s^2", default=9.8, doc="g of Table I", bounds=(0.5, 30.0, "expected m/s^2 (Earth: 9.8)"))
+    air_density_kg_m3: float = _f("kg/m^3", default=1.225, doc="rho of Table I", bounds=(0.01, 5.0, "expected kg/m^3 (sea level: 1.225)"))
+    home_lat_deg: float = _f("deg", check=None, default=47.397742, doc="home latitude (PX4 SITL default)",
+                             bounds=(-90.0, 90.0, "a latitude is within +-90 deg"))
+    home_lon_deg: float = _f("deg", check=None, default=8.545594, doc="home longitude (PX4 SITL default)",
+                             bounds=(-180.0, 180.0, "a longitude is within +-180 deg"))
+    home_alt_m: float = _f("m", check=None, default=488.0, doc="home altitude above MSL",
+                           bounds=(-500.0, 9000.0, "metres above MSL (feet? millimetres?)"))
 
 
 @dataclass(frozen=True)
 class Airframe:
-    mass_kg: float = _f("kg", doc="m of Table I")
-    inertia_kg_m2: tuple[float, float, float] = _f("kg m^2", doc="diagonal of J in FRD body axes")
-    arm_length_m: float = _f("m", doc="l: centre of gravity to each rotor hub")
-    reference_area_m2: float = _f("m^2", doc="A of eq. (56): cross-section facing the wind")
-    aero_drag_coefficient: float = _f("", doc="C_d of eq. (56)")
-    linear_drag_kg_s: float = _f("kg/s", check=_NONNEG, doc="D_b of eq. (4)")
-    max_speed_m_s: float = _f("m/s", doc="largest vehicle speed (Table I), used for eq. (13)")
-    max_body_rate_rad_s: float = _f("rad/s", doc="largest body rate (Table I), used for eq. (13)")
+    mass_kg: float = _f("kg", doc="m of Table I", bounds=(0.005, 500.0, "expected kg (grams?)"))
+    inertia_kg_m2: tuple[float, float, float] = _f("kg m^2", doc="diagonal of J in FRD body axes",
+                                                   bounds=(1e-7, 1000.0, "expected kg m^2 (g cm^2? g mm^2?)"))
+    arm_length_m: float = _f("m", doc="l: centre of gravity to each rotor hub", bounds=(0.005, 10.0, "expected m (millimetres? centimetres?)"))
+    reference_area_m2: float = _f("m^2", doc="A of eq. (56): cross-section facing the wind", bounds=(1e-5, 50.0, "expected m^2 (cm^2? mm^2?)"))
+    aero_drag_coefficient: float = _f("", doc="C_d of eq. (56)", bounds=(0.0, 10.0, "a drag coefficient is O(1)"))
+    linear_drag_kg_s: float = _f("kg/s", check=_NONNEG, doc="D_b of eq. (4)", bounds=(0.0, 100.0, "expected kg/s"))
+    max_speed_m_s: float = _f("m/s", doc="largest vehicle speed (Table I), used for eq. (13)", bounds=(0.01, 300.0, "expected m/s (km/h? mm/s?)"))
+    max_body_rate_rad_s: float = _f("rad/s", doc="largest body rate (Table I), used for eq. (13)",
+                                    bounds=(0.01, 100.0, "expected rad/s (deg/s?)"))
+    cog_offset_m: tuple[float, float, float] = _f(
+        "m", check=None, default=(0.0, 0.0, 0.0), bounds=(-1.0, 1.0, "expected m, well inside the arms"),
+        doc="centre of gravity relative to the rotor hubs' centre, FRD: the hubs sit at (+-l, 0, 0), (0, +-l, 0) minus this")
     layout: str = _f(check=None, default="plus", doc="rotor layout; 'plus' = the paper's eq. (10)")
 
 
 @dataclass(frozen=True)
 class Rotor:
-    km_over_kf_m: float = _f("m", doc="k_m/k_f of eq. (1)")
-    max_speed_rad_s: float = _f("rad/s", doc="omega_max")
-    max_thrust_to_weight: float = _f("", doc="per-rotor F_max / (m g), eq. (11)")
-    inertia_kg_m2: float = _f("kg m^2", check=_NONNEG, doc="I_r of eq. (5)")
-    time_constant_s: float = _f("s", default=0.02, doc="first-order motor speed lag")
+    km_over_kf_m: float = _f("m", doc="k_m/k_f of eq. (1)", bounds=(1e-6, 1.0, "expected m (a moment arm of the drag torque, ~0.01)"))
+    max_speed_rad_s: float = _f("rad/s", doc="omega_max", bounds=(1.0, 1e5, "expected rad/s (RPM?)"))
+    max_thrust_to_weight: float = _f("", doc="per-rotor F_max / (m g), eq. (11)",
+                                     bounds=(0.0, 100.0, "a per-rotor thrust-to-weight ratio is O(1) (grams-force? newtons?)"))
+    inertia_kg_m2: float = _f("kg m^2", check=_NONNEG, doc="I_r of eq. (5)", bounds=(0.0, 1.0, "expected kg m^2 (g cm^2?)"))
+    time_constant_s: float = _f("s", default=0.02, doc="first-order motor speed lag", bounds=(1e-5, 10.0, "expected s (milliseconds?)"))
 
 
 @dataclass(frozen=True)
 class Tilt:
-    range_deg: float = _f("deg", doc="|alpha_i| <= range; >= 180 is unlimited, 90 is upward thrust only")
-    rate_limit_deg_s: float = _f("deg/s", default=600.0, doc="servo slew-rate limit")
-    time_constant_s: float = _f("s", default=0.03, doc="servo first-order lag")
+    range_deg: float = _f("deg", doc="|alpha_i| <= range; >= 180 is unlimited, 90 is upward thrust only",
+                          bounds=(0.0, 180.0, "180 deg already means unlimited (radians?)"))
+    rate_limit_deg_s: float = _f("deg/s", default=600.0, doc="servo slew-rate limit", bounds=(0.01, 1e5, "expected deg/s (rad/s?)"))
+    time_constant_s: float = _f("s", default=0.03, doc="servo first-order lag", bounds=(1e-5, 10.0, "expected s (milliseconds?)"))
+    bias_deg: tuple[float, float, float, float] = _f(
+        "deg", check=None, default=(0.0, 0.0, 0.0, 0.0), bounds=(-30.0, 30.0, "a servo trim error is a few degrees"),
+        doc="servo bias per rotor: the servo settles at gain * command + bias (a mis-trimmed servo)")
+    gain: float = _f("", default=1.0, bounds=(0.5, 2.0, "a servo scale error is a few percent"),
+                     doc="servo gain: the servo settles at gain * command + bias")
 
 
 @dataclass(frozen=True)
 class Envelope:
-    force_margin_n: float = _f("N", check=_NONNEG, default=1.0, doc="epsilon of eq. (14)")
-    moment_margin_nm: float = _f("N m", check=_NONNEG, default=1.0, doc="gamma of eq. (14)")
+    force_margin_n: float = _f("N", check=_NONNEG, default=1.0, doc="epsilon of eq. (14)", bounds=(0.0, 1e4, "expected N"))
+    moment_margin_nm: float = _f("N m", check=_NONNEG, default=1.0, doc="gamma of eq. (14)", bounds=(0.0, 1e4, "expected N m"))
 
 
 @dataclass(frozen=True)
@@ -82,16 +111,16 @@ class Controller:
     """Gains of the paper's two-loop controller (Table II); the rate loop's gains are in
     N m per rad/s (body torque), the velocity loop's in m/s^2 per m/s (scaled by mass)."""
 
-    rate_kp: tuple[float, float, float] = _f("N m s/rad", default=(0.2, 0.2, 0.4))
-    rate_ki: tuple[float, float, float] = _f("N m/rad", check=_NONNEG, default=(0.2, 0.2, 0.4))
-    rate_kd: tuple[float, float, float] = _f("N m s^2/rad", check=_NONNEG, default=(0.2, 0.2, 0.4))
-    attitude_kp: tuple[float, float, float] = _f("1/s", default=(1.0, 1.0, 1.0))
-    velocity_kp: tuple[float, float, float] = _f("1/s", default=(1.0, 1.0, 1.0))
-    velocity_ki: tuple[float, float, float] = _f("1/s^2", check=_NONNEG, default=(0.4, 0.4, 0.4))
-    velocity_kd: tuple[float, float, float] = _f("", check=_NONNEG, default=(0.1, 0.1, 0.1))
-    position_kp: tuple[float, float, float] = _f("1/s", default=(1.0, 1.0, 1.0))
-    observer_tau_s: float = _f("s", default=1.0, doc="tau_d of the disturbance observers")
-    rate_hz: float = _f("Hz", default=250.0, doc="control loop rate")
+    rate_kp: tuple[float, float, float] = _f("N m s/rad", default=(0.2, 0.2, 0.4), bounds=_GAIN)
+    rate_ki: tuple[float, float, float] = _f("N m/rad", check=_NONNEG, default=(0.2, 0.2, 0.4), bounds=_GAIN)
+    rate_kd: tuple[float, float, float] = _f("N m s^2/rad", check=_NONNEG, default=(0.2, 0.2, 0.4), bounds=_GAIN)
+    attitude_kp: tuple[float, float, float] = _f("1/s", default=(1.0, 1.0, 1.0), bounds=_GAIN)
+    velocity_kp: tuple[float, float, float] = _f("1/s", default=(1.0, 1.0, 1.0), bounds=_GAIN)
+    velocity_ki: tuple[float, float, float] = _f("1/s^2", check=_NONNEG, default=(0.4, 0.4, 0.4), bounds=_GAIN)
+    velocity_kd: tuple[float, float, float] = _f("", check=_NONNEG, default=(0.1, 0.1, 0.1), bounds=_GAIN)
+    position_kp: tuple[float, float, float] = _f("1/s", default=(1.0, 1.0, 1.0), bounds=_GAIN)
+    observer_tau_s: float = _f("s", default=1.0, doc="tau_d of the disturbance observers", bounds=(1e-4, 1000.0, "expected s (milliseconds?)"))
+    rate_hz: float = _f("Hz", default=250.0, doc="control loop rate", bounds=_HZ)
     allocation: str = _f(check=None, default="prioritized",
                          doc="allocation policy: 'prioritized' (null space, keep moment and gravity "
                              "compensation) or 'clip' (pseudo-inverse, per-rotor clipping)")
@@ -102,22 +131,22 @@ class Sensors:
     """Sensor models in PX4's HIL units; noise defaults are Gazebo-classic's (see docstrings in
     vehicle_model.sensors)."""
 
-    imu_rate_hz: float = _f("Hz", default=250.0)
-    gyro_noise_density: float = _f("rad/s/sqrt(Hz)", check=_NONNEG, default=8.7266e-4)
-    gyro_bias_sigma: float = _f("rad/s", check=_NONNEG, default=0.0)
-    gyro_bias_corr_s: float = _f("s", default=1000.0)
-    accel_noise_density: float = _f("m/s^2/sqrt(Hz)", check=_NONNEG, default=6.37e-3)
-    accel_bias_sigma: float = _f("m/s^2", check=_NONNEG, default=0.0)
-    accel_bias_corr_s: float = _f("s", default=300.0)
-    mag_rate_hz: float = _f("Hz", default=100.0)
-    mag_noise_density: float = _f("gauss/sqrt(Hz)", check=_NONNEG, default=4e-4)
-    baro_rate_hz: float = _f("Hz", default=50.0)
-    baro_noise_pa: float = _f("Pa", default=1.0, doc="must be > 0: PX4 rejects a noise-free baro")
-    gps_rate_hz: float = _f("Hz", default=10.0)
-    gps_delay_s: float = _f("s", check=_NONNEG, default=0.1)
-    gps_horizontal_sigma_m: float = _f("m", check=_NONNEG, default=0.3)
-    gps_vertical_sigma_m: float = _f("m", check=_NONNEG, default=0.5)
-    gps_velocity_sigma_m_s: float = _f("m/s", check=_NONNEG, default=0.05)
+    imu_rate_hz: float = _f("Hz", default=250.0, bounds=_HZ)
+    gyro_noise_density: float = _f("rad/s/sqrt(Hz)", check=_NONNEG, default=8.7266e-4, bounds=(0.0, 1.0, "expected rad/s/sqrt(Hz) (deg?)"))
+    gyro_bias_sigma: float = _f("rad/s", check=_NONNEG, default=0.0, bounds=(0.0, 1.0, "expected rad/s (deg/s?)"))
+    gyro_bias_corr_s: float = _f("s", default=1000.0, bounds=(1e-3, 1e7, "expected s"))
+    accel_noise_density: float = _f("m/s^2/sqrt(Hz)", check=_NONNEG, default=6.37e-3, bounds=(0.0, 10.0, "expected m/s^2/sqrt(Hz) (mg?)"))
+    accel_bias_sigma: float = _f("m/s^2", check=_NONNEG, default=0.0, bounds=(0.0, 10.0, "expected m/s^2 (mg?)"))
+    accel_bias_corr_s: float = _f("s", default=300.0, bounds=(1e-3, 1e7, "expected s"))
+    mag_rate_hz: float = _f("Hz", default=100.0, bounds=(0.1, 1e5, "expected Hz (a period in s?)"))
+    mag_noise_density: float = _f("gauss/sqrt(Hz)", check=_NONNEG, default=4e-4, bounds=(0.0, 1.0, "expected gauss/sqrt(Hz) (milligauss? nT?)"))
+    baro_rate_hz: float = _f("Hz", default=50.0, bounds=(0.1, 1e5, "expected Hz (a period in s?)"))
+    baro_noise_pa: float = _f("Pa", default=1.0, doc="must be > 0: PX4 rejects a noise-free baro", bounds=(0.0, 1e4, "expected Pa (hPa? mbar?)"))
+    gps_rate_hz: float = _f("Hz", default=10.0, bounds=(0.1, 1e4, "expected Hz (a period in s?)"))
+    gps_delay_s: float = _f("s", check=_NONNEG, default=0.1, bounds=(0.0, 10.0, "expected s (milliseconds?)"))
+    gps_horizontal_sigma_m: float = _f("m", check=_NONNEG, default=0.3, bounds=(0.0, 100.0, "expected m (cm? mm?)"))
+    gps_vertical_sigma_m: float = _f("m", check=_NONNEG, default=0.5, bounds=(0.0, 100.0, "expected m (cm? mm?)"))
+    gps_velocity_sigma_m_s: float = _f("m/s", check=_NONNEG, default=0.05, bounds=(0.0, 10.0, "expected m/s (cm/s? mm/s?)"))
 
 
 @dataclass(frozen=True)
@@ -197,22 +226,26 @@ def _coerce(src: str, key: str, value: Any, typ: Any, meta: dict) -> Any:
     where = f"{src}: {key}"
     if typ is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{where} = {value!r}: expected a number ({meta['unit'] or 'dimensionless'})")
-        value = float(value)
-        if not math.isfinite(value):
+            raise ConfigError(f"{where} = {show(value)}: expected a number ({meta['unit'] or 'dimensionless'})")
+        if isinstance(value, float) and not math.isfinite(value):
             raise ConfigError(f"{where} = {value!r}: must be finite")
         if meta["check"] == _POS and value <= 0:
-            raise ConfigError(f"{where} = {value!r}: must be > 0 ({meta['unit'] or 'dimensionless'})")
+            raise ConfigError(f"{where} = {show(value)}: must be > 0 ({meta['unit'] or 'dimensionless'})")
         if meta["check"] == _NONNEG and value < 0:
-            raise ConfigError(f"{where} = {value!r}: must be >= 0 ({meta['unit'] or 'dimensionless'})")
-        return value
+            raise ConfigError(f"{where} = {show(value)}: must be >= 0 ({meta['unit'] or 'dimensionless'})")
+        b = meta.get("bound")
+        if b is not None:  # compared as the raw number: a 400-digit integer is refused, never an OverflowError
+            return b.check(where, value, word="implausible, outside")
+        try:
+            return float(value)
+        except OverflowError:
+            raise ConfigError(f"{where} = {show(value)}: out of range") from None
     if typ is str:
-        if not isinstance(value, str):
-            raise ConfigError(f"{where} = {value!r}: expected a string")
-        return value
-    # tuple[float, float, float]
-    if not isinstance(value, (list, tuple)) or len(value) != 3:
-        raise ConfigError(f"{where} = {value!r}: expected a list of 3 numbers ({meta['unit']})")
+        return check_text(where, value, MAX_NAME if key.endswith(("layout", "allocation")) else MAX_TEXT)
+    # tuple[float, ...]
+    n = len(typing.get_args(typ)) or 3
+    if not isinstance(value, (list, tuple)) or len(value) != n:
+        raise ConfigError(f"{where} = {show(value)}: expected a list of {n} numbers ({meta['unit']})")
     return tuple(_coerce(src, f"{key}[{i}]", v, float, meta) for i, v in enumerate(value))
 
 
@@ -243,77 +276,27 @@ def vehicle_from_dict(data: dict, source: str = "<dict>") -> VehicleConfig:
     for name in _REQUIRED_SECTIONS:
         if name not in data:
             raise ConfigError(f"{src}: [{name}] is missing")
-    name = data.get("name", Path(source).stem)
-    if not isinstance(name, str) or not name:
-        raise ConfigError(f"{src}: name = {name!r}: expected a non-empty string")
+    name = check_text(f"{src}: name", data.get("name", Path(source).stem), MAX_NAME, empty=False)
     from .paths import safe_name
 
     try:
         safe_name(name)  # names become file names (reports, logs)
     except Exception as e:  # noqa: BLE001 - re-raised as a config error naming the file
         raise ConfigError(f"{src}: {e}") from None
-    desc = data.get("description", "")
-    if not isinstance(desc, str):
-        raise ConfigError(f"{src}: description = {desc!r}: expected a string")
+    desc = check_text(f"{src}: description", data.get("description", ""))
     parts = {sec: _section(src, sec, cls, data.get(sec, {})) for sec, cls in _SECTIONS.items()}
     cfg = VehicleConfig(name=name, source=src, description=desc, **parts)
     _cross_check(cfg)
     return cfg
 
 
-#: Plausible ranges of a multirotor's values: (lo, hi, what a value outside most likely is).
-#: A valid number outside its range is refused with the likely unit slip named.
-_PLAUSIBLE: dict[str, tuple[float, float, str]] = {
-    "environment.gravity_m_s2": (0.5, 30.0, "expected m/s^2 (Earth: 9.8)"),
-    "environment.air_density_kg_m3": (0.01, 5.0, "expected kg/m^3 (sea level: 1.225)"),
-    "environment.home_lat_deg": (-90.0, 90.0, "a latitude is within +-90 deg"),
-    "environment.home_lon_deg": (-180.0, 180.0, "a longitude is within +-180 deg"),
-    "environment.home_alt_m": (-500.0, 9000.0, "metres above MSL (feet? millimetres?)"),
-    "airframe.mass_kg": (0.005, 500.0, "expected kg (grams?)"),
-    "airframe.inertia_kg_m2": (1e-7, 1000.0, "expected kg m^2 (g cm^2? g mm^2?)"),
-    "airframe.arm_length_m": (0.005, 10.0, "expected m (millimetres? centimetres?)"),
-    "airframe.reference_area_m2": (1e-5, 50.0, "expected m^2 (cm^2? mm^2?)"),
-    "airframe.aero_drag_coefficient": (0.0, 10.0, "a drag coefficient is O(1)"),
-    "airframe.linear_drag_kg_s": (0.0, 100.0, "expected kg/s"),
-    "airframe.max_speed_m_s": (0.01, 300.0, "expected m/s (km/h? mm/s?)"),
-    "airframe.max_body_rate_rad_s": (0.01, 100.0, "expected rad/s (deg/s?)"),
-    "rotor.km_over_kf_m": (1e-6, 1.0, "expected m (a moment arm of the drag torque, ~0.01)"),
-    "rotor.max_speed_rad_s": (1.0, 1e5, "expected rad/s (RPM?)"),
-    "rotor.max_thrust_to_weight": (0.0, 100.0, "a per-rotor thrust-to-weight ratio is O(1) (grams-force? newtons?)"),
-    "rotor.inertia_kg_m2": (0.0, 1.0, "expected kg m^2 (g cm^2?)"),
-    "rotor.time_constant_s": (1e-5, 10.0, "expected s (milliseconds?)"),
-    "tilt.range_deg": (0.0, 180.0, "180 deg already means unlimited (radians?)"),
-    "tilt.rate_limit_deg_s": (0.01, 1e5, "expected deg/s (rad/s?)"),
-    "tilt.time_constant_s": (1e-5, 10.0, "expected s (milliseconds?)"),
-    "envelope.force_margin_n": (0.0, 1e4, "expected N"),
-    "envelope.moment_margin_nm": (0.0, 1e4, "expected N m"),
-    "controller.observer_tau_s": (1e-4, 1000.0, "expected s (milliseconds?)"),
-    "controller.rate_hz": (1.0, 1e5, "expected Hz (a period in s?)"),
-    "sensors.imu_rate_hz": (1.0, 1e5, "expected Hz (a period in s?)"),
-    "sensors.mag_rate_hz": (0.1, 1e5, "expected Hz (a period in s?)"),
-    "sensors.baro_rate_hz": (0.1, 1e5, "expected Hz (a period in s?)"),
-    "sensors.gps_rate_hz": (0.1, 1e4, "expected Hz (a period in s?)"),
-    "sensors.gyro_bias_corr_s": (1e-3, 1e7, "expected s"),
-    "sensors.accel_bias_corr_s": (1e-3, 1e7, "expected s"),
-    "sensors.gps_delay_s": (0.0, 10.0, "expected s (milliseconds?)"),
-}
-_PLAUSIBLE.update({f"controller.{k}": (0.0, 1e4, "a Table II gain is O(0.1..10)") for k in (
-    "rate_kp", "rate_ki", "rate_kd", "attitude_kp", "velocity_kp", "velocity_ki", "velocity_kd", "position_kp")})
-
-
-def _plausibility(cfg: VehicleConfig) -> None:
-    for key, (lo, hi, hint) in _PLAUSIBLE.items():
-        sec, fld = key.split(".")
-        val = getattr(getattr(cfg, sec), fld)
-        for i, v in enumerate(val if isinstance(val, tuple) else (val,)):
-            if not lo <= v <= hi:
-                where = f"{key}[{i}]" if isinstance(val, tuple) else key
-                raise ConfigError(f"{cfg.source}: {where} = {v!r}: implausible, outside [{lo:g}, {hi:g}]; {hint}")
+def bounds_of(cls: type) -> dict[str, Bound | None]:
+    """{field name: its declared range} of a config section dataclass (docs and the fuzz test)."""
+    return {f.name: f.metadata.get("bound") for f in dataclasses.fields(cls)}
 
 
 def _cross_check(cfg: VehicleConfig) -> None:
     src = cfg.source
-    _plausibility(cfg)
     if cfg.airframe.layout not in _LAYOUTS:
         raise ConfigError(f"{src}: airframe.layout = {cfg.airframe.layout!r}: supported: {', '.join(_LAYOUTS)}")
     if 4 * cfg.rotor.max_thrust_to_weight <= 1.0:
@@ -337,10 +320,16 @@ def _cross_check(cfg: VehicleConfig) -> None:
 
 def read_toml(path: str | Path, what: str) -> dict:
     """Parse a TOML file; any failure is one :class:`ConfigError` line naming the file.
-    ``what`` names the kind of file in messages ("vehicle config", "mission")."""
+    ``what`` names the kind of file in messages ("vehicle config", "mission"). Files over
+    :data:`~tiltsil.bounds.MAX_FILE_BYTES` and tables nested deeper than
+    :data:`~tiltsil.bounds.MAX_DEPTH` are refused."""
     p = Path(path)
     try:
-        text = p.read_text(encoding="utf-8")
+        with p.open("rb") as fh:
+            raw = fh.read(MAX_FILE_BYTES + 1)
+        if len(raw) > MAX_FILE_BYTES:
+            raise ConfigError(f"{p}: larger than {MAX_FILE_BYTES} bytes, not a {what} file")
+        text = raw.decode("utf-8")
     except FileNotFoundError:
         raise ConfigError(f"{p}: no such {what} file") from None
     except IsADirectoryError:
@@ -349,20 +338,34 @@ def read_toml(path: str | Path, what: str) -> dict:
         raise ConfigError(f"{p}: cannot read ({e.strerror})") from None
     except UnicodeDecodeError:
         raise ConfigError(f"{p}: not a text file (expected TOML)") from None
+    return parse_toml(text, str(p))
+
+
+def parse_toml(text: str, source: str) -> dict:
+    """``tomllib.loads`` with every failure one :class:`ConfigError` line naming ``source``:
+    invalid TOML, nesting deeper than :data:`~tiltsil.bounds.MAX_DEPTH` (tomllib itself
+    recurses: 100,000 nested arrays would be a RecursionError), an integer literal over
+    Python's 4300-digit conversion limit."""
     try:
-        return tomllib.loads(text)
+        data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"{p}: not valid TOML ({e})") from None
+        raise ConfigError(f"{source}: not valid TOML ({e})") from None
+    except RecursionError:
+        raise ConfigError(f"{source}: nested deeper than {MAX_DEPTH} tables/arrays") from None
+    except ValueError as e:  # "Exceeds the limit (4300 digits) for integer string conversion"
+        raise ConfigError(f"{source}: not valid TOML ({str(e)[:80]})") from None
+    check_depth(data, source)
+    return data
 
 
 def vehicle_from_bytes(data: bytes, source: str) -> VehicleConfig:
     """A vehicle config from TOML bytes (e.g. a log's ``vehicle.toml`` attachment); any failure is
     one :class:`ConfigError` line naming ``source``."""
     try:
-        d = tomllib.loads(data.decode("utf-8"))
-    except (UnicodeDecodeError, tomllib.TOMLDecodeError) as e:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as e:
         raise ConfigError(f"{source}: not valid TOML ({e})") from None
-    return vehicle_from_dict(d, source=source)
+    return vehicle_from_dict(parse_toml(text, source), source=source)
 
 
 def load_vehicle(path: str | Path) -> VehicleConfig:

@@ -11,11 +11,14 @@ Equations (NED world, FRD body, R = R(q) body -> world, eq. (3)):
     q' = q (x) [0, Omega] / 2
     J Omega' = (J Omega) x Omega + M_B + d_m + M_gyro
     omega_i' = (omega_cmd,i - omega_i) / tau_m                         motor lag
-    alpha_i' = clip(wrap(alpha_cmd,i - alpha_i) / tau_s, +-rate)      servo lag + slew limit
+    alpha_i' = clip(wrap(g alpha_cmd,i + b_i - alpha_i) / tau_s, +-rate)   servo lag + slew limit
 
 * F_B, M_B: sum over rotors of F_i a_i(alpha_i) and p_i x F_i a_i + kappa_i F_i a_i with
   F_i = k_f omega_i^2 from the ACTUAL rotor speed and tilt (:func:`loads` is the compiled
   twin of :func:`vehicle_model.rotor_geometry.body_wrench`, tested equal to 1e-12).
+* g, b_i: the servo's gain and bias (``tilt.gain``, ``tilt.bias_deg``; 1 and 0 for the nominal
+  vehicle; a drawn TRUE vehicle of a Monte Carlo case has others, which the controller, flying
+  the nominal config, does not know).
 * d_f [N], d_m [N m]: body-frame disturbances of eq. (3). The paper writes ``R d_f`` next to
   ``F_B/m`` as an acceleration; here d_f is a force (N) and is divided by m.
 * F_d = -D_b v_b (eq. (4)) with v_b the AIR-relative velocity R^T (v - v_wind); rotated to NED
@@ -49,7 +52,8 @@ from .state import I_OMEGA, I_POS, I_QUAT, I_ROTOR, I_TILT, I_VEL, NX
 # ---- parameter vector p: scalars, then J, J^-1 (row-major 3x3), rotor geometry ----
 K_MASS, K_G, K_DLIN, K_DQUAD, K_IR, K_KF, K_TAU_M, K_WMAX, K_TAU_S, K_RATE_S, K_TILT_MAX, K_TILT_WRAP = range(12)
 P_J, P_JINV, P_POS, P_TDIR, P_KAPPA, P_SPIN = 12, 21, 30, 42, 54, 58
-NP = 62
+P_TGAIN, P_TBIAS = 62, 66  # servo i settles at gain_i * command_i + bias_i (tilt.gain, tilt.bias_deg)
+NP = 70
 # ---- input vector u (held constant over a call of simulate) ----
 U_CMD_W, U_CMD_T, U_WIND, U_DF, U_DM = 0, 4, 8, 11, 14
 NU = 17
@@ -81,6 +85,8 @@ def pack_params(cfg: VehicleConfig, geom: RotorGeometry) -> np.ndarray:
     p[P_TDIR : P_TDIR + 12] = np.asarray(geom.tilt_dir, dtype=float).reshape(-1)
     p[P_KAPPA : P_KAPPA + 4] = geom.kappa
     p[P_SPIN : P_SPIN + 4] = geom.spin
+    p[P_TGAIN : P_TGAIN + 4] = cfg.tilt.gain
+    p[P_TBIAS : P_TBIAS + 4] = np.radians(np.asarray(cfg.tilt.bias_deg, dtype=float))
     return p
 
 
@@ -222,7 +228,7 @@ def _derivative_into(x, u, p, grounded, lo, dx):
     wrap = p[K_TILT_WRAP] > 0.5
     for i in range(4):
         dx[I_ROTOR + i] = (u[U_CMD_W + i] - x[I_ROTOR + i]) * inv_tm
-        e = u[U_CMD_T + i] - x[I_TILT + i]
+        e = p[P_TGAIN + i] * u[U_CMD_T + i] + p[P_TBIAS + i] - x[I_TILT + i]  # gain 1, bias 0: the command itself
         if wrap:
             e = wrap_pi(e)
         dx[I_TILT + i] = min(rate, max(-rate, e * inv_ts))

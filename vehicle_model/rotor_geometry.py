@@ -66,11 +66,19 @@ class RotorGeometry:
 
 
 def geometry_from_config(cfg: VehicleConfig) -> RotorGeometry:
-    """The rotor geometry of ``cfg.airframe.layout`` (only 'plus', the paper's, for now)."""
+    """The rotor geometry of ``cfg.airframe.layout`` (only 'plus', the paper's, for now).
+
+    Positions are taken from the centre of gravity: the hubs of the '+' layout sit at
+    (0, +-l, 0), (+-l, 0, 0) about the hubs' centre, and ``airframe.cog_offset_m`` (c, FRD) moves
+    the CoG, so p_i = hub_i - c (zero for the paper's vehicle; a Monte Carlo case's true vehicle
+    may draw one the controller does not know)."""
     l = cfg.airframe.arm_length_m
     if cfg.airframe.layout != "plus":  # validated at load; guard for programmatic configs
         raise ValueError(f"unsupported layout {cfg.airframe.layout!r}")
     pos = np.array([[0.0, l, 0.0], [0.0, -l, 0.0], [l, 0.0, 0.0], [-l, 0.0, 0.0]])
+    cog = getattr(cfg.airframe, "cog_offset_m", (0.0, 0.0, 0.0))
+    if any(c != 0.0 for c in cog):
+        pos = pos - np.asarray(cog, dtype=float)
     tdir = np.array([[-1.0, 0.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 1.0, 0.0]])
     spin = np.array([1.0, 1.0, -1.0, -1.0])
     for a in (pos, tdir, spin):

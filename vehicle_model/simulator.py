@@ -26,7 +26,7 @@ from .actuators import sanitize_into
 from .actuator_map import tilt_max_rad
 from .rotor_geometry import geometry_from_config
 from .state import NX, OMEGA, POS, QUAT, ROTOR, TILT, VEL, VehicleState, make_state_vector
-from .wind import ConstantWind, GustWind, TurbulentWind, as_wind
+from .wind import ConstantWind, DrydenWind, GustWind, TurbulentWind, as_wind
 
 
 class Simulator:
@@ -184,9 +184,9 @@ class Simulator:
 
     @property
     def wind_position_free(self) -> bool:
-        """True if the wind model ignores the position (None, constant, gust, turbulent), so
+        """True if the wind model ignores the position (None, constant, gust, turbulent, Dryden), so
         :meth:`wind_samples` can draw it ahead of the physics."""
-        return self._wind is None or isinstance(self._wind, (ConstantWind, GustWind, TurbulentWind))
+        return self._wind is None or isinstance(self._wind, (ConstantWind, GustWind, TurbulentWind, DrydenWind))
 
     def loop_handle(self) -> tuple:
         """``(x, u, params, dt_s, ground, grounded, wind_const, wind_steps, omega_max, tilt_max,
