@@ -214,16 +214,16 @@ _STEP_TYPES: dict[str, type] = {
 # field -> (type, bound, required): type one of "num", "vec3", "int", "str"; bound the declared
 # range (tiltsil.bounds.Bound; a vec3 may give one per axis), None for strings. Every numeric key
 # has one (tests/test_bounds_fuzz.py feeds each NaN, inf, 1e308 and huge integers).
-#: the longest flight, and so every duration and timeout [s] (FlightData grows with the flight:
-#: an hour at 250 Hz is ~450 MB)
-MAX_FLIGHT_S = 3600.0
+#: the longest flight, and so every duration and timeout [s]: a day of sim time (FlightData grows
+#: with the flight flown, ~450 MB an hour at 250 Hz, not with the limit)
+MAX_FLIGHT_S = 86_400.0
 #: the stated bound of every position (no geofence in a mission file): within 10 km of the start
 #: horizontally, at most 1 km above it and never below the ground plane (NED z <= 0) [m]
 MAX_HORIZONTAL_M, MAX_ALTITUDE_M = 10_000.0, 1_000.0
 RATE_HZ_RANGE = (1.0, 1e5)  # loop/record rates [Hz]
 TAU_MAX_S = 1e4  # time constants [s]
-_DUR = positive(MAX_FLIGHT_S, "s", "at most an hour of sim time (minutes? milliseconds?)")
-_DUR0 = nonneg(MAX_FLIGHT_S, "s", "at most an hour of sim time (minutes? milliseconds?)")
+_DUR = positive(MAX_FLIGHT_S, "s", "at most a day of sim time (milliseconds?)")
+_DUR0 = nonneg(MAX_FLIGHT_S, "s", "at most a day of sim time (milliseconds?)")
 _TOL = positive(100.0, "m", "expected m (centimetres? millimetres?)")
 _SPEED_TOL = positive(50.0, "m/s", "expected m/s")
 _ANGLE = symmetric(180.0, "deg", "radians?")

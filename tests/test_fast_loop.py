@@ -151,7 +151,7 @@ def _short(tmp_path, limit: str, extra: str = "") -> Path:
     return p
 
 
-@pytest.mark.parametrize("limit", ["1e12", "36000"])
+@pytest.mark.parametrize("limit", ["86400", "36000"])  # 1e12 is refused by the schema now (at most a day)
 def test_buffers_follow_the_flight_not_the_limit(tmp_path, limit):
     res = fly(load_mission(_short(tmp_path, limit)), None, plots=False, record=False)
     assert res.summary.steps_completed == 2
@@ -163,7 +163,10 @@ def test_buffers_follow_the_flight_not_the_limit(tmp_path, limit):
 
 
 def test_diverging_physics_ends_as_verdict_with_a_finished_log(tmp_path):
-    m = load_mission(_short(tmp_path, "30", "[wind]\nvelocity_ned_m_s = [1e6, 0.0, 0.0]"))
+    import dataclasses
+
+    m = load_mission(_short(tmp_path, "30"))  # a 1e6 m/s wind: a file may not say it (at most 50 m/s), a program can
+    m = dataclasses.replace(m, wind=dataclasses.replace(m.wind, velocity_ned_m_s=(1e6, 0.0, 0.0)))
     res = fly(m, tmp_path / "out", plots=False)
     s = res.summary
     assert s.verdict == "diverged"

@@ -43,8 +43,8 @@ def _sub(old: str, new: str) -> str:
 @pytest.mark.parametrize("text, needles", [
     (_sub('kind = "hold"              #', 'kind = []  #'), ("steps[2]", "kind = []", "unknown step kind")),
     (_sub('kind = "hold"              #', 'kind = { a = 1 }  #'), ("steps[2]", "kind = {'a': 1}", "unknown step kind")),
-    (_sub("duration_limit_s = 90", "duration_limit_s = 1e308"), ("duration_limit_s = 1e+308", "outside (0, 3600] s")),
-    (_sub("seconds = 8.0", "seconds = 1e308"), ("steps[2] (hold): seconds = 1e+308", "outside [0, 3600] s")),
+    (_sub("duration_limit_s = 90", "duration_limit_s = 1e308"), ("duration_limit_s = 1e+308", "outside (0, 86400] s")),
+    (_sub("seconds = 8.0", "seconds = 1e308"), ("steps[2] (hold): seconds = 1e+308", "outside [0, 86400] s")),
     (_sub("duration_s = 5.0", "duration_s = 1e308"), ("steps[0] (attitude_ramp): duration_s = 1e+308",)),
     (_sub("seed = 1", "seed = 18446744073709551616"), ("seed = 18446744073709551616", "64-bit")),
     (_sub("[rates]", "[wind]\nvelocity_ned_m_s = [1e308, 0, 0]\n[rates]"), ("wind.velocity_ned_m_s[0] = 1e+308", "outside [-50, 50] m/s")),

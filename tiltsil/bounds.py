@@ -54,6 +54,8 @@ def _big(v: int) -> str:
 
 
 def _g(x: float) -> str:
+    if isinstance(x, int):
+        return str(x) if abs(x) < 10**30 else f"{x:.3g}"
     if float(x).is_integer() and abs(x) < 1e16:
         return str(int(x))
     return f"{x:g}"
@@ -72,10 +74,15 @@ class Bound:
     hint: str = ""
     integer: bool = False
 
+    def interval(self) -> str:
+        """E.g. ``(0, 3600]`` (integers: ``0 .. 9223372036854775807``)."""
+        if self.integer:
+            return f"{_g(self.lo)} .. {_g(self.hi)}"
+        return f"{'(' if self.lo_open else '['}{_g(self.lo)}, {_g(self.hi)}{')' if self.hi_open else ']'}"
+
     def text(self) -> str:
         """E.g. ``(0, 3600] s``, for messages and docs."""
-        s = f"{'(' if self.lo_open else '['}{_g(self.lo)}, {_g(self.hi)}{')' if self.hi_open else ']'}"
-        return f"{s} {self.unit}".rstrip()
+        return f"{self.interval()} {self.unit}".rstrip()
 
     def contains(self, v) -> bool:
         try:

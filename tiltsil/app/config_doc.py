@@ -30,6 +30,9 @@ VEHICLE_SOURCES = {
     "tilt.range_deg": "§II (±180°, PIL) and §V (±90°, eq. (58))",
     "tilt.rate_limit_deg_s": "not in the paper (simulator servo model)",
     "tilt.time_constant_s": "not in the paper (simulator servo model)",
+    "tilt.bias_deg": "not in the paper (simulator servo model; Monte Carlo parameter uncertainty)",
+    "tilt.gain": "not in the paper (simulator servo model; Monte Carlo parameter uncertainty)",
+    "airframe.cog_offset_m": "not in the paper (0 there: rotors symmetric about the CoG, eq. (10))",
     "controller.*": "Table II (the paper's two-loop controller)",
     "controller.allocation": "not in the paper (tiltsil's saturation priority; 'clip' as simple firmware does)",
     "controller.observer_tau_s": "Table II / §IV (disturbance observer)",
@@ -42,7 +45,7 @@ MISSION_NOTES = {
     "name": ("mission name (output file names)", "—"),
     "description": ("free text", "—"),
     "vehicle": ("vehicle config: a path relative to the mission file, or a shipped name (`paper_pil`)", "—"),
-    "seed": ("seed of the sensor noise (numpy Generator)", "—"),
+    "seed": ("seed of the flight's numpy Generators: sensor noise and the TRUE vehicle drawn from `[uncertainty]`", "—"),
     "duration_limit_s": ("sim-time cap of the whole flight", "—"),
     "rates.physics_hz": ("physics (RK4) rate", "—"),
     "rates.control_hz": ("controller rate (a multiple of the physics period)", "§IV (250 Hz PIL loop)"),
@@ -52,6 +55,13 @@ MISSION_NOTES = {
     "wind.gust_std_m_s": ("Gauss-Markov turbulence std per axis", "—"),
     "wind.gust_tau_s": ("turbulence correlation time", "—"),
     "wind.seed": ("seed of the turbulence", "—"),
+    "wind.turbulence": ("`gauss_markov` (first-order, gust_std_m_s / gust_tau_s) or `dryden` (MIL-F-8785C low-altitude "
+                        "Dryden spectra, `vehicle_model.wind.DrydenWind`)", "—"),
+    "wind.dryden_w20_m_s": ("Dryden: wind speed at 20 ft; sigma_w = 0.1 W20 (light 7.7, moderate 15.4, severe 23.2 m/s)",
+                            "MIL-F-8785C / MIL-HDBK-1797"),
+    "wind.dryden_altitude_m": ("Dryden: altitude where the scale lengths and intensities are evaluated (clamped to >= 10 ft)",
+                               "MIL-F-8785C / MIL-HDBK-1797"),
+    "wind.dryden_airspeed_m_s": ("Dryden: speed the frozen turbulence passes the vehicle at (default: the mean wind, >= 1 m/s)", "—"),
     "verdict.attitude_tol_deg": ("largest attitude error of a 'tracked' flight, counted after settle_s", "—"),
     "verdict.position_tol_m": ("largest position error after a waypoint is reached", "—"),
     "verdict.settle_s": ("how long a reference is constant before its error counts (default: the attitude "
@@ -132,7 +142,8 @@ def vehicle_rows() -> list[tuple[str, ...]]:
             src = VEHICLE_SOURCES.get(key) or VEHICLE_SOURCES.get(f"{sec}.*", "")
             text = "; ".join(x for x in (doc, src) if x)
             chk = f.metadata.get("check")
-            rng = _VEHICLE_RANGE.get(chk, str(chk))
+            b = f.metadata.get("bound")
+            rng = b.interval() if b is not None else _VEHICLE_RANGE.get(chk, str(chk))
             if hints[f.name] is str:
                 choices = _choices(key)
                 rng = " | ".join(f"`{c}`" for c in choices) if choices else "see meaning"
@@ -148,30 +159,81 @@ def _choices(key: str) -> tuple:
     return tuple(getattr(config, names[key], ())) if key in names else ()
 
 
+def _range(bound, key: str = "") -> str:
+    """The declared range of a key (a Bound, or one per axis of a vec3)."""
+    from tiltsil.bounds import MAX_NAME, MAX_PATH, MAX_TEXT
+
+    if bound is None:
+        choices = _mission_choices(key)
+        if choices:
+            return " \\| ".join(f"`{c}`" for c in choices)
+        return f"≤ {MAX_PATH if key == 'vehicle' else MAX_TEXT if key == 'description' else MAX_NAME} characters"
+    if isinstance(bound, tuple):
+        return "; ".join(f"{ax}: {b.interval()}" for ax, b in zip("NED", bound))
+    return bound.interval()
+
+
+def _mission_choices(key: str) -> tuple:
+    from tiltsil.missions import schema
+
+    return schema._CHOICES.get(key, ())
+
+
 def mission_rows() -> list[tuple[str, ...]]:
     """(key, type, unit, range, default, meaning, paper source) for every mission key."""
     from tiltsil.missions import schema
+    from tiltsil.vehicle_model.uncertainty import LIMITS
 
     rows = []
     top = {"name": ("str", None, False, "the file name"), "description": ("str", None, False, '""'),
-           "vehicle": ("str", None, True, "**required**"), "seed": ("int", "nonneg", False, "0"),
-           "duration_limit_s": ("num", "pos", False, "600")}
-    for key in sorted(schema._TOP - {"wind", "rates", "verdict", "steps"}):
-        typ, chk, _req, dflt = top[key]
-        rows.append((key, _MISSION_TYPE[typ], _unit_of(key), _MISSION_RANGE.get(chk, chk), dflt, *_note(key)))
+           "vehicle": ("str", None, True, "**required**"),
+           **{k: (typ, b, False, _fmt_value(dflt)) for k, (typ, b, dflt) in schema._TOP_FIELDS.items()}}
+    for key in sorted(schema._TOP - {"wind", "rates", "verdict", "steps", "uncertainty"}):
+        typ, b, _req, dflt = top[key]
+        rows.append((key, _MISSION_TYPE[typ], _unit_of(key), _range(b, key), dflt, *_note(key)))
     for sec, spec in schema._SECTION_FIELDS.items():
         defaults = {f.name: f for f in dataclasses.fields(schema._SECTION_TYPES[sec])}
-        for key, (typ, chk, req) in spec.items():
+        for key, (typ, b, req) in spec.items():
             d = "**required**" if req else _fmt_default(defaults[key])
-            rows.append((f"{sec}.{key}", _MISSION_TYPE[typ], _unit_of(key), _MISSION_RANGE.get(chk, chk), d,
+            rows.append((f"{sec}.{key}", _MISSION_TYPE[typ], _unit_of(key), _range(b, f"{sec}.{key}"), d,
                          *_note(f"{sec}.{key}")))
+    for name, (n, vb, sb, meaning) in LIMITS.items():
+        rows.append((f"uncertainty.{name}", "`{ dist = \"normal\", std, [mean, low, high] }` or `{ dist = \"uniform\", low, high }`",
+                     vb.unit or "relative", f"low/high/mean {vb.interval()}; std {sb.interval()}", "none (nominal)",
+                     f"the TRUE vehicle the simulator flies ({n} draw{'s' if n > 1 else ''}): {meaning}; the controller keeps "
+                     "the nominal config", "—"))
     for kind, spec in schema._FIELDS.items():
         defaults = {f.name: f for f in dataclasses.fields(schema._STEP_TYPES[kind])}
-        for key, (typ, chk, req) in spec.items():
+        for key, (typ, b, req) in spec.items():
             d = "**required**" if req else _fmt_default(defaults[key])
             rows.append((f"[[steps]] kind = \"{kind}\": {key}", _MISSION_TYPE[typ], _unit_of(key),
-                         _MISSION_RANGE.get(chk, chk), d, *_note(f"step.{kind}.{key}")))
+                         _range(b, key), d, *_note(f"step.{kind}.{key}")))
     return rows
+
+
+def _fmt_value(v) -> str:
+    return f"{v:g}" if isinstance(v, float) else str(v)
+
+
+def campaign_rows() -> list[tuple[str, ...]]:
+    """(key, type, range, default, meaning) of the campaign file's own numbers and strings."""
+    from tiltsil.bounds import MAX_NAME, MAX_TEXT, SEED
+    from tiltsil.campaigns import spec
+
+    return [
+        ("name", "string", f"≤ {MAX_NAME} characters", "the file name", "campaign name (output folder)"),
+        ("description", "string", f"≤ {MAX_TEXT} characters", '""', "free text"),
+        ("kind", "string", " \\| ".join(f"`{k}`" for k in spec.KINDS), "`'flight'`", "fly the mission, or solve the envelope"),
+        ("design", "string", " \\| ".join(f"`{k}`" for k in spec.DESIGNS), "`'grid'`", "every combination, or sampled"),
+        ("samples", "integer", spec.SAMPLES.interval(), "16", f"random / lhs cases (more than {spec.MAX_CASES:,} need `--max-cases`)"),
+        ("seed", "integer", SEED.interval(), "0", "seed of the random / lhs design"),
+        ("timeout_s", "number", spec.TIMEOUT_S.interval() + " s", "900", "per case, wall clock"),
+        ("axes.NAME.start / stop / step / low / high", "number", spec.AXIS_NUMBER.interval(), "—",
+         "then every axis's extreme values go through the mission / vehicle ranges above before anything runs"),
+        ("(cases)", "—", f"≤ {spec.MAX_CASES:,} (`--max-cases N` up to {spec.HARD_MAX_CASES:,})", "—",
+         "the design's case count, stated before the run; cases are built lazily"),
+        ("[uncertainty]", "table", "as the mission's", "—", "replaces the base mission's `[uncertainty]`"),
+    ]
 
 
 def _note(key: str) -> tuple[str, str]:
@@ -203,10 +265,25 @@ def render() -> str:
             "are NED world / FRD body. An unknown key is an error, not ignored.\n")
     veh = _table(("key", "type", "unit", "range", "default", "meaning; paper source"), vehicle_rows())
     mis = _table(("key", "type", "unit", "range", "default", "meaning", "paper source"), mission_rows())
+    cam = _table(("key", "type", "range", "default", "meaning"), campaign_rows())
     return (f"{head}\n## Vehicle config\n\nSections `[airframe]`, `[rotor]` and `[tilt]` are required; the others "
             f"may be left out (every key of theirs has a default).\n\n{veh}\n\n## Mission file\n\n"
             f"`[rates]`, `[wind]`, `[verdict]` are optional tables; `[[steps]]` is a non-empty list, each with a "
-            f"`kind`.\n\n{mis}\n")
+            f"`kind`.\n\n{mis}\n\n## Campaign file\n\nThe campaign file's own keys (`campaigns/spec.py`; the axes and "
+            f"their named overrides are described in docs/campaigns.md).\n\n{cam}\n\n## Limits of every file\n\n"
+            f"{_limits()}\n")
+
+
+def _limits() -> str:
+    from tiltsil import bounds
+
+    return (f"Every TOML file (vehicle, mission, campaign) is at most {bounds.MAX_FILE_BYTES:,} bytes and nested at most "
+            f"{bounds.MAX_DEPTH} tables/arrays deep; a free-text string (a description) is at most {bounds.MAX_TEXT:,} "
+            f"characters, a name {bounds.MAX_NAME}, a path {bounds.MAX_PATH}. Seeds are integers 0 .. 2^63 − 1. A value "
+            "outside its range is one line naming the file, the key and the value (exit 2), checked before anything runs; "
+            "`tests/test_bounds_fuzz.py` feeds every numeric key NaN, ±inf, ±1e308 and ±2^64 / ±10^400, generated from "
+            "these schemas. A new key declares its range where it is defined: `_f(..., bounds=(lo, hi, hint))` in "
+            "`tiltsil/config.py`, a `tiltsil.bounds.Bound` in the field tables of `missions/schema.py`.")
 
 
 def doc_path() -> Path:
