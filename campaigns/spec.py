@@ -83,7 +83,7 @@ SAMPLES = Bound(1, HARD_MAX_CASES, integer=True, hint=f"at most {MAX_CASES} case
 TIMEOUT_S = positive(86_400.0, "s", "a case's wall-clock timeout is at most a day (milliseconds?)")
 #: axis numbers (start/stop/step/low/high): finite and at most a 64-bit seed in size; the values
 #: then meet the mission/vehicle schemas' own ranges (check_axes)
-AXIS_NUMBER = Bound(-float(2**64), float(2**64), hint="axis values are checked by the mission/vehicle schemas")
+AXIS_NUMBER = Bound(-float(2**64), float(2**64), hint="larger than any key accepts (the largest is a 64-bit seed)")
 
 
 class ValueRange:
@@ -165,12 +165,14 @@ def _axis(src: str, name: str, t: Any) -> Axis:
         if len(v) > HARD_MAX_CASES:
             raise _err(src, f"axes.{name}.values", f"<{len(v)} values>", f"at most {HARD_MAX_CASES} values")
         for i, x in enumerate(v):
-            if isinstance(x, (int, float)) and not isinstance(x, bool):
-                AXIS_NUMBER.check(f"{src}: axes.{name}.values[{i}]", x)
-            elif not isinstance(x, str):
-                raise _err(src, f"axes.{name}.values[{i}]", x, "expected a number or a string")
-            else:
-                check_text(f"{src}: axes.{name}.values[{i}]", x, MAX_PATH)
+            for j, e in enumerate(x if isinstance(x, list) and len(x) <= 16 else [x]):  # a value may be a short list (a vector key)
+                w = f"{src}: axes.{name}.values[{i}]" + (f"[{j}]" if isinstance(x, list) else "")
+                if isinstance(e, (int, float)) and not isinstance(e, bool):
+                    AXIS_NUMBER.check(w, e)
+                elif isinstance(e, str):
+                    check_text(w, e, MAX_PATH)
+                else:
+                    raise ConfigError(f"{w} = {show(e)}: expected a number, a string or a short list of them")
         return Axis(name, values=tuple(v))
     if "start" in t:
         a, b, s = t.get("start"), t.get("stop"), t.get("step", 1)
@@ -179,8 +181,8 @@ def _axis(src: str, name: str, t: Any) -> Axis:
         if s <= 0 or b < a:
             raise _err(src, f"axes.{name}", t, "expected stop >= start and step > 0")
         nf = math.floor((b - a) / s + 1e-9) + 1  # a float: (1e19 - 0) / 1e-300 is inf, never an int overflow
-        if not nf <= HARD_MAX_CASES:
-            raise _err(src, f"axes.{name}", t, f"{nf:.3g} values, at most {HARD_MAX_CASES} (and {MAX_CASES} cases without --max-cases)")
+        if not nf <= 1e15:  # a ValueRange is lazy: the case count below states and refuses what is too many
+            raise _err(src, f"axes.{name}", t, f"{nf:.3g} values, more than any campaign can run (at most {HARD_MAX_CASES:,} cases)")
         ints = all(isinstance(x, int) for x in (a, b, s))
         return Axis(name, values=ValueRange(a, s, int(nf), ints))
     if "low" in t and "high" in t:
@@ -274,7 +276,8 @@ def load_campaign(path: str | Path, max_cases: int = MAX_CASES) -> Campaign:
     )
     n = case_count(c)
     if n > max_cases:
-        raise ConfigError(f"{src}: {n:,} cases, more than the maximum of {max_cases:,} (campaign run --max-cases N to allow more)")
+        more = (f"campaign run --max-cases N allows up to {HARD_MAX_CASES:,}" if max_cases < HARD_MAX_CASES else "the hard maximum")
+        raise ConfigError(f"{src}: {n:,} cases, more than the maximum of {max_cases:,} ({more})")
     object.__setattr__(c, "cases", CaseList(c))
     return c
 

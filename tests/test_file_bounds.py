@@ -144,10 +144,12 @@ def test_a_large_campaign_is_lazy(tmp_path):
 
 def test_a_campaign_axis_beyond_the_schema_is_refused_before_running(tmp_path, capsys):
     p = tmp_path / "c.toml"
-    p.write_text('name = "w"\nkind = "flight"\nmission = "pil_beta61"\n[axes]\nwind_mean_m_s = { values = [0.0, 1e308] }\n')
-    code = main(["campaign", "run", str(p), "--out", str(tmp_path / "o")])
-    one_line_error(code, capsys.readouterr().err, "axes.wind_mean_m_s = 1e+308", "outside [-50, 50] m/s")
-    assert not (tmp_path / "o").exists()
+    for vals, needles in (("[0.0, 1e6]", ("axes.wind_mean_m_s = 1000000.0", "outside [-50, 50] m/s")),
+                          ("[0.0, 1e308]", ("axes.wind_mean_m_s.values[1] = 1e+308", "outside"))):
+        p.write_text(f'name = "w"\nkind = "flight"\nmission = "pil_beta61"\n[axes]\nwind_mean_m_s = {{ values = {vals} }}\n')
+        code = main(["campaign", "run", str(p), "--out", str(tmp_path / "o")])
+        one_line_error(code, capsys.readouterr().err, *needles)
+        assert not (tmp_path / "o").exists()
 
 
 def test_bound_messages():

@@ -110,6 +110,10 @@ def _short(seed: int, unc: dict | None, **wind) -> object:
     return mission_from_dict(d, source=base.source, base_dir=Path(base.source).parent)
 
 
+def _figs(s) -> tuple:
+    return tuple(repr(round(x, 9)) for x in (s.max_attitude_error_deg, s.max_position_error_m, s.max_thrust_ratio, s.envelope_margin_min))
+
+
 def test_twenty_seeds_give_at_least_fifteen_distinct_flights_and_record_the_draw(tmp_path):
     """Parameter uncertainty alone (no gusts, the controller on the true state) makes each seed
     its own flight; the drawn vehicle is in the result and in the log's /mission message."""
@@ -119,10 +123,10 @@ def test_twenty_seeds_give_at_least_fifteen_distinct_flights_and_record_the_draw
     for seed in range(1, 21):
         res = fly(_short(seed, SPEC), None, plots=False, record=False)
         s = res.summary
-        figs.add((round(s.max_attitude_error_deg, 9), round(s.max_position_error_m, 9), round(s.max_thrust_ratio, 9)))
+        figs.add(_figs(s))
         assert res.true_vehicle["true.mass_kg"] == _short(seed, SPEC).true_vehicle()[1]["true.mass_kg"]
     assert len(figs) >= 15, figs
-    nominal = {(round(fly(_short(s, None), None, plots=False, record=False).summary.max_attitude_error_deg, 9)) for s in (1, 2, 3)}
+    nominal = {_figs(fly(_short(s, None), None, plots=False, record=False).summary) for s in (1, 2, 3)}
     assert len(nominal) == 1  # without uncertainty (or gusts) the seeds are one flight, as before
 
 
