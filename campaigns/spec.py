@@ -63,7 +63,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from tiltsil.bounds import MAX_NAME, MAX_PATH, MAX_TEXT, SEED, Bound, check_text, positive, show
+from tiltsil.bounds import MAX_NAME, MAX_PATH, MAX_TEXT, SEED, Bound, check_text, clip, positive, show
 from tiltsil.config import read_toml
 from tiltsil.errors import ConfigError
 
@@ -146,7 +146,7 @@ class Campaign:
 
 
 def _err(src, key, value, why) -> ConfigError:
-    return ConfigError(f"{src}: {key} = {value!r}: {why}")
+    return ConfigError(f"{src}: {clip(key, 80)} = {show(value)}: {why}")
 
 
 def _axis(src: str, name: str, t: Any) -> Axis:

@@ -63,7 +63,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from tiltsil.bounds import MAX_NAME, MAX_PATH, SEED, Bound, check_text, nonneg, positive, show, symmetric
+from tiltsil.bounds import MAX_NAME, MAX_PATH, SEED, Bound, check_text, clip, nonneg, positive, show, symmetric
 from tiltsil.config import VehicleConfig, load_vehicle, read_toml
 from tiltsil.errors import ConfigError, TiltsilError
 from tiltsil.vehicle_model.uncertainty import Distribution, draw_true_vehicle, parse_uncertainty
@@ -303,13 +303,13 @@ def _value(where: str, key: str, value: Any, typ: str, bound: Any) -> Any:
 
 def _table(where: str, table: Any, spec: dict[str, tuple[str, str | None, bool]], ignore: tuple[str, ...] = ()) -> dict:
     if not isinstance(table, dict):
-        raise ConfigError(f"{where.rstrip(': ')}: expected a table, got {table!r}")
+        raise ConfigError(f"{where.rstrip(': ')}: expected a table, got {show(table)}")
     out = {}
     for key, val in table.items():
         if key in ignore:
             continue
         if key not in spec:
-            raise ConfigError(f"{where}{key} = {val!r}: unknown field (known: {', '.join(spec)})")
+            raise ConfigError(f"{where}{clip(key)} = {show(val)}: unknown field (known: {', '.join(spec)})")
         typ, bound, _ = spec[key]
         out[key] = _value(where, key, val, typ, bound)
     for key, (_, _, required) in spec.items():
@@ -320,7 +320,7 @@ def _table(where: str, table: Any, spec: dict[str, tuple[str, str | None, bool]]
 
 def _step(src: str, i: int, raw: Any) -> Step:
     if not isinstance(raw, dict):
-        raise ConfigError(f"{src}: steps[{i}]: expected a table ([[steps]]), got {raw!r}")
+        raise ConfigError(f"{src}: steps[{i}]: expected a table ([[steps]]), got {show(raw)}")
     kind = raw.get("kind")
     if kind is None:
         raise ConfigError(f"{src}: steps[{i}]: kind is missing (one of {', '.join(_STEP_TYPES)})")
@@ -336,7 +336,7 @@ def mission_from_dict(data: dict, source: str = "<dict>", base_dir: Path | None 
     src = source
     for key in data:
         if key not in _TOP:
-            raise ConfigError(f"{src}: {key} = {data[key]!r}: unknown key (known: {', '.join(sorted(_TOP))})")
+            raise ConfigError(f"{src}: {clip(key)} = {show(data[key])}: unknown key (known: {', '.join(sorted(_TOP))})")
     name = _value(f"{src}: ", "name", data.get("name", Path(src).stem), "str", None)
     try:
         safe_name(name)  # the log and plots are <out>/<name>.*: never outside --out
@@ -355,7 +355,7 @@ def mission_from_dict(data: dict, source: str = "<dict>", base_dir: Path | None 
         try:
             vehicle = load_vehicle(p)
         except ConfigError as e:
-            raise ConfigError(f"{src}: vehicle = {vpath!r}: {e}") from None
+            raise ConfigError(f"{src}: vehicle = {show(vpath)}: {e}") from None
     seed = _value(f"{src}: ", "seed", data.get("seed", 0), "int", SEED)
     dur = _value(f"{src}: ", "duration_limit_s", data.get("duration_limit_s", 600.0), "num", _DUR)
     sections = {}

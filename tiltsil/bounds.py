@@ -48,6 +48,12 @@ def show(value: Any, limit: int = 40) -> str:
     return r if len(r) <= limit else r[: limit - 3] + "..."
 
 
+def clip(text: str, limit: int = 60) -> str:
+    """Plain ``text`` (a key name) cut to ``limit`` characters."""
+    text = str(text)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
 def _big(v: int) -> str:
     # never str(v): Python refuses int -> str beyond 4300 digits
     return f"{'-' if v < 0 else ''}<integer of {v.bit_length()} bits>"

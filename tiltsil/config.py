@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, get_type_hints
 
-from .bounds import MAX_DEPTH, MAX_FILE_BYTES, MAX_NAME, MAX_TEXT, Bound, check_depth, check_text, show
+from .bounds import MAX_DEPTH, MAX_FILE_BYTES, MAX_NAME, MAX_TEXT, Bound, check_depth, check_text, clip, show
 from .errors import ConfigError
 
 _POS = "positive"  # value > 0
@@ -251,12 +251,12 @@ def _coerce(src: str, key: str, value: Any, typ: Any, meta: dict) -> Any:
 
 def _section(src: str, name: str, cls: type, table: Any) -> Any:
     if not isinstance(table, dict):
-        raise ConfigError(f"{src}: [{name}] = {table!r}: expected a table")
+        raise ConfigError(f"{src}: [{name}] = {show(table)}: expected a table")
     hints = get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}
     for key in table:
         if key not in fields:
-            raise ConfigError(f"{src}: {name}.{key} = {table[key]!r}: unknown key (known: {', '.join(fields)})")
+            raise ConfigError(f"{src}: {name}.{clip(key)} = {show(table[key])}: unknown key (known: {', '.join(fields)})")
     kwargs = {}
     for fname, f in fields.items():
         if fname in table:
@@ -272,7 +272,7 @@ def vehicle_from_dict(data: dict, source: str = "<dict>") -> VehicleConfig:
     known = set(_SECTIONS) | {"name", "description"}
     for key in data:
         if key not in known:
-            raise ConfigError(f"{src}: {key} = {data[key]!r}: unknown key (known: {', '.join(sorted(known))})")
+            raise ConfigError(f"{src}: {clip(key)} = {show(data[key])}: unknown key (known: {', '.join(sorted(known))})")
     for name in _REQUIRED_SECTIONS:
         if name not in data:
             raise ConfigError(f"{src}: [{name}] is missing")
@@ -298,14 +298,14 @@ def bounds_of(cls: type) -> dict[str, Bound | None]:
 def _cross_check(cfg: VehicleConfig) -> None:
     src = cfg.source
     if cfg.airframe.layout not in _LAYOUTS:
-        raise ConfigError(f"{src}: airframe.layout = {cfg.airframe.layout!r}: supported: {', '.join(_LAYOUTS)}")
+        raise ConfigError(f"{src}: airframe.layout = {show(cfg.airframe.layout)}: supported: {', '.join(_LAYOUTS)}")
     if 4 * cfg.rotor.max_thrust_to_weight <= 1.0:
         raise ConfigError(
             f"{src}: rotor.max_thrust_to_weight = {cfg.rotor.max_thrust_to_weight!r}: four rotors give "
             f"{4 * cfg.rotor.max_thrust_to_weight:.3g} x weight, cannot lift the vehicle (need > 0.25)"
         )
     if cfg.controller.allocation not in ALLOCATION_POLICIES:
-        raise ConfigError(f"{src}: controller.allocation = {cfg.controller.allocation!r}: "
+        raise ConfigError(f"{src}: controller.allocation = {show(cfg.controller.allocation)}: "
                           f"expected one of {', '.join(ALLOCATION_POLICIES)}")
     r = cfg.tilt.range_deg
     if not (r <= 90.0 or r >= 180.0):
