@@ -78,7 +78,9 @@ def _run(args) -> int:
         raise TiltsilError(f"--workers = {args.workers}: expected >= 1")
     out = Path(args.out) if args.out else Path("tiltsil-campaigns") / c.name
     err = sys.stderr
-    todo, done_before = todo_count(c.cases, out, args.retry_failed)
+    have = finished_rows(out)
+    keys = {x.key for x in c.cases}  # one pass over the (lazy) cases
+    todo, done_before = todo_count(keys, out, args.retry_failed, have)
     if not args.json:
         print(f"campaign {c.name}: {len(c.cases):,} {c.kind} cases ({c.design}), {todo:,} to run, {done_before:,} finished -> {out}",
               file=err)
@@ -86,10 +88,14 @@ def _run(args) -> int:
         stats = RunStats(total=len(c.cases), skipped=len(c.cases))
     else:
         stats = _run_on_cluster(args, c, out, err, done_before, run_cases, open_client)
-    merged = merge_results(out)
-    keys = {x.key for x in c.cases}
-    rows = [r for r in finished_rows(out) if r["key"] in keys]
-    rep = write_outputs(c, rows, out, stats, plots=not args.no_plots)
+    if todo:
+        have = finished_rows(out)
+    merged = merge_results(out, have)
+    rows = [r for r in have if r["key"] in keys]
+    plots = [] if args.no_plots or todo else _fresh_plots(out, merged, c.source, bool(c.heatmap))
+    rep = write_outputs(c, rows, out, stats, plots=not args.no_plots and not plots)
+    if plots:  # a resume with nothing run: the PNGs are newer than the results and the file, keep them
+        rep["plots"] = plots
     failed = [r for r in rows if r.get("status") != "ok"]
     res = {"campaign": c.name, "source": c.source, "kind": c.kind, "cases": len(c.cases), "finished": len(rows), "ran": stats.done,
            "skipped": stats.skipped, "failed": stats.failed, "failed_total": len(failed), "wall_s": stats.wall_s, "workers": stats.workers,
@@ -107,6 +113,15 @@ def _run(args) -> int:
     if stats.interrupted:
         return 130
     return 1 if failed else 0  # a case that failed is the campaign's failure: exit 1 (docs/campaigns.md)
+
+
+def _fresh_plots(out: Path, results: Path, source: str, heatmap: bool) -> list[str]:
+    """The campaign's PNGs if they all exist and are newer than its results and its file (else [])."""
+    pngs = ([out / "heatmap.png"] if heatmap else []) + [out / "distributions.png"]
+    if not all(p.is_file() for p in pngs):
+        return []
+    newest_input = max(Path(x).stat().st_mtime_ns for x in (results, source) if Path(x).is_file())
+    return [str(p) for p in pngs] if all(p.stat().st_mtime_ns >= newest_input for p in pngs) else []
 
 
 def _err_line(r: dict) -> str:

@@ -73,13 +73,16 @@ class RunStats:
 
 
 def finished_rows(out: Path) -> list[dict]:
-    """Rows already written in ``out`` (parts and merged results), one per key (last wins)."""
+    """Rows already written in ``out`` (parts and merged results), one per key (last wins).
+    When ``results.parquet`` is at least as new as every part (a finished campaign's merge), it
+    alone is read: a resume with nothing to run reads one file, not one per batch."""
     import pyarrow.parquet as pq
 
     rows: dict[str, dict] = {}
     files = sorted((out / PARTS).glob("part-*.parquet")) if (out / PARTS).is_dir() else []
-    if not files and (out / RESULTS).is_file():
-        files = [out / RESULTS]
+    res = out / RESULTS
+    if res.is_file() and (not files or res.stat().st_mtime_ns >= max(f.stat().st_mtime_ns for f in files)):
+        files = [res]
     for f in files:
         try:
             for r in pq.read_table(f).to_pylist():
@@ -117,12 +120,17 @@ def _table(rows: list[dict]):
     return pa.table(cols)
 
 
-def merge_results(out: Path) -> Path:
-    """Merge the parts into ``results.parquet`` (atomically), ordered by case index."""
+def merge_results(out: Path, rows: list[dict] | None = None) -> Path:
+    """Merge the parts into ``results.parquet`` (atomically), ordered by case index (``rows``:
+    :func:`finished_rows` if the caller has them). Nothing to do when ``results.parquet`` is
+    already newer than every part."""
     import pyarrow.parquet as pq
 
-    rows = sorted(finished_rows(out), key=lambda r: r.get("case", 0))
     p = out / RESULTS
+    files = sorted((out / PARTS).glob("part-*.parquet")) if (out / PARTS).is_dir() else []
+    if p.is_file() and (not files or p.stat().st_mtime_ns >= max(f.stat().st_mtime_ns for f in files)):
+        return p
+    rows = sorted(finished_rows(out) if rows is None else rows, key=lambda r: r.get("case", 0))
     with atomic_open(p, "wb") as f:
         pq.write_table(_table(rows), f)
     return p
@@ -141,16 +149,17 @@ def open_client(scheduler: str | None, workers: int | None):
     return Client(cluster), cluster
 
 
-def todo_count(cases, out: Path, retry_failed: bool = False) -> tuple[int, int]:
+def todo_count(cases, out: Path, retry_failed: bool = False, rows: list[dict] | None = None) -> tuple[int, int]:
     """(cases still to run, cases finished in ``out``) without any cluster: a resume with
-    nothing left starts none."""
-    keep = _keep(out, retry_failed)
-    todo = sum(1 for c in cases if c.key not in keep)
+    nothing left starts none. ``rows``: :func:`finished_rows` if the caller has them."""
+    keep = _keep(out, retry_failed, rows)
+    todo = sum(1 for c in cases if (c if isinstance(c, str) else c.key) not in keep)  # cases, or their keys
     return todo, len(cases) - todo
 
 
-def _keep(out: Path, retry_failed: bool) -> set:
-    return {k for k, r in ((r["key"], r) for r in finished_rows(out)) if r.get("status") == "ok" or not retry_failed}
+def _keep(out: Path, retry_failed: bool, rows: list[dict] | None = None) -> set:
+    rows = finished_rows(out) if rows is None else rows
+    return {r["key"] for r in rows if r.get("status") == "ok" or not retry_failed}
 
 
 def run_cases(cases, out: Path, *, client, retry_failed: bool = False, on_row: Callable | None = None, batch_s: float = 2.0,

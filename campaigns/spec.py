@@ -55,6 +55,7 @@ overrides, the kind, the policy and the tiltsil version), so a re-run skips fini
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import itertools
 import json
@@ -266,8 +267,9 @@ def load_campaign(path: str | Path, max_cases: int = MAX_CASES) -> Campaign:
         if not (isinstance(hm, list) and len(hm) == 2 and all(h in axes_t for h in hm)):
             raise _err(src, "plots.heatmap", hm, "expected two of the campaign's axes")
         hm = (hm[0], hm[1])
-    elif len(axes) >= 2:
-        hm = (axes[0].name, axes[1].name)
+    else:  # the first two axes that vary and are not the seed (a seed axis is a sample, not a coordinate)
+        var = [a.name for a in axes if a.name != "seed" and (a.values is None or len(a.values) > 1)]
+        hm = (var[0], var[1]) if len(var) >= 2 else None
     value = check_text(f"{src}: plots.value", plots.get("value", "tracked" if kind == "flight" else "max_attitude_deg"), MAX_NAME)
     c = Campaign(
         name=cname, kind=kind, source=src, mission=mission, mission_base=mission_base, vehicle=vehicle,
@@ -381,14 +383,19 @@ class Case:
                 "vehicle": self.vehicle, "timeout_s": self.timeout_s, "key": self.key}
 
 
-def case_key(kind: str, mission: dict | None, vehicle: dict, policy: str, beta: float) -> str:
-    """Hash of the case's full inputs (and the tiltsil version): equal inputs, equal key."""
+@functools.lru_cache(maxsize=1)
+def _version() -> str:
     from importlib.metadata import PackageNotFoundError, version
 
     try:
-        ver = version("tiltsil")
+        return version("tiltsil")
     except PackageNotFoundError:  # pragma: no cover
-        ver = "0"
+        return "0"
+
+
+def case_key(kind: str, mission: dict | None, vehicle: dict, policy: str, beta: float) -> str:
+    """Hash of the case's full inputs (and the tiltsil version): equal inputs, equal key."""
+    ver = _version()
     blob = json.dumps({"kind": kind, "mission": mission, "vehicle": vehicle, "policy": policy, "beta": beta, "tiltsil": ver}, sort_keys=True,
                       default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:20]
