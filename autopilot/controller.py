@@ -15,27 +15,39 @@ Structure (the paper's, after its ref. [43]):
 
       M_B = Kp e + Ki int(e) - Kd dOmega/dt - (J Omega) x Omega - d_m_hat,   e = Omega_sp - Omega
 
-* Position, outer loop: P on the position error, ``v_sp = Kp2_pos (p_d - p) + v_ff``, with the
-  norm clamped to ``velocity_limit_m_s`` (default Table I's maximum vehicle speed, 12 m/s).
+* Position, outer loop: P on the position error, ``v_sp = Kp2_pos (p_d - p) + v_ff`` (limits
+  below).
 * Position, inner loop: PID on the velocity error plus a first-order disturbance observer::
 
-      a_cmd = Kp e_v + Ki int(e_v) - Kd dv/dt - d_f_hat / m,      e_v = v_sp - v
+      a_cmd = Kp e_v + Ki int(e_v) - Kd dv/dt - d_f_hat / m + a_ff,      e_v = v_sp - v
       F_B  = m R^T (a_cmd - g e_z)        (NED: gravity is +g e_z, so this compensates it)
 
   and the wrench ``[F_B; M_B]`` goes to ``allocator.runtime.Allocator.allocate``.
-* Envelope box (``ControllerLimits.envelope_box``, default on): before allocation the
-  *manoeuvring* part of the force, ``dF_B = F_B - m R^T (-g e_z) = m R^T a_cmd`` (body axes,
-  disturbance compensation included), is clipped to ``|dF_Bj| <= eps`` and the moment demand
-  (gyroscopic compensation and observer included) to ``|M_Bj| <= gamma``, j = 1..3, with
-  ``eps = cfg.envelope.force_margin_n`` and ``gamma = cfg.envelope.moment_margin_nm``. That is
-  exactly the box of the paper's eq. (14) (``-eps <= F_Bj + W_Bj <= eps``, ``-gamma <= M_Bj <=
-  gamma``, with ``W_B = m R^T g e_z`` of eq. (12)): whenever the current roll/pitch is inside the
-  envelope (chi(phi, theta) <= F_max / (m g)), every demanded wrench is producible by eq. (14)'s
-  guarantee and the allocator does not saturate. It is a design rule (the envelope's eps and
-  gamma are the controller's authority), not a tuning: a large position step then gives an
-  acceleration-limited move (``eps / m`` per body axis) instead of a saturated one. While a
-  component is clipped the loop behind it is treated as saturated (anti-windup below).
-  ``envelope_box=False`` restores the unclipped demand.
+* Position outer loop as PX4's ``_positionControl``: ``v_sp = v_ff + Kp2_pos (p_d - p)``,
+  horizontally limited to ``MPC_XY_VEL_MAX`` (and Table I's maximum speed) keeping the P part
+  first and scaling the feed-forward into the remaining speed (``constrainXY``), vertically
+  clamped to ``[-MPC_Z_VEL_MAX_UP, MPC_Z_VEL_MAX_DN]`` (:func:`_velocity_setpoint`). AUTO
+  trajectories (``autopilot.setpoint_shaping``) add an acceleration feed-forward ``a_ff``
+  (``PoseSetpoint.accel_ned``) to ``a_cmd``; offboard setpoints carry none.
+* Limit of the manoeuvring force (``controller.force_limit`` of the vehicle config, or
+  ``ControllerLimits.force_limit``; docs/flying.md has the figures that chose the default):
+
+  - ``"px4"`` (default): PX4's thrust saturation in the *world* frame on the force demand
+    ``F = m (a_cmd - g e_z)`` (:func:`_px4_thrust_limit`): at least ``MPC_THR_MIN`` upward;
+    the vertical part first, limited so that a horizontal margin ``MPC_THR_XY_MARG`` stays;
+    then the horizontal part scaled along its own direction into what is left of
+    ``MPC_THR_MAX``. Thrusts are fractions of the collective thrust 4 F_max (PX4's normalised
+    1.0 = every rotor at F_max). The direction of the horizontal force is kept, so a held
+    attitude cannot turn a horizontal demand into a vertical one. While it limits, the velocity
+    integrator is frozen (PX4 instead winds the horizontal error back, ``MPC_XY_VEL_P_ACC``
+    tracking anti-windup; with conditional integration the integrator cannot wind up either).
+  - ``"envelope_box"``: eq. (14)'s box as a clip, per *body* axis: the manoeuvring part
+    ``dF_B = m R^T a_cmd`` to ``|dF_Bj| <= eps`` and the moment demand to ``|M_Bj| <= gamma``
+    (``cfg.envelope``). Whenever the attitude is inside the envelope every demanded wrench is
+    producible (eq. (14)'s guarantee) and the allocator never saturates; but clipping each
+    body axis on its own bends the force's direction at a tilted attitude, and the vertical
+    component that appears moves the altitude during a held-attitude move (metres at 61 deg).
+  - ``"none"``: the demand goes to the allocator as computed.
 
 Interpretation of Table II (the paper gives bare numbers; these are tiltsil's readings, also in
 ``tiltsil.config.Controller``):
@@ -74,8 +86,8 @@ Choices that are not in the paper (documented, not tuned to match any figure):
   ``derivative="measured"`` differentiates the measurements instead (through a first-order
   low-pass at ``derivative_cutoff_hz``; only for gains with Kd/J << 1).
 * Anti-windup: integrators freeze while the allocator reports saturation (conditional
-  integration) -- the velocity integrator also while any body force component is clipped by the
-  envelope box, the rate integrator of axis j while ``M_Bj`` is clipped; both observers are
+  integration) -- the velocity integrator also while the force limit (PX4's or the envelope
+  box) limits, the rate integrator of axis j while ``M_Bj`` is clipped by the box; both observers are
   driven by the wrench actually achieved (below), which is the clipped one, so neither
   saturation nor the clip is mistaken for a disturbance. The integrators are also clamped to
   ``integrator_limit`` (N m for the rate loop, m/s^2 for the velocity loop).
@@ -135,14 +147,14 @@ class ControlOutput:
 class ControllerLimits:
     """Limits that are not in Table II (see module docstring). ``None`` -> vehicle config."""
 
-    velocity_limit_m_s: float | None = None  # default cfg.airframe.max_speed_m_s
+    velocity_limit_m_s: float | None = None  # horizontal; default min(MPC_XY_VEL_MAX, cfg.airframe.max_speed_m_s)
     body_rate_limit_rad_s: float | None = None  # default cfg.airframe.max_body_rate_rad_s
     derivative: str = "model"  # "model" or "measured" (see module docstring)
     derivative_cutoff_hz: float = 20.0
     rate_integrator_limit_nm: float = 1.0
     velocity_integrator_limit_m_s2: float = 3.0
-    # clip the manoeuvring force to +-eps and the moment to +-gamma per body axis (eq. (14))
-    envelope_box: bool = True
+    # the manoeuvring-force limiter (tiltsil.config.FORCE_LIMITS); None: cfg.controller.force_limit
+    force_limit: str | None = None
 
 
 class _AllocatorLike(Protocol):
@@ -185,18 +197,86 @@ K_LPF_HZ = 32  # derivative low-pass cutoff [Hz]
 K_I_RATE_LIM = 33  # rate integrator clamp [N m]
 K_I_VEL_LIM = 34  # velocity integrator clamp [m/s^2]
 K_MEASURED = 35  # derivative mode: 0 "model", 1 "measured"
-K_BOX = 36  # envelope box: 0 off, 1 on
+K_BOX = 36  # force limit: FL_NONE, FL_BOX (eq. (14) envelope box), FL_PX4
 K_EPS = 37  # eq. (14) force margin eps [N]
 K_GAMMA = 38  # eq. (14) moment margin gamma [N m]
-N_PARAM = 39
+K_VUP = 39  # climb velocity-setpoint limit [m/s] (MPC_Z_VEL_MAX_UP)
+K_VDN = 40  # descent velocity-setpoint limit [m/s] (MPC_Z_VEL_MAX_DN)
+K_TMAX = 41  # largest collective thrust [N] (MPC_THR_MAX * 4 F_max)
+K_TMIN = 42  # smallest upward thrust [N] (MPC_THR_MIN * 4 F_max)
+K_XYMARG = 43  # horizontal thrust margin [N] (MPC_THR_XY_MARG * 4 F_max)
+N_PARAM = 44
+#: force-limit codes (K_BOX), by config name (tiltsil.config.FORCE_LIMITS)
+FL_NONE, FL_BOX, FL_PX4 = 0, 1, 2
+FORCE_LIMIT_CODES = {"none": FL_NONE, "envelope_box": FL_BOX, "px4": FL_PX4}
 
 
 @njit(cache=True)
-def _control_law(p, s, dt, pos, vel, q, omega, pos_sp, q_sp, vel_ff, omega_ff, first):
+def _velocity_setpoint(p, pos, pos_sp, vel_ff):
+    """PX4's ``_positionControl``: ``v_sp = v_ff + Kp (p_sp - p)``; horizontally limited to
+    ``K_VMAX`` keeping the P part first and scaling the feed-forward into the remaining speed
+    (``ControlMath::constrainXY``), vertically clamped to [-``K_VUP``, ``K_VDN``] (NED)."""
+    vp = np.empty(3)
+    for i in range(3):
+        vp[i] = p[P_POS_KP + i] * (pos_sp[i] - pos[i])
+    vmax = p[K_VMAX]
+    vx = vp[0] + vel_ff[0]
+    vy = vp[1] + vel_ff[1]
+    if vx * vx + vy * vy > vmax * vmax:
+        n0 = math.sqrt(vp[0] * vp[0] + vp[1] * vp[1])
+        if n0 >= vmax:  # the P part alone is too fast: it, scaled to the limit
+            vx = vp[0] / n0 * vmax
+            vy = vp[1] / n0 * vmax
+        else:  # the largest s in [0, 1] with |v_p + s v_ff| = vmax
+            a = vel_ff[0] * vel_ff[0] + vel_ff[1] * vel_ff[1]
+            b = 2.0 * (vp[0] * vel_ff[0] + vp[1] * vel_ff[1])
+            c = n0 * n0 - vmax * vmax
+            sc = (-b + math.sqrt(b * b - 4.0 * a * c)) / (2.0 * a)
+            vx = vp[0] + sc * vel_ff[0]
+            vy = vp[1] + sc * vel_ff[1]
+    out = np.empty(3)
+    out[0] = vx
+    out[1] = vy
+    out[2] = min(p[K_VDN], max(-p[K_VUP], vp[2] + vel_ff[2]))
+    return out
+
+
+@njit(cache=True)
+def _px4_thrust_limit(f, t_max, t_min, xy_margin):
+    """PX4's thrust saturation (``PositionControl::_velocityControl`` with the thrust floor of
+    ``_accelerationControl``) applied to the world-frame force demand ``f`` [N, NED; hover is
+    (0, 0, -m g)], in place: the upward force at least ``t_min``; the vertical part limited to
+    ``sqrt(t_max^2 - min(|f_xy|, xy_margin)^2)`` (vertical first, a horizontal margin kept);
+    then the horizontal part scaled *along its own direction* to ``sqrt(t_max^2 - f_z^2)``.
+    Returns True if anything was limited."""
+    limited = False
+    if f[2] > -t_min:
+        f[2] = -t_min
+        limited = True
+    nxy = math.sqrt(f[0] * f[0] + f[1] * f[1])
+    held = min(nxy, xy_margin)
+    fz_max = math.sqrt(max(t_max * t_max - held * held, 0.0))
+    if f[2] < -fz_max:
+        f[2] = -fz_max
+        limited = True
+    rem = t_max * t_max - f[2] * f[2]
+    fxy_max = math.sqrt(rem) if rem > 0.0 else 0.0
+    if nxy > fxy_max:
+        sc = fxy_max / nxy
+        f[0] *= sc
+        f[1] *= sc
+        limited = True
+    return limited
+
+
+@njit(cache=True)
+def _control_law(p, s, dt, pos, vel, q, omega, pos_sp, q_sp, vel_ff, omega_ff, first, acc_ff):
     """One control step. Returns (wrench(6), rate_sp(3), vel_sp(3), a_cmd(3), e_att(3),
-    clip(4)): ``clip[0]`` 1 if a force component was clipped by the envelope box, ``clip[1:4]``
-    1 per clipped moment axis; ``a_cmd`` is the (clipped) commanded acceleration. Updates the
-    derivative filters in ``s`` (integrators/observers: :func:`_post_update`)."""
+    clip(4)): ``clip[0]`` 1 if the manoeuvring force was limited (envelope box or PX4
+    limiter), ``clip[1:4]`` 1 per clipped moment axis (envelope box); ``a_cmd`` is the
+    (limited) commanded acceleration. ``acc_ff`` [m/s^2, NED] is the trajectory's acceleration
+    feed-forward (PX4's ``a_ff``; zero for offboard setpoints). Updates the derivative filters
+    in ``s`` (integrators/observers: :func:`_post_update`)."""
     J = p[P_J : P_J + 3]
     m = p[K_MASS]
     g = p[K_G]
@@ -209,12 +289,7 @@ def _control_law(p, s, dt, pos, vel, q, omega, pos_sp, q_sp, vel_ff, omega_ff, f
         r = p[P_ATT_KP + i] * e_att[i] + omega_ff[i]
         rate_sp[i] = min(rmax, max(-rmax, r))
     # ---- position outer loop ----
-    vel_sp = np.empty(3)
-    for i in range(3):
-        vel_sp[i] = p[P_POS_KP + i] * (pos_sp[i] - pos[i]) + vel_ff[i]
-    vn = math.sqrt(vel_sp[0] ** 2 + vel_sp[1] ** 2 + vel_sp[2] ** 2)
-    if vn > p[K_VMAX]:
-        vel_sp *= p[K_VMAX] / vn
+    vel_sp = _velocity_setpoint(p, pos, pos_sp, vel_ff)
     if first:
         for i in range(3):
             s[S_OMEGA_PREV + i] = omega[i]
@@ -245,7 +320,7 @@ def _control_law(p, s, dt, pos, vel, q, omega, pos_sp, q_sp, vel_ff, omega_ff, f
         else:  # de/dt = dOmega_sp/dt - m_pid / J  (model), solved for m_pid
             m_pid = (kp * e + s[S_RATE_I + i] + kd * s[S_DRATE_SP + i]) * J[i] / (J[i] + kd)
         moment[i] = m_pid - gyro[i] - s[S_DM + i]
-    box = p[K_BOX] > 0.5
+    box = p[K_BOX] == FL_BOX
     clip = np.zeros(4)
     if box:  # eq. (14): |M_Bj| <= gamma
         gam = p[K_GAMMA]
@@ -266,7 +341,7 @@ def _control_law(p, s, dt, pos, vel, q, omega, pos_sp, q_sp, vel_ff, omega_ff, f
             a_pid = kp * e + s[S_VEL_I + i] + kd * (s[S_DVSP + i] - s[S_DV + i])
         else:  # de_v/dt = dv_sp/dt - a_pid
             a_pid = (kp * e + s[S_VEL_I + i] + kd * s[S_DVSP + i]) / (1.0 + kd)
-        a_cmd[i] = a_pid - s[S_DF + i] / m
+        a_cmd[i] = a_pid - s[S_DF + i] / m + acc_ff[i]
     R = quat_to_dcm(q)
     if box:  # eq. (14): |F_Bj + W_Bj| <= eps, i.e. the manoeuvring part m R^T a_cmd clipped
         eps = p[K_EPS]
@@ -287,6 +362,11 @@ def _control_law(p, s, dt, pos, vel, q, omega, pos_sp, q_sp, vel_ff, omega_ff, f
             force[i] = dfb[i] - m * g * R[2, i]
     else:
         f_world = np.array([m * a_cmd[0], m * a_cmd[1], m * (a_cmd[2] - g)])
+        if p[K_BOX] == FL_PX4 and _px4_thrust_limit(f_world, p[K_TMAX], p[K_TMIN], p[K_XYMARG]):
+            clip[0] = 1.0
+            a_cmd[0] = f_world[0] / m
+            a_cmd[1] = f_world[1] / m
+            a_cmd[2] = f_world[2] / m + g
         force = R.T @ f_world
     wrench = np.empty(6)
     wrench[0:3] = force
@@ -354,14 +434,14 @@ else:
 
 
 @njit(cache=True)
-def _control_step(out, p, s, dt, pos, vel, q, omega, pos_sp, q_sp, vel_ff, omega_ff, first, hold, policy,
+def _control_step(out, p, s, dt, pos, vel, q, omega, pos_sp, q_sp, vel_ff, omega_ff, first, hold, acc_ff, policy,
                   m_pinv, n_a, n_b, A, B, C, cone, fmax, m, weights, lipschitz, kf):
     """One whole control step with the default allocator, in one compiled call: exactly
     :func:`_control_law`, the ``keep`` wrench, :func:`allocator.minmax.allocate_into` and
     :func:`_post_update` as :meth:`FullPoseController.update` calls them one by one.
     Writes ``out`` (see the ``O_*`` offsets); returns (mode, demand, scale, attitude angle);
     mode -1: the wrench was not finite (integrators and observers not updated)."""
-    wrench, rate_sp, vel_sp, a_cmd, _, clip = _control_law(p, s, dt, pos, vel, q, omega, pos_sp, q_sp, vel_ff, omega_ff, first)
+    wrench, rate_sp, vel_sp, a_cmd, _, clip = _control_law(p, s, dt, pos, vel, q, omega, pos_sp, q_sp, vel_ff, omega_ff, first, acc_ff)
     R = quat_to_dcm(q)
     keep = np.empty(6)
     c = -p[K_MASS] * p[K_G]
@@ -423,7 +503,14 @@ class FullPoseController:
         p[K_MASS] = cfg.airframe.mass_kg
         p[K_G] = cfg.environment.gravity_m_s2
         p[K_TAU] = c.observer_tau_s
-        p[K_VMAX] = lim.velocity_limit_m_s if lim.velocity_limit_m_s is not None else cfg.airframe.max_speed_m_s
+        pc = cfg.position_control
+        p[K_VMAX] = lim.velocity_limit_m_s if lim.velocity_limit_m_s is not None else min(pc.MPC_XY_VEL_MAX, cfg.airframe.max_speed_m_s)
+        p[K_VUP] = pc.MPC_Z_VEL_MAX_UP
+        p[K_VDN] = pc.MPC_Z_VEL_MAX_DN
+        collective = 4.0 * cfg.max_thrust_n  # PX4's normalised thrust 1.0: every rotor at F_max
+        p[K_TMAX] = pc.MPC_THR_MAX * collective
+        p[K_TMIN] = pc.MPC_THR_MIN * collective
+        p[K_XYMARG] = pc.MPC_THR_XY_MARG * collective
         p[K_RATEMAX] = lim.body_rate_limit_rad_s if lim.body_rate_limit_rad_s is not None else cfg.airframe.max_body_rate_rad_s
         p[K_LPF_HZ] = lim.derivative_cutoff_hz
         p[K_I_RATE_LIM] = lim.rate_integrator_limit_nm
@@ -431,7 +518,11 @@ class FullPoseController:
         if lim.derivative not in ("model", "measured"):
             raise ValueError(f"derivative = {lim.derivative!r}: expected 'model' or 'measured'")
         p[K_MEASURED] = 1.0 if lim.derivative == "measured" else 0.0
-        p[K_BOX] = 1.0 if lim.envelope_box else 0.0
+        fl_name = lim.force_limit if lim.force_limit is not None else c.force_limit
+        if fl_name not in FORCE_LIMIT_CODES:
+            raise ValueError(f"force_limit = {fl_name!r}: expected one of {', '.join(FORCE_LIMIT_CODES)}")
+        self.force_limit = fl_name
+        p[K_BOX] = float(FORCE_LIMIT_CODES[fl_name])
         p[K_EPS] = cfg.envelope.force_margin_n
         p[K_GAMMA] = cfg.envelope.moment_margin_nm
         self._p = p
@@ -488,13 +579,16 @@ class FullPoseController:
         self._initialised = True
         vff = setpoint.velocity_ned if setpoint.velocity_ned is not None else _ZERO3
         wff = setpoint.omega_frd if setpoint.omega_frd is not None else _ZERO3
+        aff = getattr(setpoint, "accel_ned", None)
+        aff = _ZERO3 if aff is None else np.asarray(aff, float)
         pos_sp = np.asarray(setpoint.position_ned, dtype=float)
         q_sp = np.asarray(setpoint.quat, dtype=float)
         hold = bool(getattr(estimate, "on_ground", False)) and pos_sp[2] > pos[2] - 0.05
         if self._fused:
-            return self._update_fused(time_us, dt, s, pos, vel, q, om, pos_sp, q_sp, np.asarray(vff, float), np.asarray(wff, float), first, hold)
+            return self._update_fused(time_us, dt, s, pos, vel, q, om, pos_sp, q_sp, np.asarray(vff, float), np.asarray(wff, float), first, hold,
+                                      aff)
         wrench, rate_sp, vel_sp, a_cmd, e_att, clip = _control_law(
-            self._p, s, dt, pos, vel, q, om, pos_sp, q_sp, np.asarray(vff, float), np.asarray(wff, float), first
+            self._p, s, dt, pos, vel, q, om, pos_sp, q_sp, np.asarray(vff, float), np.asarray(wff, float), first, aff
         )
         if self._keep_ok:  # saturation priority: keep gravity compensation and the moment
             keep = np.empty(6)
@@ -521,12 +615,12 @@ class FullPoseController:
         )
 
 
-    def _update_fused(self, time_us, dt, s, pos, vel, q, om, pos_sp, q_sp, vff, wff, first, hold) -> ControlOutput:
+    def _update_fused(self, time_us, dt, s, pos, vel, q, om, pos_sp, q_sp, vff, wff, first, hold, aff) -> ControlOutput:
         """:meth:`update` with the default ``Allocator``: the same computations in one compiled
         call (:func:`_control_step`), the same outputs."""
         al = self.allocator
         out = np.empty(N_OUT)
-        mode, demand, scale, ang = _control_step(out, self._p, s, dt, pos, vel, q, om, pos_sp, q_sp, vff, wff, first, hold, self._policy,
+        mode, demand, scale, ang = _control_step(out, self._p, s, dt, pos, vel, q, om, pos_sp, q_sp, vff, wff, first, hold, aff, self._policy,
                                                  *al.kernel_args)
         wrench = out[O_WRENCH : O_WRENCH + 6]
         if mode < 0:

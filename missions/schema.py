@@ -181,6 +181,7 @@ class Mission:
     verdict: VerdictRule = field(default_factory=VerdictRule)
     duration_limit_s: float = 600.0
     description: str = ""
+    setpoints: str = "auto"  # "auto" (PX4 AUTO shaping) or "offboard" (targets as they are)
     uncertainty: dict[str, Distribution] = field(default_factory=dict)  # vehicle_model.uncertainty
 
     def true_vehicle(self) -> tuple[VehicleConfig, dict]:
@@ -279,8 +280,11 @@ _SECTION_TYPES = {"wind": Wind, "rates": Rates, "verdict": VerdictRule}
 #: the top-level numeric keys: (type, bound, default)
 _TOP_FIELDS: dict[str, tuple[str, Any, Any]] = {"seed": ("int", SEED, 0), "duration_limit_s": ("num", _DUR, 600.0)}
 TURBULENCE = ("gauss_markov", "dryden")
-_CHOICES = {"wind.turbulence": TURBULENCE}
-_TOP = {"name", "description", "vehicle", "seed", "duration_limit_s", "wind", "rates", "verdict", "uncertainty", "steps"}
+_TOP = {"name", "description", "vehicle", "seed", "duration_limit_s", "wind", "rates", "verdict", "uncertainty", "steps", "setpoints",
+        "position_control"}
+#: mission ``setpoints`` values (missions.executor.SETPOINT_MODES)
+SETPOINT_MODES = ("auto", "offboard")
+_CHOICES = {"wind.turbulence": TURBULENCE, "setpoints": SETPOINT_MODES}
 #: at most this many steps in a mission
 MAX_STEPS = 10_000
 
@@ -391,6 +395,11 @@ def mission_from_dict(data: dict, source: str = "<dict>", base_dir: Path | None 
         raise ConfigError(f"{src}: wind.gust_std_m_s = {wind.gust_std_m_s!r}: a Dryden wind takes its intensities from "
                           "wind.dryden_w20_m_s (MIL-F-8785C); leave gust_std_m_s out")
     unc = parse_uncertainty(f"{src}: uncertainty", data["uncertainty"]) if "uncertainty" in data else {}
+    setpoints = _value(f"{src}: ", "setpoints", data.get("setpoints", "auto"), "str", None)
+    if setpoints not in SETPOINT_MODES:
+        raise ConfigError(f"{src}: setpoints = {setpoints!r}: expected one of {', '.join(SETPOINT_MODES)}")
+    if "position_control" in data:  # the mission's overrides of the vehicle's PX4 limits
+        vehicle = _override_position_control(src, vehicle, data["position_control"])
     return Mission(
         name=name,
         source=src,
@@ -404,7 +413,30 @@ def mission_from_dict(data: dict, source: str = "<dict>", base_dir: Path | None 
         duration_limit_s=dur,
         description=desc,
         uncertainty=unc,
+        setpoints=setpoints,
     )
+
+
+def _override_position_control(src: str, vehicle: VehicleConfig, table: Any) -> VehicleConfig:
+    """``vehicle`` with the mission's ``[position_control]`` keys (PX4 names, e.g.
+    ``MPC_XY_CRUISE``) replacing its own, validated as the vehicle config validates them."""
+    import dataclasses
+
+    from tiltsil.config import vehicle_from_dict
+
+    if not isinstance(table, dict):
+        raise ConfigError(f"{src}: position_control = {table!r}: expected a table")
+    merged = {**dataclasses.asdict(vehicle.position_control), **table}
+    probe = {"airframe": dataclasses.asdict(vehicle.airframe), "rotor": dataclasses.asdict(vehicle.rotor),
+             "tilt": dataclasses.asdict(vehicle.tilt), "position_control": merged, "name": vehicle.name}
+    for k, v in probe["airframe"].items():
+        if isinstance(v, tuple):
+            probe["airframe"][k] = list(v)
+    try:
+        pc = vehicle_from_dict(probe, source=src).position_control
+    except ConfigError as e:
+        raise ConfigError(str(e).replace(f"{src}: position_control.", f"{src}: position_control.", 1)) from None
+    return dataclasses.replace(vehicle, position_control=pc)
 
 
 def load_mission(path: str | Path, seed: int | None = None) -> Mission:

@@ -170,3 +170,20 @@ def test_campaign_axis_values_refuse_hostile_numbers(tmp_path, axis, value):
         with pytest.raises(ConfigError) as ei:
             _check(_campaign(tmp_path, axes=axes))
         _one_line(ei.value, axis)
+
+
+def _pc_keys() -> list[str]:
+    cls = config._SECTIONS.get("position_control")
+    if cls is None:
+        return []
+    hints = typing.get_type_hints(cls)
+    return [f.name for f in dataclasses.fields(cls) if _numeric(hints[f.name])]
+
+
+@pytest.mark.parametrize("value", HOSTILE, ids=HOSTILE_IDS)
+@pytest.mark.parametrize("key", _pc_keys())
+def test_mission_position_control_override_refuses_hostile_numbers(key, value):
+    """A mission's ``[position_control]`` overrides go through the vehicle's declared ranges."""
+    with pytest.raises(ConfigError) as ei:
+        schema.mission_from_dict(_mission(position_control={key: value}), source="m.toml", vehicle=_VEHICLE)
+    _one_line(ei.value, "m.toml", key)
