@@ -137,6 +137,7 @@ def run(args) -> int:
             timeout_s=args.lockstep_timeout_ms / 1000.0,
             record_actuators=args.record_actuators,
             record_sensors=args.record_sensors,
+            observer=getattr(args, "live_observer", None),
         )
     except ValueError as e:
         raise TiltsilError(str(e)) from None

@@ -79,6 +79,9 @@ class SessionOptions:
     #: write the sensor stream sent to PX4 (HIL_SENSOR, HIL_GPS) and the true state to this
     #: MAVLink .tlog (bridge.sensor_record; ``tiltsil replay --estimate``)
     record_sensors: str | None = None
+    #: called after every physics step with (time_us, VehicleState, ActuatorCommand): the live
+    #: view (``--foxglove``); it must not raise
+    observer: Callable | None = None
 
     def __post_init__(self):
         if not (math.isfinite(self.speed_factor) and self.speed_factor >= 0):
@@ -223,6 +226,8 @@ class LockstepSession:
     def _sample_frames(self) -> list[bytes]:
         state = self.physics.state
         t = self.time_us
+        if self.opt.observer is not None:
+            self.opt.observer(t, state, self.cmd)
         sample = self.sensors.sample(state)
         frames = []
         frame, _fields = messages.hil_sensor(self.enc, t, sample)

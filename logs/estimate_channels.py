@@ -43,15 +43,16 @@ def schemas(obj) -> dict:
         position_std_m=_vec3("m, 1-sigma"), gyro_bias_std_rad_s=_vec3("rad/s, 1-sigma"), accel_bias_std_m_s2=_vec3("m/s^2, 1-sigma"),
         baro_offset_std_m=_num("m, 1-sigma"), attitude_error_deg=_num("deg, rotation angle estimate -> truth"),
         position_error_m=_num("m, |p_est - p_true|"), velocity_error_m_s=_num("m/s, |v_est - v_true|"),
-        ready={"type": "boolean", "description": "the filter's ready signal (pre-arm)"},
-        aligned={"type": "boolean", "description": "alignment done, the filter runs"},
+        ready={"type": "boolean", "description": "the filter's ready signal (pre-arm), no unit"},
+        aligned={"type": "boolean", "description": "alignment done, the filter runs, no unit"},
     )
     inn = dict(
         gps_pos_m=_vec3("m, NED innovation z - h(x)"), gps_vel_m_s=_vec3("m/s, NED"), baro_m=_num("m"), heading_rad=_num("rad"),
         gps_pos_test_ratio=_vec3("1, innovation^2 / (gate^2 S); > 1 rejected"), gps_vel_test_ratio=_vec3("1"), baro_test_ratio=_num("1"),
         heading_test_ratio=_num("1"),
         counts={"type": "object", "description": "cumulative counts since the start (fusions, rejections, resets)",
-                "properties": {k: {"type": "integer", "description": "count"} for k in COUNTER_NAMES}, "required": list(COUNTER_NAMES)},
+                "properties": {k: {"type": "integer", "description": "count"} for k in COUNTER_NAMES}, "required": list(COUNTER_NAMES),
+                "additionalProperties": False},
     )
     return {
         "/estimate": obj("tiltsil.Estimate", "The EKF's estimate, 1-sigma uncertainties and errors against the truth", tuple(est), **est),

@@ -65,11 +65,12 @@ def test_logged_messages_match_pyulogs_golden_output(name):
 def test_replay_of_each_ulog_names_its_topics(name, tmp_path):
     r = replay(ULOGS / f"{name}.ulg", out_dir=tmp_path, config=PIL)
     assert r["source"] == "px4-ulog"
-    for k in ("duration_s", "envelope_margin_min", "outside_envelope_s", "saturated_s", "max_thrust_ratio"):
+    for k in ("duration_s", "envelope_margin_min", "outside_envelope_s", "saturated_s", "px4_motor_command_max"):
         assert isinstance(r[k], float), k
+    assert "max_thrust_ratio" not in r and r["tiltsil_thrust_ratio_max"] is None  # the vehicle's thrust model only when asked
     u = r["topics_used"]
     assert u["attitude"] == "vehicle_attitude"
-    assert u["thrust"] == ("actuator_motors" if name == "sample_px4_events" else "actuator_outputs")
+    assert u["thrust"].startswith("actuator_motors" if name == "sample_px4_events" else "actuator_outputs")
     assert "tilts" in r["topics_absent"]  # none of these quads has tilt servos
     assert u["tilt"] is None
     assert r["duration_s"] > 5.0 and r["samples"]["attitude"] > 100
@@ -103,8 +104,8 @@ def test_motor_outputs_two_px4_topics_agree_and_thrust_model():
     assert np.max(np.abs((pwm[on] - 1000.0) / 1000.0 - c[on])) < 1.5e-3  # PWM is whole microseconds
     cfg = load_vehicle(PIL)
     tr = read_ulog(path)
-    thr = thrust_ratio_from_motor_outputs(cfg, tr.motors.v)
-    w = tr.motors.v * cfg.rotor.max_speed_rad_s
+    thr = thrust_ratio_from_motor_outputs(cfg, tr.motor_output.v)
+    w = tr.motor_output.v * cfg.rotor.max_speed_rad_s
     assert np.allclose(thr, cfg.kf * w * w / cfg.max_thrust_n)
 
 
@@ -125,13 +126,19 @@ def test_ulog2mcap_writes_the_foxglove_native_layout(tmp_path):
     res = convert(ULOGS / "sample_px4_events.ulg", tmp_path / "ev.mcap", config=PIL)
     tr = read_ulog(ULOGS / "sample_px4_events.ulg")
     counts = {}
+    validators: dict = {}
     with open(res["mcap"], "rb") as f:
         r = make_reader(f)
         for schema, ch, msg in r.iter_messages():
             m = json.loads(msg.data)
-            jsonschema.validate(m, json.loads(schema.data))
-            if ch.topic in FOXGLOVE_TOPICS:
-                jsonschema.validate(m, foxglove_schemas.json_schema(FOXGLOVE_TOPICS[ch.topic]))
+            if ch.topic not in validators:  # (one validator per channel: checking the schema per message is slow)
+                vs = [jsonschema.Draft202012Validator(json.loads(schema.data))]
+                if ch.topic in FOXGLOVE_TOPICS:
+                    vs.append(jsonschema.Draft202012Validator(foxglove_schemas.json_schema(FOXGLOVE_TOPICS[ch.topic])))
+                validators[ch.topic] = vs
+            if counts.get(ch.topic, 0) % 10 == 0:  # every 10th (tests/test_schemas_strict.py checks them strictly)
+                for v in validators[ch.topic]:
+                    v.validate(m)
             counts[ch.topic] = counts.get(ch.topic, 0) + 1
         md = {m.name: m.metadata for m in r.iter_metadata()}
     assert counts["/attitude"] == len(tr.attitude.t_us)
