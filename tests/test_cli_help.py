@@ -34,3 +34,20 @@ def test_envelope_options_checked_at_run_time_are_marked():
     assert "(required) roll" in helps[("envelope", "check")] and "(required) pitch" in helps[("envelope", "check")]
     assert "(required) vehicle config" in helps[("bridge",)]
     assert "(required) vehicle config" in helps[("bridge",)]
+
+
+def test_command_table_names_what_each_module_registers():
+    """tiltsil.app.cli imports only the module of the command named (start-up); its table must say
+    exactly which commands each module registers, or a command would vanish."""
+    import importlib
+
+    from tiltsil.app.cli import _COMMAND_MODULES, _modules_for
+
+    for mod, names in _COMMAND_MODULES.items():
+        p = argparse.ArgumentParser()
+        sub = p.add_subparsers()
+        importlib.import_module(mod).register(sub)
+        assert tuple(sub.choices) == names, mod
+        for n in names:
+            assert _modules_for([n, "--help"]) == [mod]
+    assert _modules_for(["--help"]) == _modules_for([]) == _modules_for(["nonsense"]) == list(_COMMAND_MODULES)

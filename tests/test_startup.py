@@ -89,3 +89,51 @@ def test_compile_time_is_counted_apart(capfd):
     assert compile_notice.compile_seconds() > before_s
     err = capfd.readouterr().err
     assert err.count("compiling kernels (first run only)") == (0 if announced else 1)
+
+
+def test_envelope_check_imports_only_its_command_and_no_scipy_linalg():
+    """Subcommands load by name (tiltsil.app.cli): an envelope check imports no bridge, autopilot or
+    mission module; cached kernels load without numba's compiler set-up (tiltsil.kernel_load), so
+    numba's arraymath -- and scipy.linalg with it -- is never imported."""
+    mods, r = _modules_after(["envelope", "check", "--config", "paper_pil", "--phi", "30", "--theta", "30", "--json"])
+    assert not [m for m in ("tiltsil.bridge", "tiltsil.autopilot", "tiltsil.missions", "tiltsil.campaigns")
+                if _loaded(mods, m)]
+    if "compiling" not in r.stderr:  # a warm cache: only loads (a cold one compiles, which needs all)
+        assert not _loaded(mods, "scipy.linalg") and "numba.np.arraymath" not in mods
+
+
+_KERNELS = r"""
+import hashlib, json, sys
+import numpy as np
+if sys.argv[1] == "lean":
+    from tiltsil import kernel_load
+    assert kernel_load.install()
+from tiltsil.allocator.report import run_check
+from tiltsil.config import load_vehicle
+from tiltsil.missions import runner
+from tiltsil.missions.schema import load_mission
+h = hashlib.sha256(json.dumps(run_check(load_vehicle("paper_pil"), 30.0, 30.0), sort_keys=True, default=str).encode())
+r = runner.fly(load_mission("pil_beta61"), None, plots=False, record=False, stop_after_s=4.0)
+for k, v in sorted(vars(r.data).items()):
+    if isinstance(v, np.ndarray):
+        h.update(k.encode()); h.update(np.ascontiguousarray(v).tobytes())
+import numba
+@numba.njit(cache=False)
+def fresh(a):  # a compile after the loads: numba refreshes its contexts itself
+    return np.linalg.norm(a) + np.sum(np.sin(a))
+h.update(np.float64(fresh(np.arange(5.0))).tobytes())
+print(h.hexdigest())
+print("arraymath-before-compile" if "numba.np.arraymath" in sys.modules else "", file=sys.stderr)
+"""
+
+
+def test_lean_kernel_load_gives_the_same_numbers():
+    """The same envelope check and the same 4 s of flight, bit for bit, with numba's own cache
+    loader and with tiltsil.kernel_load's (the cache is filled by the first run)."""
+    def run(mode):
+        p = subprocess.run([sys.executable, "-c", _KERNELS, mode], capture_output=True, text=True, cwd=ROOT,
+                           timeout=900)
+        assert p.returncode == 0, p.stderr[-2000:]
+        return p.stdout.strip().splitlines()[-1]
+
+    assert run("numba") == run("lean")

@@ -14,18 +14,39 @@ import sys
 
 from tiltsil.errors import TiltsilError
 
-# Packages whose ``cli`` module registers subcommands, in help order.
-_COMMAND_MODULES = ("tiltsil.app.reproduce", "tiltsil.allocator.cli", "tiltsil.missions.cli", "tiltsil.logs.cli", "tiltsil.bridge.cli", "tiltsil.autopilot.cli", "tiltsil.campaigns.cli")
+# Packages whose ``cli`` module registers subcommands, in help order, with the commands each
+# registers (tests/test_cli_help.py checks the names against what the modules register).
+_COMMAND_MODULES = {
+    "tiltsil.app.reproduce": ("reproduce",),
+    "tiltsil.allocator.cli": ("envelope",),
+    "tiltsil.missions.cli": ("fly", "replay", "mission"),
+    "tiltsil.logs.cli": ("ulog2mcap",),
+    "tiltsil.bridge.cli": ("bridge", "sitl"),
+    "tiltsil.autopilot.cli": ("autopilot",),
+    "tiltsil.campaigns.cli": ("campaign",),
+}
 
 
-def build_parser() -> argparse.ArgumentParser:
+def _modules_for(argv: list[str] | None) -> list[str]:
+    """The command modules to import for ``argv``: only the one that registers the command named
+    first (a command's own imports are all it pays for: an ``envelope check`` never imports the
+    bridge), every module when no known command is named (``--help``, a typo: argparse lists all)."""
+    first = argv[0] if argv else None  # the top level has no options but --help
+    for mod, names in _COMMAND_MODULES.items():
+        if first in names:
+            return [mod]
+    return list(_COMMAND_MODULES)
+
+
+def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
+    """The ``tiltsil`` parser; given ``argv``, with only the subcommand ``argv`` names registered."""
     parser = argparse.ArgumentParser(
         prog="tiltsil",
         description="Tilt-rotor quadrotor toolkit: feasibility envelope, simulator, PX4 bridge, autopilot, missions.",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
-    for name in _COMMAND_MODULES:
+    for name in (_modules_for(argv) if argv is not None else _COMMAND_MODULES):
         try:
             mod = importlib.import_module(name)
         except ModuleNotFoundError as e:  # a package without commands yet
@@ -52,12 +73,14 @@ def main(argv: list[str] | None = None) -> int:
 
     # SIGINT/SIGTERM honoured at any moment, even inside a numba compile (tiltsil.signals)
     with StopSignals("tiltsil"):
-        parser = build_parser()
+        argv = sys.argv[1:] if argv is None else list(argv)
+        parser = build_parser(argv)
         try:
             args = parser.parse_args(argv)  # checked types (tiltsil.argtypes) raise TiltsilError
-            from tiltsil import compile_notice
+            from tiltsil import compile_notice, kernel_load
 
             compile_notice.install()  # after parsing: ``--help`` never imports numba
+            kernel_load.install()  # cached kernels load without numba's compiler set-up
             return int(args.func(args) or 0)
         except TiltsilError as e:
             print(f"tiltsil: error: {e}", file=sys.stderr)
