@@ -17,7 +17,7 @@ from typing import Callable
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-from tiltsil.bridge.mavlink_io import BadFrame, Parser
+from tiltsil.bridge.mavlink_io import BadFrame, FramePacker, Parser
 
 MAV_CMD_SET_MESSAGE_INTERVAL = mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL
 HIL_STATE_QUATERNION_ID = mavlink2.MAVLINK_MSG_ID_HIL_STATE_QUATERNION
@@ -25,6 +25,7 @@ LOCKSTEP_FLAG = mavlink2.HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP
 _MODE_DISARMED = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED  # 1
 _MODE_ARMED = mavlink2.MAV_MODE_FLAG_SAFETY_ARMED | _MODE_DISARMED  # 129
 _ZEROS16 = [0.0] * 16
+_ACTUATORS = FramePacker(mavlink2.MAVLink_hil_actuator_controls_message)  # wire: time_usec, flags, controls[16], mode
 
 
 class SimLinkClosed(ConnectionError):
@@ -43,7 +44,6 @@ class SimLink:
         self.rx_messages = 0
         self.tx_actuators = 0
         self.bytes_rx = 0
-        self._act_msg = mavlink2.MAVLink_hil_actuator_controls_message(0, _ZEROS16, _MODE_DISARMED, LOCKSTEP_FLAG)
 
     # ------------------------------------------------------------------ connection
     def connect(self, should_stop: Callable[[], bool] = lambda: False, retry_s: float = 0.005,
@@ -127,19 +127,15 @@ class SimLink:
 
     def send_actuators(self, time_usec: int, controls, armed: bool) -> None:
         """One HIL_ACTUATOR_CONTROLS. ``controls``: up to 16 values (a numpy array or a sequence);
-        all 0 when disarmed. The message object is built once and re-packed every step."""
-        msg = self._act_msg
+        all 0 when disarmed. Packed straight from the values (bridge.mavlink_io.FramePacker)."""
         if armed:
             ctl = controls.tolist() if hasattr(controls, "tolist") else [float(c) for c in controls]
             if len(ctl) != 16:
                 ctl = (ctl + _ZEROS16)[:16]
-            msg.controls = ctl
-            msg.mode = _MODE_ARMED
+            mode = _MODE_ARMED
         else:
-            msg.controls = _ZEROS16
-            msg.mode = _MODE_DISARMED
-        msg.time_usec = int(time_usec)
-        self._send(msg)
+            ctl, mode = _ZEROS16, _MODE_DISARMED
+        self._write(_ACTUATORS.frame(self, int(time_usec), LOCKSTEP_FLAG, *ctl, mode))
         self.tx_actuators += 1
 
     def read(self) -> list:

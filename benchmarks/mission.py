@@ -50,8 +50,12 @@ def main(argv=None) -> int:
         rows.append({"run": f"mission run (MAVLink, tiltsil autopilot, speed factor {k:g})", "realtime_factor": s["realtime_factor"],
                      "flight_time_s": s["flight_time_s"], "wall_time_s": s["wall_time_s"], "verdict": s["verdict"],
                      "max_attitude_error_deg": s["max_attitude_error_deg"], "max_position_error_m": s["max_position_error_m"]})
+        h = s.get("helpers") or {}
+        rows[-1]["bridge_step_wall_us"] = h.get("bridge_step_wall_us")
+        rows[-1]["autopilot_step_wall_us"] = h.get("autopilot_step_wall_us")
         if not args.json:
             print(f"{rows[-1]['run']}: x{s['realtime_factor']:.2f} real time ({s['flight_time_s']:.1f} s in {s['wall_time_s']:.1f} s), {s['verdict']}")
+            print(f"  per lockstep step [wall us]: bridge {h.get('bridge_step_wall_us')}; autopilot {h.get('autopilot_step_wall_us')}")
     fly(m, None, plots=False, record=False, stop_after_s=2.0)  # numba warm-up
     f = fly(m, None, plots=False, record=False).summary.to_dict()
     rows.append({"run": "tiltsil fly (in-process)", "realtime_factor": f["realtime_factor"], "flight_time_s": f["flight_time_s"],

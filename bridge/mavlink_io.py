@@ -26,13 +26,25 @@ byte (then it cannot be a real frame: it is a truncated one, and the scan moves 
 
 MAVLink v1 frames (magic 0xFE) are accepted as well as v2: pymavlink's v2 dialect decodes
 both, and a v1 frame's CRC is checked the same way. PX4 itself sends v2 on this link.
+
+Decoding (:class:`FrameDecoder`): an unsigned MAVLink 2 frame of a message without text fields
+(the whole HIL set, HEARTBEAT, COMMAND_LONG, ...) is checked and unpacked by a decoder made once
+per message id -- CRC over the frame and the id's CRC_EXTRA (fastcrc, as pymavlink does),
+the payload zero-extended to its full size (MAVLink 2 truncation), one precompiled
+``struct`` unpack, the fields put in order -- and handed to the dialect's message class, with
+the header, buffer and CRC pymavlink's ``decode`` sets (tests/test_mavlink_fast_decode.py: the
+same messages, the same faults). Every other frame (v1, signed, text fields, unknown ids) goes
+through pymavlink's ``MAVLink.decode``. ~4x less Python per frame than pymavlink's general path.
 """
 
 from __future__ import annotations
 
+import operator
 import re
+import struct
 from dataclasses import dataclass
 
+from fastcrc.crc16 import mcrf4xx
 from pymavlink.dialects.v20 import common as mavlink2
 
 SYS_ID = 1
@@ -56,6 +68,36 @@ class Encoder:
                 mavlink2.MAV_TYPE_GENERIC, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0, mavlink2.MAV_STATE_ACTIVE
             )
         )
+
+
+_HDR2 = struct.Struct("<BBBBBBBHB")
+_CRC = struct.Struct("<H")
+
+
+class FramePacker:
+    """MAVLink 2 frames of one message id straight from its values in wire order
+    (``wire_fields``: the dialect's ``ordered_fieldnames``, arrays flattened) -- the bytes
+    pymavlink's ``msg.pack(mav)`` writes (payload truncated after its last non-zero byte, CRC
+    with CRC_EXTRA; unsigned, as this link is), without a message object per frame
+    (tests/test_mavlink_fast_decode.py). ``frame(link, *values)`` uses and advances
+    ``link.mav.seq`` (an :class:`Encoder`, a ``SimLink``)."""
+
+    def __init__(self, cls):
+        self.cls = cls
+        self.wire_fields = list(cls.ordered_fieldnames)
+        self._st = cls.unpacker
+        self._extra = bytes([cls.crc_extra])
+        self._lo, self._hi = cls.id & 0xFFFF, cls.id >> 16
+
+    def frame(self, link, *values) -> bytes:
+        payload = self._st.pack(*values)
+        body = payload.rstrip(b"\0") or payload[:1]
+        mav = link.mav
+        seq = mav.seq
+        mav.seq = (seq + 1) % 256
+        hdr = _HDR2.pack(253, len(body), 0, 0, seq, mav.srcSystem, mav.srcComponent, self._lo, self._hi)
+        crc = mcrf4xx(self._extra, mcrf4xx(body, mcrf4xx(hdr[1:], 0xFFFF)))
+        return hdr + body + _CRC.pack(crc)
 
 
 @dataclass
@@ -95,11 +137,65 @@ def _frame_len(buf, i: int) -> int | None:
     return mavlink2.HEADER_LEN_V1 + buf[i + 1] + 2
 
 
+class FrameDecoder:
+    """``decode(frame)`` -> message, ``MAVLink_unknown``, or raises ``MAVError`` -- what
+    ``mavlink2.MAVLink(None).decode`` does with a whole frame, the common frames faster (see
+    the module docstring)."""
+
+    def __init__(self):
+        self.mav = mavlink2.MAVLink(None)
+        self._specs: dict[int, tuple | None] = {}
+
+    @staticmethod
+    def _spec(msg_id: int):
+        cls = mavlink2.mavlink_map.get(msg_id)
+        if cls is None or any(t == "char" for t in cls.fieldtypes):
+            return None  # unknown ids and text fields: pymavlink's path
+        lengths, orders = list(cls.lengths), list(cls.orders)
+        if all(n == 1 for n in lengths):
+            get = operator.itemgetter(*orders) if len(orders) > 1 else (lambda t, o=orders[0]: (t[o],))
+            build = get
+        else:  # arrays: the wire order's slices, put in field order
+            starts = [sum(lengths[:k]) for k in range(len(lengths))]
+            parts = [(starts[o], lengths[o]) for o in orders]
+
+            def build(t, parts=parts):
+                return [t[a] if n == 1 else list(t[a : a + n]) for a, n in parts]
+        return cls, cls.unpacker, cls.unpacker.size, bytes([cls.crc_extra]), build
+
+    def decode(self, frame: bytearray):
+        if frame[0] != _V2 or frame[2]:  # v1, or signed / other incompat flags: pymavlink
+            return self.mav.decode(frame)
+        msg_id = frame[7] | (frame[8] << 8) | (frame[9] << 16)
+        spec = self._specs.get(msg_id, False)
+        if spec is False:
+            spec = self._specs[msg_id] = self._spec(msg_id)
+        mlen = frame[1]
+        if spec is None or len(frame) != mlen + 12:
+            return self.mav.decode(frame)  # (its own messages for a length mismatch)
+        cls, unpacker, size, extra, build = spec
+        crc = frame[-2] | (frame[-1] << 8)
+        body = bytes(frame[1:-2])
+        want = mcrf4xx(extra, mcrf4xx(body, 0xFFFF))
+        if crc != want:
+            raise mavlink2.MAVError("invalid MAVLink CRC in msgID %u 0x%04x should be 0x%04x" % (msg_id, crc, want))
+        payload = body[9:]
+        if len(payload) < size:
+            payload += bytes(size - len(payload))
+        m = cls(*build(unpacker.unpack(payload[:size])))
+        m._msgbuf = frame
+        m._payload = frame[6:-2]
+        m._crc = crc
+        m._header = mavlink2.MAVLink_header(msg_id, 0, frame[3], mlen, frame[4], frame[5], frame[6])
+        return m
+
+
 class Parser:
     """Stream parser. ``feed(data) -> list[message | BadFrame]`` in stream order (see module doc)."""
 
     def __init__(self):
-        self.mav = mavlink2.MAVLink(None)  # used only for decode(): CRC check + unpack
+        self._decoder = FrameDecoder()  # CRC check + unpack
+        self.mav = self._decoder.mav
         self._buf = bytearray()
         self._fold = 0  # bytes at the front of _buf inside a fault already reported
 
@@ -108,7 +204,7 @@ class Parser:
         if frame[0] == _V2 and frame[2] & ~_SIGNED:
             return "bad_frame"
         try:
-            return self.mav.decode(frame)
+            return self._decoder.decode(frame)
         except Exception as e:  # noqa: BLE001 - pymavlink raises MAVError / struct errors
             return _classify(str(getattr(e, "message", e)))
 

@@ -19,7 +19,7 @@ import math
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
-from .mavlink_io import Encoder
+from .mavlink_io import Encoder, FramePacker
 
 _U = mavlink2
 ACCEL_BITS = _U.HIL_SENSOR_UPDATED_XACC | _U.HIL_SENSOR_UPDATED_YACC | _U.HIL_SENSOR_UPDATED_ZACC
@@ -46,51 +46,41 @@ def _clamp_int(v: float, lo: int, hi: int) -> int:
     return int(max(lo, min(hi, round(v))))
 
 
-def _reusable(enc: Encoder, cls, *args):
-    """One message object of ``cls`` per encoder, re-filled and re-packed every step (pymavlink
-    packs from the object's attributes; building a fresh object cost more than packing it)."""
-    cache = enc.__dict__.setdefault("_msg_cache", {})
-    msg = cache.get(cls)
-    if msg is None:
-        msg = cache[cls] = cls(*args)
-    return msg
+_HIL_SENSOR = FramePacker(mavlink2.MAVLink_hil_sensor_message)
+_HIL_GPS = FramePacker(mavlink2.MAVLink_hil_gps_message)
+_HIL_STATE_QUATERNION = FramePacker(mavlink2.MAVLink_hil_state_quaternion_message)
+_Z3 = [0.0, 0.0, 0.0]
 
 
 def hil_sensor(enc: Encoder, time_us: int, sample) -> tuple[bytes, int]:
     """HIL_SENSOR (id 0) for one SensorSample; returns (frame, fields_updated)."""
-    m = _reusable(enc, mavlink2.MAVLink_hil_sensor_message, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0)
     fields = 0
     acc = getattr(sample, "accel", None)
     if acc is not None:
-        m.xacc, m.yacc, m.zacc = _floats(acc, 3)
+        a = _floats(acc, 3)
         fields |= ACCEL_BITS
     else:
-        m.xacc = m.yacc = m.zacc = 0.0
+        a = _Z3
     gyr = getattr(sample, "gyro", None)
     if gyr is not None:
-        m.xgyro, m.ygyro, m.zgyro = _floats(gyr, 3)
+        g = _floats(gyr, 3)
         fields |= GYRO_BITS
     else:
-        m.xgyro = m.ygyro = m.zgyro = 0.0
+        g = _Z3
     mag = getattr(sample, "mag", None)
     if mag is not None:
-        m.xmag, m.ymag, m.zmag = _floats(mag, 3)
+        mg = _floats(mag, 3)
         fields |= MAG_BITS
     else:
-        m.xmag = m.ymag = m.zmag = 0.0
+        mg = _Z3
     baro = getattr(sample, "baro", None)
     if baro is not None:
-        m.abs_pressure = float(baro.abs_pressure_hpa)
-        m.pressure_alt = float(baro.pressure_alt_m)
-        m.temperature = float(baro.temperature_c)
+        b = (float(baro.abs_pressure_hpa), float(baro.pressure_alt_m), float(baro.temperature_c))
         fields |= BARO_BITS
     else:
-        m.abs_pressure = m.pressure_alt = m.temperature = 0.0
-    m.time_usec = int(time_us)
-    m.diff_pressure = 0.0
-    m.fields_updated = fields
-    m.id = 0
-    return enc.pack(m), fields
+        b = (0.0, 0.0, 0.0)
+    # wire order: time_usec, accel, gyro, mag, abs_pressure, diff_pressure, pressure_alt, temperature, fields_updated, id
+    return _HIL_SENSOR.frame(enc, int(time_us), *a, *g, *mg, b[0], 0.0, b[1], b[2], fields, 0), fields
 
 
 def hil_gps(enc: Encoder, gps) -> bytes:
@@ -104,9 +94,10 @@ def hil_gps(enc: Encoder, gps) -> bytes:
         cog = _clamp_int((math.degrees(math.atan2(ve, vn)) % 360.0) * 100.0, 0, 35999)
     else:
         cog = _clamp_int(cog, 0, 35999)
-    msg = enc.mav.hil_gps_encode(
+    # wire order: time_usec, lat, lon, alt, eph, epv, vel, vn, ve, vd, cog, fix_type, satellites_visible, id, yaw
+    return _HIL_GPS.frame(
+        enc,
         int(gps.time_utc_us),
-        int(gps.fix_type),
         _clamp_int(gps.lat_deg_e7, -_INT32, _INT32),
         _clamp_int(gps.lon_deg_e7, -_INT32, _INT32),
         _clamp_int(gps.alt_mm, -_INT32, _INT32),
@@ -117,11 +108,11 @@ def hil_gps(enc: Encoder, gps) -> bytes:
         _clamp_int(ve, -_INT16, _INT16),
         _clamp_int(vd, -_INT16, _INT16),
         cog,
+        int(gps.fix_type),
         int(gps.satellites),
         0,
         0,
     )
-    return enc.pack(msg)
 
 
 def _ci(v: float, lo: int, hi: int) -> int:
@@ -140,25 +131,16 @@ def _floats(v, n: int) -> list:
 
 
 def hil_state_quaternion(enc: Encoder, state, lat_deg: float, lon_deg: float, alt_m: float) -> bytes:
-    m = _reusable(enc, mavlink2.MAVLink_hil_state_quaternion_message, 0, [1.0, 0.0, 0.0, 0.0],
-                  0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0)
     q = state.quat
-    m.attitude_quaternion = q.tolist() if type(q) is np.ndarray and q.shape == (4,) else [
-        float(x) for x in np.asarray(q, dtype=float).reshape(4)]
-    m.rollspeed, m.pitchspeed, m.yawspeed = _floats(state.omega_frd, 3)
+    q = q.tolist() if type(q) is np.ndarray and q.shape == (4,) else [float(x) for x in np.asarray(q, dtype=float).reshape(4)]
+    p, r, y = _floats(state.omega_frd, 3)
     vx, vy, vz = _floats(state.velocity_ned, 3)
     vx, vy, vz = vx * 100.0, vy * 100.0, vz * 100.0
     ax, ay, az = _floats(state.specific_force_frd, 3)
     speed = _ci(math.sqrt(vx * vx + vy * vy + vz * vz), 0, 65535)
-    m.time_usec = int(state.time_us)
-    m.lat = _ci(float(lat_deg) * 1e7, -_INT32, _INT32)
-    m.lon = _ci(float(lon_deg) * 1e7, -_INT32, _INT32)
-    m.alt = _ci(float(alt_m) * 1000.0, -_INT32, _INT32)
-    m.vx = _ci(vx, -_INT16, _INT16)
-    m.vy = _ci(vy, -_INT16, _INT16)
-    m.vz = _ci(vz, -_INT16, _INT16)
-    m.ind_airspeed = m.true_airspeed = speed
-    m.xacc = _ci(ax / G0 * 1000.0, -_INT16, _INT16)
-    m.yacc = _ci(ay / G0 * 1000.0, -_INT16, _INT16)
-    m.zacc = _ci(az / G0 * 1000.0, -_INT16, _INT16)
-    return enc.pack(m)
+    # wire order: time_usec, q[4], rates, lat, lon, alt, vx, vy, vz, ind/true airspeed, x/y/zacc
+    return _HIL_STATE_QUATERNION.frame(
+        enc, int(state.time_us), *q, p, r, y,
+        _ci(float(lat_deg) * 1e7, -_INT32, _INT32), _ci(float(lon_deg) * 1e7, -_INT32, _INT32), _ci(float(alt_m) * 1000.0, -_INT32, _INT32),
+        _ci(vx, -_INT16, _INT16), _ci(vy, -_INT16, _INT16), _ci(vz, -_INT16, _INT16), speed, speed,
+        _ci(ax / G0 * 1000.0, -_INT16, _INT16), _ci(ay / G0 * 1000.0, -_INT16, _INT16), _ci(az / G0 * 1000.0, -_INT16, _INT16))

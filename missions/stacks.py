@@ -90,8 +90,11 @@ class LocalStack:
                 out[name] = {}
         self._bridge_log.join(5)
         self._ap_log.join(5)
+        sessions = out["bridge"].get("sessions") or [{}]
         return {"logs": str(self.dir), "autopilot_unanswered_steps": out["autopilot"].get("unanswered_steps"),
-                "bridge_timeouts": out["bridge"].get("timeouts")}
+                "bridge_timeouts": out["bridge"].get("timeouts"),
+                # per lockstep step, wall us: the bridge's work/send/steps_per_s, the autopilot's answer/send/after
+                "bridge_step_wall_us": sessions[-1].get("step_wall_us"), "autopilot_step_wall_us": out["autopilot"].get("step_wall_us")}
 
 
 class SitlHelper:
