@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import subprocess
 import sys
 import tempfile
@@ -46,11 +47,22 @@ def _grid(out: str, plots: bool = False) -> list[str]:
     return ["envelope", "grid", "--config", "paper_pil", "--out", out, *([] if plots else ["--no-plots"]), "--json"]
 
 
+_CPU: dict = {}  # (python, command name) -> best CPU seconds (user + sys) of the child
+
+
+def _child_cpu() -> float:
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
 def _run(args: list[str], env: dict, cwd: str, python: str = sys.executable) -> tuple[float, str]:
+    c0 = _child_cpu()
     t0 = time.perf_counter()
     r = subprocess.run([python, "-m", "tiltsil", *args], env=env, cwd=cwd, capture_output=True,
                        text=True, timeout=1800)
     dt = time.perf_counter() - t0
+    key = (python, args[0] if args[0] != "envelope" else " ".join(args[:2]) + (" --no-plots" if "--no-plots" in args else ""))
+    _CPU[key] = min(_CPU.get(key, float("inf")), _child_cpu() - c0)
     if r.returncode != 0:
         raise SystemExit(f"tiltsil {' '.join(args)} failed ({r.returncode}): {r.stderr.strip()[-400:]}")
     return dt, r.stdout
@@ -125,7 +137,7 @@ def main(argv=None) -> int:
                 cold_s, _ = _run(args if isinstance(args, list) else _grid(f"{tmp}/gc", plots=args), cenv, cwd)
             rows.append((name, warm, cold_s, comp))
     bh = f" {'baseline':>9s}" if base_py else ""
-    print(f"{'command':28s} {'warm [s]':>9s}{bh} {'cold [s]':>9s} {'compute [s]':>12s} {'goal [s]':>9s}  met")
+    print(f"{'command':28s} {'warm [s]':>9s}{bh} {'cold [s]':>9s} {'compute [s]':>12s} {'goal [s]':>9s}  met   CPU [s]{'  baseline CPU' if base_py else ''}")
     ok = True
     for name, warm, cold_s, comp in rows:
         goal = 1.5 * comp + 1.0
@@ -137,10 +149,15 @@ def main(argv=None) -> int:
         ok &= met
         cs = f"{cold_s:9.2f}" if cold_s is not None else f"{'-':>9s}"
         bs = f" {warm[1]:9.2f}" if base_py else ""
-        print(f"{name:28s} {warm[0]:9.2f}{bs} {cs} {comp:12.3f} {goal:9.2f}  {'yes' if met else 'NO'}")
+        key = {"envelope check": "envelope check", "envelope grid --no-plots": "envelope grid --no-plots",
+               "envelope grid (figures)": "envelope grid", "fly --help": "fly"}[name]
+        cpu = [_CPU.get((py, key), float("nan")) for py in pythons]
+        cpus = "  ".join(f"{c:7.2f}" for c in cpu)
+        print(f"{name:28s} {warm[0]:9.2f}{bs} {cs} {comp:12.3f} {goal:9.2f}  {'yes' if met else 'NO ':3s}  {cpus}")
     print(f"(the 1° grid alone, as `envelope grid` reports it: {grid_s:.2f} s)")
     if base_py:
         print(f"baseline = {a.baseline} (same commands, run alternately with these)")
+    print("CPU = the child's user + sys time, best run (on a loaded machine closer to the idle wall time than wall is).")
     print("goals: envelope check <= 0.8 s warm; envelope grid with figures <= compute + 1.5 s; every whole command "
           "<= 1.5 x compute + 1 s (warm). cold = empty NUMBA_CACHE_DIR (one-off compile, announced on stderr).")
     print("all goals met" if ok else "some goals NOT met on this run (see the load average above)")
