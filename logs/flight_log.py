@@ -24,12 +24,13 @@ import math
 from pathlib import Path
 
 import numpy as np
+import orjson as _orjson
 
 from tiltsil.frames import NED_IN_ENU_QUAT_WXYZ
 
 from .foxglove_scene import VehicleScene
 from .flight_data import FIELDS, SAT_LEVEL, SLICES
-from .recorder import McapRecorder, _dumps, clean, encode, format_row, git_commit, library_versions, log_message
+from .recorder import McapRecorder, _dumps, clean, encode, git_commit, library_versions, log_message
 
 SCENE_HZ = 10.0
 #: columns of FlightData carried by /telemetry (what plots and replay need)
@@ -42,7 +43,8 @@ ACTUATOR_BLOCK = 50
 TILT_RESEND_RAD = math.radians(0.01)
 TELEMETRY_COLS = np.concatenate([np.arange(SLICES[f].start, SLICES[f].stop) for f in TELEMETRY_FIELDS])
 TELEMETRY_COLUMN_NAMES = [f if FIELDS[f] == 1 else f"{f}[{i}]" for f in TELEMETRY_FIELDS for i in range(FIELDS[f])]
-_TELEMETRY_FMT = '{"timestamp":{"sec":%d,"nsec":%d},"sim_time_us":%d,"row":[' + ",".join(["%.7g"] * len(TELEMETRY_COLS)) + "]}"
+_TELEMETRY_HEAD = b'{"timestamp":{"sec":%d,"nsec":%d},"sim_time_us":%d,"row":'
+_NUMPY = _orjson.OPT_SERIALIZE_NUMPY
 
 _C_POS_SP, _C_EUL, _C_EUL_REF, _C_THR, _C_CMD, _C_TILT, _C_TILT_CMD, _C_SPEED, _C_WRENCH, _C_ACH, _C_DF, _C_DM = (
     SLICES[f] for f in ("pos_sp", "euler", "euler_ref", "thrust_ratio", "cmd_ratio", "tilt", "tilt_cmd", "speed", "wrench", "achieved", "d_force", "d_moment")
@@ -50,6 +52,15 @@ _C_POS_SP, _C_EUL, _C_EUL_REF, _C_THR, _C_CMD, _C_TILT, _C_TILT_CMD, _C_SPEED, _
 _C_DEMAND = SLICES["demand"].start
 _C_ATT_ERR = SLICES["att_err"].start
 _DEG = 180.0 / math.pi
+
+
+def telemetry_message(ts: dict, t: int, values: np.ndarray) -> bytes:
+    """A ``/telemetry`` message (after the first, which also names the columns): the row's own
+    float64 values, by orjson (Python's float formatting costs ~20x more per number); a
+    non-finite value as the log's string."""
+    if np.isfinite(values).all():
+        return _TELEMETRY_HEAD % (ts["sec"], ts["nsec"], t) + _orjson.dumps(values, option=_NUMPY) + b"}"
+    return _dumps({"timestamp": ts, "sim_time_us": int(t), "row": clean(values.tolist())})
 
 
 def mission_files(mission) -> dict[str, bytes]:
@@ -209,7 +220,7 @@ class FlightLog:
             items.append((C["/telemetry"], _dumps({"timestamp": ts, "sim_time_us": int(t), "columns": TELEMETRY_COLUMN_NAMES,
                                                    "row": clean(row[TELEMETRY_COLS].tolist())})))
         else:
-            items.append((C["/telemetry"], format_row(_TELEMETRY_FMT, (ts["sec"], ts["nsec"], t, *row[TELEMETRY_COLS].tolist()))))
+            items.append((C["/telemetry"], telemetry_message(ts, t, row[TELEMETRY_COLS])))
         self._put_all(t, out, items)
         self._n_rec += 1
 

@@ -19,6 +19,8 @@ from __future__ import annotations
 
 import math
 
+import orjson as _orjson
+
 GREY = {"r": 0.6, "g": 0.6, "b": 0.65, "a": 1.0}
 RED = {"r": 0.9, "g": 0.1, "b": 0.1, "a": 1.0}
 GREEN = {"r": 0.1, "g": 0.75, "b": 0.25, "a": 0.9}
@@ -63,6 +65,11 @@ def _entity(ts: dict, frame: str, eid: str, **prims) -> dict:
     return e
 
 
+def _num(x: float) -> str:
+    """A finite float as JSON text (orjson's shortest round-trip form)."""
+    return _orjson.dumps(x).decode()
+
+
 class VehicleScene:
     """Builds ``/scene`` messages for one vehicle geometry.
 
@@ -89,7 +96,8 @@ class VehicleScene:
             r = r if math.isfinite(r) and r > 0.0 else 0.0
             sat = bool(saturated[i])
             length = max(1e-3, self.arrow_m * r)
-            args += [ts["sec"], ts["nsec"], 0.8 * length, 0.2 * length, _ARROW_JSON[sat], _DISC_JSON[sat]]  # (arrow, then disc)
+            # (arrow, then disc; the lengths by orjson: Python's float repr costs ~20x more)
+            args += [ts["sec"], ts["nsec"], _num(0.8 * length), _num(0.2 * length), _ARROW_JSON[sat], _DISC_JSON[sat]]
         return (self._template % tuple(args)).encode()
 
     def _make_template(self) -> str:
@@ -106,7 +114,7 @@ class VehicleScene:
                 a["shaft_length"], a["head_length"], a["color"] = "@L@", "@H@", "@A@"
         t = orjson.dumps(m).decode().replace("%", "%%")
         # the order of the placeholders in the text is the order of the arguments above
-        for k, spec in (('"@S@"', "%d"), ('"@N@"', "%d"), ('"@C@"', "%s"), ('"@D@"', "%s"), ('"@L@"', "%r"), ('"@H@"', "%r"), ('"@A@"', "%s")):
+        for k, spec in (('"@S@"', "%d"), ('"@N@"', "%d"), ('"@C@"', "%s"), ('"@D@"', "%s"), ('"@L@"', "%s"), ('"@H@"', "%s"), ('"@A@"', "%s")):
             t = t.replace(k, spec)
         return t
 

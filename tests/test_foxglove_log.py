@@ -259,14 +259,14 @@ def test_non_finite_values_are_valid_json_with_one_representation(tmp_path):
     """An infinite demand in /telemetry, /rotors and /envelope still gives valid JSON: the
     strings "inf"/"-inf"/"nan", which every tiltsil schema declares; Foxglove-schema messages
     with a non-finite number are dropped (counted), never written invalid."""
-    from tiltsil.logs.flight_log import _TELEMETRY_FMT, TELEMETRY_COLS
-    from tiltsil.logs.recorder import CUSTOM, format_row
+    from tiltsil.logs.flight_log import TELEMETRY_COLS, telemetry_message
+    from tiltsil.logs.recorder import CUSTOM
 
     row = [0.5] * len(TELEMETRY_COLS)
     row[3], row[4], row[5] = math.inf, -math.inf, math.nan
     with McapRecorder(tmp_path / "nf.mcap") as rec:
         ts = rec.stamp(4000)
-        rec.write_raw("/telemetry", 4000, format_row(_TELEMETRY_FMT, (ts["sec"], ts["nsec"], 4000, *row)))
+        rec.write_raw("/telemetry", 4000, telemetry_message(ts, 4000, np.array(row)))
         rec.write("/rotors", 4000, {"thrust_ratio": [1.0, math.inf, 0.2, 0.1], "demand_ratio": math.inf})
         rec.write("/envelope", 4000, {"margin": -math.inf, "chi": math.inf, "roll_deg": 0.0, "pitch_deg": 95.0, "limit": 1.2})
         rec.write("/setpoint/pose", 4000, {"frame_id": "world", "pose": {"position": {"x": math.nan, "y": 0.0, "z": 0.0},
