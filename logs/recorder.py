@@ -281,7 +281,8 @@ class _FastMessages:
         mi = cb.message_indices
         counts = st.channel_message_counts
         pack = _MSG_HDR.pack
-        write = buf.write
+        parts: list = []
+        put = parts.append
         offset = buf.tell()
         for ch, data in items:
             idx = mi.get(ch)
@@ -291,10 +292,11 @@ class _FastMessages:
             seq = seqs.get(ch, 0)
             seqs[ch] = seq + 1
             n = len(data)
-            write(pack(_MSG_OP, 22 + n, ch, seq, t_ns, t_ns))
-            write(data)
+            put(pack(_MSG_OP, 22 + n, ch, seq, t_ns, t_ns))
+            put(data)
             counts[ch] += 1
             offset += 31 + n
+        buf.write(b"".join(parts))  # one write for the lot
         k = len(items)
         cb.num_messages += k
         st.message_count += k
