@@ -54,17 +54,23 @@ def install() -> bool:
         return False
     from numba.core.runtime import rtsys
 
+    original = cls.load_overload
+
     def load_overload(self, sig, target_context):
+        try:
+            enabled, cache_file, impl = self._enabled, self._cache_file, self._impl
+        except AttributeError:  # a numba whose cache keeps other state: its own loader
+            return original(self, sig, target_context)
         rtsys.initialize(target_context)  # idempotent; the rest of refresh() is for compiling
         with self._guard_against_spurious_io_errors():
-            if not self._enabled:
+            if not enabled:
                 return None
-            data = self._cache_file.load(self._index_key(sig, target_context.codegen()))
+            data = cache_file.load(self._index_key(sig, target_context.codegen()))
             if data is None:
                 return None
             if _mentions(data, _HASH_SYMBOL):
                 import numba.cpython.hashing  # noqa: F401  (installs the hash-secret symbols)
-            return self._impl.rebuild(target_context, data)
+            return impl.rebuild(target_context, data)
         return None  # the guard swallowed an I/O error: a cache miss
 
     load_overload.__doc__ = cls.load_overload.__doc__
