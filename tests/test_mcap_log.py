@@ -157,7 +157,7 @@ def test_interrupted_flight_leaves_a_valid_log(tmp_path, sig):
     assert _has_chunk(part), "no chunk of messages written"
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 130, err.decode()
+    assert proc.returncode == 128 + sig, err.decode()  # 130 for SIGINT, 143 for SIGTERM (docs/faults.md)
     final = out / "logtest.mcap"
     assert final.exists() and not part.exists()
     with open(final, "rb") as f:
