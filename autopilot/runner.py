@@ -138,7 +138,7 @@ def _default_controller_factory(cfg: VehicleConfig):
 class Autopilot:
     def __init__(self, cfg: VehicleConfig, ports: Ports | None = None,
                  controller_factory: Callable[[VehicleConfig], object] | None = None,
-                 speed_factor: float = 1.0, trace_every: int = 0, log: Callable[[str], None] | None = None):
+                 speed_factor: float = 1.0, trace_every: int = 0, log: Callable[[str], None] | None = None, estimator: str = "ekf"):
         self.cfg = cfg
         self.ports = (ports or Ports()).resolved()
         self.sysid = self.ports.instance + 1
@@ -146,7 +146,7 @@ class Autopilot:
         self.params.set("MAV_SYS_ID", self.sysid)
         if speed_factor and speed_factor != 1.0:  # as PX4's rcS does for PX4_SIM_SPEED_FACTOR
             self.params.set("COM_OF_LOSS_T", float(self.params["COM_OF_LOSS_T"]) * speed_factor)
-        self.estimator = Estimator()
+        self.estimator = Estimator(mode=estimator, cfg=cfg)  # "ekf": EKF on HIL_SENSOR/HIL_GPS (ekf15)
         self.commander = Commander(self.params)
         from .auto_shaping import AutoShaper
 
@@ -238,7 +238,7 @@ class Autopilot:
         st.last_time_us = t
         st.sensor_steps += 1
         try:
-            self.estimator.on_hil_sensor(msg)
+            self.estimator.on_hil_sensor(msg, armed=self.commander.armed)
         except Exception as e:  # noqa: BLE001 - the fault boundary (module doc)
             self._stage_failure("estimator", t, e)
         self._control_step(t)

@@ -317,7 +317,8 @@ class Px4Sitl:
     def _bridge_command(self) -> list[str]:
         src = Path(str(self.cfg.source))
         cmd = [sys.executable, "-m", "tiltsil", "bridge", "--config", str(src.resolve()) if src.is_file() else str(src),
-               "--seed", str(self.seed), "--json"]
+               "--seed", str(self.seed), "--json",
+               "--record-sensors", str(self.out_dir / "sensors.tlog")]  # what PX4 was sent (replay --estimate; ekf15)
         if self.hitl:
             return cmd + ["--link", f"serial://{self.modem.b}:{self.baud}", "--api-port", str(self.endpoints.api_port),
                           "--gcs-port", str(self.endpoints.to_dict()["gcs_udp_port"])]

@@ -281,4 +281,6 @@ def custom_schemas(mission=None, summary_cls=None) -> dict:
     """Every tiltsil channel's schema: :data:`STATIC`, ``/mission`` and ``/summary``."""
     if summary_cls is None:
         from .flight_data import Summary as summary_cls
-    return {**STATIC, "/mission": mission_schema(mission), "/summary": summary_schema(summary_cls)}
+    from .estimate_channels import schemas as estimate_schemas  # the estimator's channels (ekf15)
+
+    return {**STATIC, **estimate_schemas(obj), "/mission": mission_schema(mission), "/summary": summary_schema(summary_cls)}

@@ -68,6 +68,11 @@ FOXGLOVE_TOPICS = {
     "/gps": "LocationFix",
     "/log": "Log",
 }
+# ---- the estimator's channels (ekf15): declared in logs/estimate_channels.py (their JSON
+# schemas join logs.log_schemas.custom_schemas)
+from .estimate_channels import FOXGLOVE as _ESTIMATE_FOXGLOVE  # noqa: E402
+
+FOXGLOVE_TOPICS.update(_ESTIMATE_FOXGLOVE)
 LOG_LEVEL = {"debug": 1, "info": 2, "warning": 3, "error": 4, "fatal": 5}
 
 

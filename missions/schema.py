@@ -6,12 +6,13 @@ A mission names its vehicle config, the wind, the seed, the rates, and a list of
     vehicle = "../../configs/paper_pil.toml"    # relative to the mission file
     seed = 1
     duration_limit_s = 120                       # optional sim-time cap of the whole flight
+    estimator = "ekf"                            # optional: fly on the EKF's estimate (default) or "truth"
 
     [rates]                                      # optional
     physics_hz = 1000
     control_hz = 250
     record_hz = 50                               # MCAP telemetry decimation
-    sensor_hz = 50                               # how often the sensor suite is sampled (log only)
+    sensor_hz = 50                               # IMU recording rate (sensors are sampled at their own rates)
 
     [wind]                                       # optional
     velocity_ned_m_s = [0.0, 1.0, 0.0]           # mean air velocity (NED, "towards")
@@ -181,6 +182,7 @@ class Mission:
     verdict: VerdictRule = field(default_factory=VerdictRule)
     duration_limit_s: float = 600.0
     description: str = ""
+    estimator: str = "ekf"  # what the controller flies on: "ekf" (autopilot.ekf on the sensors) or "truth"
     setpoints: str = "auto"  # "auto" (PX4 AUTO shaping) or "offboard" (targets as they are)
     uncertainty: dict[str, Distribution] = field(default_factory=dict)  # vehicle_model.uncertainty
 
@@ -200,6 +202,8 @@ class Mission:
 #: keys 0, 1, ...: this one never collides with them)
 PARAMETER_STREAM = 0x7A11
 
+
+ESTIMATORS = ("ekf", "truth")
 
 # ---------------------------------------------------------------------------------------------
 
@@ -281,7 +285,7 @@ _SECTION_TYPES = {"wind": Wind, "rates": Rates, "verdict": VerdictRule}
 _TOP_FIELDS: dict[str, tuple[str, Any, Any]] = {"seed": ("int", SEED, 0), "duration_limit_s": ("num", _DUR, 600.0)}
 TURBULENCE = ("gauss_markov", "dryden")
 _TOP = {"name", "description", "vehicle", "seed", "duration_limit_s", "wind", "rates", "verdict", "uncertainty", "steps", "setpoints",
-        "position_control"}
+        "position_control", "estimator"}
 #: mission ``setpoints`` values (missions.executor.SETPOINT_MODES)
 SETPOINT_MODES = ("auto", "offboard")
 _CHOICES = {"wind.turbulence": TURBULENCE, "setpoints": SETPOINT_MODES}
@@ -362,6 +366,9 @@ def mission_from_dict(data: dict, source: str = "<dict>", base_dir: Path | None 
             raise ConfigError(f"{src}: vehicle = {show(vpath)}: {e}") from None
     seed = _value(f"{src}: ", "seed", data.get("seed", 0), "int", SEED)
     dur = _value(f"{src}: ", "duration_limit_s", data.get("duration_limit_s", 600.0), "num", _DUR)
+    estimator = _value(f"{src}: ", "estimator", data.get("estimator", "ekf"), "str", None)
+    if estimator not in ESTIMATORS:
+        raise ConfigError(f"{src}: estimator = {show(estimator)}: expected one of {', '.join(ESTIMATORS)}")
     sections = {}
     for sec, cls in _SECTION_TYPES.items():
         if sec in data:
@@ -412,6 +419,7 @@ def mission_from_dict(data: dict, source: str = "<dict>", base_dir: Path | None 
         verdict=sections["verdict"],
         duration_limit_s=dur,
         description=desc,
+        estimator=estimator,
         uncertainty=unc,
         setpoints=setpoints,
     )
