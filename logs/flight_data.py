@@ -14,7 +14,7 @@ vehicle's current roll and pitch (sampled at 10 Hz while airborne).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -127,13 +127,32 @@ class Summary:
     steps_total: int
     failures: list
     attitude_settle_s: float = float("nan")  # how long a reference was constant before its error counted
+    # transit and independence figures (logs.transit_figures; nan: no such rows / mission unknown)
+    held_move_altitude_dev_max_m: float = float("nan")
+    held_move_cross_track_max_m: float = float("nan")
+    held_move_attitude_dev_max_deg: float = float("nan")
+    held_move_s: float = 0.0
+    attitude_manoeuvre_position_dev_max_m: float = float("nan")
+    attitude_manoeuvre_s: float = 0.0
+    overshoot_max_m: float = float("nan")
+    overshoot_max_pct: float = float("nan")
+    settling_time_max_s: float = float("nan")
+    path_deviation_max_m: float = float("nan")
+    waypoints: list = field(default_factory=list)  # per waypoint: logs.transit_figures
 
     def to_dict(self) -> dict:
-        d = dict(self.__dict__)
-        for k, v in d.items():
-            if isinstance(v, float) and not math.isfinite(v):
-                d[k] = None if math.isnan(v) else ("inf" if v > 0 else "-inf")  # JSON has no nan/inf
-        return d
+        return _json_safe(dict(self.__dict__))
+
+
+def _json_safe(v):
+    """nan -> None, +-inf -> "inf"/"-inf" (JSON has no nan/inf), through lists and dicts."""
+    if isinstance(v, float) and not math.isfinite(v):
+        return None if math.isnan(v) else ("inf" if v > 0 else "-inf")
+    if isinstance(v, dict):
+        return {k: _json_safe(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_json_safe(x) for x in v]
+    return v
 
 
 def _nanmax(x: np.ndarray) -> float:
@@ -146,14 +165,20 @@ def _nanmin(x: np.ndarray) -> float:
     return float(x.min()) if x.size else float("nan")
 
 
-def flight_figures(data: FlightData, control_period_s: float) -> dict:
-    """The per-flight numbers the verdict needs, from the recorded arrays."""
+def flight_figures(data: FlightData, control_period_s: float, segments=None, settle_s: float = float("nan"),
+                   attitude_commanded: bool = True) -> dict:
+    """The per-flight numbers the verdict needs, from the recorded arrays; with the mission's
+    position ``segments`` (:class:`logs.transit_figures.PathSegment`) also the transit and
+    independence figures of :func:`logs.transit_figures.transit_figures` (``settle_s``: how
+    long after its last change the attitude reference counts as manoeuvring [s])."""
+    from .transit_figures import empty_figures, transit_figures
+
     att_w = data["att_window"] > 0.5
     pos_w = data["pos_window"] > 0.5
     att = data["att_err"]
     pe = data["pos_err"]
     sat = data["saturated"] > 0.5
-    return {
+    fig = {
         "max_attitude_error_deg": _nanmax(att[att_w]) if att_w.any() else float("nan"),
         "max_position_error_m": _nanmax(pe[pos_w]) if pos_w.any() else float("nan"),
         "max_thrust_ratio": _nanmax(data["thrust_ratio"].ravel()),
@@ -161,3 +186,8 @@ def flight_figures(data: FlightData, control_period_s: float) -> dict:
         "saturated_s": float(sat.sum()) * control_period_s,
         "envelope_margin_min": _nanmin(data["margin"]),
     }
+    if segments is None:
+        fig.update(empty_figures())
+    else:
+        fig.update(transit_figures(data, segments, settle_s, control_period_s, attitude_commanded))
+    return fig

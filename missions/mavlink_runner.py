@@ -365,7 +365,9 @@ async def _fly(link, mission, pre, caps, via, out, display, stop_event, link_tim
         pass
     n = max(1, data.n)
     dt = (data["t"][-1] - data["t"][0]) / (n - 1) if data.n > 1 else 0.0
-    fig = flight_figures(data, dt)
+    from .runner import _segments_of
+
+    fig = flight_figures(data, dt, *_segments_of(mission, data), settle_s=settle_us * 1e-6, attitude_commanded=caps.full_pose)
     failures = list(exe.failures)
     if status in ("link_lost", "disarmed"):
         failures.append(f"link lost: {detail}" if status == "link_lost" else detail)

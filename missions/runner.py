@@ -55,7 +55,7 @@ from tiltsil.vehicle_model.rotor_geometry import geometry_from_config
 from . import fast_loop as fl
 from .executor import MissionExecutor
 from tiltsil.logs.flight_data import SAT_LEVEL, SLICES, FlightData, Summary, flight_figures
-from .verdict import decide
+from .verdict import decide, path_segments
 from .precheck import PreflightResult, preflight_check
 from tiltsil.logs.flight_log import TELEMETRY_FIELDS, FlightLog  # noqa: F401 (TELEMETRY_FIELDS: the /telemetry columns)
 
@@ -379,7 +379,7 @@ class _Flight:
     def result(self) -> FlightResult:
         mission, cfg, exe, sim = self.mission, self.cfg, self.exe, self.sim
         flight_s = sim.time_us * 1e-6
-        fig = flight_figures(self.data, self.ctrl_us * 1e-6)
+        fig = flight_figures(self.data, self.ctrl_us * 1e-6, *_segments_of(mission, self.data), settle_s=self.settle_us * 1e-6)
         failures = list(exe.failures)
         if self.diverged_at_us is None and not exe.done:
             failures.append(f"mission not finished within {self.limit_us * 1e-6:g} s (at steps[{exe.step_index}])")
@@ -407,6 +407,12 @@ class _Flight:
             **fig,
         )
         return FlightResult(mission=mission, summary=summary, data=self.data, preflight=self.pre, events=list(exe.events))
+
+
+def _segments_of(mission, data) -> tuple:
+    """``(segments,)`` for :func:`logs.flight_data.flight_figures`: the mission's straight paths
+    from the first row's position (the executor's start point); ``(None,)`` without rows."""
+    return (path_segments(mission, data["pos"][0]),) if data.n else (None,)
 
 
 _PHASES = {"pre": fl.PHASE_PRE, "air": fl.PHASE_AIR, "landing": fl.PHASE_LANDING}

@@ -23,6 +23,8 @@ A mission names its vehicle config, the wind, the seed, the rates, and a list of
     attitude_tol_deg = 5.0
     position_tol_m = 0.5
     settle_s = 9.1                               # default: the attitude loop's settling time
+    held_move_altitude_tol_m = 0.3               # independence: altitude off the straight path
+    held_move_cross_track_tol_m = 0.3            #   and horizontal distance off it, in a held-attitude move
 
     [[steps]]
     kind = "attitude_ramp"                       # eq. (57)
@@ -150,6 +152,8 @@ class VerdictRule:
     attitude_tol_deg: float = 5.0
     position_tol_m: float = 0.5
     settle_s: float | None = None  # None: autopilot.controller.attitude_settling_time_s(vehicle)
+    held_move_altitude_tol_m: float = 0.3  # independence: altitude off the straight path in a held-attitude move
+    held_move_cross_track_tol_m: float = 0.3  # independence: horizontal distance off it
 
 
 @dataclass(frozen=True)
@@ -213,7 +217,8 @@ _SECTION_FIELDS: dict[str, dict[str, tuple[str, str | None, bool]]] = {
         "seed": ("int", "nonneg", False),
     },
     "rates": {"physics_hz": ("num", "rate", False), "control_hz": ("num", "rate", False), "record_hz": ("num", "rate", False), "sensor_hz": ("num", "rate", False)},
-    "verdict": {"attitude_tol_deg": ("num", "pos", False), "position_tol_m": ("num", "pos", False), "settle_s": ("num", "nonneg", False)},
+    "verdict": {"attitude_tol_deg": ("num", "pos", False), "position_tol_m": ("num", "pos", False), "settle_s": ("num", "nonneg", False),
+                "held_move_altitude_tol_m": ("num", "pos", False), "held_move_cross_track_tol_m": ("num", "pos", False)},
 }
 _SECTION_TYPES = {"wind": Wind, "rates": Rates, "verdict": VerdictRule}
 RATE_HZ_RANGE = (1.0, 1e5)  # loop/record rates [Hz]

@@ -18,7 +18,14 @@ Verdict rule (``verdict`` in the summary):
 3. ``max_position_error_m <= verdict.position_tol_m`` (default 0.5 m), the distance to the
    position setpoint over the samples after each waypoint was reached (inside its tolerance)
    and until the position setpoint next changes;
-4. no ground contact between the end of the take-off and the start of the landing.
+4. no ground contact between the end of the take-off and the start of the landing;
+5. independence, the paper's claim (:mod:`logs.transit_figures`): during a held-attitude move
+   (the transit of a ``goto`` while the attitude reference stays as it was when the goto
+   started) ``held_move_altitude_dev_max_m <= verdict.held_move_altitude_tol_m`` (default
+   0.3 m) and ``held_move_cross_track_max_m <= verdict.held_move_cross_track_tol_m`` (default
+   0.3 m): the deviation from the straight path between the waypoints, vertical and
+   horizontal parts. A mission without a goto, or an autopilot without full pose (the
+   attitude is not commanded), has no held-attitude move: the criterion is not applied.
 
 Otherwise ``"not_tracked"``, with the reasons listed in ``verdict_reasons``.
 """
@@ -26,6 +33,41 @@ Otherwise ``"not_tracked"``, with the reasons listed in ``verdict_reasons``.
 from __future__ import annotations
 
 import math
+
+import numpy as np
+
+from tiltsil.logs.transit_figures import PathSegment
+
+from .schema import Goto, Hold, Land, Takeoff
+
+
+def path_segments(mission, start_ned) -> list[PathSegment]:
+    """The straight path of each position step, as :class:`missions.executor.MissionExecutor`
+    flies it: a take-off from the previous target (at first ``start_ned``, the first
+    telemetry position [m, NED]) straight up to ``altitude_m`` above ``start_ned``; a goto
+    from the previous target to its ``position_ned_m``; a hold at the previous target; a land
+    from the previous target straight down to ``start_ned``'s altitude. Attitude steps have
+    no path (they run alongside)."""
+    start = np.asarray(start_ned, dtype=float)
+    prev = start.copy()
+    out = []
+    for i, st in enumerate(mission.steps):
+        if isinstance(st, Takeoff):
+            end = start + np.array([0.0, 0.0, -st.altitude_m])
+            out.append(PathSegment(i, st.kind, tuple(prev), tuple(end), st.tolerance_m))
+        elif isinstance(st, Goto):
+            end = np.array(st.position_ned_m, dtype=float)
+            out.append(PathSegment(i, st.kind, tuple(prev), tuple(end), st.tolerance_m))
+        elif isinstance(st, Hold):
+            end = prev
+            out.append(PathSegment(i, st.kind, tuple(prev), tuple(prev)))
+        elif isinstance(st, Land):
+            end = np.array([prev[0], prev[1], start[2]])
+            out.append(PathSegment(i, st.kind, tuple(prev), tuple(end)))
+        else:
+            continue
+        prev = np.asarray(end, dtype=float)
+    return out
 
 
 def decide(fig: dict, rule, failures: list, crashed: bool) -> tuple[str, list]:
@@ -38,4 +80,9 @@ def decide(fig: dict, rule, failures: list, crashed: bool) -> tuple[str, list]:
         reasons.append(f"position error {p:.3f} m > {rule.position_tol_m:g} m after reaching a waypoint")
     if crashed:
         reasons.append("ground contact while airborne")
+    for key, tol, what in (("held_move_altitude_dev_max_m", rule.held_move_altitude_tol_m, "altitude"),
+                           ("held_move_cross_track_max_m", rule.held_move_cross_track_tol_m, "cross-track")):
+        v = fig.get(key, float("nan"))
+        if math.isfinite(v) and v > tol:
+            reasons.append(f"{what} deviation {v:.3f} m > {tol:g} m from the straight path while the attitude was held and the position moved")
     return ("tracked" if not reasons else "not_tracked"), reasons

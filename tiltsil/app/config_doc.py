@@ -56,6 +56,10 @@ MISSION_NOTES = {
     "verdict.position_tol_m": ("largest position error after a waypoint is reached", "—"),
     "verdict.settle_s": ("how long a reference is constant before its error counts (default: the attitude "
                          "loop's settling time from the gains)", "Table II (gains)"),
+    "verdict.held_move_altitude_tol_m": ("independence: largest altitude deviation from the straight path while the "
+                                         "attitude is held and the position moves (goto transit)", "§I, §IV (independent control)"),
+    "verdict.held_move_cross_track_tol_m": ("independence: largest horizontal (cross-track) deviation from the straight "
+                                            "path in a held-attitude move", "§I, §IV (independent control)"),
     "step.takeoff.altitude_m": ("climb to this height above the start point", "§IV (5 m)"),
     "step.takeoff.tolerance_m": ("reached within this distance ...", "—"),
     "step.takeoff.speed_tolerance_m_s": ("... and slower than this", "—"),
