@@ -24,6 +24,8 @@ def register(subparsers) -> None:
     r.add_argument("--workers", type=int, default=None, help="local cluster: worker processes (default: one per core)")
     r.add_argument("--retry-failed", action="store_true", help="re-run cases recorded as error/timeout")
     r.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    r.add_argument("--vehicle", default=None, metavar="VEHICLE.toml",
+                   help="fly (or solve) every case on this vehicle config instead of the campaign's / mission's")
     r.add_argument("--json", action="store_true", help="print one JSON object on stdout, nothing else")
     r.set_defaults(func=_run)
 
@@ -57,7 +59,7 @@ def _run(args) -> int:
 
     from .cases import build_inputs
 
-    c = load_campaign(args.campaign)
+    c = load_campaign(args.campaign, vehicle=args.vehicle)
     for case in c.cases[:1]:  # fail early (exit 2) on an override the schemas reject
         build_inputs(case)
     if args.workers is not None and args.workers < 1:

@@ -5,7 +5,8 @@
   result column (e.g. ``max_attitude_deg`` of envelope cases); other axes are pooled.
 * ``distributions.png``: histograms of the error figures of the finished cases
   (``max_attitude_error_deg``, ``max_position_error_m``, ``envelope_margin_min``,
-  ``max_thrust_ratio`` for flights; ``max_attitude_deg``, ``chi1``, ``disturbance_bound_n``
+  ``max_thrust_ratio``, and the independence figures ``held_move_altitude_dev_max_m``,
+  ``held_move_cross_track_max_m``, ``overshoot_max_pct`` for flights; ``max_attitude_deg``, ``chi1``, ``disturbance_bound_n``
   for envelope cases).
 
 All files are written atomically (:mod:`tiltsil.atomic_io`).
@@ -18,7 +19,8 @@ from pathlib import Path
 
 from tiltsil.atomic_io import atomic_write_text, save_png
 
-FLIGHT_FIGURES = ("max_attitude_error_deg", "max_position_error_m", "envelope_margin_min", "max_thrust_ratio")
+FLIGHT_FIGURES = ("max_attitude_error_deg", "max_position_error_m", "envelope_margin_min", "max_thrust_ratio",
+                  "held_move_altitude_dev_max_m", "held_move_cross_track_max_m", "overshoot_max_pct")  # the last 3: logs.transit_figures
 ENVELOPE_FIGURES = ("max_attitude_deg", "chi1", "disturbance_bound_n")
 
 

@@ -140,9 +140,10 @@ def _load_table(name: str, kind: str, base: Path | None) -> tuple[dict, str]:
     return read_toml(path, kind), str(path)
 
 
-def load_campaign(path: str | Path) -> Campaign:
+def load_campaign(path: str | Path, vehicle: str | None = None) -> Campaign:
     """Read and validate a campaign TOML file (a path, or a shipped campaign named as in the
-    repository, ``campaigns/paper/beta_sweep.toml``, or bare, ``beta_sweep``)."""
+    repository, ``campaigns/paper/beta_sweep.toml``, or bare, ``beta_sweep``); ``vehicle``
+    (``--vehicle``: a file or name from the current directory) replaces its vehicle."""
     p = _resolve_campaign(path)
     src = str(p)
     data = read_toml(p, "campaign")
@@ -176,9 +177,16 @@ def load_campaign(path: str | Path) -> Campaign:
         if "vehicle" not in data:
             raise _err(src, "vehicle", None, "an envelope campaign names its vehicle")
         vname, vbase = data["vehicle"], p.parent
+    if vehicle is not None:  # --vehicle
+        vname, vbase = str(vehicle), None
     if not isinstance(vname, str):
         raise _err(src, "vehicle", vname, "expected a vehicle config path or shipped name")
-    vehicle, vsrc = _load_table(vname, "vehicle config", vbase)
+    from tiltsil.missions.schema import find_vehicle  # NAME, NAME.toml as a mission finds them
+
+    try:
+        vehicle, vsrc = _load_table(str(find_vehicle(vname, vbase)), "vehicle config", None)
+    except ConfigError as e:
+        raise ConfigError(f"{src}: vehicle = {vname!r}: {e}" if vbase is not None else f"--vehicle {vname!r}: {e}") from None
     axes_t = data.get("axes", {})
     if not isinstance(axes_t, dict) or not axes_t:
         raise _err(src, "axes", axes_t, "expected a table of at least one axis")

@@ -28,6 +28,8 @@ def register(subparsers) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON object (summary) on stdout, nothing else")
     p.add_argument("--seed", type=argtypes.seed("--seed"), default=None, help="override the mission's seed")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.add_argument("--vehicle", default=None, metavar="VEHICLE.toml",
+                   help="fly on this vehicle config instead of the mission's (a file, NAME for NAME.toml here, or a shipped name)")
     p.add_argument("--allocation", choices=("prioritized", "clip"), default=None,
                    help="override the vehicle's allocation policy (controller.allocation; docs/flying.md)")
     p.set_defaults(func=_fly)
@@ -39,8 +41,9 @@ def register(subparsers) -> None:
         "flown, thrust ratios, tilts, saturation and the phases outside the envelope; plots; --resimulate re-runs it.",
     )
     r.add_argument("log", help="<name>.mcap written by 'tiltsil fly', or a PX4 ULog (.ulg)")
-    r.add_argument("--config", default=None, metavar="VEHICLE.toml",
-                   help="vehicle to check against (required for a ULog; default for an MCAP: the vehicle attached to the log)")
+    r.add_argument("--config", "--vehicle", dest="config", default=None, metavar="VEHICLE.toml",
+                   help="vehicle to check against and to re-simulate on (required for a ULog; default for an MCAP: the vehicle "
+                   "attached to the log)")
     r.add_argument("--resimulate", action="store_true", help="re-simulate open loop from the logged actuator commands and report the departure")
     r.add_argument("--closed-loop", action="store_true", help="with --resimulate: fly the logged setpoints through the controller instead")
     r.add_argument("--json", action="store_true", help="print one JSON object on stdout")
@@ -62,13 +65,28 @@ def _check_out_dir(path: Path, flag: str = "--out") -> None:
     check_out_dir(path, flag)
 
 
-def _mission_from_log(path: str, seed, extract_dir=None):
+def _load_vehicle_arg(name):
+    """``--vehicle NAME``: the config it names (:func:`missions.schema.find_vehicle`), or None."""
+    if name is None:
+        return None
+    from tiltsil.config import load_vehicle
+    from tiltsil.errors import ConfigError
+
+    from .schema import find_vehicle
+
+    try:
+        return load_vehicle(find_vehicle(str(name)))
+    except ConfigError as e:
+        raise ConfigError(f"--vehicle {name!r}: {e}") from None
+
+
+def _mission_from_log(path: str, seed, extract_dir=None, vehicle=None):
     import dataclasses
 
     from tiltsil.logs.replay import read_log
     from .resimulate import mission_from_log
 
-    m = mission_from_log(read_log(path), extract_dir=extract_dir)
+    m = mission_from_log(read_log(path), vehicle=vehicle, extract_dir=extract_dir)
     return dataclasses.replace(m, seed=int(seed)) if seed is not None else m
 
 
@@ -81,7 +99,7 @@ def _fly(args) -> int:
     if (args.mission is None) == (args.from_log is None):
         raise TiltsilError("fly: give a MISSION.toml or --from LOG.mcap (one of them)")
     if args.from_log is None:
-        mission = load_mission(args.mission, seed=args.seed)
+        mission = load_mission(args.mission, seed=args.seed, vehicle=args.vehicle)
         out = Path(args.out) if args.out else Path("tiltsil-runs") / mission.name
         _check_out_dir(out)
     else:
@@ -89,7 +107,7 @@ def _fly(args) -> int:
         out = Path(args.out) if args.out else Path("tiltsil-runs") / name
         _check_out_dir(out)
         # the attached files, extracted beside the new log (which attaches them in turn)
-        mission = _mission_from_log(args.from_log, args.seed, extract_dir=out / "from-log")
+        mission = _mission_from_log(args.from_log, args.seed, extract_dir=out / "from-log", vehicle=_load_vehicle_arg(args.vehicle))
     if getattr(args, "allocation", None):
         import dataclasses
 
@@ -135,38 +153,13 @@ def _progress(quiet: bool):
 
 
 def _table(s: dict, res) -> None:
-    from rich.console import Console
-    from rich.table import Table
+    from .flight_table import print_flight_table
 
-    c = Console()
-    t = Table(title=f"{s['mission']} ({s['vehicle']}, seed {s['seed']})")
-    t.add_column("figure")
-    t.add_column("value", justify="right")
-    keys = (
-        "verdict",
-        "max_attitude_error_deg",
-        "max_position_error_m",
-        "max_thrust_ratio",
-        "max_demand_ratio",
-        "saturated_s",
-        "envelope_margin_min",
-        "preflight_feasible",
-        "preflight_feasible_in_wind",
-        "preflight_margin_min",
-        "preflight_margin_wind_min",
-        "flight_time_s",
-        "realtime_factor",
-        "steps_completed",
-    )
-    for k in keys:
-        t.add_row(k, _fmt(s.get(k)))
-    c.print(t)
-    for r in s.get("verdict_reasons") or []:
-        c.print(f"  not tracked: {r}")
+    print_flight_table(s, f"{s['mission']} ({s['vehicle']}, seed {s['seed']})")
     if res.mcap_path:
-        c.print(f"log: {res.mcap_path}")
+        print(f"log: {res.mcap_path}")
     for p in res.plot_paths:
-        c.print(f"plot: {p}")
+        print(f"plot: {p}")
 
 
 def _jsonable(o):
@@ -183,7 +176,12 @@ def _replay(args) -> int:
         _check_out_dir(Path(args.out))
     from . import resimulate as resimulator
 
-    res = replay(args.log, out_dir=args.out, plots=not args.no_plots, config=args.config, resimulate=args.resimulate or args.closed_loop,
+    config = args.config
+    if config is not None:
+        from .schema import find_vehicle
+
+        config = find_vehicle(str(config))  # NAME: NAME.toml here, as --vehicle of fly
+    res = replay(args.log, out_dir=args.out, plots=not args.no_plots, config=config, resimulate=args.resimulate or args.closed_loop,
                  closed_loop=args.closed_loop, resimulator=resimulator)
     if args.json:
         res = dict(res)
@@ -255,6 +253,9 @@ def register_mission(subparsers) -> None:
                    help="no telemetry for this long (wall) = link lost [s]")
     r.add_argument("--out", default=None, help="output directory (default: tiltsil-runs/<mission name>)")
     r.add_argument("--seed", type=int, default=None, help="override the mission's seed")
+    r.add_argument("--vehicle", default=None, metavar="VEHICLE.toml",
+                   help="fly on this vehicle config instead of the mission's (as tiltsil fly --vehicle)")
+    r.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     r.add_argument("--json", action="store_true", help="print one JSON object (summary) on stdout")
     r.set_defaults(func=_mission_run)
 
@@ -264,7 +265,7 @@ def _mission_run(args) -> int:
     from .mavlink_runner import run
     from .schema import load_mission
 
-    mission = load_mission(args.mission, seed=args.seed)
+    mission = load_mission(args.mission, seed=args.seed, vehicle=args.vehicle)
     px4 = args.px4
     if px4 == "":
         import os
@@ -286,22 +287,14 @@ def _mission_run(args) -> int:
     if args.json:
         print(json.dumps(s))
         return res.exit_code
-    from rich.console import Console
-    from rich.table import Table
+    from .flight_table import print_flight_table
 
-    c = Console()
-    t = Table(title=f"{s['mission']} over MAVLink ({s['backend']}: {s['autopilot_version']}, via {s['via']})")
-    t.add_column("figure")
-    t.add_column("value", justify="right")
-    for k in ("status", "verdict", "max_attitude_error_deg", "max_position_error_m", "max_thrust_ratio", "saturated_s",
-              "saturation_events", "envelope_margin_min", "preflight_feasible", "preflight_margin_min", "flight_time_s",
-              "realtime_factor", "steps_completed", "full_pose"):
-        t.add_row(k, _fmt(s.get(k)))
-    c.print(t)
-    for r in s.get("verdict_reasons") or []:
-        c.print(f"  not tracked: {r}")
+    print_flight_table(s, f"{s['mission']} over MAVLink ({s['backend']}: {s['autopilot_version']}, via {s['via']})",
+                       extra=(("status", "status"), ("full_pose", "full pose commanded"), ("saturation_events", "saturation events")))
     if s.get("mcap"):
-        c.print(f"log: {s['mcap']}")
+        print(f"log: {s['mcap']}")
+    for p in s.get("plots") or []:
+        print(f"plot: {p}")
     return res.exit_code
 
 

@@ -3,7 +3,8 @@
 A mission names its vehicle config, the wind, the seed, the rates, and a list of steps::
 
     name = "pil_beta61"
-    vehicle = "../../configs/paper_pil.toml"    # relative to the mission file
+    vehicle = "../../configs/paper_pil.toml"    # relative to the mission file ("myquad": myquad.toml there
+                                                 # or in the current directory; else a shipped name)
     seed = 1
     duration_limit_s = 120                       # optional sim-time cap of the whole flight
 
@@ -292,6 +293,32 @@ def _step(src: str, i: int, raw: Any) -> Step:
     return _STEP_TYPES[kind](**kw)
 
 
+def find_vehicle(name: str, base_dir: Path | None = None) -> Path | str:
+    """The vehicle file a mission's ``vehicle = NAME`` (or ``--vehicle NAME``) means: NAME, then
+    NAME.toml, relative to the mission's directory ``base_dir``; then the same in the current
+    directory (not for a shipped mission or campaign: it flies its shipped vehicle unless
+    ``--vehicle`` says otherwise); else NAME itself, which :func:`tiltsil.config.load_vehicle` resolves as a
+    shipped config's name (``paper_pil``) or reports as missing."""
+    from tiltsil.resources import shipped_dir
+
+    p = Path(name)
+    if p.is_absolute():
+        return p
+    names = [p] if p.suffix == ".toml" else [p, p.with_name(p.name + ".toml")]
+    dirs = [base_dir] if base_dir is not None else []
+    try:
+        shipped = base_dir is not None and Path(base_dir).resolve() in {shipped_dir(k).resolve() for k in ("mission", "campaign", "vehicle config")}
+    except (OSError, ConfigError):
+        shipped = False
+    if not shipped:
+        dirs.append(Path("."))
+    for d in dirs:
+        for n in names:
+            if (Path(d) / n).is_file():
+                return Path(d) / n
+    return name
+
+
 def mission_from_dict(data: dict, source: str = "<dict>", base_dir: Path | None = None, vehicle: VehicleConfig | None = None) -> Mission:
     """Build and validate a :class:`Mission` from a parsed TOML table."""
     src = source
@@ -310,13 +337,8 @@ def mission_from_dict(data: dict, source: str = "<dict>", base_dir: Path | None 
         raise ConfigError(f"{src}: vehicle is missing (path of a vehicle config, relative to the mission file)")
     vpath = _value(f"{src}: ", "vehicle", data["vehicle"], "str", None)
     if vehicle is None:
-        p = Path(vpath)
-        if not p.is_absolute():
-            rel = (base_dir or Path(".")) / p
-            # a path relative to the mission file, else a shipped config's name ("paper_pil")
-            p = rel if rel.exists() else p
         try:
-            vehicle = load_vehicle(p)
+            vehicle = load_vehicle(find_vehicle(vpath, base_dir))
         except ConfigError as e:
             raise ConfigError(f"{src}: vehicle = {vpath!r}: {e}") from None
     seed = _value(f"{src}: ", "seed", data.get("seed", 0), "int", "nonneg")
@@ -362,8 +384,10 @@ def mission_from_dict(data: dict, source: str = "<dict>", base_dir: Path | None 
     )
 
 
-def load_mission(path: str | Path, seed: int | None = None) -> Mission:
-    """Read and validate a mission TOML file; ``seed`` overrides the file's.
+def load_mission(path: str | Path, seed: int | None = None, vehicle: str | Path | None = None) -> Mission:
+    """Read and validate a mission TOML file; ``seed`` overrides the file's; ``vehicle`` (a
+    vehicle config file or name, found by :func:`find_vehicle` from the current directory)
+    replaces the mission's own ``vehicle`` (``tiltsil fly MISSION --vehicle myquad.toml``).
 
     ``path`` is a file, or a shipped mission named as in the repository
     (``missions/paper/pil_beta61.toml``) or bare (``pil_beta61``); an existing file wins.
@@ -372,7 +396,14 @@ def load_mission(path: str | Path, seed: int | None = None) -> Mission:
 
     p = resolve(path, "mission")
     data = read_toml(p, "mission")
-    m = mission_from_dict(data, source=str(p), base_dir=p.parent)
+    cfg = None
+    if vehicle is not None:
+        try:
+            cfg = load_vehicle(find_vehicle(str(vehicle)))
+        except ConfigError as e:
+            raise ConfigError(f"--vehicle {str(vehicle)!r}: {e}") from None
+        data = dict(data, vehicle=str(vehicle))
+    m = mission_from_dict(data, source=str(p), base_dir=p.parent, vehicle=cfg)
     if seed is not None:
         import dataclasses
 
