@@ -40,19 +40,19 @@ def _rounds_up_to(p: float, t: float) -> bool:
 ENVELOPE_CLAIMS = (
     EnvelopeClaim(
         "φmax = θmax, Table I vehicle, F_max = mg/2", 61.1321, "61.1321° (eq. (50))", "paper_pil", "°",
-        lambda s: s["grid"]["diagonal_limit_deg"], _within(0.1), "within 0.1°",
+        lambda s: s["grid"]["diagonal_limit_deg"], _within(0.1), "difference within ±0.1°",
         "χ at 61.1321° is 0.49979: most likely where the paper's SCA iteration stopped"),
     EnvelopeClaim(
         "minimum thrust-to-weight for every attitude χ1", 0.57, "0.57 (§III-B, Fig. 3)", "paper_pil", "",
-        lambda s: s["min_thrust"]["chi1_max"], _rounds_up_to, "rounds up to the printed 2 decimals",
+        lambda s: s["min_thrust"]["chi1_max"], _rounds_up_to, "tiltsil's value rounded up to 2 decimals = the printed value",
         "the paper's χ1 is not the rounded-up exact value"),
     EnvelopeClaim(
         "in-house vehicle (0.51 mg, tilt ±90°): largest roll = pitch", 41.0, "41° (Fig. 15)", "inhouse_hw", "°",
-        lambda s: s["grid"]["diagonal_limit_deg"], _within(1.0), "within 1°",
+        lambda s: s["grid"]["diagonal_limit_deg"], _within(1.0), "difference within ±1°",
         "the tilt limit f_v ≥ 0 (eq. (59)) binds, not thrust; Fig. 15 likely did not enforce it"),
     EnvelopeClaim(
         "D for a 1 m/s wind (√3/2 reading of eq. (56))", 0.034, "0.034 (§V)", "paper_pil", "",
-        lambda s: s["disturbance"]["d_of_1ms_wind"]["paper"], _within(0.0005), "within 0.0005",
+        lambda s: s["disturbance"]["d_of_1ms_wind"]["paper"], _within(0.0005), "difference within ±0.0005",
         "eq. (56) as printed has 3 where √3 gives the paper's 0.034"),
 )
 
@@ -79,9 +79,41 @@ def _fmt(x: float, unit: str) -> str:
     return f"{x:.{nd}f}{unit}"
 
 
+def _difference(p: float, t: float, unit: str) -> str:
+    """What differs and by how much: tiltsil minus the paper, with the direction in words."""
+    if t is None or not math.isfinite(t):
+        return "no value"
+    d = t - p
+    nd = 2 if unit == "°" else 4
+    if round(d, nd) == 0:
+        return f"{d:+.{nd}f}{unit}"
+    return f"{d:+.{nd}f}{unit} (tiltsil {'higher' if d > 0 else 'lower'})".replace("-", "−")
+
+
+def _num(v):
+    if v is None or isinstance(v, str):
+        return float("inf") if v == "inf" else float("nan")
+    return float(v)
+
+
+def flight_figures_text(s: dict) -> str:
+    """The independence and transit figures of a flight, in words (``logs.transit_figures``)."""
+    parts = []
+    alt, xt = _num(s.get("held_move_altitude_dev_max_m")), _num(s.get("held_move_cross_track_max_m"))
+    if math.isfinite(alt):
+        parts.append(f"held-attitude move: altitude {alt:.2f} m, cross-track {xt:.2f} m off the straight path")
+    ov = _num(s.get("overshoot_max_pct"))
+    if math.isfinite(ov):
+        parts.append(f"overshoot {ov:.0f} % ({_num(s.get('overshoot_max_m')):.2f} m)")
+    thr = _num(s.get("max_thrust_ratio"))
+    if math.isfinite(thr):
+        parts.append(f"peak thrust {thr:.3f} of F_max, {_num(s.get('saturated_s')):.1f} s at the limit")
+    return "; ".join(parts)
+
+
 def headline_rows(result: dict) -> list[dict]:
-    """Rows (quantity, paper, tiltsil, agrees, reason) from a ``reproduce`` result; a claim whose
-    config (or flight) was not run is left out."""
+    """Rows (quantity, paper, tiltsil, difference, rule, agrees, reason) from a ``reproduce``
+    result; a claim whose config (or flight) was not run is left out."""
     rows = []
     for c in ENVELOPE_CLAIMS:
         s = result.get("envelope", {}).get(c.config)
@@ -91,23 +123,32 @@ def headline_rows(result: dict) -> list[dict]:
         t = float("nan") if t is None else float(t)
         ok = c.agrees(c.paper, t)
         rows.append({"quantity": f"{c.label} (`{c.config}`)", "paper": c.paper_text, "tiltsil": _fmt(t, c.unit),
-                     "agrees": ok, "rule": c.tolerance, "reason": "" if ok else c.reason})
+                     "difference": _difference(c.paper, t, c.unit), "agrees": ok, "rule": c.tolerance,
+                     "reason": "" if ok else c.reason})
     for name, (tracked, where, note) in PAPER_FLIGHTS.items():
         s = result.get("flights", {}).get(name)
         if s is None:
             continue
         verdict = s.get("verdict")
         ok = (verdict == "tracked") == tracked
-        rows.append({"quantity": f"flight `{name}` ({where})", "paper": note, "tiltsil": str(verdict),
-                     "agrees": ok, "rule": "same verdict",
-                     "reason": "" if ok else FLIGHT_REASONS.get(name, "see README, Paper vs tiltsil")})
+        figs = flight_figures_text(s)
+        paper_verdict = "tracked" if tracked else "not tracked"
+        diff = "none" if ok else f"paper {paper_verdict}, tiltsil {str(verdict).replace('_', ' ')}"
+        why = ""
+        if not ok:
+            own = "; ".join(s.get("verdict_reasons") or [])
+            why = " ".join(x for x in (f"tiltsil: {own}." if own else "", FLIGHT_REASONS.get(name, "see README, Paper vs tiltsil")) if x)
+        rows.append({"quantity": f"flight `{name}` ({where})", "paper": note,
+                     "tiltsil": f"{verdict}" + (f" ({figs})" if figs else ""), "tiltsil_verdict": str(verdict),
+                     "difference": diff, "agrees": ok, "rule": "the same verdict (tracked / not tracked)", "reason": why})
     return rows
 
 
 def headline_markdown(result: dict) -> str:
     rows = headline_rows(result)
-    L = ["| quantity | paper | tiltsil (this run) | agrees? | reason where it differs |", "|---|---|---|---|---|"]
+    L = ["| quantity | paper | tiltsil (this run) | difference (tiltsil − paper) | acceptance rule | result | "
+         "reason where it differs |", "|---|---|---|---|---|---|---|"]
     for r in rows:
-        L.append(f"| {r['quantity']} | {r['paper']} | **{r['tiltsil']}** | "
-                 f"{'agrees' if r['agrees'] else 'differs'} ({r['rule']}) | {r['reason']} |")
+        L.append(f"| {r['quantity']} | {r['paper']} | **{r['tiltsil']}** | {r['difference']} | {r['rule']} | "
+                 f"{'agrees' if r['agrees'] else '**differs**'} | {r['reason']} |")
     return "\n".join(L) + "\n"

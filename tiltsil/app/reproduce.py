@@ -59,7 +59,6 @@ def run(out: Path, configs=CONFIGS, missions=MISSIONS, *, quiet: bool = False) -
         mission = load_mission(name)
         res = fly(mission, out / "flights" / name, stop_event=stop_event)
         s = res.summary.to_dict()
-        s["preflight_feasible"] = res.preflight.to_dict().get("feasible")
         s["mcap"] = str(res.mcap_path.relative_to(out)) if res.mcap_path else None
         s["plots"] = [str(Path(p).relative_to(out)) for p in res.plot_paths]
         # the peak during transients: every sample of the flight, not only the settled windows
@@ -77,6 +76,21 @@ def run(out: Path, configs=CONFIGS, missions=MISSIONS, *, quiet: bool = False) -
 
 def _num(x, nd=3):
     return "—" if x is None else (f"{x:.{nd}f}" if isinstance(x, float) else str(x))
+
+
+def _signed(x) -> str:
+    return "—" if not isinstance(x, (int, float)) else f"{x:+.4f}".replace("-", "−")
+
+
+def _margins(s: dict) -> str:
+    """Pre-flight and in-flight envelope margin, each signed, with where the flight left the envelope."""
+    pre, fl = s.get("preflight_margin_min"), s.get("envelope_margin_min")
+    txt = f"{_signed(pre)} / {_signed(fl)}"
+    if isinstance(fl, (int, float)) and fl < 0:
+        txt += " (left the envelope in flight)"
+    elif fl == "-inf":
+        txt = f"{_signed(pre)} / −inf (an attitude no tilt can hold)"
+    return txt
 
 
 def _index(r: dict) -> str:
@@ -97,15 +111,27 @@ def _index(r: dict) -> str:
                  f"attitude loop's settling time ({settle_txt}, from Table II's gains); *peak attitude error* is the "
                  "largest error over the whole flight, transients included (at an attitude step it is the "
                  "step itself, during a ramp the lag behind it). "
-                 "Position error is counted after each waypoint is reached.\n")
-        L.append("| mission | pre-flight in envelope | verdict | attitude error, settled [deg] | peak attitude error, "
-                 "transients [deg] | max position error [m] | peak thrust / limit | time at limit [s] | paper |")
-        L.append("|---|---|---|---|---|---|---|---|---|")
+                 "Position error (settled) is counted after each waypoint is reached.\n")
+        L.append("*Independence* (the paper's claim; `logs/transit_figures.py`): in a *held-attitude move* (a goto flown "
+                 "while the attitude reference stays as it was) the altitude and cross-track deviation from the straight "
+                 "path between the waypoints, and the attitude error; while an *attitude step or ramp* is flown (until "
+                 "the settling time after it) the position's distance from its path. A *tracked* verdict needs the "
+                 "held-move altitude and cross-track within the mission's bounds (default 0.3 m). *Envelope margin* is "
+                 "F_max/(m g) − χ(roll, pitch): pre-flight over the commanded attitudes, in flight over the attitudes flown "
+                 "(negative: outside the envelope).\n")
+        L.append("| mission | verdict | held-attitude move: altitude / cross-track off path [m] | attitude error in the move "
+                 "[deg] | position off path during attitude step/ramp [m] | overshoot [% (m)] | settling [s] | attitude "
+                 "error, settled / peak [deg] | position error, settled [m] | envelope margin, pre-flight / in flight | "
+                 "peak thrust / limit | time at limit [s] | paper |")
+        L.append("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
         for name, s in r["flights"].items():
             L.append(
-                f"| [{name}](flights/{name}/) | {s.get('preflight_feasible')} | **{s.get('verdict')}** | "
-                f"{_num(s.get('max_attitude_error_deg'), 2)} | {_num(s.get('peak_attitude_error_deg'), 2)} | "
-                f"{_num(s.get('max_position_error_m'), 3)} | {_num(s.get('max_thrust_ratio'), 3)} | "
+                f"| [{name}](flights/{name}/) | **{s.get('verdict')}** | "
+                f"{_num(s.get('held_move_altitude_dev_max_m'), 2)} / {_num(s.get('held_move_cross_track_max_m'), 2)} | "
+                f"{_num(s.get('held_move_attitude_dev_max_deg'), 2)} | {_num(s.get('attitude_manoeuvre_position_dev_max_m'), 2)} | "
+                f"{_num(s.get('overshoot_max_pct'), 0)} ({_num(s.get('overshoot_max_m'), 2)}) | {_num(s.get('settling_time_max_s'), 1)} | "
+                f"{_num(s.get('max_attitude_error_deg'), 2)} / {_num(s.get('peak_attitude_error_deg'), 2)} | "
+                f"{_num(s.get('max_position_error_m'), 3)} | {_margins(s)} | {_num(s.get('max_thrust_ratio'), 3)} | "
                 f"{_num(s.get('saturated_s'), 2)} | {PAPER_FLIGHTS.get(name, '')} |"
             )
         L.append("\nPlots (attitude, tilt and attitude error, position, rotor thrust-to-weight and tilt) and the MCAP "
@@ -135,7 +161,8 @@ def _cmd(args) -> int:
         print(f"wrote {out / 'index.md'} ({r['wall_time_s']:.0f} s{extra})")
         for name, s in r["flights"].items():
             print(f"  {name:20s} {s.get('verdict'):12s} attitude error {_num(s.get('max_attitude_error_deg'), 2)} deg, "
-                  f"peak thrust {_num(s.get('max_thrust_ratio'), 3)}")
+                  f"held-move altitude {_num(s.get('held_move_altitude_dev_max_m'), 2)} m, "
+                  f"overshoot {_num(s.get('overshoot_max_pct'), 0)} %, peak thrust {_num(s.get('max_thrust_ratio'), 3)}")
     return 0
 
 
