@@ -472,5 +472,6 @@ def fly(
     if plots and out_dir is not None:
         from tiltsil.logs.plots import make_plots
 
-        result.plot_paths = make_plots(f.data, Path(out_dir), mission.name, title=f"{mission.name} ({f.cfg.name})", limit=f.cfg.rotor.max_thrust_to_weight)
+        result.plot_paths = make_plots(f.data, Path(out_dir), mission.name, title=f"{mission.name} ({f.cfg.name})", limit=f.cfg.rotor.max_thrust_to_weight,
+                                       segments=_segments_of(mission, f.data)[0])
     return result
