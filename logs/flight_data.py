@@ -46,6 +46,10 @@ FIELDS = {
     "achieved": 6,
     "d_force": 3,
     "d_moment": 3,
+    # the autopilot's own setpoints as it reports them over MAVLink (nan in-process / when not
+    # sent): POSITION_TARGET_LOCAL_NED x, y, z [m, NED]; ATTITUDE_TARGET q as ZYX Euler [rad]
+    "ap_pos_sp": 3,
+    "ap_euler_sp": 3,
 }
 
 

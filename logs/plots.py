@@ -6,6 +6,8 @@
   and the quaternion vs its reference (Fig. 11; sign kept continuous, q and -q being one
   attitude), with the attitude error.
   When |pitch| reaches 80°, the tilt angle and quaternion come first and Euler last.
+* Over MAVLink (``tiltsil mission run``) the autopilot's own setpoints -- PX4's ATTITUDE_TARGET
+  and POSITION_TARGET_LOCAL_NED -- are drawn beside the vehicle's and the mission's.
 * ``<name>_position.png``: x/y/z vs the setpoint (Fig. 8/12; each setpoint its own dash
   pattern, so x and y of a diagonal move are both visible), the position error and, with the
   mission's segments, the altitude and cross-track deviation from the straight path between
@@ -125,6 +127,12 @@ def make_plots(data, out_dir: Path, name: str, *, title: str = "", limit: float 
     ax[0].legend(ncol=3, fontsize=8)
     ax[1].plot(t, tilt_angle_deg(data["euler"]), color="C0", label="tilt angle")
     ax[1].plot(t, tilt_angle_deg(data["euler_ref"]), "--", color="C0", label="tilt angle ref")
+    ap_att = data["ap_euler_sp"]
+    if np.isfinite(ap_att).any():  # the autopilot's own attitude setpoint (MAVLink ATTITUDE_TARGET)
+        ax[1].plot(t, tilt_angle_deg(ap_att), ":", color="k", lw=1.2, label="autopilot's setpoint (ATTITUDE_TARGET)")
+        apd = np.degrees(ap_att)
+        for i in range(3):
+            ax[0].plot(t, apd[:, i], ":", color=f"C{i}", lw=1.2, label="autopilot's setpoint (ATTITUDE_TARGET)" if i == 0 else None)
     ax[1].set_ylabel("tilt from vertical [deg]")
     if folds:
         ax[1].set_title("tilt angle acos(cos φ cos θ) and quaternion: continuous through |pitch| = 90°", fontsize=8)
@@ -159,8 +167,13 @@ def make_plots(data, out_dir: Path, name: str, *, title: str = "", limit: float 
         ax[0].plot(t, pos[:, i], color=f"C{i}", label=lab)
     for i, lab in enumerate(("x", "y", "z")):
         ax[0].plot(t, sp[:, i], color=f"C{i}", label=f"{lab} setpoint", **sp_style[i])
+    ap_pos = data["ap_pos_sp"]
+    if np.isfinite(ap_pos).any():  # the autopilot's own position setpoint (MAVLink POSITION_TARGET_LOCAL_NED)
+        for i in range(3):
+            ax[0].plot(t, ap_pos[:, i], "-", color="k", lw=0.8, alpha=0.8,
+                       label="autopilot's setpoint (POSITION_TARGET_LOCAL_NED)" if i == 0 else None)
     ax[0].set_ylabel("position [m]")
-    ax[0].legend(ncol=6, fontsize=7)
+    ax[0].legend(ncol=4, fontsize=7)
     ax[1].plot(t, data["pos_err"], color="k", label="|p_sp - p|")
     w = data["pos_window"] > 0.5
     if w.any():

@@ -282,7 +282,7 @@ def _mission_run(args) -> int:
     with LiveDisplay(f"{mission.name} ({mission.vehicle.name})", quiet=False, live=None if not args.json else False) as disp:
         res = run(mission, connect=args.connect, px4=px4, instance=args.instance, speed_factor=args.speed_factor, via=args.via,
                   allow_infeasible=args.allow_infeasible, full_pose=args.full_pose, out_dir=out,
-                  connect_timeout_s=args.connect_timeout, link_timeout_s=args.link_timeout, display=disp)
+                  connect_timeout_s=args.connect_timeout, link_timeout_s=args.link_timeout, display=disp, plots=not args.no_plots)
     s = res.summary
     if args.json:
         print(json.dumps(s))

@@ -17,6 +17,27 @@ from tiltsil.frames import quat_angle, quat_to_euler
 from tiltsil.logs.flight_data import SAT_LEVEL, SLICES, FlightData
 
 
+#: an autopilot setpoint older than this (telemetry time) is not shown as the current one [us]
+TARGET_MAX_AGE_US = 1_000_000
+#: POSITION_TARGET_LOCAL_NED type_mask bits 0-2: x, y, z to be ignored (velocity/acceleration control)
+_POS_IGNORED = 0b111
+
+
+def _targets_into(r: np.ndarray, targets: dict, t_us: int) -> None:
+    """The ``ap_pos_sp`` / ``ap_euler_sp`` columns from the autopilot's target messages (NaN when
+    absent, stale, or, for the position, flagged ignored in its type_mask)."""
+    S = SLICES
+    p = targets.get("POSITION_TARGET_LOCAL_NED")
+    if p is not None and t_us - int(p.get("_rx_us", 0)) <= TARGET_MAX_AGE_US and not (int(p.get("type_mask", 0)) & _POS_IGNORED) == _POS_IGNORED:
+        r[S["ap_pos_sp"]] = [float(p.get(k, math.nan)) for k in ("x", "y", "z")]
+    a = targets.get("ATTITUDE_TARGET")
+    if a is not None and t_us - int(a.get("_rx_us", 0)) <= TARGET_MAX_AGE_US:
+        q = np.asarray(a.get("q", [math.nan] * 4), dtype=float)
+        n = float(np.linalg.norm(q)) if np.all(np.isfinite(q)) else 0.0
+        if n > 0.5:
+            r[S["ap_euler_sp"]] = quat_to_euler(q / n)
+
+
 class MavlinkRecording:
     """Rows + MCAP in tiltsil fly's layout, written the way the in-process runner writes them:
     through ``logs.flight_log.FlightLog`` where the package has it, else through
@@ -58,9 +79,13 @@ class MavlinkRecording:
             self.rec.write("/preflight", 0, pre.to_dict())
         self.margins = R._MarginBatch(cfg, self.data, self.rec)
 
-    def row(self, tel, info, act, airborne: bool, att_window: bool, pos_window: bool) -> np.ndarray:
+    def row(self, tel, info, act, airborne: bool, att_window: bool, pos_window: bool, targets: dict | None = None) -> np.ndarray:
+        """The row of this telemetry sample; ``targets``: the autopilot's newest
+        ATTITUDE_TARGET / POSITION_TARGET_LOCAL_NED fields (:attr:`MavsdkLink.targets`), kept
+        in the ``ap_*`` columns while no older than :data:`TARGET_MAX_AGE_US`."""
         S = SLICES
         r = self.data.row()
+        _targets_into(r, targets or {}, tel.time_us)
         sp = info.setpoint
         t = tel.time_us
         r[S["t"]] = t * 1e-6

@@ -32,14 +32,19 @@ Order of a run (:func:`arun`):
      (MAVSDK Mission plugin: NAV_TAKEOFF, waypoints with loiter time and acceptance radius,
      NAV_LAND) flown in AUTO.MISSION; the executor runs alongside as the observer that gives
      the same setpoints, windows and step events the verdict needs.
-7. **Record and show**: per sample a row of :data:`logs.flight_data.FIELDS` (the actuator
+7. **Record and show**: per sample a row of :data:`logs.flight_data.FIELDS` (the autopilot's
+   own setpoints, ATTITUDE_TARGET and POSITION_TARGET_LOCAL_NED requested at 10 Hz, in the
+   ``ap_*`` columns; the actuator
    columns from SERVO_OUTPUT_RAW mapped back through the airframe's output functions --
    Motor1..4 on outputs 1-4, PWM 1000..2000 -> u in [0, 1], thrust F_max u^2; Servo1..4 on
    outputs 5-8, PWM 1500 +- 500 -> u in [-1, 1], tilt u alpha_max -- or from ``tiltsil
    autopilot``'s ACTUATOR_OUTPUT_STATUS: thrust [N] in 0-3, tilt [rad] in 4-7); the MCAP in
    ``tiltsil fly``'s layout (:mod:`logs.recorder`); the envelope margin at 10 Hz while
    airborne; the live display (:mod:`missions.live_display`).
-8. **Summary**: ``tiltsil fly``'s keys (:class:`logs.flight_data.Summary`) plus ``backend``
+8. **Plots and summary**: ``tiltsil fly``'s PNGs in the same output directory (with the
+   autopilot's setpoints drawn beside the vehicle's and the mission's), ``tiltsil fly``'s keys
+   (:class:`logs.flight_data.Summary`, the same verdict incl. the independence figures) plus
+   ``plots``, ``autopilot_setpoints`` (which target messages were recorded), ``backend``
    (``px4-sitl``, ``tiltsil-autopilot``, ``serial``), ``autopilot_version``, ``via``,
    ``full_pose``, ``status`` and ``saturation_events``. Without full pose the attitude is not
    commanded, so the attitude criterion of the verdict is not applied (its window is empty).
@@ -77,6 +82,7 @@ from .mavlink_recording import MavlinkRecording
 
 BACKENDS = ("px4-sitl", "tiltsil-autopilot", "serial")
 MSG_LOCAL_POSITION_NED, MSG_ATTITUDE_QUATERNION, MSG_SERVO_OUTPUT_RAW, MSG_ACTUATOR_OUTPUT_STATUS = 32, 31, 36, 375
+MSG_ATTITUDE_TARGET, MSG_POSITION_TARGET_LOCAL_NED = 83, 85  # the autopilot's own setpoints, for the plots
 TAIL_S = 1.0  # as tiltsil fly: keep recording this long after the last step
 #: tiltsil fly's exit codes plus these
 EXIT_LINK_LOST = 1
@@ -98,7 +104,7 @@ async def arun(mission, *, connect: str | None = None, px4: str | None = None, i
                speed_factor: float = 1.0, via: str = "offboard", allow_infeasible: bool = False, full_pose: str = "auto",
                out_dir: str | Path | None = None, connect_timeout_s: float = 30.0, link_timeout_s: float = 10.0,
                display=None, stop_event: asyncio.Event | None = None, record: bool = True, on_helpers=None,
-               ready_timeout_s: float = 60.0) -> RunResult:
+               ready_timeout_s: float = 60.0, plots: bool = True) -> RunResult:
     """Fly ``mission`` over MAVLink (see the module docstring). Raises :class:`MissionRefused`
     (pre-flight, capabilities, not ready to arm within ``ready_timeout_s`` of the vehicle's time,
     arming) or :class:`TiltsilError` (no autopilot); a lost link or an
@@ -150,10 +156,10 @@ async def arun(mission, *, connect: str | None = None, px4: str | None = None, i
         if why:
             raise MissionRefused(why)
         for mid, hz in ((MSG_LOCAL_POSITION_NED, 50), (MSG_ATTITUDE_QUATERNION, 50), (MSG_SERVO_OUTPUT_RAW, 10),
-                        (MSG_ACTUATOR_OUTPUT_STATUS, 10)):
+                        (MSG_ACTUATOR_OUTPUT_STATUS, 10), (MSG_ATTITUDE_TARGET, 10), (MSG_POSITION_TARGET_LOCAL_NED, 10)):
             await link.set_message_interval(mid, hz)
         res = await _fly(link, mission, pre, caps, via, out, display, stop_event, link_timeout_s, record, backend,
-                         ready_timeout_s)
+                         ready_timeout_s, plots)
     finally:
         await link.close()
         if helpers is not None:
@@ -200,11 +206,11 @@ async def _wait_ready(link, ready_sim_s: float, wall_timeout_s: float) -> None:
 
 
 async def _fly(link, mission, pre, caps, via, out, display, stop_event, link_timeout_s, record, backend,
-               ready_timeout_s: float = 60.0) -> RunResult:
+               ready_timeout_s: float = 60.0, plots: bool = True) -> RunResult:
     from mavsdk.asyncio.plugins.action import ActionError
 
     from .executor import MissionExecutor
-    from .runner import effective_settle_s
+    from .runner import _segments_of, effective_settle_s
 
     cfg = mission.vehicle
     settle_us = s_to_us(effective_settle_s(mission))
@@ -324,7 +330,7 @@ async def _fly(link, mission, pre, caps, via, out, display, stop_event, link_tim
             pos_w = airborne and info.waypoint_reached_since_us is not None
             picked = amap.pick(link.actuator_msgs, tiltsil_layout)
             act = amap.decode(*picked) if picked is not None else None
-            r = rec.row(tel, info, act, airborne, att_w, pos_w)
+            r = rec.row(tel, info, act, airborne, att_w, pos_w, link.targets)
             sat = bool(r[SLICES["saturated"]][0] > 0.5)
             if sat and not was_sat:
                 display.saturation_events += 1
@@ -365,8 +371,6 @@ async def _fly(link, mission, pre, caps, via, out, display, stop_event, link_tim
         pass
     n = max(1, data.n)
     dt = (data["t"][-1] - data["t"][0]) / (n - 1) if data.n > 1 else 0.0
-    from .runner import _segments_of
-
     fig = flight_figures(data, dt, *_segments_of(mission, data), settle_s=settle_us * 1e-6, attitude_commanded=caps.full_pose)
     failures = list(exe.failures)
     if status in ("link_lost", "disarmed"):
@@ -388,6 +392,16 @@ async def _fly(link, mission, pre, caps, via, out, display, stop_event, link_tim
     summary.update(backend=backend, autopilot_version=caps.autopilot_version, via=via, full_pose=caps.full_pose,
                    full_pose_source=caps.source, status=status, saturation_events=display.saturation_events,
                    telemetry_samples=data.n, statustexts=[f"{k}: {t}" for k, t in link.status_texts[-30:]])
+    ap = {k: bool(np.isfinite(data[c]).any()) if data.n else False
+          for k, c in (("ATTITUDE_TARGET", "ap_euler_sp"), ("POSITION_TARGET_LOCAL_NED", "ap_pos_sp"))}
+    summary["autopilot_setpoints"] = [k for k, v in ap.items() if v]  # recorded beside the vehicle (plots)
+    plot_paths = []
+    if plots and out is not None and data.n:
+        from tiltsil.logs.plots import make_plots
+
+        plot_paths = make_plots(data, out, mission.name, title=f"{mission.name} ({cfg.name}) over MAVLink ({backend})",
+                                limit=cfg.rotor.max_thrust_to_weight, segments=_segments_of(mission, data)[0])
+    summary["plots"] = [str(p) for p in plot_paths]
     mcap = rec.finish(status, detail, summary, tel.time_us)
     summary["mcap"] = str(mcap) if mcap else None
     return RunResult(summary=summary, status=status, exit_code=exit_code, mcap_path=mcap, data=data, events=list(exe.events))

@@ -80,6 +80,10 @@ class MavsdkLink:
         #: the newest fields of each actuator-output message, by name ("SERVO_OUTPUT_RAW",
         #: "ACTUATOR_OUTPUT_STATUS")
         self.actuator_msgs: dict[str, dict] = {}
+        #: the newest fields of the autopilot's own setpoint messages, by name
+        #: ("ATTITUDE_TARGET", "POSITION_TARGET_LOCAL_NED"), each with "_rx_us": the telemetry
+        #: time [us] of the newest LOCAL_POSITION_NED when it arrived
+        self.targets: dict[str, dict] = {}
         #: STATUSTEXTs received (type name, text), oldest first
         self.status_texts: list[tuple[str, str]] = []
         self.samples_seen = 0
@@ -112,6 +116,8 @@ class MavsdkLink:
             asyncio.create_task(self._watch_direct("SERVO_OUTPUT_RAW")),
             asyncio.create_task(self._watch_direct("ACTUATOR_OUTPUT_STATUS")),
             asyncio.create_task(self._watch_status_text()),
+            asyncio.create_task(self._watch_target("ATTITUDE_TARGET")),
+            asyncio.create_task(self._watch_target("POSITION_TARGET_LOCAL_NED")),
         ]
 
     def _attitude_fields(self, q, time_us: int) -> dict:
@@ -189,6 +195,13 @@ class MavsdkLink:
         async for msg in self.direct.subscribe_message(name):
             if msg.system_id == self.sysid:
                 self.actuator_msgs[name] = json.loads(msg.fields_json)
+
+    async def _watch_target(self, name: str):
+        async for msg in self.direct.subscribe_message(name):
+            if msg.system_id == self.sysid:
+                f = json.loads(msg.fields_json)
+                f["_rx_us"] = self._latest.time_us if self._latest is not None else 0
+                self.targets[name] = f
 
     async def _watch_status_text(self):
         async for st in self.telemetry.subscribe_status_text():
