@@ -67,7 +67,7 @@ def unwrap_deg(a: np.ndarray) -> np.ndarray:
     return a
 
 
-def _path_panel(ax, data, segments) -> None:
+def _path_panel(ax, data, segments, attitude_commanded: bool = True) -> None:
     """Deviation from the straight path between waypoints (logs.transit_figures): altitude and
     cross-track, per position step, with the held-attitude moves shaded."""
     from .transit_figures import path_geometry, reference_changes
@@ -83,7 +83,7 @@ def _path_panel(ax, data, segments) -> None:
         g = path_geometry(pos[rows], seg.start_ned, seg.end_ned)
         ax.plot(t[rows], g["altitude"], color="C2", lw=1.2, label="altitude off the path" if first else None)
         ax.plot(t[rows], g["cross_track"], color="C1", lw=1.2, label="cross-track off the path" if first else None)
-        if seg.kind == "goto":
+        if seg.kind == "goto" and attitude_commanded:
             held = last[rows] < rows[0]
             if held.any():
                 ax.fill_between(t[rows], 0, 1, where=held, transform=ax.get_xaxis_transform(), color="C0", alpha=0.1, lw=0,
@@ -93,9 +93,11 @@ def _path_panel(ax, data, segments) -> None:
     ax.legend(fontsize=8)
 
 
-def make_plots(data, out_dir: Path, name: str, *, title: str = "", limit: float | None = None, segments=None) -> list[Path]:
+def make_plots(data, out_dir: Path, name: str, *, title: str = "", limit: float | None = None, segments=None,
+               attitude_commanded: bool = True) -> list[Path]:
     """The three PNGs of the module docstring; ``segments`` (the mission's
-    :class:`logs.transit_figures.PathSegment` list) adds the straight-path deviation panel."""
+    :class:`logs.transit_figures.PathSegment` list) adds the straight-path deviation panel
+    (held-attitude moves shaded unless ``attitude_commanded`` is False: no full pose)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -181,7 +183,7 @@ def make_plots(data, out_dir: Path, name: str, *, title: str = "", limit: float 
     ax[1].set_ylabel("error [m]")
     ax[1].legend(fontsize=8)
     if segments:
-        _path_panel(ax[2], data, segments)
+        _path_panel(ax[2], data, segments, attitude_commanded)
     ax[-1].set_xlabel("sim time [s]")
     fig.suptitle(f"{title}: position tracking")
     fig.tight_layout()

@@ -273,6 +273,7 @@ async def _fly(link, mission, pre, caps, via, out, display, stop_event, link_tim
         await link.start_offboard(info.setpoint, tel.time_us, attitude=full)
     else:
         await mis.start_mission()
+    link.watch_targets()  # the autopilot's own setpoints, for the plots (after the start: see watch_targets)
     link.drain()
     phase, crashed, n_events, done_at = "pre", False, 0, None
     status, detail, exit_code = "finished", "", 0
@@ -400,7 +401,8 @@ async def _fly(link, mission, pre, caps, via, out, display, stop_event, link_tim
         from tiltsil.logs.plots import make_plots
 
         plot_paths = make_plots(data, out, mission.name, title=f"{mission.name} ({cfg.name}) over MAVLink ({backend})",
-                                limit=cfg.rotor.max_thrust_to_weight, segments=_segments_of(mission, data)[0])
+                                limit=cfg.rotor.max_thrust_to_weight, segments=_segments_of(mission, data)[0],
+                                attitude_commanded=caps.full_pose)
     summary["plots"] = [str(p) for p in plot_paths]
     mcap = rec.finish(status, detail, summary, tel.time_us)
     summary["mcap"] = str(mcap) if mcap else None

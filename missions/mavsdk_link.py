@@ -116,8 +116,6 @@ class MavsdkLink:
             asyncio.create_task(self._watch_direct("SERVO_OUTPUT_RAW")),
             asyncio.create_task(self._watch_direct("ACTUATOR_OUTPUT_STATUS")),
             asyncio.create_task(self._watch_status_text()),
-            asyncio.create_task(self._watch_target("ATTITUDE_TARGET")),
-            asyncio.create_task(self._watch_target("POSITION_TARGET_LOCAL_NED")),
         ]
 
     def _attitude_fields(self, q, time_us: int) -> dict:
@@ -195,6 +193,15 @@ class MavsdkLink:
         async for msg in self.direct.subscribe_message(name):
             if msg.system_id == self.sysid:
                 self.actuator_msgs[name] = json.loads(msg.fields_json)
+
+    def watch_targets(self) -> None:
+        """Start recording the autopilot's ATTITUDE_TARGET / POSITION_TARGET_LOCAL_NED into
+        :attr:`targets`. Called once the vehicle flies: subscribed before the offboard start,
+        these two extra MavlinkDirect streams were seen to keep stock PX4 SITL from entering
+        offboard on the loaded 2-core machine (MAVSDK dropped callbacks; the vehicle armed, never
+        switched mode and auto-disarmed)."""
+        for name in ("ATTITUDE_TARGET", "POSITION_TARGET_LOCAL_NED"):
+            self._tasks.append(asyncio.create_task(self._watch_target(name)))
 
     async def _watch_target(self, name: str):
         async for msg in self.direct.subscribe_message(name):
