@@ -137,7 +137,7 @@ def headline_rows(result: dict) -> list[dict]:
         why = ""
         if not ok:
             own = "; ".join(s.get("verdict_reasons") or [])
-            why = " ".join(x for x in (f"tiltsil: {own}." if own else "", FLIGHT_REASONS.get(name, "see README, Paper vs tiltsil")) if x)
+            why = " ".join(x for x in (f"tiltsil: {own}." if own else "", FLIGHT_REASONS.get(name, "See README, Paper vs tiltsil.")) if x)
         rows.append({"quantity": f"flight `{name}` ({where})", "paper": note,
                      "tiltsil": f"{verdict}" + (f" ({figs})" if figs else ""), "tiltsil_verdict": str(verdict),
                      "difference": diff, "agrees": ok, "rule": "the same verdict (tracked / not tracked)", "reason": why})

@@ -79,6 +79,8 @@ def _num(x, nd=3):
 
 
 def _signed(x) -> str:
+    if x in ("inf", "-inf"):  # JSON's form of an unbounded margin (chi = inf: no tilt holds the attitude)
+        return "−∞" if x == "-inf" else "+∞"
     return "—" if not isinstance(x, (int, float)) else f"{x:+.4f}".replace("-", "−")
 
 
@@ -89,7 +91,7 @@ def _margins(s: dict) -> str:
     if isinstance(fl, (int, float)) and fl < 0:
         txt += " (left the envelope in flight)"
     elif fl == "-inf":
-        txt = f"{_signed(pre)} / −inf (an attitude no tilt can hold)"
+        txt += " (an attitude no tilt can hold)"
     return txt
 
 
@@ -98,7 +100,8 @@ def _index(r: dict) -> str:
          "Seshasayanan, Chaturvedi, Sahoo, *Analysis of Independent Control in Tilt-Rotor Quadrotors*, "
          "IEEE T-ASE (DOI 10.1109/TASE.2025.3644498). Made by `tiltsil reproduce`.\n",
          "## Paper vs tiltsil\n",
-         "The paper's printed values beside this run's; *agrees* is decided by the rule in brackets.\n",
+         "The paper's printed values beside this run's: what differs and by how much (tiltsil − paper), and whether the "
+         "difference is within the acceptance rule of the row.\n",
          headline_markdown(r),
          "## Envelope (§III, §V)\n"]
     for name in r["envelope"]:
