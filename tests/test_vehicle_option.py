@@ -76,3 +76,13 @@ def test_cli_fly_vehicle(tmp_path):
     r = subprocess.run([sys.executable, "-m", "tiltsil", "fly", str(m), "--vehicle", "nope", "--json"], capture_output=True, text=True,
                        cwd=tmp_path, timeout=300)
     assert r.returncode == 2 and r.stderr.strip().count("\n") == 0 and "--vehicle 'nope'" in r.stderr
+
+
+def test_every_flying_command_takes_vehicle():
+    from tiltsil.app.cli import build_parser
+
+    p = build_parser()
+    assert p.parse_args(["fly", "pil_beta61", "--vehicle", "myquad.toml"]).vehicle == "myquad.toml"
+    assert p.parse_args(["mission", "run", "pil_beta61", "--vehicle", "myquad.toml"]).vehicle == "myquad.toml"
+    assert p.parse_args(["replay", "x.mcap", "--resimulate", "--vehicle", "myquad.toml"]).config == "myquad.toml"  # = --config
+    assert p.parse_args(["campaign", "run", "beta_sweep", "--vehicle", "myquad.toml"]).vehicle == "myquad.toml"
