@@ -44,8 +44,7 @@ def fig_envelope(summary, title: str = ""):
     chi = np.where(finite, g.chi, np.nan)
     half = 0.5 * (a[1] - a[0]) if len(a) > 1 else 0.5
     ext = (a[0] - half, a[-1] + half, a[0] - half, a[-1] + half)
-    cmap = plt.get_cmap("YlGnBu").copy()
-    cmap.set_bad(TILT_INFEASIBLE_COLOUR)  # chi = inf: the tilt limits alone rule the attitude out
+    cmap = plt.get_cmap("YlGnBu").with_extremes(bad=TILT_INFEASIBLE_COLOUR)  # chi = inf: the tilt limits alone rule it out
     im = ax.imshow(np.ma.masked_invalid(chi.T), origin="lower", extent=ext, cmap=cmap, interpolation="nearest", aspect="equal")
     cb = fig.colorbar(im, cax=cax, label="required χ = max rotor thrust / mg")
     lo, hi = im.get_clim()
