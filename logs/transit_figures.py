@@ -40,8 +40,9 @@ Independence figures (flight-wide; nan when no row qualifies, with the seconds t
   largest attitude error (``att_err``: angle between the vehicle's and the reference attitude)
   on them; ``held_move_s``: their duration;
 * ``attitude_manoeuvre_position_dev_max_m``: the largest distance to the path of the row's
-  segment (any position step) on attitude-manoeuvre rows; ``attitude_manoeuvre_s``: their
-  duration.
+  segment (any position step; a hold after a waypoint at its target: that waypoint's path, so
+  that still arriving along it after it counted as reached is no departure) on
+  attitude-manoeuvre rows; ``attitude_manoeuvre_s``: their duration.
 
 Flight-wide waypoint figures: ``overshoot_max_m``/``overshoot_max_pct`` (over waypoints longer
 than their tolerance), ``settling_time_max_s``, ``path_deviation_max_m`` (largest transit
@@ -188,7 +189,10 @@ def transit_figures(data, segments, settle_s: float, period_s: float, attitude_c
             open_wp = None
         if not len(rows):
             continue
-        g = path_geometry(pos[rows], seg.start_ned, seg.end_ned)
+        # a hold after a waypoint keeps that waypoint's path: lag still short of it along the path
+        # (reached within tolerance, still arriving) is not a departure from it
+        path = open_wp[0] if seg.kind == "hold" and open_wp is not None else seg
+        g = path_geometry(pos[rows], path.start_ned, path.end_ned)
         m = manoeuvre[rows]
         if m.any():
             man_dist.append(g["distance"][m])

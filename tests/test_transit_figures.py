@@ -157,3 +157,22 @@ def test_path_segments_follow_the_executor():
     assert [(s.step, s.kind) for s in segs] == [(1, "takeoff"), (2, "hold"), (3, "goto"), (4, "hold")]
     assert segs[0].end_ned == (0.0, 0.0, -5.0) and segs[2].start_ned == (0.0, 0.0, -5.0) and segs[2].end_ned == (10.0, 10.0, -5.0)
     assert segs[2].length_m == pytest.approx(math.sqrt(200))
+
+
+def test_arriving_along_the_path_during_a_hold_is_no_departure():
+    """Take-off to z = -5 counted reached at -4.8 (tolerance 0.3 m); during the hold after it an
+    attitude step is flown while the vehicle finishes the climb (0.2 m along the path) and drifts
+    0.1 m sideways: the departure is the 0.1 m, not the 0.2 m of arrival."""
+    n = 400
+    t = np.arange(n) * DT
+    step = np.where(t < 2.0, 0, 1)
+    pos = np.zeros((n, 3))
+    pos[:, 2] = np.where(t < 2.0, -4.8 * t / 2.0, -4.8 - 0.2 * np.minimum(1.0, (t - 2.0)))
+    pos[:, 0] = np.where(t >= 2.0, 0.1 * np.minimum(1.0, (t - 2.0)), 0.0)
+    ref = np.zeros((n, 3))
+    ref[t >= 2.0, 0] = math.radians(30)
+    d = _flight(n, pos, ref, np.zeros(n), step)
+    segs = [PathSegment(0, "takeoff", (0, 0, 0), (0, 0, -5), 0.3), PathSegment(1, "hold", (0, 0, -5), (0, 0, -5))]
+    f = transit_figures(d, segs, settle_s=10.0, period_s=DT)
+    assert f["attitude_manoeuvre_position_dev_max_m"] == pytest.approx(0.1, abs=1e-9)
+    assert f["waypoints"][0]["settled_error_max_m"] == pytest.approx(0.2, abs=0.01)  # at the hold start, 0.2 m short
