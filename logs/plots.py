@@ -76,11 +76,17 @@ def _path_panel(ax, data, segments, attitude_commanded: bool = True) -> None:
     chg = reference_changes(data["euler_ref"])
     last = np.maximum.accumulate(np.where(chg, np.arange(len(t)), -1))
     first = True
+    move = None  # the waypoint a hold keeps (as logs.transit_figures: arriving along it is no departure)
     for seg in segments:
+        if seg.kind in ("takeoff", "goto"):
+            move = seg
+        elif not (seg.kind == "hold" and move is not None and tuple(seg.end_ned) == tuple(move.end_ned)):
+            move = None
         rows = np.flatnonzero(step == seg.step)
         if not len(rows):
             continue
-        g = path_geometry(pos[rows], seg.start_ned, seg.end_ned)
+        path = move if seg.kind == "hold" and move is not None else seg
+        g = path_geometry(pos[rows], path.start_ned, path.end_ned)
         ax.plot(t[rows], g["altitude"], color="C2", lw=1.2, label="altitude off the path" if first else None)
         ax.plot(t[rows], g["cross_track"], color="C1", lw=1.2, label="cross-track off the path" if first else None)
         if seg.kind == "goto" and attitude_commanded:

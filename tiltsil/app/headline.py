@@ -105,7 +105,7 @@ def flight_figures_text(s: dict) -> str:
         parts.append(f"held-attitude move: altitude {alt:.2f} m, cross-track {xt:.2f} m off the straight path")
     ov = _num(s.get("overshoot_max_pct"))
     if math.isfinite(ov):
-        parts.append(f"overshoot {ov:.0f} % ({_num(s.get('overshoot_max_m')):.2f} m)")
+        parts.append(f"overshoot {ov:.1f} % ({_num(s.get('overshoot_max_m')):.2f} m)")
     thr = _num(s.get("max_thrust_ratio"))
     if math.isfinite(thr):
         parts.append(f"peak thrust {thr:.3f} of F_max, {_num(s.get('saturated_s')):.1f} s at the limit")

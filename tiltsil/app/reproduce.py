@@ -132,7 +132,7 @@ def _index(r: dict) -> str:
                 f"| [{name}](flights/{name}/) | **{s.get('verdict')}** | "
                 f"{_num(s.get('held_move_altitude_dev_max_m'), 2)} / {_num(s.get('held_move_cross_track_max_m'), 2)} | "
                 f"{_num(s.get('held_move_attitude_dev_max_deg'), 2)} | {_num(s.get('attitude_manoeuvre_position_dev_max_m'), 2)} | "
-                f"{_num(s.get('overshoot_max_pct'), 0)} ({_num(s.get('overshoot_max_m'), 2)}) | {_num(s.get('settling_time_max_s'), 1)} | "
+                f"{_num(s.get('overshoot_max_pct'), 1)} ({_num(s.get('overshoot_max_m'), 2)}) | {_num(s.get('settling_time_max_s'), 1)} | "
                 f"{_num(s.get('max_attitude_error_deg'), 2)} / {_num(s.get('peak_attitude_error_deg'), 2)} | "
                 f"{_num(s.get('max_position_error_m'), 3)} | {_margins(s)} | {_num(s.get('max_thrust_ratio'), 3)} | "
                 f"{_num(s.get('saturated_s'), 2)} | {PAPER_FLIGHTS.get(name, '')} |"
