@@ -33,8 +33,8 @@ Independence figures (flight-wide; nan when no row qualifies, with the seconds t
 * the *attitude reference* changes on a row when ``euler_ref`` differs from the previous row
   (on the first row: from level, 0/0/0); an *attitude manoeuvre* (a step or an eq. (57) ramp)
   lasts from a change until ``settle_s`` after the last change;
-* a *held-attitude move*: the transit rows of a ``goto`` on which the reference has not
-  changed since the row before the goto started;
+* a *held-attitude move*: the airborne transit rows of a ``goto`` on which the reference has
+  not changed since the row before the goto started;
 * ``held_move_altitude_dev_max_m``, ``held_move_cross_track_max_m``: the largest altitude and
   cross-track deviation on held-attitude move rows; ``held_move_attitude_dev_max_deg``: the
   largest attitude error (``att_err``: angle between the vehicle's and the reference attitude)
@@ -132,6 +132,8 @@ def transit_figures(data, segments, settle_s: float, period_s: float, attitude_c
     pos = data["pos"]
     step = data["step"]
     att = data["att_err"]
+    air = data["airborne"]
+    airborne = None if not np.isfinite(air).any() else air > 0.5
     n = len(t)
     chg = reference_changes(data["euler_ref"])
     idx = np.where(chg, np.arange(n), -1)
@@ -198,7 +200,9 @@ def transit_figures(data, segments, settle_s: float, period_s: float, attitude_c
             man_dist.append(g["distance"][m])
             man_n += int(m.sum())
         if seg.kind == "goto" and attitude_commanded:
-            held = last_change[rows] < rows[0]
+            # (airborne: over MAVLink the step index follows the autopilot's progress messages,
+            # which can lag a touchdown; a row on the ground is no move)
+            held = (last_change[rows] < rows[0]) & (airborne[rows] if airborne is not None else True)
             if held.any():
                 held_alt.append(g["altitude"][held])
                 held_xt.append(g["cross_track"][held])

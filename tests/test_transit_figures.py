@@ -29,6 +29,7 @@ def _flight(n, pos, euler_ref, att_err, step):
         r[SLICES["pos_window"]] = 0.0
         r[SLICES["saturated"]] = 0.0
         r[SLICES["thrust_ratio"]] = 0.5
+        r[SLICES["airborne"]] = 1.0
         r[SLICES["demand"]] = 0.5
     return d
 
@@ -176,3 +177,14 @@ def test_arriving_along_the_path_during_a_hold_is_no_departure():
     f = transit_figures(d, segs, settle_s=10.0, period_s=DT)
     assert f["attitude_manoeuvre_position_dev_max_m"] == pytest.approx(0.1, abs=1e-9)
     assert f["waypoints"][0]["settled_error_max_m"] == pytest.approx(0.2, abs=0.01)  # at the hold start, 0.2 m short
+
+
+def test_rows_on_the_ground_are_no_held_move():
+    """Over MAVLink the goto's rows can run on past a touchdown (the autopilot's progress lags):
+    those rows, 5 m below the path, are not counted."""
+    d, segs = _goto_flight()
+    late = (d["t"] >= 6.5) & (d["t"] < 7.0)
+    d.raw[: d.n, SLICES["pos"].start + 2] = np.where(late, 0.0, d["pos"][:, 2])
+    d.raw[: d.n, SLICES["airborne"].start] = np.where(late, 0.0, 1.0)
+    f = transit_figures(d, segs, settle_s=2.0, period_s=DT)
+    assert f["held_move_altitude_dev_max_m"] == pytest.approx(0.4, abs=1e-4)
