@@ -63,14 +63,15 @@ class AutoShaper:
     def apply(self, t: int, commander, est, sp):
         """The setpoint the controller gets at sim time ``t`` [us] for the commander's ``sp``
         (a ``PoseSetpoint`` or None) in the commander's current mode."""
-        from .commander import MAIN_AUTO, MAIN_OFFBOARD, SUB_LAND, SUB_MISSION, SUB_TAKEOFF
+        from .commander import MAIN_AUTO, MAIN_OFFBOARD, SUB_LAND, SUB_MISSION, SUB_RTL, SUB_TAKEOFF
 
         if sp is None or commander.main == MAIN_OFFBOARD:
             self.active = False
             return sp
         target, takeoff = np.asarray(sp.position_ned, dtype=float), False
-        if commander.main == MAIN_AUTO and commander.sub == SUB_LAND:
-            self.active = False
+        if commander.main == MAIN_AUTO and (commander.sub == SUB_LAND or (
+                commander.sub == SUB_RTL and getattr(getattr(commander, "rtl", None), "state", "") == "land")):
+            self.active = False  # PX4 lands on a velocity setpoint (RTL's last phase too)
             return sp
         if commander.main == MAIN_AUTO and commander.sub == SUB_TAKEOFF:
             target = np.array([commander._tko_xy[0], commander._tko_xy[1], commander._tko_target_z], dtype=float)
