@@ -73,13 +73,16 @@ class RunStats:
 
 
 def finished_rows(out: Path) -> list[dict]:
-    """Rows already written in ``out`` (parts and merged results), one per key (last wins)."""
+    """Rows already written in ``out`` (parts and merged results), one per key (last wins).
+    When ``results.parquet`` is at least as new as every part (a finished campaign's merge), it
+    alone is read: a resume with nothing to run reads one file, not one per batch."""
     import pyarrow.parquet as pq
 
     rows: dict[str, dict] = {}
     files = sorted((out / PARTS).glob("part-*.parquet")) if (out / PARTS).is_dir() else []
-    if not files and (out / RESULTS).is_file():
-        files = [out / RESULTS]
+    res = out / RESULTS
+    if res.is_file() and (not files or res.stat().st_mtime_ns >= max(f.stat().st_mtime_ns for f in files)):
+        files = [res]
     for f in files:
         try:
             for r in pq.read_table(f).to_pylist():
@@ -117,12 +120,17 @@ def _table(rows: list[dict]):
     return pa.table(cols)
 
 
-def merge_results(out: Path) -> Path:
-    """Merge the parts into ``results.parquet`` (atomically), ordered by case index."""
+def merge_results(out: Path, rows: list[dict] | None = None) -> Path:
+    """Merge the parts into ``results.parquet`` (atomically), ordered by case index (``rows``:
+    :func:`finished_rows` if the caller has them). Nothing to do when ``results.parquet`` is
+    already newer than every part."""
     import pyarrow.parquet as pq
 
-    rows = sorted(finished_rows(out), key=lambda r: r.get("case", 0))
     p = out / RESULTS
+    files = sorted((out / PARTS).glob("part-*.parquet")) if (out / PARTS).is_dir() else []
+    if p.is_file() and (not files or p.stat().st_mtime_ns >= max(f.stat().st_mtime_ns for f in files)):
+        return p
+    rows = sorted(finished_rows(out) if rows is None else rows, key=lambda r: r.get("case", 0))
     with atomic_open(p, "wb") as f:
         pq.write_table(_table(rows), f)
     return p
@@ -141,19 +149,35 @@ def open_client(scheduler: str | None, workers: int | None):
     return Client(cluster), cluster
 
 
+def todo_count(cases, out: Path, retry_failed: bool = False, rows: list[dict] | None = None) -> tuple[int, int]:
+    """(cases still to run, cases finished in ``out``) without any cluster: a resume with
+    nothing left starts none. ``rows``: :func:`finished_rows` if the caller has them."""
+    keep = _keep(out, retry_failed, rows)
+    todo = sum(1 for c in cases if (c if isinstance(c, str) else c.key) not in keep)  # cases, or their keys
+    return todo, len(cases) - todo
+
+
+def _keep(out: Path, retry_failed: bool, rows: list[dict] | None = None) -> set:
+    rows = finished_rows(out) if rows is None else rows
+    return {r["key"] for r in rows if r.get("status") == "ok" or not retry_failed}
+
+
 def run_cases(cases, out: Path, *, client, retry_failed: bool = False, on_row: Callable | None = None, batch_s: float = 2.0,
-              extra: dict | None = None) -> RunStats:
+              extra: dict | None = None, window: int | None = None) -> RunStats:
     """Submit the cases not finished in ``out`` to ``client``; write rows as they arrive.
-    ``extra``: per-case-index extra payload keys (tests: ``{"crash": "..."}``)."""
+    ``cases`` is any sequence (a lazy :class:`campaigns.spec.CaseList`): it is streamed, with
+    at most ``window`` cases (default 8 per worker, at least 32) submitted and not yet back, so
+    memory does not grow with the campaign. ``extra``: per-case-index extra payload keys
+    (tests: ``{"crash": "..."}``)."""
+    import itertools
+
     from distributed import as_completed
 
     from .cases import run_case
 
     out.mkdir(parents=True, exist_ok=True)
-    have = {r["key"]: r for r in finished_rows(out)}
-    keep = {k for k, r in have.items() if r.get("status") == "ok" or not retry_failed}
-    todo = [c for c in cases if c.key not in keep]
-    stats = RunStats(total=len(cases), skipped=len(cases) - len(todo))
+    keep = _keep(out, retry_failed)
+    stats = RunStats(total=len(cases), skipped=0)
     client.wait_for_workers(1, timeout=600)
     try:
         client.register_plugin(_plugin(), name=WarmUp.name)
@@ -163,20 +187,36 @@ def run_cases(cases, out: Path, *, client, retry_failed: bool = False, on_row: C
 
         raise TiltsilError(f"worker warm-up failed ({type(e).__name__}: {e}); is tiltsil installed on every worker?") from None
     stats.workers = len(client.scheduler_info().get("workers", {}))
+    window = window or max(32, 8 * max(1, stats.workers))
     t0 = time.perf_counter()
     seq = len(list((out / PARTS).glob("part-*.parquet"))) if (out / PARTS).is_dir() else 0
     pending: list[dict] = []
     last_write = time.perf_counter()
-    futs = {}
-    for c in todo:
+    live: dict = {}  # future key -> (future, case): the cases in flight only
+
+    def todo():
+        for c in cases:
+            if c.key in keep:
+                stats.skipped += 1
+                continue
+            yield c
+
+    def submit(c):
         p = c.payload()
         if extra and c.index in extra:
             p.update(extra[c.index])
         f = client.submit(run_case, p, key=f"tiltsil-case-{c.key}", pure=False)
-        futs[f.key] = (f, c)
+        live[f.key] = (f, c)
+        return f
+
+    it = todo()
+    ac = as_completed([submit(c) for c in itertools.islice(it, window)])
     try:
-        for fut in as_completed([f for f, _ in futs.values()]):
-            c = futs[fut.key][1]
+        for fut in ac:
+            c = live.pop(fut.key)[1]
+            nxt = next(it, None)
+            if nxt is not None:
+                ac.add(submit(nxt))
             try:
                 row = fut.result()
             except Exception as e:  # KilledWorker after repeated worker deaths, lost scheduler state
@@ -200,5 +240,7 @@ def run_cases(cases, out: Path, *, client, retry_failed: bool = False, on_row: C
             _write_part(out, pending, seq)
         stats.wall_s = time.perf_counter() - t0
         if stats.interrupted:
-            client.cancel([f for f, _ in futs.values()])
+            client.cancel([f for f, _ in live.values()])
+    if not stats.interrupted:
+        stats.skipped = stats.total - stats.done
     return stats
