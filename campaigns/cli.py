@@ -25,6 +25,8 @@ def register(subparsers) -> None:
     r.add_argument("--max-cases", type=_max_cases, default=None, metavar="N",
                    help="allow a campaign of up to N cases (default: refuse more than 100,000; see docs/campaigns.md)")
     r.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    r.add_argument("--vehicle", default=None, metavar="VEHICLE.toml",
+                   help="fly (or solve) every case on this vehicle config instead of the campaign's / mission's")
     r.add_argument("--json", action="store_true", help="print one JSON object on stdout, nothing else")
     r.set_defaults(func=_run)
 
@@ -71,7 +73,7 @@ def _run(args) -> int:
     from .report import write_outputs
     from .spec import MAX_CASES, check_axes, load_campaign
 
-    c = load_campaign(args.campaign, max_cases=args.max_cases or MAX_CASES)  # refuses beyond the maximum, stating the count
+    c = load_campaign(args.campaign, max_cases=args.max_cases or MAX_CASES, vehicle=args.vehicle)  # refuses beyond the maximum, stating the count
     check_axes(c, build_inputs)  # every axis's extreme values through the schemas: exit 2 before anything runs
     if args.workers is not None and args.workers < 1:
         raise TiltsilError(f"--workers = {args.workers}: expected >= 1")

@@ -11,7 +11,8 @@
   median is the mean of the middle two) of every figure, and every failed case with its error.
 * ``distributions.png``: histograms of the error figures of the finished cases
   (``max_attitude_error_deg``, ``max_position_error_m``, ``envelope_margin_min``,
-  ``max_thrust_ratio`` for flights; ``max_attitude_deg``, ``chi1``, ``disturbance_bound_n``
+  ``max_thrust_ratio``, and the independence figures ``held_move_altitude_dev_max_m``,
+  ``held_move_cross_track_max_m``, ``overshoot_max_pct`` for flights; ``max_attitude_deg``, ``chi1``, ``disturbance_bound_n``
   for envelope cases).
 
 All files are written atomically (:mod:`tiltsil.atomic_io`).
@@ -24,10 +25,11 @@ from pathlib import Path
 
 from tiltsil.atomic_io import atomic_write_text, save_png
 
-FLIGHT_FIGURES = ("max_attitude_error_deg", "max_position_error_m", "envelope_margin_min", "max_thrust_ratio")
+FLIGHT_FIGURES = ("max_attitude_error_deg", "max_position_error_m", "envelope_margin_min", "max_thrust_ratio",
+                  "held_move_altitude_dev_max_m", "held_move_cross_track_max_m", "overshoot_max_pct")  # the last 3: logs.transit_figures
 #: the spreads summary.md reports (flights): figures above plus the RMS errors when present
 SPREAD_FIGURES = ("max_attitude_error_deg", "rms_attitude_error_deg", "max_position_error_m", "rms_position_error_m", "max_thrust_ratio",
-                  "envelope_margin_min", "saturated_s")
+                  "envelope_margin_min", "saturated_s", "held_move_altitude_dev_max_m", "held_move_cross_track_max_m", "overshoot_max_pct")
 PERCENTILES = (5, 25, 50, 75, 95)
 BINS = 8
 ENVELOPE_FIGURES = ("max_attitude_deg", "chi1", "disturbance_bound_n")

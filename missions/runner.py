@@ -59,7 +59,7 @@ from . import sense_estimate as se
 from tiltsil.vehicle_model.sensor_sampling import SO_HAS_BARO as _SO_BARO, SO_HAS_GPS as _SO_GPS, SO_HAS_IMU as _SO_IMU, SO_HAS_MAG as _SO_MAG
 from .executor import MissionExecutor
 from tiltsil.logs.flight_data import SAT_LEVEL, SLICES, FlightData, Summary, flight_figures
-from .verdict import decide
+from .verdict import decide, path_segments
 from .precheck import PreflightResult, preflight_check
 from tiltsil.logs.flight_log import TELEMETRY_FIELDS, FlightLog  # noqa: F401 (TELEMETRY_FIELDS: the /telemetry columns)
 
@@ -490,7 +490,7 @@ class _Flight:
     def result(self) -> FlightResult:
         mission, cfg, exe, sim = self.mission, self.cfg, self.exe, self.sim
         flight_s = sim.time_us * 1e-6
-        fig = flight_figures(self.data, self.ctrl_us * 1e-6)
+        fig = flight_figures(self.data, self.ctrl_us * 1e-6, *_segments_of(mission, self.data), settle_s=self.settle_us * 1e-6)
         failures = list(exe.failures)
         if self.diverged_at_us is None and not exe.done:
             failures.append(f"mission not finished within {self.limit_us * 1e-6:g} s (at steps[{exe.step_index}])")
@@ -521,6 +521,12 @@ class _Flight:
         events = sorted(list(exe.events) + self.saturation.events, key=lambda e: e.time_us)  # stable: same-time order kept
         return FlightResult(mission=mission, summary=summary, data=self.data, preflight=self.pre, events=events,
                             true_vehicle=dict(self.true_vehicle))
+
+
+def _segments_of(mission, data) -> tuple:
+    """``(segments,)`` for :func:`logs.flight_data.flight_figures`: the mission's straight paths
+    from the first row's position (the executor's start point); ``(None,)`` without rows."""
+    return (path_segments(mission, data["pos"][0]),) if data.n else (None,)
 
 
 _PHASES = {"pre": fl.PHASE_PRE, "air": fl.PHASE_AIR, "landing": fl.PHASE_LANDING}
@@ -588,5 +594,6 @@ def fly(
     if plots and out_dir is not None:
         from tiltsil.logs.plots import make_plots
 
-        result.plot_paths = make_plots(f.data, Path(out_dir), mission.name, title=f"{mission.name} ({f.cfg.name})", limit=f.cfg.rotor.max_thrust_to_weight)
+        result.plot_paths = make_plots(f.data, Path(out_dir), mission.name, title=f"{mission.name} ({f.cfg.name})", limit=f.cfg.rotor.max_thrust_to_weight,
+                                       segments=_segments_of(mission, f.data)[0])
     return result

@@ -3,7 +3,8 @@
 A mission names its vehicle config, the wind, the seed, the rates, and a list of steps::
 
     name = "pil_beta61"
-    vehicle = "../../configs/paper_pil.toml"    # relative to the mission file
+    vehicle = "../../configs/paper_pil.toml"    # relative to the mission file ("myquad": myquad.toml there
+                                                 # or in the current directory; else a shipped name)
     seed = 1
     duration_limit_s = 120                       # optional sim-time cap of the whole flight
     estimator = "ekf"                            # optional: fly on the EKF's estimate (default) or "truth"
@@ -24,6 +25,8 @@ A mission names its vehicle config, the wind, the seed, the rates, and a list of
     attitude_tol_deg = 5.0
     position_tol_m = 0.5
     settle_s = 9.1                               # default: the attitude loop's settling time
+    held_move_altitude_tol_m = 0.3               # independence: altitude off the straight path
+    held_move_cross_track_tol_m = 0.3            #   and horizontal distance off it, in a held-attitude move
 
     [[steps]]
     kind = "attitude_ramp"                       # eq. (57)
@@ -167,6 +170,8 @@ class VerdictRule:
     attitude_tol_deg: float = 5.0
     position_tol_m: float = 0.5
     settle_s: float | None = None  # None: autopilot.controller.attitude_settling_time_s(vehicle)
+    held_move_altitude_tol_m: float = 0.3  # independence: altitude off the straight path in a held-attitude move
+    held_move_cross_track_tol_m: float = 0.3  # independence: horizontal distance off it
 
 
 @dataclass(frozen=True)
@@ -278,7 +283,9 @@ _SECTION_FIELDS: dict[str, dict[str, tuple[str, Any, bool]]] = {
     "rates": {"physics_hz": ("num", _RATE, False), "control_hz": ("num", _RATE, False), "record_hz": ("num", _RATE, False),
               "sensor_hz": ("num", _RATE, False)},
     "verdict": {"attitude_tol_deg": ("num", positive(180.0, "deg", "radians?"), False),
-                "position_tol_m": ("num", positive(MAX_HORIZONTAL_M, "m"), False), "settle_s": ("num", _DUR0, False)},
+                "position_tol_m": ("num", positive(MAX_HORIZONTAL_M, "m"), False), "settle_s": ("num", _DUR0, False),
+                "held_move_altitude_tol_m": ("num", positive(MAX_HORIZONTAL_M, "m"), False),
+                "held_move_cross_track_tol_m": ("num", positive(MAX_HORIZONTAL_M, "m"), False)},
 }
 _SECTION_TYPES = {"wind": Wind, "rates": Rates, "verdict": VerdictRule}
 #: the top-level numeric keys: (type, bound, default)
@@ -339,6 +346,32 @@ def _step(src: str, i: int, raw: Any) -> Step:
     return _STEP_TYPES[kind](**kw)
 
 
+def find_vehicle(name: str, base_dir: Path | None = None) -> Path | str:
+    """The vehicle file a mission's ``vehicle = NAME`` (or ``--vehicle NAME``) means: NAME, then
+    NAME.toml, relative to the mission's directory ``base_dir``; then the same in the current
+    directory (not for a shipped mission or campaign: it flies its shipped vehicle unless
+    ``--vehicle`` says otherwise); else NAME itself, which :func:`tiltsil.config.load_vehicle` resolves as a
+    shipped config's name (``paper_pil``) or reports as missing."""
+    from tiltsil.resources import shipped_dir
+
+    p = Path(name)
+    if p.is_absolute():
+        return p
+    names = [p] if p.suffix == ".toml" else [p, p.with_name(p.name + ".toml")]
+    dirs = [base_dir] if base_dir is not None else []
+    try:
+        shipped = base_dir is not None and Path(base_dir).resolve() in {shipped_dir(k).resolve() for k in ("mission", "campaign", "vehicle config")}
+    except (OSError, ConfigError):
+        shipped = False
+    if not shipped:
+        dirs.append(Path("."))
+    for d in dirs:
+        for n in names:
+            if (Path(d) / n).is_file():
+                return Path(d) / n
+    return name
+
+
 def mission_from_dict(data: dict, source: str = "<dict>", base_dir: Path | None = None, vehicle: VehicleConfig | None = None) -> Mission:
     """Build and validate a :class:`Mission` from a parsed TOML table."""
     src = source
@@ -355,13 +388,8 @@ def mission_from_dict(data: dict, source: str = "<dict>", base_dir: Path | None 
         raise ConfigError(f"{src}: vehicle is missing (path of a vehicle config, relative to the mission file)")
     vpath = _value(f"{src}: ", "vehicle", data["vehicle"], "str", None)
     if vehicle is None:
-        p = Path(vpath)
-        if not p.is_absolute():
-            rel = (base_dir or Path(".")) / p
-            # a path relative to the mission file, else a shipped config's name ("paper_pil")
-            p = rel if rel.exists() else p
         try:
-            vehicle = load_vehicle(p)
+            vehicle = load_vehicle(find_vehicle(vpath, base_dir))
         except ConfigError as e:
             raise ConfigError(f"{src}: vehicle = {show(vpath)}: {e}") from None
     seed = _value(f"{src}: ", "seed", data.get("seed", 0), "int", SEED)
@@ -447,8 +475,10 @@ def _override_position_control(src: str, vehicle: VehicleConfig, table: Any) -> 
     return dataclasses.replace(vehicle, position_control=pc)
 
 
-def load_mission(path: str | Path, seed: int | None = None) -> Mission:
-    """Read and validate a mission TOML file; ``seed`` overrides the file's.
+def load_mission(path: str | Path, seed: int | None = None, vehicle: str | Path | None = None) -> Mission:
+    """Read and validate a mission TOML file; ``seed`` overrides the file's; ``vehicle`` (a
+    vehicle config file or name, found by :func:`find_vehicle` from the current directory)
+    replaces the mission's own ``vehicle`` (``tiltsil fly MISSION --vehicle myquad.toml``).
 
     ``path`` is a file, or a shipped mission named as in the repository
     (``missions/paper/pil_beta61.toml``) or bare (``pil_beta61``); an existing file wins.
@@ -457,7 +487,14 @@ def load_mission(path: str | Path, seed: int | None = None) -> Mission:
 
     p = resolve(path, "mission")
     data = read_toml(p, "mission")
-    m = mission_from_dict(data, source=str(p), base_dir=p.parent)
+    cfg = None
+    if vehicle is not None:
+        try:
+            cfg = load_vehicle(find_vehicle(str(vehicle)))
+        except ConfigError as e:
+            raise ConfigError(f"--vehicle {str(vehicle)!r}: {e}") from None
+        data = dict(data, vehicle=str(vehicle))
+    m = mission_from_dict(data, source=str(p), base_dir=p.parent, vehicle=cfg)
     if seed is not None:
         import dataclasses
 
