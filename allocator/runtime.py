@@ -391,41 +391,40 @@ def policy_code(name: str) -> int:
         raise ValueError(f"allocation = {name!r}: expected one of {', '.join(POLICIES)}") from None
 
 
-class ClipAllocator(Allocator):
-    """The ``clip`` policy with :class:`Allocator`'s interface (``keep`` is accepted and ignored:
+class _KernelPolicyAllocator(Allocator):
+    """A policy whose compiled kernel fixes its own priorities, with :class:`Allocator`'s
+    interface (``keep`` is accepted and ignored). Subclasses name the policy and its kernel
+    (``kernel(out, w, M, W, M_pinv, ..., kf) -> (mode, demand, scale)``)."""
+
+    policy = ""
+    kernel = None
+
+    def allocate(self, wrench_frd: np.ndarray, keep: np.ndarray | None = None) -> Allocation:
+        w = np.asarray(wrench_frd, dtype=float)
+        if w.shape != (6,):
+            raise ValueError(f"wrench must be 6 finite numbers, got {w!r}")
+        out = np.empty(OUT_N)
+        a = self._args
+        mode, demand, scale = type(self).kernel(out, w, a[0], a[7], a[6], a[8], self._kf)
+        if mode < 0:
+            raise ValueError(f"wrench must be 6 finite numbers, got {w!r}")
+        return Allocation.from_outputs(out, w, mode, demand, scale)
+
+
+class ClipAllocator(_KernelPolicyAllocator):
+    """The ``clip`` policy (PX4's ``CA_METHOD`` 0: pseudo-inverse, then per-output clipping;
     simple firmware has no saturation priority)."""
 
     policy = "clip"
-
-    def allocate(self, wrench_frd: np.ndarray, keep: np.ndarray | None = None) -> Allocation:
-        w = np.asarray(wrench_frd, dtype=float)
-        if w.shape != (6,):
-            raise ValueError(f"wrench must be 6 finite numbers, got {w!r}")
-        out = np.empty(OUT_N)
-        a = self._args
-        mode, demand, scale = clip_allocate_into(out, w, a[0], a[7], a[6], a[8], self._kf)
-        if mode < 0:
-            raise ValueError(f"wrench must be 6 finite numbers, got {w!r}")
-        return Allocation.from_outputs(out, w, mode, demand, scale)
+    kernel = staticmethod(clip_allocate_into)
 
 
-class DesaturateAllocator(Allocator):
-    """The ``desaturate`` policy (PX4's sequential desaturation, :func:`desaturate_allocation`)
-    with :class:`Allocator`'s interface (``keep`` is accepted and ignored: PX4's priorities are
-    fixed by the method)."""
+class DesaturateAllocator(_KernelPolicyAllocator):
+    """The ``desaturate`` policy (PX4's sequential desaturation, ``CA_METHOD`` 1 and what
+    ``CA_METHOD`` 2 picks for a multirotor: :func:`desaturate_allocation`)."""
 
     policy = "desaturate"
-
-    def allocate(self, wrench_frd: np.ndarray, keep: np.ndarray | None = None) -> Allocation:
-        w = np.asarray(wrench_frd, dtype=float)
-        if w.shape != (6,):
-            raise ValueError(f"wrench must be 6 finite numbers, got {w!r}")
-        out = np.empty(OUT_N)
-        a = self._args
-        mode, demand, scale = desaturate_allocate_into(out, w, a[0], a[7], a[6], a[8], self._kf)
-        if mode < 0:
-            raise ValueError(f"wrench must be 6 finite numbers, got {w!r}")
-        return Allocation.from_outputs(out, w, mode, demand, scale)
+    kernel = staticmethod(desaturate_allocate_into)
 
 
 def allocator_for(cfg: VehicleConfig) -> Allocator:

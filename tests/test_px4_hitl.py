@@ -24,6 +24,7 @@ import threading
 from pathlib import Path
 
 import pytest
+from _lines import Lines
 
 from tiltsil.bridge.mavlink_io import Parser, UnknownFrame
 from tiltsil.bridge.px4_sitl import find_build
@@ -73,34 +74,6 @@ def _port_free(port: int, kind=socket.SOCK_DGRAM) -> bool:
         s.close()
 
 
-class _Lines(threading.Thread):
-    def __init__(self, stream):
-        super().__init__(daemon=True)
-        self.stream, self.lines, self.cond = stream, [], threading.Condition()
-        self.start()
-
-    def run(self):
-        for line in iter(self.stream.readline, ""):
-            with self.cond:
-                self.lines.append(line)
-                self.cond.notify_all()
-        with self.cond:
-            self.lines.append(None)
-            self.cond.notify_all()
-
-    def wait_for(self, needle, timeout=120.0):
-        import time
-
-        end = time.monotonic() + timeout
-        with self.cond:
-            while True:
-                if any(ln is not None and needle in ln for ln in self.lines):
-                    return True
-                if None in self.lines or time.monotonic() > end:
-                    return False
-                self.cond.wait(max(0.0, end - time.monotonic()))
-
-
 class _Gcs(threading.Thread):
     """A ground station on UDP 14550: every datagram the bridge forwards, parsed."""
 
@@ -129,7 +102,7 @@ def test_waypoint_mission_through_px4_hitl_and_events_reach_the_gcs(tmp_path):
     sitl = subprocess.Popen([sys.executable, "-m", "tiltsil", "sitl", "--px4", str(BUILD.root), "--config", "paper_pil", "--hitl",
                              "--out", str(tmp_path / "sitl"), "--json"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
-    lines = _Lines(sitl.stderr)
+    lines = Lines(sitl.stderr)
     try:
         assert lines.wait_for("Ctrl-C stops both"), "".join(x for x in lines.lines if x)
         run = subprocess.run([sys.executable, "-m", "tiltsil", "mission", "run", str(ROOT / "tests" / "missions" / "hitl_short.toml"),

@@ -21,10 +21,10 @@ import signal
 import socket
 import subprocess
 import sys
-import threading
 from pathlib import Path
 
 import pytest
+from _lines import Lines
 
 from tiltsil.bridge.px4_sitl import Px4Sitl, find_build
 from tiltsil.config import load_vehicle
@@ -72,34 +72,6 @@ def _mission(tmp_path, text, name="m.toml"):
     return load_mission(p)
 
 
-class _Lines(threading.Thread):
-    def __init__(self, stream):
-        super().__init__(daemon=True)
-        self.stream, self.lines, self.cond = stream, [], threading.Condition()
-        self.start()
-
-    def run(self):
-        for line in iter(self.stream.readline, ""):
-            with self.cond:
-                self.lines.append(line)
-                self.cond.notify_all()
-        with self.cond:
-            self.lines.append(None)
-            self.cond.notify_all()
-
-    def wait_for(self, needle, timeout=90.0):
-        import time
-
-        end = time.monotonic() + timeout
-        with self.cond:
-            while True:
-                if any(ln is not None and needle in ln for ln in self.lines):
-                    return True
-                if None in self.lines or time.monotonic() > end:
-                    return False
-                self.cond.wait(max(0.0, end - time.monotonic()))
-
-
 def _mcap_status(path) -> dict:
     from mcap.reader import make_reader
 
@@ -119,7 +91,7 @@ async def test_two_sitl_instances_fly_side_by_side(tmp_path, ports01):
                               "-i", str(i), "--speed-factor", f"{SPEED / 2:g}", "--out", str(tmp_path / f"sitl{i}"), "--json"],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
         procs.append(p)
-        logs.append(_Lines(p.stderr))
+        logs.append(Lines(p.stderr))
     try:
         for i, lg in enumerate(logs):
             assert lg.wait_for(f"MAVSDK     udpin://0.0.0.0:{14540 + i}"), "".join(x for x in lg.lines if x)
@@ -130,7 +102,7 @@ async def test_two_sitl_instances_fly_side_by_side(tmp_path, ports01):
         for p in procs:
             if p.poll() is None:
                 p.send_signal(signal.SIGINT)
-        outs = [p.stdout.read() for p in procs]  # (stderr is the _Lines reader's alone)
+        outs = [p.stdout.read() for p in procs]  # (stderr is the Lines reader's alone)
         for p in procs:
             p.wait(timeout=60)
     for r in (r0, r1):
@@ -183,10 +155,10 @@ def test_px4_killed_mid_flight(tmp_path, ports01):
         p = subprocess.Popen([sys.executable, "-m", "tiltsil", "mission", "run", str(tmp_path / "wp.toml"), "--connect",
                               "udpin://0.0.0.0:14540", "--link-timeout", "3", "--json", "--out", str(tmp_path / "run")],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
-        lines = _Lines(p.stderr)
+        lines = Lines(p.stderr)
         assert lines.wait_for("steps[0] takeoff: done"), "".join(x for x in lines.lines if x)
         sitl.kill_px4()
-        out = p.stdout.read()  # (stderr is the _Lines reader's alone)
+        out = p.stdout.read()  # (stderr is the Lines reader's alone)
         p.wait(timeout=90)
         lines.join(30)
     finally:
