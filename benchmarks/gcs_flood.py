@@ -42,6 +42,7 @@ def main(argv=None) -> int:
     ap_ = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap_.add_argument("--rate", type=float, default=40000.0)
     ap_.add_argument("--seconds", type=float, default=10.0)
+    ap_.add_argument("--json", action="store_true", help="one JSON object after the machine line")
     a = ap_.parse_args(argv)
     m = machine()
     bport, flood_port = free_port(), free_port(socket.SOCK_DGRAM)
@@ -72,13 +73,18 @@ def main(argv=None) -> int:
         gcs.close()
         sink.close()
     st, bst = json.loads(out), json.loads(bout)
+    res = {"sim_per_wall_quiet": round(quiet, 3), "sim_per_wall_flood": round(flooded, 3),
+           "sim_per_wall_flood_elsewhere": round(control, 3),
+           "flood_msgs_per_s": round(fstats["messages"] / fstats["wall_s"]),
+           "lockstep_timeouts_100ms": bst["timeouts"], "gcs_dropped": st["gcs_dropped"],
+           "gcs_handled": st["gcs_handled"], "stage_failures": st["stage_failures"],
+           "max_step_wall_ms": st["max_step_wall_ms"]}
     print(machine_line(m))
-    print(json.dumps({"machine": m, "sim_per_wall_quiet": round(quiet, 3), "sim_per_wall_flood": round(flooded, 3),
-                      "sim_per_wall_flood_elsewhere": round(control, 3),
-                      "flood_msgs_per_s": round(fstats["messages"] / fstats["wall_s"]), "flood": fstats,
-                      "lockstep_timeouts_100ms": bst["timeouts"], "gcs_dropped": st["gcs_dropped"],
-                      "gcs_handled": st["gcs_handled"], "stage_failures": st["stage_failures"],
-                      "max_step_wall_ms": st["max_step_wall_ms"]}))
+    if a.json:
+        print(json.dumps({"machine": m, **res, "flood": fstats}))
+        return 0
+    for k, v in res.items():
+        print(f"{k:30s} {v}")
     return 0
 
 

@@ -48,6 +48,8 @@ SMOKE_ARGS = {
     "replay.py": lambda mission: [str(mission), "--repeat", "1"],
     "mission.py": lambda mission: [str(mission), "--speed-factor", "0"],
     "hitl_jitter.py": ["--seconds", "2"],
+    "fig1.py": ["paper_pil"],
+    "gcs_flood.py": ["--rate", "2000", "--seconds", "1"],
 }
 
 
