@@ -234,7 +234,11 @@ class Estimator:
     def _truth_from(self, msg) -> None:
         """HIL_STATE_QUATERNION as the simulator's truth (``truth``; NED about the EKF's origin)."""
         q = msg.attitude_quaternion
-        if self._ned is None or not all(math.isfinite(x) for x in q) or not 0.5 < math.sqrt(sum(x * x for x in q)) < 2.0:
+        if (not all(math.isfinite(x) for x in q) or not 0.5 < math.sqrt(sum(x * x for x in q)) < 2.0
+                or abs(msg.lat) > 900_000_000 or abs(msg.lon) > 1_800_000_000):
+            self._reject("HIL_STATE_QUATERNION")  # counted as on the truth path (``rejected_sim_messages``)
+            return
+        if self._ned is None:  # no origin yet: nothing to express the truth in
             return
         n, e, d = self._ned.to_ned(msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3)
         tr = self.truth or StateEstimate()

@@ -130,7 +130,9 @@ def _flight(mission, cfg, policy: str, timeout_s: float, pre_key: str) -> tuple[
         raise
     finally:
         timer.cancel()
-    s = res.summary.to_dict()
+    # a results row is no JSON: an infinite figure (a waypoint never settled, an attitude no tilt can
+    # hold) stays a float, so the column keeps its numeric type (to_dict writes JSON's "inf" strings)
+    s = {k: float(v) if v in ("inf", "-inf") else v for k, v in res.summary.to_dict().items()}
     s["tracked"] = 1.0 if s["verdict"] == "tracked" else 0.0
     for k, v in getattr(res, "true_vehicle", {}).items():  # the drawn TRUE vehicle, one column per number
         if isinstance(v, (list, tuple)):

@@ -67,7 +67,7 @@ class TruthEstimator:
         self.rejected: dict[str, int] = {}
         self.ready = True
 
-    def on_hil_sensor(self, msg):
+    def on_hil_sensor(self, msg, armed: bool = False):
         self.sensor_time_us = int(msg.time_usec)
         self.sensor_count += 1
 

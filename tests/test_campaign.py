@@ -70,7 +70,7 @@ def test_grid_rows_equal_cases_flown_one_by_one_resume_and_crash(tmp_path, local
             if k in _WALL or k in ("mission",):
                 continue
             got = r[k]
-            want = json.dumps(v) if isinstance(v, (list, dict)) else v
+            want = json.dumps(v) if isinstance(v, (list, dict)) else (float(v) if v in ("inf", "-inf") else v)
             assert got == want or (got != got and want != want), (i, k, got, want)
     # resume: nothing finished is re-run; the failed case only with retry_failed
     st2 = run_cases(c.cases, out, client=local_client)

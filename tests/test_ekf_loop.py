@@ -29,6 +29,11 @@ def _mission(tmp_path, body: str, name="m") -> Path:
 
 HOVER_GOTO = '''seed = 3
 duration_limit_s = 30
+# the heavy-noise sensors (1 m GPS, noisy baro) put ~0.2-0.4 m into the height estimate the
+# controller flies on: the independence bound of this mission says so (default 0.3 m)
+[verdict]
+held_move_altitude_tol_m = 0.6
+held_move_cross_track_tol_m = 0.6
 [[steps]]
 kind = "takeoff"
 altitude_m = 3.0

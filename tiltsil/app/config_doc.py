@@ -51,6 +51,9 @@ MISSION_NOTES = {
     "duration_limit_s": ("sim-time cap of the whole flight", "—"),
     "setpoints": ("`auto`: take-off/goto targets become PX4's jerk-limited AUTO trajectory (FlightTaskAuto); `offboard`: "
                   "targets go to the controller as they are (a step, or the goto's speed_m_s ramp), as PX4 offboard", "§IV (PX4 missions)"),
+    "estimator": ("what the controller flies on: `ekf` (the error-state EKF of autopilot.ekf on the simulated sensors, "
+                  "as PX4's EKF2 in the paper's PIL flights) or `truth` (the simulator's state); `tiltsil fly --estimator` overrides it",
+                  "§IV (PX4's EKF in the PIL loop)"),
     "position_control.*": ("overrides of the vehicle's `[position_control]` PX4 keys for this mission (e.g. MPC_XY_CRUISE)", "—"),
     "rates.physics_hz": ("physics (RK4) rate", "—"),
     "rates.control_hz": ("controller rate (a multiple of the physics period)", "§IV (250 Hz PIL loop)"),
@@ -197,6 +200,7 @@ def mission_rows() -> list[tuple[str, ...]]:
     rows = []
     top = {"name": ("str", None, False, "the file name"), "description": ("str", None, False, '""'),
            "vehicle": ("str", None, True, "**required**"), "setpoints": ("str", None, False, "`'auto'`"),
+           "estimator": ("str", None, False, "`'ekf'`"),
            **{k: (typ, b, False, _fmt_value(dflt)) for k, (typ, b, dflt) in schema._TOP_FIELDS.items()}}
     for key in sorted(schema._TOP - {"wind", "rates", "verdict", "steps", "uncertainty", "position_control"}):
         typ, b, _req, dflt = top[key]
