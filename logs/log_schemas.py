@@ -239,6 +239,10 @@ RUN_SUMMARY_EXTRA = {
     "statustexts": {"type": "array", "items": _STR, "description": "the autopilot's last STATUSTEXTs"},
     "mcap": {"anyOf": [_STR, {"type": "null"}], "description": "path of the log"},
     "helpers": {"description": "helper processes' status"},
+    "output_functions": {"description": "the autopilot's output functions as read back from its parameters, and where they came from"},
+    "autopilot_setpoints": {"type": "array", "items": _STR,
+                            "description": "the autopilot's own setpoint messages recorded beside the vehicle (ATTITUDE_TARGET, POSITION_TARGET_LOCAL_NED)"},
+    "plots": {"type": "array", "items": _STR, "description": "paths of the PNG plots written"},
 }
 
 

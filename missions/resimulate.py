@@ -9,7 +9,10 @@
   each held until the next; for a mission flown with PX4's AUTO shaping, linear between samples
   with the velocity and acceleration feed-forwards rebuilt by differences, as the log does not
   carry them) go through a fresh :class:`autopilot.controller.FullPoseController` driving the
-  simulator: how the controller flies the same references.
+  simulator: how the controller flies the same references. It flies on the simulator's true
+  state: for a flight flown on the EKF (``estimator = "ekf"``, the default) the departure also
+  holds the estimator's effect on the original flight (its position error, ~0.1 m RMS on the
+  paper's flights), for a truth-fed flight it is the controller's alone.
 * PX4 ULog (:func:`resimulate_ulog`): the simulator driven by the logged motor and servo
   outputs (through :mod:`vehicle_model.actuator_map`), from the logged state at the first
   armed motor output: a model check -- how well the vehicle config explains the real flight.

@@ -74,10 +74,21 @@ def test_open_loop_resimulation_departs_less_than_a_centimetre(flown):
 
 
 def test_closed_loop_resimulation_reports_departure_over_time(flown, tmp_path):
+    from tiltsil.missions.runner import fly
+    from tiltsil.missions.schema import load_mission
+
+    # the resimulation flies on the true state: for a truth-fed flight the departure is the
+    # controller's alone (setpoints held at the record rate)
+    p = tmp_path / "rep_truth.toml"
+    p.write_text(MISSION.replace('name = "rep"', 'name = "rep_truth"\nestimator = "truth"'))
+    truth_fed = fly(load_mission(p), tmp_path / "truth", plots=False)
+    d = replay(truth_fed.mcap_path, plots=False, closed_loop=True, resimulator=resimulator)["resimulation"]
+    assert d["max_departure_m"] < 0.05
+    # for the EKF-flown log it also holds the estimator's effect on the original flight (~0.1 m RMS)
     r = replay(flown.mcap_path, out_dir=tmp_path, plots=True, closed_loop=True, resimulator=resimulator)
     d = r["resimulation"]
     assert d["mode"] == "closed_loop" and d["samples"] > 100
-    assert d["max_departure_m"] < 0.05  # the same controller on setpoints held at the record rate
+    assert d["max_departure_m"] < 0.5
     assert [s for s, _ in d["departure_by_second_m"]] == list(range(len(d["departure_by_second_m"])))
     assert any(p.endswith("_resimulation.png") and Path(p).exists() for p in r["plots"])
 

@@ -126,8 +126,13 @@ def test_twenty_seeds_give_at_least_fifteen_distinct_flights_and_record_the_draw
         figs.add(_figs(s))
         assert res.true_vehicle["true.mass_kg"] == _short(seed, SPEC).true_vehicle()[1]["true.mass_kg"]
     assert len(figs) >= 15, figs
-    nominal = {_figs(fly(_short(s, None), None, plots=False, record=False).summary) for s in (1, 2, 3)}
-    assert len(nominal) == 1  # without uncertainty (or gusts) the seeds are one flight, as before
+    import dataclasses
+
+    # without uncertainty (or gusts) and on the true state the seeds are one flight; on the EKF the
+    # sensor noise of each seed reaches the controller (tests/test_ekf_loop.py)
+    nominal = {_figs(fly(dataclasses.replace(_short(s, None), estimator="truth"), None, plots=False, record=False).summary)
+               for s in (1, 2, 3)}
+    assert len(nominal) == 1
 
 
 def test_the_log_records_the_true_vehicle(tmp_path):
