@@ -57,7 +57,7 @@ class LocalStack:
         self.autopilot = subprocess.Popen(
             py + ["autopilot", "--config", vehicle, "--speed-factor", f"{speed_factor or 1.0:g}", "--sim-port", str(self.sim_port),
                   "--mavsdk-port", str(self.api_port), "--mavsdk-local-port", str(_free_port()), "--qgc-port", "0",
-                  "--param", "COM_OF_LOSS_T=10", "--json"],
+                  "--param", "COM_OF_LOSS_T=10", "--estimator", getattr(mission, "estimator", "ekf"), "--json"],
             env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL, start_new_session=True)
         self._bridge_log = _LineLog(self.bridge.stderr, self.dir / "bridge.log", "bridge-log")
         self._ap_log = _LineLog(self.autopilot.stderr, self.dir / "autopilot.log", "autopilot-log")

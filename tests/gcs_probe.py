@@ -193,8 +193,12 @@ def upload(g: Gcs, mtype: int, items: list[dict], timeout_s: float = 10.0) -> di
 
 
 def download(g: Gcs, mtype: int) -> dict:
-    g.mav.mission_request_list_send(g.tsys, 1, mtype)
-    c = g.recv("MISSION_COUNT", 5.0, cond=lambda m: m.mission_type == mtype)
+    c = None
+    for _ in range(3):  # as ground stations do (the mission protocol's timeout and retry): re-request a lost count
+        g.mav.mission_request_list_send(g.tsys, 1, mtype)
+        c = g.recv("MISSION_COUNT", 2.0, cond=lambda m: m.mission_type == mtype)
+        if c is not None:
+            break
     if c is None:
         return {"count": None}
     out = {"count": c.count, "opaque_id": getattr(c, "opaque_id", 0), "items": []}

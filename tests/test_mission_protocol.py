@@ -338,7 +338,9 @@ async def test_mavsdk_mission_plugin_flies_takeoff_two_waypoints_land(tmp_path):
 
     plan = MissionPlan([item(np.array([0.0, 0.0, -alt]), VA.TAKEOFF, math.nan), item(wps[0]), item(wps[1]),
                         item(wps[1], VA.LAND)])  # MAVSDK: a waypoint at the item's altitude, then NAV_LAND
-    stack = _Stack(tmp_path, extra_ap_args=("--param", "COM_OF_LOSS_T=30"))
+    # the mission protocol flown on the true state: on the EKF the local NED origin is its first GPS
+    # fix, whose noise shifts every waypoint by decimetres (the EKF in the loop: tests/test_ekf_loop.py)
+    stack = _Stack(tmp_path, extra_ap_args=("--param", "COM_OF_LOSS_T=30", "--estimator", "truth"))
     samples = []
     try:
         link = MavsdkLink(stack.url)
