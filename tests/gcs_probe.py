@@ -176,9 +176,14 @@ def upload(g: Gcs, mtype: int, items: list[dict], timeout_s: float = 10.0) -> di
     """Upload ``items`` (MISSION_ITEM_INT fields) as ``mtype``; the requests seen and the ACK."""
     g.mav.mission_count_send(g.tsys, 1, len(items), mtype, 0)
     requests = []
+    resent = 0
     end = time.monotonic() + timeout_s
     while time.monotonic() < end:
         m = g.recv(("MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"), timeout_s=2.0)
+        if m is None and not requests and resent < 2:  # as ground stations do: re-send a count left unanswered
+            resent += 1
+            g.mav.mission_count_send(g.tsys, 1, len(items), mtype, 0)
+            continue
         if m is None:
             return {"requests": requests, "ack": None}
         if m.get_type() == "MISSION_ACK":
@@ -276,8 +281,12 @@ def probe(g: Gcs, stream_s: float = 4.0) -> dict:
     bad = [{"frame": M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, "command": 31000, "x": lat, "y": lon, "z": 5.0}]
     res["bad_item"] = upload(g, M.MAV_MISSION_TYPE_MISSION, bad)
     res["after_bad_count"] = download(g, M.MAV_MISSION_TYPE_MISSION).get("count")
-    g.mav.mission_clear_all_send(g.tsys, 1, M.MAV_MISSION_TYPE_ALL)
-    a = g.recv("MISSION_ACK", 5.0)
+    a = None
+    for _ in range(3):  # as ground stations do: re-send a clear whose ACK was lost
+        g.mav.mission_clear_all_send(g.tsys, 1, M.MAV_MISSION_TYPE_ALL)
+        a = g.recv("MISSION_ACK", 2.0, cond=lambda m: m.mission_type == M.MAV_MISSION_TYPE_ALL)
+        if a is not None:
+            break
     res["clear_all"] = None if a is None else {"type": a.type, "mission_type": a.mission_type}
     res["after_clear"] = {}
     for t in TYPES:

@@ -116,7 +116,8 @@ async def test_mavsdk_user_flight(stack):
         assert await link.system.autopilot_type() == mavsdk.Autopilot.PX4
         assert await link.system.vehicle_type() == mavsdk.Vehicle.MULTICOPTER
         await link.wait_ready()
-        tel = await link.next_sample()
+        # the mode reaches MAVSDK with the next HEARTBEAT: wait for it (sim time), then check it
+        tel = await link.wait_until(lambda s: s.flight_mode not in ("", None), sim_timeout_s=5)
         assert not tel.armed and tel.flight_mode == "HOLD"
 
         await link.action.arm()

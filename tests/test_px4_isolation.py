@@ -64,7 +64,10 @@ def test_nothing_written_into_the_compile_time_tree_and_the_ulog_is_listed():
     assert st["ulogs"] and all(n > 0 for n in d["ulog_sizes"])
     assert st["px4_exit"] == 0 and st["instance"] == 0
     # /tmp holds PX4's own socket file (hard-coded by PX4), tiltsil's selection lock and the --out dir; the run dir is gone
-    assert d["tmp"] == ["out", "px4-sock-0", "tiltsil-px4-instances.lock"], d["tmp"]
+    # (a NUMBA_CACHE_DIR under /tmp, as a cold-cache run sets it, is numba's, created in the namespace)
+    numba_dir = Path(os.environ.get("NUMBA_CACHE_DIR", "/nonexistent"))
+    tmp = [x for x in d["tmp"] if not (numba_dir.parent == Path("/tmp") and x == numba_dir.name)]
+    assert tmp == ["out", "px4-sock-0", "tiltsil-px4-instances.lock"], d["tmp"]
 
 
 def test_bare_px4_writes_into_the_compile_time_tree():
