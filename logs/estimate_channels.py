@@ -76,17 +76,13 @@ def messages(ts: dict, er: np.ndarray) -> list[tuple[str, dict]]:
     sd = [math.sqrt(max(v, 0.0)) for v in r[ER_PDIAG:ER_PDIAG + 16]]
     eul = quat_to_euler(er[ER_XN:ER_XN + 4])
     d = 180.0 / math.pi
-    pose = {"timestamp": ts, "frame_id": "world", "pose": {"position": {"x": p[0], "y": p[1], "z": p[2]},
-                                                          "orientation": {"x": q[1], "y": q[2], "z": q[3], "w": q[0]}}}
-    est = {"timestamp": ts, "quat_wxyz": q, "roll_deg": float(eul[0]) * d, "pitch_deg": float(eul[1]) * d, "yaw_deg": float(eul[2]) * d,
-           "position_ned_m": p, "velocity_ned_m_s": r[ER_XN + 4:ER_XN + 7], "gyro_bias_rad_s": r[ER_XN + 10:ER_XN + 13],
-           "accel_bias_m_s2": r[ER_XN + 13:ER_XN + 16], "baro_offset_m": r[ER_XN + 16],
-           "attitude_std_deg": [v * d for v in sd[0:3]], "velocity_std_m_s": sd[3:6], "position_std_m": sd[6:9],
-           "gyro_bias_std_rad_s": sd[9:12], "accel_bias_std_m_s2": sd[12:15], "baro_offset_std_m": sd[15],
-           "attitude_error_deg": _f(r[ER_ERR_ATT]), "position_error_m": _f(r[ER_ERR_POS]), "velocity_error_m_s": _f(r[ER_ERR_VEL]),
-           "ready": r[ER_READY] != 0.0, "aligned": r[ER_MODE] != 0.0}
+    from .flight_messages import estimate_message, estimate_pose_message, innovations_message
+
+    pose = estimate_pose_message(ts, p, q)
+    est = estimate_message(ts, q, [float(eul[0]) * d, float(eul[1]) * d, float(eul[2]) * d], p, r[ER_XN + 4:ER_XN + 7], r[ER_XN + 10:ER_XN + 13],
+                           r[ER_XN + 13:ER_XN + 16], r[ER_XN + 16], [v * d for v in sd[0:3]], sd[3:6], sd[6:9], sd[9:12], sd[12:15], sd[15],
+                           _f(r[ER_ERR_ATT]), _f(r[ER_ERR_POS]), _f(r[ER_ERR_VEL]), r[ER_READY] != 0.0, r[ER_MODE] != 0.0)
     i, k = ER_INNOV, ER_RATIO
-    inn = {"timestamp": ts, "gps_pos_m": r[i:i + 3], "gps_vel_m_s": r[i + 3:i + 6], "baro_m": r[i + 6], "heading_rad": r[i + 7],
-           "gps_pos_test_ratio": r[k:k + 3], "gps_vel_test_ratio": r[k + 3:k + 6], "baro_test_ratio": r[k + 6], "heading_test_ratio": r[k + 7],
-           "counts": {name: int(r[ER_COUNT + j]) for j, name in enumerate(COUNTER_NAMES)}}
+    inn = innovations_message(ts, r[i:i + 3], r[i + 3:i + 6], r[i + 6], r[i + 7], r[k:k + 3], r[k + 3:k + 6], r[k + 6], r[k + 7],
+                              [int(r[ER_COUNT + j]) for j in range(len(COUNTER_NAMES))])
     return [("/estimate/pose", pose), ("/estimate", est), ("/estimate/innovations", inn)]

@@ -44,6 +44,7 @@ import zlib
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import orjson as _orjson
 from mcap.records import Chunk, ChunkIndex, MessageIndex
 from mcap.writer import CompressionType, IndexType, Writer
@@ -168,6 +169,7 @@ class _FastMessages:
         self._stats = w._Writer__statistics
         self._chunk_size = chunk_size
         self._pending: tuple | None = None  # (thread, builder, result dict)
+        self._bulk: list = []  # add_block's index entries of the open chunk: (channels, times, offsets)
 
     @classmethod
     def attach(cls, w: Writer, chunk_size: int) -> "_FastMessages | None":
@@ -253,6 +255,61 @@ class _FastMessages:
         if offset > self._chunk_size:
             self._rotate()
 
+    def add_block(self, data: bytes, ch: np.ndarray, t_ns: np.ndarray, rel: np.ndarray, seq_counts: np.ndarray) -> None:
+        """Message records already framed (``logs.json_templates.assemble``): ``data`` holds
+        them back to back, record ``m`` on channel ``ch[m]`` at log time ``t_ns[m]`` starting at
+        ``rel[m]``; ``seq_counts[c]``: how many are on channel ``c``. Their message-index
+        entries are kept as arrays and joined to the chunk's at :meth:`drain`."""
+        if not len(ch):
+            return
+        cb = self._cb
+        buf = cb.record_writer._buffer
+        base = buf.tell()
+        lo, hi = int(t_ns.min()), int(t_ns.max())
+        if cb.num_messages == 0 or lo < cb.message_start_time:
+            cb.message_start_time = lo
+        if hi > cb.message_end_time:
+            cb.message_end_time = hi
+        st = self._stats
+        if st.message_count == 0 or lo < st.message_start_time:
+            st.message_start_time = lo
+        if hi > st.message_end_time:
+            st.message_end_time = hi
+        buf.write(data)
+        self._bulk.append((ch, t_ns, rel + base))
+        counts = st.channel_message_counts
+        for c in np.flatnonzero(seq_counts).tolist():
+            counts[c] += int(seq_counts[c])
+        n = len(ch)
+        cb.num_messages += n
+        st.message_count += n
+        if base + len(data) > self._chunk_size:
+            self._rotate()
+
+    def _join_bulk(self) -> None:
+        """Join the block messages' index entries to the open chunk's message indices (in
+        file order per channel, as ``add`` appends them)."""
+        if not self._bulk:
+            return
+        ch = np.concatenate([b[0] for b in self._bulk])
+        tn = np.concatenate([b[1] for b in self._bulk])
+        off = np.concatenate([b[2] for b in self._bulk])
+        self._bulk = []
+        mi = self._cb.message_indices
+        order = np.argsort(ch, kind="stable")
+        ch, tn, off = ch[order], tn[order], off[order]
+        cuts = np.flatnonzero(np.diff(ch)) + 1
+        for a, b in zip(np.concatenate([[0], cuts]).tolist(), np.concatenate([cuts, [len(ch)]]).tolist()):
+            c = int(ch[a])
+            new = list(zip(tn[a:b].tolist(), off[a:b].tolist()))
+            idx = mi.get(c)
+            if idx is None:
+                mi[c] = MessageIndex(channel_id=c, records=new)
+            elif idx.records:
+                idx.records = sorted(idx.records + new, key=lambda r: r[1])
+            else:
+                idx.records = new
+
     # ---------------------------------------------------------------- chunks
     def _rotate(self) -> None:
         """Detach the full chunk (the Writer gets a fresh builder) and compress it in a thread."""
@@ -274,7 +331,9 @@ class _FastMessages:
         self._pending = (th, full, res)
 
     def drain(self) -> None:
-        """Write the pending compressed chunk, if any (the Writer's own chunk layout)."""
+        """Write the pending compressed chunk, if any (the Writer's own chunk layout); the
+        open chunk's block entries join its message indices."""
+        self._join_bulk()
         if self._pending is None:
             return
         th, full, res = self._pending
@@ -487,6 +546,37 @@ class McapRecorder:
             self.live.publish_many(t_ns, items)
         if time_us > self.last_time_us:
             self.last_time_us = int(time_us)
+
+    def write_block(self, data: bytes, ch: np.ndarray, t_ns: np.ndarray, rel: np.ndarray, seq_counts: np.ndarray) -> None:
+        """Message records framed by :func:`logs.json_templates.assemble` (sequence numbers from
+        :meth:`sequences`, given back with :meth:`set_sequences`): see
+        ``_FastMessages.add_block``. Without the fast path, or with a live view, each record is
+        taken apart and written as a message."""
+        if self._closed or not len(ch):
+            return
+        if self._fast is not None:
+            self._fast.add_block(data, ch, t_ns, rel, seq_counts)
+        if self._fast is None or self.live is not None:
+            ends = np.append(rel[1:], len(data)).tolist()
+            for c, t, a, b in zip(ch.tolist(), t_ns.tolist(), rel.tolist(), ends):
+                body = data[a + 31:b]
+                if self._fast is None:
+                    self._add_message(c, t, body, int.from_bytes(data[a + 11:a + 15], "little"))
+                if self.live is not None:
+                    self.live.publish(c, t, body)
+        t_us = (int(t_ns[-1]) - self.epoch_ns) // 1000
+        if t_us > self.last_time_us:
+            self.last_time_us = t_us
+
+    def sequences(self, channels: np.ndarray, seq: np.ndarray) -> None:
+        """Into ``seq[c]`` for each of ``channels``: the channel's next sequence number, for
+        :func:`logs.json_templates.assemble` (:meth:`set_sequences` gives them back)."""
+        for c in channels.tolist():
+            seq[c] = self._seq.get(c, 0)
+
+    def set_sequences(self, channels: np.ndarray, seq: np.ndarray) -> None:
+        for c in channels.tolist():
+            self._seq[c] = int(seq[c])
 
     def close(self, status: str = "finished", detail: str = "") -> Path:
         """Finish the MCAP (summary, indexes, footer) and rename ``.part`` -> ``.mcap``."""

@@ -42,6 +42,7 @@ import math
 import threading
 import time
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any, Callable
 
@@ -56,14 +57,16 @@ from tiltsil.vehicle_model.state import NX, VehicleState
 
 from . import fast_loop as fl
 from . import sense_estimate as se
-from tiltsil.vehicle_model.sensor_sampling import SO_HAS_BARO as _SO_BARO, SO_HAS_GPS as _SO_GPS, SO_HAS_IMU as _SO_IMU, SO_HAS_MAG as _SO_MAG
 from .executor import MissionExecutor
 from tiltsil.logs.flight_data import SAT_LEVEL, SLICES, FlightData, Summary, flight_figures
 from .verdict import decide, path_segments
 from .precheck import PreflightResult, preflight_check
+from tiltsil.logs.flight_messages import PH_EVENTS, PH_MARGIN
 from tiltsil.logs.flight_log import TELEMETRY_FIELDS, FlightLog  # noqa: F401 (TELEMETRY_FIELDS: the /telemetry columns)
 
 MARGIN_RATE_HZ = 10.0
+#: offsets in the aux row of quaternion, setpoint quaternion, tilts, motor speed and tilt commands
+_AUX_LAYOUT = (fl.AUX_QUAT, fl.AUX_QSP, fl.AUX_TILT, fl.AUX_SPEED_CMD, fl.AUX_TILT_CMD)
 TAIL_S = 1.0  # keep flying this long after the last step
 _O_EUL = SLICES["euler"].start
 _C_AIRBORNE = SLICES["airborne"].start
@@ -113,6 +116,42 @@ class _SaturationWatch:
                 out.append(self._end(t, step_index))
         self.events.extend(out)
         return out
+
+    def run(self, t0: int, dt_us: int, rows: np.ndarray, step_index: int) -> list:
+        """:meth:`tick` over ``len(rows)`` consecutive ticks (tick ``j`` at ``t0 + j dt_us``),
+        tick by tick only where a rotor is at its limit or an episode may end; returns
+        ``[(j, event)]``."""
+        at_any = (rows[:, _C_CMD:_C_CMD + 4] >= SAT_LEVEL).any(axis=1)
+        K = len(rows)
+        if self._start_us is None and not at_any.any():
+            return []
+        out = []
+        j = 0
+        while j < K:
+            if self._start_us is not None and not at_any[j]:
+                nxt = np.flatnonzero(at_any[j:])
+                m = j + int(nxt[0]) if len(nxt) else K
+                i_end = max(j, -(-(self._last_us + SAT_AFTER_US - t0) // dt_us))  # first tick that may end the episode
+                stop = min(m, i_end)
+                self._fold_after(rows[j:stop, _C_ATT_ERR])
+                j = stop
+                if j >= m:
+                    continue
+            elif self._start_us is None:
+                nxt = np.flatnonzero(at_any[j:])
+                if not len(nxt):
+                    break
+                j += int(nxt[0])
+            out.extend((j, ev) for ev in self.tick(t0 + j * dt_us, rows[j], step_index))
+            j += 1
+        return out
+
+    def _fold_after(self, att: np.ndarray) -> None:
+        """``_att_after = max(_att_after, a)`` for each ``a`` of ``att`` (Python's max: a NaN
+        is never larger)."""
+        a = att[~np.isnan(att)]
+        if len(a) and not math.isnan(self._att_after):
+            self._att_after = max(self._att_after, float(a.max()))
 
     def _end(self, t: int, step_index: int):
         from .executor import MissionEvent
@@ -283,7 +322,6 @@ class _Flight:
         if record and out_dir is not None:
             self.rec = FlightLog(Path(out_dir) / f"{mission.name}.mcap", mission, self.geom, epoch_us=self.sensors.utc_epoch_us,
                                  control_period_us=self.ctrl_us, record_every=self.rec_every)
-            self._cmd_m, self._cmd_t = self.rec.command_sinks()  # this tick's actuator command, every tick
         self.margins = _MarginBatch(cfg, self.data, self.rec)
         self.saturation = _SaturationWatch()
         self.fast = bool(fast) and self.ctrl.compiled and self.sim.wind_position_free
@@ -374,9 +412,6 @@ class _Flight:
         info = exe.update(est)
         out = self.ctrl.update(t, est, info.setpoint)
         sim.command(out.motor_speed_rad_s, out.tilt_rad)
-        if self.rec is not None:
-            self._cmd_m(out.motor_speed_rad_s)  # (FlightLog.command_sinks: fresh arrays every tick)
-            self._cmd_t(out.tilt_rad)
         if len(exe.events) > self.n_events:
             self._on_events(exe.events[self.n_events :])
             self.n_events = len(exe.events)
@@ -403,9 +438,9 @@ class _Flight:
         aux[fl.AUX_TILT : fl.AUX_TILT + 4] = st.tilt_rad
         aux[fl.AUX_SPEED_CMD : fl.AUX_SPEED_CMD + 4] = out.motor_speed_rad_s
         aux[fl.AUX_TILT_CMD : fl.AUX_TILT_CMD + 4] = out.tilt_rad
-        self._book(t, self.data.n - 1, row, aux, self.so, self.er, info.step_index, info.step_kind, progress)
+        ri = self.data.n - 1
+        self._book(t, ri, self.data.raw[ri:ri + 1], self.aux[:1], self.so[None, :], self.er[None, :], info.step_index, info.step_kind, progress)
         sim.advance(self.ctrl_us)
-        self.k += 1
         if not sim.state_finite:
             self.diverged_at_us = t
         else:
@@ -435,14 +470,8 @@ class _Flight:
             sim.loop_done(t0 + ran * self.ctrl_us, bool(res[fl.R_GROUNDED]), sfo, td if res[fl.R_TOUCHDOWN] else None, int(res[fl.R_BAD]))
         if res[fl.R_CRASHED]:
             self.crashed = True
-        step, raw, rec = int(si[fl.SI_STEP]), data.raw, self.rec
-        for j in range(ran):
-            if rec is not None:  # the tick's actuator command, as the per-tick path gives it
-                a = self.aux[j]
-                self._cmd_m(a[fl.AUX_SPEED_CMD : fl.AUX_SPEED_CMD + 4].copy())
-                self._cmd_t(a[fl.AUX_TILT_CMD : fl.AUX_TILT_CMD + 4].copy())
-            self._book(t0 + j * self.ctrl_us, row0 + j, raw[row0 + j], self.aux[j], self.srows[j], self.erows[j], step, kind, progress)
-            self.k += 1
+        if ran:
+            self._book(t0, row0, data.raw[row0:row0 + ran], self.aux[:ran], self.srows[:ran], self.erows[:ran], int(si[fl.SI_STEP]), kind, progress)
         if reason == fl.REASON_DIVERGED:
             self.diverged_at_us = t0 + max(ran - 1, 0) * self.ctrl_us
         return ran, reason
@@ -457,28 +486,37 @@ class _Flight:
             if self.rec is not None:
                 self.rec.event(ev)
 
-    def _book(self, t: int, ri: int, row, aux, so, er, step_index: int, step_kind: str, progress) -> None:
-        """After tick ``t``'s row (index ``ri``) is written: margin sample, log messages,
-        progress. ``so``/``er``: the tick's sensor output and estimate record."""
-        if row[_C_AIRBORNE] > 0.5 and self.k % self.margin_every == 0:
-            self.margins.add(ri, t, float(row[_O_EUL]), float(row[_O_EUL + 1]))
-        rec = self.rec
-        for ev in self.saturation.tick(t, row, step_index):
+    def _book(self, t0: int, ri0: int, rows, aux, srows, erows, step_index: int, step_kind: str, progress) -> None:
+        """After ``K = len(rows)`` ticks from ``t0`` (tick ``j``'s row ``rows[j]`` is data row
+        ``ri0 + j``; ``aux``, ``srows``, ``erows``: its aux numbers, sensor output and estimate
+        record): saturation events, margin samples, log messages (in the order a per-tick
+        booking writes them: :meth:`logs.flight_log.FlightLog.stretch`), progress."""
+        K = len(rows)
+        k0, dt, rec = self.k, self.ctrl_us, self.rec
+        actions = []
+        for j, ev in self.saturation.run(t0, dt, rows, step_index):
             if rec is not None:
-                rec.event(ev)
+                actions.append((10 * j + PH_EVENTS, partial(rec.event, ev)))
+        me = self.margin_every
+        js = np.arange((-k0) % me, K, me)
+        for j in js[rows[js, _C_AIRBORNE] > 0.5].tolist():
+            actions.append((10 * j + PH_MARGIN, partial(self.margins.add, ri0 + j, t0 + j * dt, float(rows[j, _O_EUL]), float(rows[j, _O_EUL + 1]))))
         if rec is not None:
-            imu = self.k % self.sens_every == 0  # the IMU at rates.sensor_hz, the others at each new sample
-            if (imu and so[_SO_IMU]) or so[_SO_MAG] or so[_SO_BARO] or so[_SO_GPS]:
-                rec.sensors(t, self.sensors.to_sample(t, so if imu else _no_imu(so)))
-            if self.use_ekf and self.k % self.rec_every == 0:
-                rec.estimate(t, er)
-            if self.k % self.rec_every == 0:  # plain arrays: the row and the aux numbers
-                rec.tick(t, row[_C_POS : _C_POS + 3], aux[fl.AUX_QUAT : fl.AUX_QUAT + 4], row[_C_VEL : _C_VEL + 3],
-                         aux[fl.AUX_TILT : fl.AUX_TILT + 4], aux[fl.AUX_QSP : fl.AUX_QSP + 4], row,
-                         aux[fl.AUX_SPEED_CMD : fl.AUX_SPEED_CMD + 4], step_kind)
-        if progress is not None and t >= self.next_progress:
-            progress(t * 1e-6, self.limit_us * 1e-6, step_kind)
-            self.next_progress = t + US_PER_S
+            rec.stretch(k0, t0, rows, aux, srows, erows, use_ekf=self.use_ekf, sens_every=self.sens_every, aux_layout=_AUX_LAYOUT,
+                        gps_of=self._gps_of).run(actions)
+        else:
+            for _, act in actions:
+                act()
+        self.k = k0 + K
+        if progress is not None:
+            t_last = t0 + (K - 1) * dt
+            while t_last >= self.next_progress:
+                t = max(t0, t0 + -(-(self.next_progress - t0) // dt) * dt)  # the first tick at or after it
+                progress(t * 1e-6, self.limit_us * 1e-6, step_kind)
+                self.next_progress = t + US_PER_S
+
+    def _gps_of(self, t: int, so: np.ndarray):
+        return self.sensors.to_sample(t, so).gps
 
     # ------------------------------------------------------------------ verdict
     def _estimation_figures(self) -> dict:
@@ -532,12 +570,6 @@ def _segments_of(mission, data) -> tuple:
 _PHASES = {"pre": fl.PHASE_PRE, "air": fl.PHASE_AIR, "landing": fl.PHASE_LANDING}
 #: most control ticks per compiled call (the size of the per-tick buffers: 1 s at 250 Hz)
 STRETCH_TICKS = 250
-
-
-def _no_imu(so: np.ndarray) -> np.ndarray:
-    o = so.copy()
-    o[_SO_IMU] = 0.0
-    return o
 _NO_WIND = np.zeros((0, 3))
 
 

@@ -1,0 +1,213 @@
+"""JSON messages of a fixed layout, filled from number arrays and framed as MCAP Message
+records in one compiled call.
+
+A *template* is a message whose numbers are left open: it is written as the ordinary dict,
+with :data:`F` (a float), :data:`I` (an integer) or :data:`B` (a boolean) in place of each
+value, and :meth:`TemplateSet.add` serialises it with orjson -- so its keys, their order and
+separators are exactly those orjson gives the filled dict. :func:`assemble` then writes many
+messages at once into one byte buffer: for each, the MCAP Message record header
+(opcode 0x05, record length, channel id, sequence, log and publish time -- the layout
+``mcap.records.Message.write`` produces) and the template's literal pieces with the values in
+between:
+
+* floats come pre-formatted: ``orjson.dumps`` of the flat float64 array of all values (one C
+  call, the same shortest round-trip digits orjson writes for a Python float in a dict); a
+  non-finite value, which orjson writes as ``null``, becomes the log's string ``"nan"``,
+  ``"inf"`` or ``"-inf"`` (:func:`logs.recorder.finite_or_str`);
+* integers and booleans are written by the kernel (decimal; ``true``/``false``).
+
+The result is byte for byte what ``orjson.dumps(logs.recorder.clean(filled dict))`` gives
+(tests/test_bulk_log.py), without one Python object per message or number.
+"""
+
+from __future__ import annotations
+
+import re
+
+import numpy as np
+import orjson
+from numba import njit
+
+#: placeholders of a template dict: a float, an integer, a boolean
+F, I, B = "\x01F", "\x01I", "\x01B"
+K_F, K_I, K_B = 0, 1, 2
+_KINDS = {b"F": K_F, b"I": K_I, b"B": K_B}
+_PLACEHOLDER = re.compile(rb'"\\u0001([FIB])"')
+#: MCAP Message record header bytes: opcode (1), record length (8), channel (2), sequence (4),
+#: log time (8), publish time (8)
+HEADER_BYTES = 31
+
+
+class TemplateSet:
+    """Templates numbered in the order added; :meth:`arrays` is what :func:`assemble` reads."""
+
+    def __init__(self):
+        self._lits: list[bytes] = []  # literal pieces, all templates
+        self._kinds: list[int] = []  # placeholder kinds, all templates
+        self.first_piece: list[int] = []  # per template: index of its first piece
+        self.n_placeholders: list[int] = []
+        self.counts: list[tuple[int, int]] = []  # per template: (floats, integers+booleans)
+
+    def add(self, msg: dict) -> int:
+        """Add the template of ``msg`` (a dict with :data:`F`/:data:`I`/:data:`B` as values);
+        returns its id."""
+        parts = _PLACEHOLDER.split(orjson.dumps(msg))
+        lits, kinds = parts[0::2], [_KINDS[k] for k in parts[1::2]]
+        tid = len(self.first_piece)
+        self.first_piece.append(len(self._lits))
+        self.n_placeholders.append(len(kinds))
+        self._lits.extend(lits)
+        self._kinds.extend(kinds)
+        nf = sum(1 for k in kinds if k == K_F)
+        self.counts.append((nf, len(kinds) - nf))
+        return tid
+
+    def literal_bytes(self, tid: int) -> int:
+        """Bytes of template ``tid`` without its values."""
+        p = self.first_piece[tid]
+        return sum(len(x) for x in self._lits[p:p + self.n_placeholders[tid] + 1])
+
+    def arrays(self) -> tuple:
+        """``(text, piece_start, piece_end, kinds, first_piece, n_placeholders, literal_len)``:
+        all literal pieces in one uint8 array, and the index arrays of :func:`assemble`."""
+        text = np.frombuffer(b"".join(self._lits), dtype=np.uint8).copy()
+        ends = np.cumsum([len(x) for x in self._lits], dtype=np.int64)
+        starts = ends - np.array([len(x) for x in self._lits], dtype=np.int64)
+        lit = np.array([self.literal_bytes(t) for t in range(len(self.first_piece))], dtype=np.int64)
+        return (text, starts, ends, np.array(self._kinds, dtype=np.int64), np.array(self.first_piece, dtype=np.int64),
+                np.array(self.n_placeholders, dtype=np.int64), lit)
+
+
+def float_text(values: np.ndarray) -> np.ndarray:
+    """orjson's text of a flat float64 array (``[a,b,...]``) as uint8, for :func:`assemble`."""
+    return np.frombuffer(orjson.dumps(values, option=orjson.OPT_SERIALIZE_NUMPY), dtype=np.uint8)
+
+
+@njit(cache=True)
+def _put_u64(out, o, v):
+    for b in range(8):
+        out[o + b] = (v >> (8 * b)) & 0xFF
+
+
+@njit(cache=True)
+def _put_int(out, o, v):
+    """Decimal digits of the int64 ``v`` at ``out[o:]``; returns the new offset."""
+    if v < 0:
+        out[o] = 45  # '-'
+        o += 1
+        u = -v
+    else:
+        u = v
+    n = 1
+    x = u
+    while x >= 10:
+        x //= 10
+        n += 1
+    for d in range(n - 1, -1, -1):
+        out[o + d] = 48 + u % 10
+        u //= 10
+    return o + n
+
+
+@njit(cache=True)
+def _put_lit(out, o, text, a, b):
+    for p in range(a, b):
+        out[o] = text[p]
+        o += 1
+    return o
+
+
+@njit(cache=True)
+def assemble(out, m_tid, m_ch, m_tns, n_msg, values, ftext, ints, seq, text, pstart, pend, kinds, first_piece, nph, offsets):
+    """MCAP Message records of ``n_msg`` messages into ``out`` (uint8, large enough: see
+    :func:`bound`); returns the bytes written.
+
+    Message ``m`` is template ``m_tid[m]`` on channel ``m_ch[m]`` at log time ``m_tns[m]``
+    [ns]; its sequence number is ``seq[channel]`` (advanced). Its values are the next ones of
+    ``values``/``ftext`` (floats, in order; ``ftext`` = :func:`float_text` of ``values``) and
+    of ``ints`` (integers and booleans, in order). ``offsets[m]`` gets the record's offset in
+    ``out``."""
+    o = 0
+    fp = 1  # after ftext's '['
+    fi = 0
+    ii = 0
+    for m in range(n_msg):
+        offsets[m] = o
+        ch = m_ch[m]
+        t = m_tns[m]
+        out[o] = 5
+        out[o + 9] = ch & 0xFF
+        out[o + 10] = (ch >> 8) & 0xFF
+        s = seq[ch]
+        seq[ch] = s + 1
+        for b in range(4):
+            out[o + 11 + b] = (s >> (8 * b)) & 0xFF
+        _put_u64(out, o + 15, t)
+        _put_u64(out, o + 23, t)
+        body = o + 31
+        w = body
+        tid = m_tid[m]
+        p0 = first_piece[tid]
+        k = nph[tid]
+        kb = p0 - tid  # its first placeholder kind (k placeholders, k + 1 pieces per template)
+        for j in range(k):
+            w = _put_lit(out, w, text, pstart[p0 + j], pend[p0 + j])
+            kind = kinds[kb + j]
+            if kind == 0:  # a float: copy its token
+                if ftext[fp] == 110:  # 'n' of null: a non-finite value, written as the log's string
+                    v = values[fi]
+                    out[w] = 34
+                    w += 1
+                    if v != v:
+                        out[w] = 110
+                        out[w + 1] = 97
+                        out[w + 2] = 110
+                        w += 3
+                    else:
+                        if v < 0:
+                            out[w] = 45
+                            w += 1
+                        out[w] = 105
+                        out[w + 1] = 110
+                        out[w + 2] = 102
+                        w += 3
+                    out[w] = 34
+                    w += 1
+                    fp += 4
+                else:
+                    c = ftext[fp]
+                    while c != 44 and c != 93:  # ',' ']'
+                        out[w] = c
+                        w += 1
+                        fp += 1
+                        c = ftext[fp]
+                fp += 1  # the separator
+                fi += 1
+            elif kind == 1:
+                w = _put_int(out, w, ints[ii])
+                ii += 1
+            else:
+                if ints[ii] != 0:
+                    out[w] = 116
+                    out[w + 1] = 114
+                    out[w + 2] = 117
+                    out[w + 3] = 101
+                    w += 4
+                else:
+                    out[w] = 102
+                    out[w + 1] = 97
+                    out[w + 2] = 108
+                    out[w + 3] = 115
+                    out[w + 4] = 101
+                    w += 5
+                ii += 1
+        w = _put_lit(out, w, text, pstart[p0 + k], pend[p0 + k])
+        _put_u64(out, o + 1, 22 + (w - body))
+        o = w
+    return o
+
+
+def bound(n_msg: int, literal_total: int, n_floats: int, n_ints: int) -> int:
+    """An upper bound of :func:`assemble`'s output: headers, literals, 24 bytes per float
+    (orjson's longest: ``-2.2250738585072014e-308``, or ``"-inf"``) and 20 per integer."""
+    return n_msg * HEADER_BYTES + literal_total + 26 * n_floats + 21 * n_ints
