@@ -96,7 +96,7 @@ class StretchBlock:
         o0 = int(self.offsets[a])
         o1 = int(self.offsets[b]) if b < len(self.keys) else len(self.data)
         ch = self.ch[a:b]
-        self.rec.write_block(self.data[o0:o1], ch, self.t_ns[a:b], self.offsets[a:b] - o0, np.bincount(ch, minlength=self.n_channels))
+        self.rec.write_block(self.data[o0:o1], ch, self.t_ns[a:b], self.offsets[a:b] - o0)
         self._pos = b
 
     def run(self, actions=()) -> None:
@@ -283,8 +283,9 @@ class FlightLog:
             self._tsent[:] = tl
             for i, a in enumerate(tl):
                 ax = self._axes[i]
-                s = math.sin(0.5 * a)
-                rotors.append((self._hub_list[i], [s * ax[0], s * ax[1], s * ax[2], math.cos(0.5 * a)]))
+                h = 0.5 * a
+                s, c = (math.sin(h), math.cos(h)) if math.isfinite(h) else (math.nan, math.nan)  # (math raises on inf; the kernel gives NaN)
+                rotors.append((self._hub_list[i], [s * ax[0], s * ax[1], s * ax[2], c]))
         out.append((C["/tf"], fm.tf_message(ts, position_ned.tolist(), q, rotors)))
         psp = R[_C_POS_SP]
         if psp[0] == psp[0]:  # (no setpoint pose before the mission sets one)

@@ -110,11 +110,19 @@ def _put_int(out, o, v):
 
 
 @njit(cache=True)
-def _put_lit(out, o, text, a, b):
-    for p in range(a, b):
-        out[o] = text[p]
-        o += 1
-    return o
+def _token_starts(ftext, n):
+    """Start of each of the ``n`` tokens of ``ftext`` (``[a,b,...]``), and one past the last."""
+    starts = np.empty(n + 1, dtype=np.int64)
+    starts[0] = 1
+    k = 1
+    for p in range(1, len(ftext)):
+        c = ftext[p]
+        if c == 44 or c == 93:  # ',' ']'
+            starts[k] = p + 1
+            k += 1
+            if k > n:
+                break
+    return starts
 
 
 @njit(cache=True)
@@ -127,8 +135,8 @@ def assemble(out, m_tid, m_ch, m_tns, n_msg, values, ftext, ints, seq, text, pst
     ``values``/``ftext`` (floats, in order; ``ftext`` = :func:`float_text` of ``values``) and
     of ``ints`` (integers and booleans, in order). ``offsets[m]`` gets the record's offset in
     ``out``."""
+    tok = _token_starts(ftext, len(values))
     o = 0
-    fp = 1  # after ftext's '['
     fi = 0
     ii = 0
     for m in range(n_msg):
@@ -150,61 +158,53 @@ def assemble(out, m_tid, m_ch, m_tns, n_msg, values, ftext, ints, seq, text, pst
         p0 = first_piece[tid]
         k = nph[tid]
         kb = p0 - tid  # its first placeholder kind (k placeholders, k + 1 pieces per template)
-        for j in range(k):
-            w = _put_lit(out, w, text, pstart[p0 + j], pend[p0 + j])
+        for j in range(k + 1):
+            a = pstart[p0 + j]
+            n = pend[p0 + j] - a
+            out[w:w + n] = text[a:a + n]
+            w += n
+            if j == k:
+                break
             kind = kinds[kb + j]
-            if kind == 0:  # a float: copy its token
-                if ftext[fp] == 110:  # 'n' of null: a non-finite value, written as the log's string
+            if kind == 0:  # a float: its token
+                a = tok[fi]
+                n = tok[fi + 1] - 1 - a
+                if ftext[a] == 110:  # 'n' of null: a non-finite value, written as the log's string
                     v = values[fi]
-                    out[w] = 34
-                    w += 1
                     if v != v:
-                        out[w] = 110
-                        out[w + 1] = 97
-                        out[w + 2] = 110
-                        w += 3
+                        out[w:w + 5] = _NAN
+                        w += 5
+                    elif v > 0:
+                        out[w:w + 5] = _INF
+                        w += 5
                     else:
-                        if v < 0:
-                            out[w] = 45
-                            w += 1
-                        out[w] = 105
-                        out[w + 1] = 110
-                        out[w + 2] = 102
-                        w += 3
-                    out[w] = 34
-                    w += 1
-                    fp += 4
+                        out[w:w + 6] = _NINF
+                        w += 6
                 else:
-                    c = ftext[fp]
-                    while c != 44 and c != 93:  # ',' ']'
-                        out[w] = c
-                        w += 1
-                        fp += 1
-                        c = ftext[fp]
-                fp += 1  # the separator
+                    out[w:w + n] = ftext[a:a + n]
+                    w += n
                 fi += 1
             elif kind == 1:
                 w = _put_int(out, w, ints[ii])
                 ii += 1
             else:
                 if ints[ii] != 0:
-                    out[w] = 116
-                    out[w + 1] = 114
-                    out[w + 2] = 117
-                    out[w + 3] = 101
+                    out[w:w + 4] = _TRUE
                     w += 4
                 else:
-                    out[w] = 102
-                    out[w + 1] = 97
-                    out[w + 2] = 108
-                    out[w + 3] = 115
-                    out[w + 4] = 101
+                    out[w:w + 5] = _FALSE
                     w += 5
                 ii += 1
-        w = _put_lit(out, w, text, pstart[p0 + k], pend[p0 + k])
         _put_u64(out, o + 1, 22 + (w - body))
         o = w
     return o
+
+
+_NAN = np.frombuffer(b'"nan"', dtype=np.uint8).copy()
+_INF = np.frombuffer(b'"inf"', dtype=np.uint8).copy()
+_NINF = np.frombuffer(b'"-inf"', dtype=np.uint8).copy()
+_TRUE = np.frombuffer(b"true", dtype=np.uint8).copy()
+_FALSE = np.frombuffer(b"false", dtype=np.uint8).copy()
 
 
 def bound(n_msg: int, literal_total: int, n_floats: int, n_ints: int) -> int:

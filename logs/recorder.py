@@ -255,17 +255,18 @@ class _FastMessages:
         if offset > self._chunk_size:
             self._rotate()
 
-    def add_block(self, data: bytes, ch: np.ndarray, t_ns: np.ndarray, rel: np.ndarray, seq_counts: np.ndarray) -> None:
-        """Message records already framed (``logs.json_templates.assemble``): ``data`` holds
-        them back to back, record ``m`` on channel ``ch[m]`` at log time ``t_ns[m]`` starting at
-        ``rel[m]``; ``seq_counts[c]``: how many are on channel ``c``. Their message-index
-        entries are kept as arrays and joined to the chunk's at :meth:`drain`."""
-        if not len(ch):
+    def add_block(self, data: bytes, ch: np.ndarray, t_ns: np.ndarray, rel: np.ndarray) -> None:
+        """Message records already framed (``logs.json_templates.assemble``), in time order:
+        ``data`` holds them back to back, record ``m`` on channel ``ch[m]`` at log time
+        ``t_ns[m]`` starting at ``rel[m]``. Their message-index entries and per-channel counts
+        are kept as arrays and joined to the chunk's and the file's at :meth:`drain`."""
+        n = len(ch)
+        if not n:
             return
         cb = self._cb
         buf = cb.record_writer._buffer
         base = buf.tell()
-        lo, hi = int(t_ns.min()), int(t_ns.max())
+        lo, hi = int(t_ns[0]), int(t_ns[n - 1])
         if cb.num_messages == 0 or lo < cb.message_start_time:
             cb.message_start_time = lo
         if hi > cb.message_end_time:
@@ -277,10 +278,6 @@ class _FastMessages:
             st.message_end_time = hi
         buf.write(data)
         self._bulk.append((ch, t_ns, rel + base))
-        counts = st.channel_message_counts
-        for c in np.flatnonzero(seq_counts).tolist():
-            counts[c] += int(seq_counts[c])
-        n = len(ch)
         cb.num_messages += n
         st.message_count += n
         if base + len(data) > self._chunk_size:
@@ -295,6 +292,10 @@ class _FastMessages:
         tn = np.concatenate([b[1] for b in self._bulk])
         off = np.concatenate([b[2] for b in self._bulk])
         self._bulk = []
+        counts = self._stats.channel_message_counts
+        nc = np.bincount(ch)
+        for c in np.flatnonzero(nc).tolist():
+            counts[c] += int(nc[c])
         mi = self._cb.message_indices
         order = np.argsort(ch, kind="stable")
         ch, tn, off = ch[order], tn[order], off[order]
@@ -547,7 +548,7 @@ class McapRecorder:
         if time_us > self.last_time_us:
             self.last_time_us = int(time_us)
 
-    def write_block(self, data: bytes, ch: np.ndarray, t_ns: np.ndarray, rel: np.ndarray, seq_counts: np.ndarray) -> None:
+    def write_block(self, data: bytes, ch: np.ndarray, t_ns: np.ndarray, rel: np.ndarray) -> None:
         """Message records framed by :func:`logs.json_templates.assemble` (sequence numbers from
         :meth:`sequences`, given back with :meth:`set_sequences`): see
         ``_FastMessages.add_block``. Without the fast path, or with a live view, each record is
@@ -555,7 +556,7 @@ class McapRecorder:
         if self._closed or not len(ch):
             return
         if self._fast is not None:
-            self._fast.add_block(data, ch, t_ns, rel, seq_counts)
+            self._fast.add_block(data, ch, t_ns, rel)
         if self._fast is None or self.live is not None:
             ends = np.append(rel[1:], len(data)).tolist()
             for c, t, a, b in zip(ch.tolist(), t_ns.tolist(), rel.tolist(), ends):
