@@ -336,7 +336,7 @@ class FlightLog:
         rec.dropped_nonfinite += dropped
         out, seq, bulk = L["out"], L["seq"], L["bulk_channels"]
         rec.sequences(bulk, seq)
-        n = jt.assemble(out, m_tid, m_ch, m_tns, nm, V, jt.float_text(V[:nv]), IV, seq, *L["templates"], offs)
+        n = jt.assemble(out, m_tid, m_ch, m_tns, nm, V, *jt.float_text(V[:nv]), IV, seq, *L["templates"], offs)
         rec.set_sequences(bulk, seq)
         block = StretchBlock(rec, out[:n].tobytes(), m_ch[:nm].copy(), m_tns[:nm].copy(), offs[:nm].copy(), m_key[:nm].copy(), L["n_channels"])
         # ---- the Python-built messages among them: /gps, /actuators, /scene
@@ -384,7 +384,7 @@ class FlightLog:
         L = self._layout
         if L is None:
             ts = _templates()
-            L = self._layout = {"ts": ts, "templates": ts.arrays()[:6], "K": 0}
+            L = self._layout = {"ts": ts, "templates": ts.arrays()[:7], "K": 0}
             chs = np.array([self.rec.channel(topic) for topic in fm.TOPICS], dtype=np.int64)
             L["chs"] = chs
             L["bulk_channels"] = np.unique(chs)

@@ -22,6 +22,7 @@ The result is byte for byte what ``orjson.dumps(logs.recorder.clean(filled dict)
 
 from __future__ import annotations
 
+import math
 import re
 
 import numpy as np
@@ -44,6 +45,7 @@ class TemplateSet:
     def __init__(self):
         self._lits: list[bytes] = []  # literal pieces, all templates
         self._kinds: list[int] = []  # placeholder kinds, all templates
+        self._runs: list[int] = []  # values per placeholder (a run of floats: several)
         self.first_piece: list[int] = []  # per template: index of its first piece
         self.n_placeholders: list[int] = []
         self.counts: list[tuple[int, int]] = []  # per template: (floats, integers+booleans)
@@ -53,13 +55,26 @@ class TemplateSet:
         returns its id."""
         parts = _PLACEHOLDER.split(orjson.dumps(msg))
         lits, kinds = parts[0::2], [_KINDS[k] for k in parts[1::2]]
+        # a run of floats separated by bare commas ("[F,F,F]") is one placeholder: orjson's
+        # text of consecutive values already has those commas
+        ml, mk, mr = [lits[0]], [], []
+        for i, k in enumerate(kinds):
+            if k == K_F and mk and mk[-1] == K_F and ml[-1] == b",":
+                ml[-1] = lits[i + 1]
+                mr[-1] += 1
+            else:
+                mk.append(k)
+                mr.append(1)
+                ml.append(lits[i + 1])
+        nf = sum(r for k, r in zip(mk, mr) if k == K_F)
+        lits, kinds = ml, mk
         tid = len(self.first_piece)
         self.first_piece.append(len(self._lits))
         self.n_placeholders.append(len(kinds))
         self._lits.extend(lits)
         self._kinds.extend(kinds)
-        nf = sum(1 for k in kinds if k == K_F)
-        self.counts.append((nf, len(kinds) - nf))
+        self._runs.extend(mr)
+        self.counts.append((nf, sum(1 for k in kinds if k != K_F)))
         return tid
 
     def literal_bytes(self, tid: int) -> int:
@@ -68,19 +83,25 @@ class TemplateSet:
         return sum(len(x) for x in self._lits[p:p + self.n_placeholders[tid] + 1])
 
     def arrays(self) -> tuple:
-        """``(text, piece_start, piece_end, kinds, first_piece, n_placeholders, literal_len)``:
+        """``(text, piece_start, piece_end, kinds, runs, first_piece, n_placeholders, literal_len)``:
         all literal pieces in one uint8 array, and the index arrays of :func:`assemble`."""
         text = np.frombuffer(b"".join(self._lits), dtype=np.uint8).copy()
         ends = np.cumsum([len(x) for x in self._lits], dtype=np.int64)
         starts = ends - np.array([len(x) for x in self._lits], dtype=np.int64)
         lit = np.array([self.literal_bytes(t) for t in range(len(self.first_piece))], dtype=np.int64)
-        return (text, starts, ends, np.array(self._kinds, dtype=np.int64), np.array(self.first_piece, dtype=np.int64),
+        return (text, starts, ends, np.array(self._kinds, dtype=np.int64), np.array(self._runs, dtype=np.int64), np.array(self.first_piece, dtype=np.int64),
                 np.array(self.n_placeholders, dtype=np.int64), lit)
 
 
-def float_text(values: np.ndarray) -> np.ndarray:
-    """orjson's text of a flat float64 array (``[a,b,...]``) as uint8, for :func:`assemble`."""
-    return np.frombuffer(orjson.dumps(values, option=orjson.OPT_SERIALIZE_NUMPY), dtype=np.uint8)
+def float_text(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """orjson's text of a flat float64 array (``[a,b,...]``) as uint8, and the start of each
+    token (one past the last: ``len(values) + 1`` entries), for :func:`assemble`."""
+    ft = np.frombuffer(orjson.dumps(values, option=orjson.OPT_SERIALIZE_NUMPY), dtype=np.uint8)
+    tok = np.empty(len(values) + 1, dtype=np.int64)
+    tok[0] = 1
+    if len(values):
+        tok[1:] = np.flatnonzero((ft == 44) | (ft == 93)) + 1
+    return ft, tok
 
 
 @njit(cache=True)
@@ -110,32 +131,29 @@ def _put_int(out, o, v):
 
 
 @njit(cache=True)
-def _token_starts(ftext, n):
-    """Start of each of the ``n`` tokens of ``ftext`` (``[a,b,...]``), and one past the last."""
-    starts = np.empty(n + 1, dtype=np.int64)
-    starts[0] = 1
-    k = 1
-    for p in range(1, len(ftext)):
-        c = ftext[p]
-        if c == 44 or c == 93:  # ',' ']'
-            starts[k] = p + 1
-            k += 1
-            if k > n:
-                break
-    return starts
+def _copy(out, w, src, a, n):
+    for i in range(n):
+        out[w + i] = src[a + i]
+    return w + n
 
 
 @njit(cache=True)
-def assemble(out, m_tid, m_ch, m_tns, n_msg, values, ftext, ints, seq, text, pstart, pend, kinds, first_piece, nph, offsets):
+def assemble(out, m_tid, m_ch, m_tns, n_msg, values, ftext, tok, ints, seq, text, pstart, pend, kinds, runs, first_piece, nph, offsets):
     """MCAP Message records of ``n_msg`` messages into ``out`` (uint8, large enough: see
     :func:`bound`); returns the bytes written.
 
     Message ``m`` is template ``m_tid[m]`` on channel ``m_ch[m]`` at log time ``m_tns[m]``
     [ns]; its sequence number is ``seq[channel]`` (advanced). Its values are the next ones of
-    ``values``/``ftext`` (floats, in order; ``ftext`` = :func:`float_text` of ``values``) and
+    ``values``/``ftext``/``tok`` (floats, in order; :func:`float_text` of ``values``) and
     of ``ints`` (integers and booleans, in order). ``offsets[m]`` gets the record's offset in
     ``out``."""
-    tok = _token_starts(ftext, len(values))
+    nulls = False  # any non-finite value (orjson's null)?
+    for i in range(len(values)):
+        if not math.isfinite(values[i]):
+            nulls = True
+            break
+    # the last two integers written (a message's timestamp: sec, nsec) and where: copied, not re-formatted
+    c0v, c0w, c0n, c1v, c1w, c1n = -1, 0, 0, -1, 0, 0
     o = 0
     fi = 0
     ii = 0
@@ -161,31 +179,35 @@ def assemble(out, m_tid, m_ch, m_tns, n_msg, values, ftext, ints, seq, text, pst
         for j in range(k + 1):
             a = pstart[p0 + j]
             n = pend[p0 + j] - a
-            out[w:w + n] = text[a:a + n]
-            w += n
+            w = _copy(out, w, text, a, n)
             if j == k:
                 break
             kind = kinds[kb + j]
-            if kind == 0:  # a float: its token
+            if kind == 0:  # floats: their tokens (a run: one span of ftext, commas included)
+                r = runs[kb + j]
                 a = tok[fi]
-                n = tok[fi + 1] - 1 - a
-                if ftext[a] == 110:  # 'n' of null: a non-finite value, written as the log's string
-                    v = values[fi]
-                    if v != v:
-                        out[w:w + 5] = _NAN
-                        w += 5
-                    elif v > 0:
-                        out[w:w + 5] = _INF
-                        w += 5
-                    else:
-                        out[w:w + 6] = _NINF
-                        w += 6
+                n = tok[fi + r] - 1 - a
+                if not nulls:
+                    w = _copy(out, w, ftext, a, n)
+                    fi += r
                 else:
-                    out[w:w + n] = ftext[a:a + n]
-                    w += n
-                fi += 1
+                    for q in range(r):
+                        if q > 0:
+                            out[w] = 44
+                            w += 1
+                        w = _put_float(out, w, ftext, tok, values, fi)
+                        fi += 1
             elif kind == 1:
-                w = _put_int(out, w, ints[ii])
+                v = ints[ii]
+                if v == c0v:
+                    w = _copy(out, w, out, c0w, c0n)
+                elif v == c1v:
+                    w = _copy(out, w, out, c1w, c1n)
+                else:
+                    w2 = _put_int(out, w, v)
+                    c0v, c0w, c0n = c1v, c1w, c1n
+                    c1v, c1w, c1n = v, w, w2 - w
+                    w = w2
                 ii += 1
             else:
                 if ints[ii] != 0:
@@ -198,6 +220,24 @@ def assemble(out, m_tid, m_ch, m_tns, n_msg, values, ftext, ints, seq, text, pst
         _put_u64(out, o + 1, 22 + (w - body))
         o = w
     return o
+
+
+@njit(cache=True)
+def _put_float(out, w, ftext, tok, values, fi):
+    """Float ``fi``'s token at ``out[w:]`` (a non-finite one as the log's string)."""
+    a = tok[fi]
+    n = tok[fi + 1] - 1 - a
+    if ftext[a] == 110:  # 'n' of null
+        v = values[fi]
+        if v != v:
+            out[w:w + 5] = _NAN
+            return w + 5
+        if v > 0:
+            out[w:w + 5] = _INF
+            return w + 5
+        out[w:w + 6] = _NINF
+        return w + 6
+    return _copy(out, w, ftext, a, n)
 
 
 _NAN = np.frombuffer(b'"nan"', dtype=np.uint8).copy()

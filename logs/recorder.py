@@ -283,11 +283,11 @@ class _FastMessages:
         if base + len(data) > self._chunk_size:
             self._rotate()
 
-    def _join_bulk(self) -> None:
-        """Join the block messages' index entries to the open chunk's message indices (in
-        file order per channel, as ``add`` appends them)."""
+    def _take_bulk(self):
+        """The open chunk's block entries as ``(channels, times, offsets)`` sorted by channel
+        (file order kept within one), or None; their counts join the file's statistics."""
         if not self._bulk:
-            return
+            return None
         ch = np.concatenate([b[0] for b in self._bulk])
         tn = np.concatenate([b[1] for b in self._bulk])
         off = np.concatenate([b[2] for b in self._bulk])
@@ -296,20 +296,32 @@ class _FastMessages:
         nc = np.bincount(ch)
         for c in np.flatnonzero(nc).tolist():
             counts[c] += int(nc[c])
-        mi = self._cb.message_indices
         order = np.argsort(ch, kind="stable")
-        ch, tn, off = ch[order], tn[order], off[order]
+        return ch[order], tn[order], off[order]
+
+    @staticmethod
+    def _bulk_by_channel(bulk) -> dict:
+        """``{channel: (n, 2) uint64 [log time, offset]}`` of :meth:`_take_bulk`'s arrays."""
+        if bulk is None:
+            return {}
+        ch, tn, off = bulk
         cuts = np.flatnonzero(np.diff(ch)) + 1
-        for a, b in zip(np.concatenate([[0], cuts]).tolist(), np.concatenate([cuts, [len(ch)]]).tolist()):
-            c = int(ch[a])
-            new = list(zip(tn[a:b].tolist(), off[a:b].tolist()))
+        starts = np.concatenate([[0], cuts]).tolist()
+        ends = np.concatenate([cuts, [len(ch)]]).tolist()
+        return {int(ch[a]): np.column_stack((tn[a:b], off[a:b])).astype(np.uint64) for a, b in zip(starts, ends)}
+
+    def finish_chunks(self) -> None:
+        """Before ``Writer.finish``: write the pending chunk and join the open chunk's block
+        entries to its message indices (the Writer finalises that chunk itself)."""
+        self.drain()
+        mi = self._cb.message_indices
+        for c, arr in self._bulk_by_channel(self._take_bulk()).items():
+            new = [tuple(r) for r in arr.tolist()]
             idx = mi.get(c)
             if idx is None:
                 mi[c] = MessageIndex(channel_id=c, records=new)
-            elif idx.records:
-                idx.records = sorted(idx.records + new, key=lambda r: r[1])
             else:
-                idx.records = new
+                idx.records = sorted(idx.records + new, key=lambda r: r[1])
 
     # ---------------------------------------------------------------- chunks
     def _rotate(self) -> None:
@@ -329,15 +341,14 @@ class _FastMessages:
 
         th = threading.Thread(target=work, name="mcap-chunk", daemon=True)
         th.start()
-        self._pending = (th, full, res)
+        self._pending = (th, full, res, self._take_bulk())
 
     def drain(self) -> None:
         """Write the pending compressed chunk, if any (the Writer's own chunk layout); the
-        open chunk's block entries join its message indices."""
-        self._join_bulk()
+        pending chunk's block entries join its message indices."""
         if self._pending is None:
             return
-        th, full, res = self._pending
+        th, full, res, bulk = self._pending
         self._pending = None
         th.join()
         w = self._w
@@ -369,9 +380,17 @@ class _FastMessages:
         w._Writer__flush()
         mi_start = w._Writer__stream.tell()
         if w._Writer__index_types & IndexType.MESSAGE:
+            blocks = self._bulk_by_channel(bulk)
             for cid, mi in full.message_indices.items():
                 index.message_index_offsets[cid] = mi_start + rb.count
-                rb.write(_message_index_bytes(cid, mi.records))  # == mi.write(rb), one pack
+                arr = blocks.pop(cid, None)
+                if arr is None:
+                    rb.write(_message_index_bytes(cid, mi.records))  # == mi.write(rb), one pack
+                else:
+                    rb.write(_message_index_array_bytes(cid, np.concatenate([np.array(mi.records, dtype=np.uint64).reshape(-1, 2), arr])))
+            for cid, arr in blocks.items():
+                index.message_index_offsets[cid] = mi_start + rb.count
+                rb.write(_message_index_array_bytes(cid, arr))
         index.message_index_length = rb.count
         w._Writer__flush()
         w._Writer__chunk_indices.append(index)
@@ -382,6 +401,13 @@ def _message_index_bytes(channel_id: int, records: list) -> bytes:
     byte length of the entries, then (log time, offset) u64 pairs."""
     n = len(records)
     return struct.pack("<BQHI", 0x07, 6 + 16 * n, channel_id, 16 * n) + struct.pack(f"<{2 * n}Q", *itertools.chain.from_iterable(records))
+
+
+def _message_index_array_bytes(channel_id: int, records: np.ndarray) -> bytes:
+    """:func:`_message_index_bytes` of ``(n, 2)`` [log time, offset] rows, in offset order."""
+    records = records[np.argsort(records[:, 1], kind="stable")]
+    n = len(records)
+    return struct.pack("<BQHI", 0x07, 6 + 16 * n, channel_id, 16 * n) + records.astype("<u8").tobytes()
 
 
 def _zstd_compress(data: bytes) -> bytes:
@@ -589,7 +615,7 @@ class McapRecorder:
                 self.write("/log", self.last_time_us, log_message(self.stamp(self.last_time_us), "error" if status == "error" else "warning",
                                                                    f"log ended: {status} {detail}".strip()))
             if self._fast is not None:
-                self._fast.drain()
+                self._fast.finish_chunks()
             self._w.finish()
         finally:
             self._closed = True

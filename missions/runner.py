@@ -142,6 +142,19 @@ class _SaturationWatch:
                 if not len(nxt):
                     break
                 j += int(nxt[0])
+            else:  # more ticks at the limit in an open episode: no event, only the books
+                nxt = np.flatnonzero(~at_any[j:])
+                m = j + int(nxt[0]) if len(nxt) else K
+                at = rows[j:m, _C_CMD:_C_CMD + 4] >= SAT_LEVEL
+                self._rotors.update(np.flatnonzero(at.any(axis=0)).tolist())
+                self._last_us = t0 + (m - 1) * dt_us
+                a = rows[j:m, _C_ATT_ERR]
+                a = a[~np.isnan(a)]
+                if len(a) and not math.isnan(self._att_during):
+                    self._att_during = max(self._att_during, float(a.max()))
+                self._att_after = 0.0
+                j = m
+                continue
             out.extend((j, ev) for ev in self.tick(t0 + j * dt_us, rows[j], step_index))
             j += 1
         return out

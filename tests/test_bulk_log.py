@@ -73,7 +73,7 @@ def test_assemble_equals_orjson_of_the_cleaned_dict():
     out = np.empty(jt.bound(n_msg, sum(ts.literal_bytes(t) for t in tids), nf, ni), dtype=np.uint8)
     seq = np.array([0, 10, 20, 30, 40], dtype=np.int64)
     offs = np.empty(n_msg, dtype=np.int64)
-    n = jt.assemble(out, tids, chs, tns, n_msg, V, jt.float_text(V), IV, seq, *arr[:6], offs)
+    n = jt.assemble(out, tids, chs, tns, n_msg, V, *jt.float_text(V), IV, seq, *arr[:7], offs)
     data = out[:n].tobytes()
     fi = ii = 0
     seen = {c: 0 for c in range(5)}
@@ -173,3 +173,42 @@ def test_stretch_writes_what_the_per_tick_methods_write(tmp_path, use_ekf):
     assert len(a) == len(b)
     for x, y in zip(a, b):
         assert x == y
+
+
+def test_message_indexes_of_a_flight_log_point_at_their_messages(tmp_path):
+    """Every MessageIndex entry of a recorded flight (blocks and single messages in one chunk)
+    names a Message record of its channel at its log time, and every message is indexed once."""
+    import zstandard
+    from mcap.records import Chunk, Message, MessageIndex
+    from mcap.stream_reader import StreamReader, breakup_chunk
+
+    from tiltsil.missions.runner import fly
+
+    res = fly(load_mission("pil_beta61"), tmp_path, plots=False, record=True, stop_after_s=6.0)
+    chunks, n_msgs, n_indexed = [], 0, 0
+    with open(res.mcap_path, "rb") as f:
+        for rec in StreamReader(f, skip_magic=False, emit_chunks=True).records:
+            if isinstance(rec, Chunk):
+                raw = zstandard.ZstdDecompressor().decompress(rec.data, max_output_size=rec.uncompressed_size) if rec.compression else rec.data
+                msgs = [r for r in breakup_chunk(Chunk(**{**rec.__dict__, "compression": "", "data": raw}), validate_crc=False) if isinstance(r, Message)]
+                offs, o = [], 0  # the Message records' offsets in the chunk
+                while o < len(raw):
+                    if raw[o] == 0x05:
+                        offs.append(o)
+                    o += 9 + int.from_bytes(raw[o + 1:o + 9], "little")
+                assert len(offs) == len(msgs)
+                chunks.append((dict(zip(offs, msgs)), []))
+                n_msgs += len(offs)
+            elif isinstance(rec, MessageIndex):
+                chunks[-1][1].append(rec)
+    for msgs, indexes in chunks:
+        seen = set()
+        for mi in indexes:
+            for t, off in mi.records:
+                m = msgs[off]
+                assert (m.channel_id, m.log_time) == (mi.channel_id, t)
+                assert off not in seen
+                seen.add(off)
+        n_indexed += len(seen)
+        assert seen == set(msgs)
+    assert n_indexed == n_msgs > 1000
