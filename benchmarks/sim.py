@@ -7,7 +7,9 @@ Default mission: missions/paper/pil_beta61.toml (1 kHz physics, 250 Hz control, 
 
 * the real-time factor and the wall time per 250 Hz control tick of a full in-process flight
   with the compiled loop (``fly(..., fast=True)``, the default: :mod:`missions.fast_loop`),
-  MCAP recording on and off (plots excluded); the goal is <= 75 us per tick with recording;
+  MCAP recording on and off (plots excluded), on the EKF and on the true state, wall and
+  flight-thread CPU time, and where the recording's time goes (goals: 300x with recording,
+  500x without, recording <= 3 us per tick);
 * the same for the per-tick Python path (``fast=False``; bit-identical flights) and the
   speed-up between the two;
 * RotorPy (``pip install '.[bench]'``) flying its Hummingbird with SE3Control on a circular
@@ -298,6 +300,94 @@ def recording_before_after(rev: str, mission_path: str, seconds: float | None, r
     return out
 
 
+def compiled_figures(mission, d, seconds, repeat) -> dict:
+    """The compiled loop on both estimators, recording on and off: best-of-``repeat`` wall and
+    flight-thread CPU time per control tick (the CPU figure counts less of other processes on a
+    shared machine; the MCAP chunk compression and the envelope margins run on other threads),
+    interleaved so that a burst of load hits all alike."""
+    import dataclasses
+
+    from tiltsil.missions import runner
+
+    best: dict = {}
+    run = runner._Flight.run
+    cpu_run = [0.0]
+
+    def timed_run(self, *a, **k):  # the flight loop only, as summary.wall_time_s
+        c0 = time.thread_time()
+        try:
+            return run(self, *a, **k)
+        finally:
+            cpu_run[0] = time.thread_time() - c0
+
+    runner._Flight.run = timed_run
+    try:
+        for _ in range(repeat):
+            for est in ("ekf", "truth"):
+                m = dataclasses.replace(mission, estimator=est)
+                for rec in (True, False):
+                    r = fly(m, d, plots=False, record=rec, stop_after_s=seconds)
+                    _keep(best, (est, rec), r, cpu_run[0], mission.rates.control_hz)
+    finally:
+        runner._Flight.run = run
+    tick_us = 1e6 / mission.rates.control_hz
+    out = {}
+    for est in ("ekf", "truth"):
+        on, off = best[(est, True)], best[(est, False)]
+        out[est] = {"us_per_tick_recording": on[0], "us_per_tick_no_recording": off[0], "rtf_recording": tick_us / on[0],
+                    "rtf_no_recording": tick_us / off[0], "cpu_us_per_tick_recording": on[1], "cpu_us_per_tick_no_recording": off[1],
+                    "recording_us_per_tick": on[0] - off[0], "recording_cpu_us_per_tick": on[1] - off[1]}
+    return out
+
+
+def _keep(best: dict, key, r, cpu: float, control_hz: float) -> None:
+    ticks = r.summary.flight_time_s * control_hz
+    w, c = r.summary.wall_time_s / ticks * 1e6, cpu / ticks * 1e6
+    b = best.setdefault(key, [math.inf, math.inf])
+    b[0], b[1] = min(b[0], w), min(b[1], c)
+
+
+def recording_profile(mission, d, seconds) -> dict:
+    """Where the compiled path's recording time goes: flight-thread CPU time [us per control
+    tick] of each stage in one recorded flight (outermost calls)."""
+    from tiltsil.logs import flight_log, flight_messages, json_templates, recorder
+    from tiltsil.missions import runner
+
+    stages = [(flight_messages, "stretch_values", "values kernel (numbers of every message)"),
+              (json_templates, "float_text", "orjson: the numbers' text"),
+              (json_templates, "assemble", "assemble kernel (JSON + MCAP records)"),
+              (flight_log.FlightLog, "stretch", "FlightLog.stretch (all of the above + Python)"),
+              (flight_log.StretchBlock, "run", "block writes + Python-built messages"),
+              (recorder._FastMessages, "_rotate", "  of which chunk hand-over (1 MiB)"),
+              (flight_log.FlightLog, "_write_commands", "  of which /actuators (5 Hz)"),
+              (flight_log.FlightLog, "_put_all", "  of which /gps (10 Hz)"),
+              (runner._Flight, "_gps_of", "  of which GPS sample (10 Hz)"),
+              (flight_log.StretchBlock, "_write_until", "  of which block segment writes"),
+              (recorder.McapRecorder, "close", "close (summary, indexes)")]
+    tot: dict = {}
+    undo = []
+    tt = time.thread_time
+    for owner, name, label in stages:
+        orig = owner.__dict__[name]
+
+        def timed(*a, _f=orig, _l=label, **k):
+            t0 = tt()
+            try:
+                return _f(*a, **k)
+            finally:
+                tot[_l] = tot.get(_l, 0.0) + tt() - t0
+
+        setattr(owner, name, staticmethod(timed) if isinstance(orig, staticmethod) else timed)
+        undo.append((owner, name, orig))
+    try:
+        r = fly(mission, d, plots=False, record=True, stop_after_s=seconds)
+    finally:
+        for owner, name, orig in reversed(undo):
+            setattr(owner, name, orig)
+    ticks = r.summary.flight_time_s * mission.rates.control_hz
+    return {label: tot.get(label, 0.0) / ticks * 1e6 for _, _, label in stages}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("mission", nargs="?", default=str(ROOT / "missions" / "paper" / "pil_beta61.toml"))
@@ -361,6 +451,8 @@ def main(argv=None) -> int:
         out["per_tick_path"] = slow_fig
         out["speedup_recording"] = slow_fig["us_per_tick_recording"] / fast_fig["us_per_tick_recording"]
         flight_parts, _, inst = in_flight_costs(m, d, args.seconds)
+        out["compiled"] = compiled_figures(m, d, args.seconds, args.repeat)
+        out["recording_profile_cpu_us_per_tick"] = recording_profile(m, d, args.seconds)
     out["rotorpy"] = rp
     if "rtf" in out["rotorpy"]:
         out["rtf_vs_rotorpy"] = out["rtf_recording"] / out["rotorpy"]["rtf"]
@@ -415,8 +507,17 @@ def main(argv=None) -> int:
         return 0
     print(f"mission {m.name}: physics {m.rates.physics_hz:g} Hz, control {m.rates.control_hz:g} Hz, record {m.rates.record_hz:g} Hz, {out['flight_s']:.1f} s of flight")
     print("  compiled loop (fly, the default):")
-    print(f"    real-time factor, MCAP recording on : {out['rtf_recording']:7.1f} x  ({out['us_per_tick_recording']:6.1f} us per control tick; goal <= 75)")
-    print(f"    real-time factor, recording off     : {out['rtf_no_recording']:7.1f} x  ({out['us_per_tick_no_recording']:6.1f} us per control tick)")
+    print(f"    real-time factor, MCAP recording on : {out['rtf_recording']:7.1f} x  ({out['us_per_tick_recording']:6.1f} us per control tick; goal 300 x)")
+    print(f"    real-time factor, recording off     : {out['rtf_no_recording']:7.1f} x  ({out['us_per_tick_no_recording']:6.1f} us per control tick; goal 500 x)")
+    print("    by estimator (best of the interleaved rounds; wall and flight-thread CPU per control tick):")
+    print("      estimator  recording   real-time   wall us   CPU us   | recording alone: wall us  CPU us (goal <= 3)")
+    for est, f in out["compiled"].items():
+        print(f"      {est:9s}  on          {f['rtf_recording']:7.1f} x  {f['us_per_tick_recording']:7.1f}  {f['cpu_us_per_tick_recording']:7.1f}"
+              f"   |                  {f['recording_us_per_tick']:7.1f}  {f['recording_cpu_us_per_tick']:6.1f}")
+        print(f"      {'':9s}  off         {f['rtf_no_recording']:7.1f} x  {f['us_per_tick_no_recording']:7.1f}  {f['cpu_us_per_tick_no_recording']:7.1f}")
+    print("    where the recording's CPU time goes (us per control tick, one flight):")
+    for k, v in out["recording_profile_cpu_us_per_tick"].items():
+        print(f"      {k:48s} {v:6.2f}")
     sl = out["per_tick_path"]
     print("  per-tick Python path (fast=False, the same flight bit for bit):")
     print(f"    real-time factor, MCAP recording on : {sl['rtf_recording']:7.1f} x  ({sl['us_per_tick_recording']:6.1f} us per control tick)")
