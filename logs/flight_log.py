@@ -253,7 +253,7 @@ class FlightLog:
         t0 = t_last - (n - 1) * self.dt_us
         cm = np.concatenate(self._cm) if len(self._cm) > 1 else self._cm[0]
         ct = np.concatenate(self._ct) if len(self._ct) > 1 else self._ct[0]
-        self.rec.write("/actuators", t0, {"t0_us": t0, "dt_us": self.dt_us, "motor_speed_rad_s": cm[:n].tolist(), "tilt_rad": ct[:n].tolist()})
+        self.rec.write("/actuators", t0, {"t0_us": t0, "dt_us": self.dt_us, "motor_speed_rad_s": np.ascontiguousarray(cm[:n]), "tilt_rad": np.ascontiguousarray(ct[:n])})
         rest = self._n_cmd - n
         self._cm, self._ct = ([cm[n:]], [ct[n:]]) if rest else ([], [])
         self._n_cmd = rest

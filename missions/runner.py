@@ -581,8 +581,8 @@ def _segments_of(mission, data) -> tuple:
 
 
 _PHASES = {"pre": fl.PHASE_PRE, "air": fl.PHASE_AIR, "landing": fl.PHASE_LANDING}
-#: most control ticks per compiled call (the size of the per-tick buffers: 1 s at 250 Hz)
-STRETCH_TICKS = 250
+#: most control ticks per compiled call (the size of the per-tick buffers: 4 s at 250 Hz)
+STRETCH_TICKS = 1000
 _NO_WIND = np.zeros((0, 3))
 
 
