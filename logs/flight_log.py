@@ -23,6 +23,7 @@ Frames: ``map`` (ENU, Foxglove's z-up convention) -> ``world`` (NED) is one stat
 from __future__ import annotations
 
 import math
+from bisect import bisect_left
 from pathlib import Path
 
 import numpy as np
@@ -87,16 +88,17 @@ class StretchBlock:
         self.n_channels = n_channels
         self.own: list = []
         self._pos = 0
+        self._keys = keys.tolist()
+        self._offs = offsets.tolist()
 
     def _write_until(self, key: int | None) -> None:
         a = self._pos
-        b = len(self.keys) if key is None else int(np.searchsorted(self.keys, key, side="left"))
+        n = len(self._keys)
+        b = n if key is None else bisect_left(self._keys, key, a)
         if b <= a:
             return
-        o0 = int(self.offsets[a])
-        o1 = int(self.offsets[b]) if b < len(self.keys) else len(self.data)
-        ch = self.ch[a:b]
-        self.rec.write_block(self.data[o0:o1], ch, self.t_ns[a:b], self.offsets[a:b] - o0)
+        o0 = self._offs[a]
+        self.rec.write_block(self.data[o0:self._offs[b] if b < n else len(self.data)], self.ch[a:b], self.t_ns[a:b], self.offsets[a:b], o0)
         self._pos = b
 
     def run(self, actions=()) -> None:

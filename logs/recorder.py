@@ -255,10 +255,10 @@ class _FastMessages:
         if offset > self._chunk_size:
             self._rotate()
 
-    def add_block(self, data: bytes, ch: np.ndarray, t_ns: np.ndarray, rel: np.ndarray) -> None:
+    def add_block(self, data: bytes, ch: np.ndarray, t_ns: np.ndarray, offsets: np.ndarray, origin: int = 0) -> None:
         """Message records already framed (``logs.json_templates.assemble``), in time order:
         ``data`` holds them back to back, record ``m`` on channel ``ch[m]`` at log time
-        ``t_ns[m]`` starting at ``rel[m]``. Their message-index entries and per-channel counts
+        ``t_ns[m]`` starting at ``offsets[m] - origin``. Their message-index entries and per-channel counts
         are kept as arrays and joined to the chunk's and the file's at :meth:`drain`."""
         n = len(ch)
         if not n:
@@ -277,7 +277,7 @@ class _FastMessages:
         if hi > st.message_end_time:
             st.message_end_time = hi
         buf.write(data)
-        self._bulk.append((ch, t_ns, rel + base))
+        self._bulk.append((ch, t_ns, offsets, base - origin))
         cb.num_messages += n
         st.message_count += n
         if base + len(data) > self._chunk_size:
@@ -290,7 +290,7 @@ class _FastMessages:
             return None
         ch = np.concatenate([b[0] for b in self._bulk])
         tn = np.concatenate([b[1] for b in self._bulk])
-        off = np.concatenate([b[2] for b in self._bulk])
+        off = np.concatenate([b[2] for b in self._bulk]) + np.repeat([b[3] for b in self._bulk], [len(b[0]) for b in self._bulk])
         self._bulk = []
         counts = self._stats.channel_message_counts
         nc = np.bincount(ch)
@@ -574,7 +574,7 @@ class McapRecorder:
         if time_us > self.last_time_us:
             self.last_time_us = int(time_us)
 
-    def write_block(self, data: bytes, ch: np.ndarray, t_ns: np.ndarray, rel: np.ndarray) -> None:
+    def write_block(self, data: bytes, ch: np.ndarray, t_ns: np.ndarray, offsets: np.ndarray, origin: int = 0) -> None:
         """Message records framed by :func:`logs.json_templates.assemble` (sequence numbers from
         :meth:`sequences`, given back with :meth:`set_sequences`): see
         ``_FastMessages.add_block``. Without the fast path, or with a live view, each record is
@@ -582,16 +582,16 @@ class McapRecorder:
         if self._closed or not len(ch):
             return
         if self._fast is not None:
-            self._fast.add_block(data, ch, t_ns, rel)
+            self._fast.add_block(data, ch, t_ns, offsets, origin)
         if self._fast is None or self.live is not None:
-            ends = np.append(rel[1:], len(data)).tolist()
-            for c, t, a, b in zip(ch.tolist(), t_ns.tolist(), rel.tolist(), ends):
+            rel = (offsets - origin).tolist()
+            for c, t, a, b in zip(ch.tolist(), t_ns.tolist(), rel, rel[1:] + [len(data)]):
                 body = data[a + 31:b]
                 if self._fast is None:
                     self._add_message(c, t, body, int.from_bytes(data[a + 11:a + 15], "little"))
                 if self.live is not None:
                     self.live.publish(c, t, body)
-        t_us = (int(t_ns[-1]) - self.epoch_ns) // 1000
+        t_us = (int(t_ns[len(t_ns) - 1]) - self.epoch_ns) // 1000
         if t_us > self.last_time_us:
             self.last_time_us = t_us
 

@@ -101,10 +101,11 @@ def _log_messages(path):
                 if c.topic not in ("/mission", "/summary")]
 
 
-@pytest.mark.parametrize("use_ekf", [True, False])
-def test_stretch_writes_what_the_per_tick_methods_write(tmp_path, use_ekf):
+@pytest.mark.parametrize("use_ekf,fast", [(True, True), (False, True), (True, False)])
+def test_stretch_writes_what_the_per_tick_methods_write(tmp_path, use_ekf, fast):
     """Random ticks (with hostile numbers) through FlightLog.stretch in uneven stretches, and
-    through command/sensors/estimate/tick one tick at a time: the same log."""
+    through command/sensors/estimate/tick one tick at a time: the same log (also when the
+    stretch's records go through mcap's own Writer.add_message)."""
     mission = load_mission("pil_beta61")
     cfg = mission.vehicle
     geom = geometry_from_config(cfg)
@@ -138,7 +139,8 @@ def test_stretch_writes_what_the_per_tick_methods_write(tmp_path, use_ekf):
 
     logs = []
     for mode in ("stretch", "dict"):
-        log = FlightLog(tmp_path / f"{mode}.mcap", mission, geom, epoch_us=sensors.utc_epoch_us, control_period_us=dt, record_every=rec_every)
+        log = FlightLog(tmp_path / f"{mode}.mcap", mission, geom, epoch_us=sensors.utc_epoch_us, control_period_us=dt, record_every=rec_every,
+                        fast=fast or mode == "dict")  # (fast=False: the Writer's add_message path for the blocks)
         if mode == "stretch":
             j = 0
             for n in (1, 1, 7, 250, 3, 200, 1000):
