@@ -339,8 +339,7 @@ class _FastMessages:
             res["compressed"] = _zstd_compress(data) if zstd else data
             res["crc"] = zlib.crc32(data) if crcs else 0
 
-        th = threading.Thread(target=work, name="mcap-chunk", daemon=True)
-        th.start()
+        th = worker("mcap-chunk").submit(work)
         self._pending = (th, full, res, self._take_bulk())
 
     def drain(self) -> None:
@@ -350,7 +349,7 @@ class _FastMessages:
             return
         th, full, res, bulk = self._pending
         self._pending = None
-        th.join()
+        th.result()
         w = self._w
         data, comp = res["data"], res["compressed"]
         w._Writer__statistics.chunk_count += 1
@@ -394,6 +393,26 @@ class _FastMessages:
         index.message_index_length = rb.count
         w._Writer__flush()
         w._Writer__chunk_indices.append(index)
+
+
+_WORKERS: dict = {}
+_WORKERS_LOCK = threading.Lock()
+
+
+def worker(name: str):
+    """The process's one background thread for ``name`` (a ``ThreadPoolExecutor`` of one
+    worker, started on first use): starting a thread per job costs ~0.1-1 ms, more than a
+    job's hand-over. Keyed by process too: a forked child starts its own."""
+    key = (name, os.getpid())
+    ex = _WORKERS.get(key)
+    if ex is None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        with _WORKERS_LOCK:
+            ex = _WORKERS.get(key)
+            if ex is None:
+                ex = _WORKERS[key] = ThreadPoolExecutor(max_workers=1, thread_name_prefix=name)
+    return ex
 
 
 def _message_index_bytes(channel_id: int, records: list) -> bytes:

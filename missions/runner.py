@@ -39,7 +39,6 @@ benchmarks/sim.py`` prints it beside the per-tick path and RotorPy).
 from __future__ import annotations
 
 import math
-import threading
 import time
 from dataclasses import dataclass, field
 from functools import partial
@@ -62,6 +61,7 @@ from tiltsil.logs.flight_data import SAT_LEVEL, SLICES, FlightData, Summary, fli
 from .verdict import decide, path_segments
 from .precheck import PreflightResult, preflight_check
 from tiltsil.logs.flight_messages import PH_EVENTS, PH_MARGIN
+from tiltsil.logs.recorder import worker
 from tiltsil.logs.flight_log import TELEMETRY_FIELDS, FlightLog  # noqa: F401 (TELEMETRY_FIELDS: the /telemetry columns)
 
 MARGIN_RATE_HZ = 10.0
@@ -236,8 +236,7 @@ class _MarginBatch:
         self._finish()
         samples, self._pending = self._pending, []
         res: dict = {}
-        th = threading.Thread(target=self._chi, args=(samples, res), name="envelope-margin", daemon=True)
-        th.start()
+        th = worker("envelope-margin").submit(self._chi, samples, res)
         self._job = (th, samples, res)
 
     def _finish(self) -> None:
@@ -245,7 +244,7 @@ class _MarginBatch:
             return
         th, samples, res = self._job
         self._job = None
-        th.join()
+        th.result()
         if "error" in res:
             raise res["error"]
         chi = np.atleast_1d(res["chi"])
