@@ -80,10 +80,11 @@ def main(argv: list[str] | None = None) -> int:
         parser = build_parser(argv)
         try:
             args = parser.parse_args(argv)  # checked types (tiltsil.argtypes) raise TiltsilError
-            from tiltsil import compile_notice, kernel_load
+            from tiltsil import kernel_load
 
-            compile_notice.install()  # after parsing: ``--help`` never imports numba
-            kernel_load.install()  # cached kernels load without numba's compiler set-up
+            # the compile notice and the lean cache loader, installed when the command first imports
+            # numba: ``--help`` and the commands that never compute (a taken ``sitl -i N``) never do
+            kernel_load.install_on_import()
             return int(args.func(args) or 0)
         except TiltsilError as e:
             print(f"tiltsil: error: {e}", file=sys.stderr)
