@@ -17,6 +17,10 @@ What a loaded kernel does need at run time is the symbols its object code links 
   only when the kernel's cached object code names them;
 * parfors' threading layer: the cached data carries its own ``reload_init`` for that.
 
+NRT's own LLVM library (its incref/decref, compiled from IR in every process, ≈ 40 ms) is linked
+into each kernel's object code, so a loaded kernel does not need it: it is compiled when first
+asked for (by a compile), not at the first load.
+
 :func:`install` replaces ``Cache.load_overload`` with a loader that does exactly that. A cache miss
 is unchanged: numba's compiler refreshes both contexts itself before it compiles
 (``numba.core.compiler.CompilerBase``), so a kernel compiled later in the same process sees every
@@ -37,6 +41,9 @@ Besides the refresh, a load pays three other things a cached kernel does not nee
   the globals), so an environment of a numba module not yet imported gets a dict holding just its
   ``__name__`` (what numba's own pickling of the environment reads).
 
+Each ``@njit(cache=True)`` also tests, when its module is imported, that its cache folder is
+writable (a temporary file created and deleted); once per folder is enough.
+
 And the import of numba itself (:func:`install_on_import`) skips two optional imports numba makes
 only for checks: ``scipy`` (a version check; tiltsil requires a recent SciPy) and ``yaml`` (for a
 ``.numba_config.yaml`` in the working directory, so not skipped when there is one).
@@ -48,8 +55,6 @@ nothing); library users may call :func:`install` themselves; idempotent.
 
 from __future__ import annotations
 
-import importlib.abc
-import importlib.util
 import os
 import sys
 
@@ -101,10 +106,34 @@ def install() -> bool:
     load_overload.__doc__ = cls.load_overload.__doc__
     cls.load_overload = load_overload
     _installed = True
+    _memoize_cache_path_check(caching)
     _defer_entrypoints()
     _lean_typeof_ndarray()
     _lean_environments()
     return True
+
+
+def _memoize_cache_path_check(caching) -> None:
+    """Every ``@njit(cache=True)`` checks, as its module is imported, that its cache folder is
+    writable by creating and deleting a temporary file there (≈ 0.5 ms a kernel, ~50 kernels in an
+    ``envelope check``). One check per folder per process: a folder found writable is not checked
+    again while it exists."""
+    cls = getattr(caching, "_CacheLocator", None)
+    numba_ensure = getattr(cls, "ensure_cache_path", None)
+    if numba_ensure is None or getattr(numba_ensure, "_tiltsil_lean", False):
+        return
+    writable: set[str] = set()
+
+    def ensure_cache_path(self):
+        path = self.get_cache_path()
+        if path in writable and os.path.isdir(path):
+            return
+        numba_ensure(self)
+        writable.add(path)
+
+    ensure_cache_path._tiltsil_lean = True
+    ensure_cache_path.__doc__ = numba_ensure.__doc__
+    cls.ensure_cache_path = ensure_cache_path
 
 
 def _initialize_nrt(rtsys, ctx) -> None:
@@ -263,7 +292,7 @@ def _after_numba_import() -> None:
         pass
 
 
-class _NumbaLoader(importlib.abc.Loader):
+class _NumbaLoader:  # (not importlib.abc's classes: importing them costs ~10 ms)
     """numba's own loader, with the skippable imports hidden while numba's ``__init__`` runs and the
     lean loader installed once it has."""
 
@@ -287,11 +316,13 @@ class _NumbaLoader(importlib.abc.Loader):
         _after_numba_import()
 
 
-class _NumbaFinder(importlib.abc.MetaPathFinder):
+class _NumbaFinder:
     def find_spec(self, fullname, path=None, target=None):
         if fullname != "numba":
             return None
         _remove_finder()
+        import importlib.util
+
         spec = importlib.util.find_spec("numba")
         if spec is not None and spec.loader is not None and hasattr(spec.loader, "exec_module"):
             spec.loader = _NumbaLoader(spec.loader)
