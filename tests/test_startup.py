@@ -137,3 +137,99 @@ def test_lean_kernel_load_gives_the_same_numbers():
         return p.stdout.strip().splitlines()[-1]
 
     assert run("numba") == run("lean")
+
+
+# ---------------------------------------------------------------- issue 18: only what a command uses
+#: Never needed by an envelope check (--json, warm cache): plotting, the convex solver, MAVLink,
+#: the console tables, the cluster, numba's optional checks (tiltsil.kernel_load), numpy.ma.
+NOT_FOR_A_CHECK = ("matplotlib", "cvxpy", "pymavlink", "mavsdk", "rich", "dask", "distributed", "pyarrow", "mcap",
+                   "yaml")
+NOT_FOR_A_WARM_CHECK = ("scipy", "numpy.ma", "numba.np.arrayobj", "numba.np.linalg")
+
+
+def test_envelope_check_imports_only_what_it_uses():
+    mods, r = _modules_after(["envelope", "check", "--config", "paper_pil", "--phi", "30", "--theta", "30", "--json"])
+    assert not [m for m in NOT_FOR_A_CHECK if _loaded(mods, m)]
+    if "compiling" not in r.stderr:  # a cold cache compiles, and the compiler needs them all
+        assert not [m for m in NOT_FOR_A_WARM_CHECK if _loaded(mods, m)]
+
+
+def test_help_and_a_taken_sitl_instance_never_import_numba(tmp_path):
+    """numba is set up when a command first imports it (tiltsil.kernel_load.install_on_import):
+    ``tiltsil --help`` and ``tiltsil sitl -i N`` with N taken exit without numpy or numba."""
+    lock = tmp_path / "px4_lock-3"
+    hold = ("import fcntl, os, sys; fd = os.open(sys.argv[1], os.O_RDWR | os.O_CREAT, 0o666); "
+            "fcntl.lockf(fd, fcntl.LOCK_EX | fcntl.LOCK_NB); print('held', flush=True); sys.stdin.read()")
+    h = subprocess.Popen([sys.executable, "-c", hold, str(lock)], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                         text=True)
+    assert h.stdout.readline().strip() == "held"
+    probe = ("import sys\nfrom pathlib import Path\nfrom tiltsil.bridge import px4_instances as p\n"
+             f"p.LOCK_DIR = Path({str(tmp_path)!r})\nfrom tiltsil.app.cli import main\n"
+             "try:\n    code = main(sys.argv[1:])\nexcept SystemExit as e:\n    code = e.code\n"
+             "print('CODE', code, 'numba' in sys.modules, 'numpy' in sys.modules)\n")
+    try:
+        taken = subprocess.run([sys.executable, "-c", probe, "sitl", "--config", "paper_pil", "-i", "3"],
+                               capture_output=True, text=True, cwd=ROOT, timeout=120)
+        helped = subprocess.run([sys.executable, "-c", probe, "--help"], capture_output=True, text=True, cwd=ROOT,
+                                timeout=120)
+    finally:
+        h.stdin.close()
+        h.wait(10)
+    assert taken.stdout.strip().splitlines()[-1] == "CODE 2 False False", taken.stdout + taken.stderr
+    assert f"held by pid {h.pid}" in taken.stderr and len(taken.stderr.strip().splitlines()) == 1
+    assert helped.stdout.strip().splitlines()[-1] == "CODE 0 False False"
+
+
+def test_every_command_help_is_the_same_when_registered_alone():
+    """The CLI imports only the module of the command named; each command's --help (its options)
+    is the same as with every command registered."""
+    import argparse
+
+    from tiltsil.app.cli import _COMMAND_MODULES, build_parser
+
+    def helps(parser, prefix=()):
+        out = {}
+        for a in parser._actions:
+            if isinstance(a, argparse._SubParsersAction):
+                for name, child in a.choices.items():
+                    out[prefix + (name,)] = child.format_help()
+                    out.update(helps(child, prefix + (name,)))
+        return out
+
+    full = helps(build_parser())
+    for names in _COMMAND_MODULES.values():
+        for n in names:
+            alone = helps(build_parser([n, "--help"]))
+            assert {k: v for k, v in full.items() if k[0] == n} == {k: v for k, v in alone.items() if k[0] == n}, n
+
+
+_LEAN_NUMBA = r"""
+import sys
+from tiltsil import kernel_load
+kernel_load.install_on_import()
+import numba
+from numba.core import entrypoints
+from numba.core.runtime import rtsys
+from tiltsil.allocator.report import run_check
+from tiltsil.config import load_vehicle
+a = run_check(load_vehicle("paper_pil"), 30.0, 30.0)
+warm = "numba.np.arrayobj" not in sys.modules
+state = [kernel_load._installed, entrypoints._already_initialized, rtsys._init]
+assert "scipy" not in sys.modules or not warm
+import scipy, yaml  # the imports numba skipped are still there for whoever wants them
+@numba.njit(cache=False)
+def fresh(x):  # a compile after lean loads: entry points run, NRT's library is compiled for it
+    return x.sum() * 2.0
+import numpy as np
+assert fresh(np.arange(4.0)) == 12.0
+import json
+print(json.dumps({"warm": warm, "state": state, "deferred": kernel_load._entrypoints_deferred,
+                  "library": rtsys.library is not None}))
+"""
+
+
+def test_numba_set_up_on_first_import_still_compiles():
+    r = subprocess.run([sys.executable, "-c", _LEAN_NUMBA], capture_output=True, text=True, cwd=ROOT, timeout=900)
+    assert r.returncode == 0, r.stderr[-2000:]
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    assert out["state"] == [True, True, True] and not out["deferred"] and out["library"], out
