@@ -80,7 +80,8 @@ def run_grid(cfg: VehicleConfig, *, out=None, vertices="paper", method="fast", p
         P, T = np.meshgrid(g.angles_deg, g.angles_deg, indexing="ij")
         files.append(write_csv(
             o / "envelope_grid.csv", ["phi_deg", "theta_deg", "chi", "margin", "feasible"],
-            zip(P.ravel(), T.ravel(), g.chi.ravel(), g.margin.ravel(), g.feasible.ravel().astype(int)),
+            zip(P.ravel().tolist(), T.ravel().tolist(), g.chi.ravel().tolist(), g.margin.ravel().tolist(),
+                g.feasible.ravel().astype(int).tolist()),
         ))
         files.append(write_csv(o / "envelope_boundary.csv", ["phi_deg", "theta_deg"], s.boundary.tolist()))
         if figures:
