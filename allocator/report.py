@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import datetime as _dt
 import math
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -65,6 +66,11 @@ def _out(out) -> Path | None:
 
 def _figure(name: str, path: Path, *args) -> Path:
     """Draw ``plots.<name>(*args)`` and save it atomically (matplotlib is imported only here)."""
+    if __package__ + ".plots" not in sys.modules:
+        from tiltsil.kernel_load import gc_paused
+
+        with gc_paused():  # matplotlib's import: no garbage, and not walked by later collections
+            from . import plots
     from . import plots
 
     return plots.save_figure(getattr(plots, name)(*args), path)

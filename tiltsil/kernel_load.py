@@ -41,6 +41,9 @@ Besides the refresh, a load pays three other things a cached kernel does not nee
   the globals), so an environment of a numba module not yet imported gets a dict holding just its
   ``__name__`` (what numba's own pickling of the environment reads).
 
+numba's import runs with the garbage collector paused and its objects frozen afterwards
+(:func:`gc_paused`): nothing it creates is garbage, and every later collection would walk them.
+
 Each ``@njit(cache=True)`` also tests, when its module is imported, that its cache folder is
 writable (a temporary file created and deleted); once per folder is enough.
 
@@ -55,6 +58,8 @@ nothing); library users may call :func:`install` themselves; idempotent.
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import os
 import sys
 
@@ -292,6 +297,21 @@ def _after_numba_import() -> None:
         pass
 
 
+@contextlib.contextmanager
+def gc_paused():
+    """No garbage collection while a big import runs (numba's, matplotlib's: ~100k objects, none of
+    them garbage); afterwards they are moved to the permanent generation (``gc.freeze``) so later
+    collections do not walk them again. ~40 ms of an ``envelope check``'s collections."""
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        gc.freeze()
+        if was:
+            gc.enable()
+
+
 class _NumbaLoader:  # (not importlib.abc's classes: importing them costs ~10 ms)
     """numba's own loader, with the skippable imports hidden while numba's ``__init__`` runs and the
     lean loader installed once it has."""
@@ -304,9 +324,8 @@ class _NumbaLoader:  # (not importlib.abc's classes: importing them costs ~10 ms
 
     def exec_module(self, module):
         hidden = [n for n in _skippable_imports() if sys.modules.setdefault(n, None) is None]
-        try:
+        with gc_paused():
             self._inner.exec_module(module)
-        finally:
             for n in hidden:
                 if sys.modules.get(n, 0) is None:
                     del sys.modules[n]
