@@ -8,7 +8,9 @@ LocalCluster of single-threaded worker processes; the cluster start and the per-
 warm-up (imports, kernel cache load) happen before the clock starts, as in a long campaign.
 
 * flights per hour per core: ``--flights`` pil_beta61 cases (seeds 1..N, ``--flight-seconds``
-  of sim time each, default the whole mission) on 1 worker;
+  of sim time each, default the whole mission) on 1 worker; printed beside issue 18's reference
+  (9,911 whole flights per hour per core, before its recording and compiled-loop work) and the
+  ratio, which compares like with like only for whole flights;
 * envelope cases per second: ``--envelope`` inhouse_hw cases (thrust limit axis) on 2 workers
   (each case: the diagonal limit by bisection, chi and the disturbance bound at 0 deg);
 * speed-up 1 -> 2 workers: the same flight campaign's wall time on 1 and on 2 workers (goal
@@ -27,6 +29,10 @@ import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+
+#: Issue 18's figure for whole pil_beta61 flights, 1 worker, on the project's machine kind
+#: (probe ~9 us) -- a reference printed for comparison, never used in a computation.
+REFERENCE_FLIGHTS_PER_HOUR_PER_CORE = 9911
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 
@@ -83,6 +89,8 @@ def main(argv=None) -> int:
     out["flights_2_workers"] = two
     out["envelope_2_workers"] = e2
     out["flights_per_hour_per_core"] = 3600.0 / (one["wall_s"] / one["cases"])
+    out["reference_flights_per_hour_per_core"] = REFERENCE_FLIGHTS_PER_HOUR_PER_CORE
+    out["ratio_to_reference"] = out["flights_per_hour_per_core"] / REFERENCE_FLIGHTS_PER_HOUR_PER_CORE
     out["sim_s_per_flight"] = args.flight_seconds
     out["speedup_1_to_2"] = one["wall_s"] / two["wall_s"]
     out["envelope_cases_per_s"] = e2["cases"] / e2["wall_s"]
@@ -95,6 +103,9 @@ def main(argv=None) -> int:
     fl = f"{args.flight_seconds:g} s" if args.flight_seconds else "whole (55.9 s)"
     print(f"flight campaign: {one['cases']} x pil_beta61 ({fl} of sim time each)")
     print(f"  flights per hour per core (1 worker)  : {out['flights_per_hour_per_core']:8.0f}   ({one['mean_case_s']:.3f} s per case)")
+    like = "whole flights: like for like" if not args.flight_seconds else f"not comparable: {args.flight_seconds:g} s flights"
+    print(f"  issue 18's reference (before §1-2)    : {REFERENCE_FLIGHTS_PER_HOUR_PER_CORE:8,d}   "
+          f"-> {out['ratio_to_reference']:.2f} x that ({like}; its machine's probe ~9 us)")
     print(f"  speed-up 1 -> 2 workers               : {out['speedup_1_to_2']:8.2f} x (goal >= 1.8; {one['wall_s']:.2f} s -> {two['wall_s']:.2f} s)")
     print(f"  scheduling overhead per case, 1 worker : {one['overhead_s_per_case'] * 1e3:7.1f} ms = {100 * one['overhead_share']:.1f} % of a case (goal < 5 %)")
     print(f"  scheduling overhead per case, 2 workers: {two['overhead_s_per_case'] * 1e3:7.1f} ms = {100 * two['overhead_share']:.1f} % of a case")

@@ -56,9 +56,8 @@ def build_inputs(payload) -> tuple:
 
         base = Path(p["mission_base"]) if p.get("mission_base") else None
         mission = mission_from_dict(m, source=f"case {p['key']} mission", base_dir=base, vehicle=cfg)
-    from tiltsil.allocator import runtime
+    from tiltsil.config import ALLOCATION_POLICIES as policies  # (allocator.runtime's POLICIES, without numba)
 
-    policies = getattr(runtime, "POLICIES", ("prioritized",))
     if policy not in policies:
         from tiltsil.errors import ConfigError
 

@@ -84,8 +84,8 @@ def finished_rows(out: Path) -> list[dict]:
     if res.is_file() and (not files or res.stat().st_mtime_ns >= max(f.stat().st_mtime_ns for f in files)):
         files = [res]
     for f in files:
-        try:
-            for r in pq.read_table(f).to_pylist():
+        try:  # (one file: ParquetFile, not read_table, whose dataset layer imports pandas, ~0.4 s)
+            for r in pq.ParquetFile(f).read().to_pylist():
                 rows[r["key"]] = r
         except Exception:  # a part from another writer that is not a Parquet file: ignore it
             continue

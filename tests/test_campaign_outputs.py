@@ -113,3 +113,25 @@ def test_random_design_is_lazy_and_equals_the_full_draw(tmp_path):
         pt = design_point(c, i)
         assert pt == {"wind_mean_m_s": 0.0 + u[i, 0] * 3.0, "seed": int(round(1 + u[i, 1] * 99))}, i
     assert [x.point for x in c.cases][4097] == design_point(c, 4097)
+
+
+def test_resume_of_a_finished_campaign_imports_no_cluster_solver_or_plotting(tmp_path):
+    """Nothing to run: the resume reads one Parquet file and writes the summary; no Dask, no numba
+    (the axes are checked against the schemas without the allocator's kernels), no pandas (one
+    file read without pyarrow's dataset layer), no matplotlib (the plots are fresh)."""
+    import subprocess
+    import sys
+
+    c = load_campaign(_campaign(tmp_path, "[axes]\nseed = { start = 1, stop = 3 }\n"))
+    out = tmp_path / "out"
+    _write_parts(out, _rows(c))
+    assert main(["campaign", "run", str(tmp_path / "c.toml"), "--out", str(out), "--json"]) == 0  # merges, plots
+    probe = ("import json, sys\nfrom tiltsil.app.cli import main\ncode = main(sys.argv[1:])\nsys.stdout.flush()\n"
+             "print('\\n' + json.dumps({'code': code, 'modules': sorted(sys.modules)}))\n")
+    r = subprocess.run([sys.executable, "-c", probe, "campaign", "run", str(tmp_path / "c.toml"), "--out", str(out), "--json"],
+                       capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    tail = json.loads(r.stdout.strip().splitlines()[-1])
+    assert tail["code"] == 0, r.stderr[-2000:]
+    assert json.loads(r.stdout.strip().splitlines()[0])["ran"] == 0
+    heavy = ("dask", "distributed", "numba", "pandas", "matplotlib", "cvxpy", "pymavlink")
+    assert not [m for m in tail["modules"] if m.split(".")[0] in heavy]
