@@ -195,7 +195,8 @@ def main(argv=None) -> int:
             cases = _cases(tmp)
             for py in pythons:  # fill the caches (numba's, the bytecode) and finish the campaign once
                 for c in cases:
-                    _run(c["argv"], env, cwd, py, c.get("ok", (0,)))
+                    if not a.smoke or c["name"].startswith("campaign"):
+                        _run(c["argv"], env, cwd, py, c.get("ok", (0,)))
             compute = _compute_s(repeat, tmp, a.smoke)
             for c in cases:
                 warm, cpu = [float("inf")] * len(pythons), [float("inf")] * len(pythons)

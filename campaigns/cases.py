@@ -162,6 +162,9 @@ def warm_up() -> float:
     """Import tiltsil and load/compile its flight and envelope kernels in this process (a
     worker's start-up, once per process); returns the seconds it took."""
     t0 = time.perf_counter()
+    from tiltsil import kernel_load
+
+    kernel_load.install_on_import()  # the lean cache loader and compile notice, as the tiltsil command has them
     from tiltsil.config import load_vehicle
     from tiltsil.missions.runner import fly
     from tiltsil.missions.schema import load_mission
