@@ -21,6 +21,26 @@ def _llvm_loaded(pid: int) -> bool:
         return False
 
 
+def _llvm_loaded_in_tree(pid: int) -> bool:
+    """llvmlite loaded by ``pid`` or any process below it (a campaign's Dask workers: the
+    ``campaign run`` process itself imports no numba when it only schedules)."""
+    parents: dict[int, list[int]] = {}
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                ppid = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+            parents.setdefault(ppid, []).append(int(d.name))
+    todo = [pid]
+    while todo:
+        q = todo.pop()
+        if _llvm_loaded(q):
+            return True
+        todo.extend(parents.get(q, []))
+    return False
+
+
 def _wait(cond, timeout: float, what: str) -> None:
     deadline = time.monotonic() + timeout
     while not cond():
@@ -127,7 +147,7 @@ def test_campaign_run_sigterm_exits_143_naming_sigterm(tmp_path):
     p = Proc(["campaign", "run", str(c), "--out", str(out), "--workers", "1"])
     try:
         p.wait_line("campaign t:", 120)
-        _wait(lambda: _llvm_loaded(p.p.pid) or not p.alive(), 120, "flights starting")
+        _wait(lambda: _llvm_loaded_in_tree(p.p.pid) or not p.alive(), 120, "flights starting")
         p.p.send_signal(signal.SIGTERM)
         p.p.wait(timeout=60)
     finally:
