@@ -49,6 +49,13 @@ from .estimate import Estimator
 from .gcs_link import GcsLink
 from .params import ParamStore
 from .sim_link import SimLink, SimLinkClosed
+from tiltsil.bridge.mavlink_io import Parser
+
+from pymavlink.dialects.v20 import common as _mavlink2
+
+#: simulator messages decoded without a pymavlink object per frame (the step's hot set)
+SIM_LIGHT_IDS = (_mavlink2.MAVLINK_MSG_ID_HIL_SENSOR, _mavlink2.MAVLINK_MSG_ID_HIL_GPS,
+                 _mavlink2.MAVLINK_MSG_ID_HIL_STATE_QUATERNION)
 
 
 #: the stages of one tick, each inside the fault boundary (module doc)
@@ -162,6 +169,9 @@ class Autopilot:
         self._log = log or (lambda s: None)
         self.gcs = GcsLink(self.commander, self.estimator, self.params, sysid=self.sysid, endpoints=eps, log=self._log)
         self.sim = SimLink(p.sim_host, p.sim_port, sysid=self.sysid)
+        # the lockstep step's messages as light tuples (bridge.mavlink_io.LightMessage): the
+        # estimator reads their fields only; same framing, CRC checks and faults as before
+        self.sim.parser = Parser(light=SIM_LIGHT_IDS)
 
         from .auto_mission import AutoMission  # AUTO.MISSION flies the uploaded mission
 

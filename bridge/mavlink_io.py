@@ -114,6 +114,56 @@ class FramePacker:
         return hdr + body + _CRC.pack(crc)
 
 
+class LightMessage(tuple):
+    """A decoded message as a tuple of its wire values (no pymavlink object): the fields are
+    read-only attributes by their pymavlink names (arrays as lists, as pymavlink gives them),
+    ``get_type()`` / ``get_msgId()`` as pymavlink's. What :class:`FrameDecoder` returns for the
+    ids it is given as ``light`` (the lockstep link's hot messages): the same values as
+    pymavlink's message, without the header, buffer and CRC it keeps (nothing on that path
+    reads them). One subclass per message id (:func:`light_class`)."""
+
+    __slots__ = ()
+    msgname = ""
+    _msgid = -1  # (not ``id``: HIL_SENSOR has a field of that name)
+
+    def get_type(self) -> str:
+        return self.msgname
+
+    def get_msgId(self) -> int:
+        return self._msgid
+
+    def to_dict(self) -> dict:
+        d = {"mavpackettype": self.msgname}
+        for k in self._fieldnames:
+            d[k] = getattr(self, k)
+        return d
+
+    def __repr__(self) -> str:
+        return f"{self.msgname} {{" + ", ".join(f"{k} : {getattr(self, k)}" for k in self._fieldnames) + "}"
+
+
+_LIGHT: dict[int, type] = {}
+
+
+def light_class(cls) -> type:
+    """The :class:`LightMessage` subclass of pymavlink message class ``cls`` (cached): a tuple
+    of the flat wire values (``cls.unpacker``'s order), each field a property."""
+    lc = _LIGHT.get(cls.id)
+    if lc is not None:
+        return lc
+    ns: dict = {"__slots__": (), "msgname": cls.msgname, "_msgid": cls.id, "_fieldnames": tuple(cls.fieldnames)}
+    start = 0
+    for name, n in zip(cls.ordered_fieldnames, cls.lengths):
+        if n == 1:
+            ns[name] = property(operator.itemgetter(start))
+        else:
+            ns[name] = property(lambda t, a=start, b=start + n: list(t[a:b]))
+        start += n
+    lc = type(f"Light_{cls.msgname}", (LightMessage,), ns)
+    _LIGHT[cls.id] = lc
+    return lc
+
+
 @dataclass
 class BadFrame:
     kind: str
@@ -163,16 +213,20 @@ class FrameDecoder:
     ``mavlink2.MAVLink(None).decode`` does with a whole frame, the common frames faster (see
     the module docstring)."""
 
-    def __init__(self):
+    def __init__(self, light=()):
         self.mav = mavlink2.MAVLink(None)
         self._specs: dict[int, tuple | None] = {}
+        #: message ids decoded to :class:`LightMessage` tuples instead of pymavlink objects
+        self.light = frozenset(light)
 
-    @staticmethod
-    def _spec(msg_id: int):
+    def _spec(self, msg_id: int):
         cls = mavlink2.mavlink_map.get(msg_id)
         if cls is None or any(t == "char" for t in cls.fieldtypes):
             return None  # unknown ids and text fields: pymavlink's path
         lengths, orders = list(cls.lengths), list(cls.orders)
+        if msg_id in self.light:
+            lc = light_class(cls)
+            return lc, cls.unpacker, cls.unpacker.size, bytes([cls.crc_extra]), None
         if all(n == 1 for n in lengths):
             get = operator.itemgetter(*orders) if len(orders) > 1 else (lambda t, o=orders[0]: (t[o],))
             build = get
@@ -203,6 +257,8 @@ class FrameDecoder:
         payload = body[9:]
         if len(payload) < size:
             payload += bytes(size - len(payload))
+        if build is None:  # a light id: the wire values as they are
+            return tuple.__new__(cls, unpacker.unpack(payload[:size]))
         m = cls(*build(unpacker.unpack(payload[:size])))
         m._msgbuf = frame
         m._payload = frame[6:-2]
@@ -215,8 +271,8 @@ class Parser:
     """Stream parser. ``feed(data) -> list[message | UnknownFrame | BadFrame]`` in stream order
     (see module doc)."""
 
-    def __init__(self):
-        self._decoder = FrameDecoder()  # CRC check + unpack
+    def __init__(self, light=()):
+        self._decoder = FrameDecoder(light)  # CRC check + unpack (``light``: see FrameDecoder)
         self.mav = self._decoder.mav
         self._buf = bytearray()
         self._fold = 0  # bytes at the front of _buf inside a fault already reported
@@ -261,16 +317,23 @@ class Parser:
     def feed(self, data: bytes) -> list:
         out: list = []
         buf = self._buf
-        if not buf and len(data) > 3 and data[0] == _V2:  # fast path: exactly one whole frame
-            n = _frame_len(data, 0)
-            if n == len(data):
-                m = self._decode(bytearray(data))
-                if not isinstance(m, (str, mavlink2.MAVLink_unknown)):
-                    out.append(m)
-                    return out
         buf += data
         i = 0
         size = len(buf)
+        # fast path: whole, valid, unsigned MAVLink 2 frames back to back from the start (a
+        # lockstep step's frames in one read) -- exactly what the scan below does with them (a
+        # magic at i, the header's length, a valid decode -> taken, on to i + n); the first
+        # thing that is not such a frame goes to the scan, from where the fast path stopped
+        decode = self._decode
+        while size - i >= 12 and buf[i] == _V2 and not buf[i + 2]:
+            n = buf[i + 1] + 12
+            if i + n > size:
+                break
+            m = decode(buf[i : i + n])
+            if type(m) is str or isinstance(m, mavlink2.MAVLink_unknown):
+                break
+            out.append(m)
+            i += n
         while i < size:
             mt = _MAGIC_RE.search(buf, i)
             j = mt.start() if mt is not None else size

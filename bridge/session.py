@@ -138,7 +138,9 @@ class LockstepSession:
         self._frame = local_frame(self._home)
         self._geo_ned: list | None = None  # the last position converted, and its result
         self._geo = None
-        self.parser = Parser()
+        # the peer's HIL_ACTUATOR_CONTROLS as light tuples (mavlink_io.LightMessage): read field
+        # by field below, never forwarded; every other message (and the GCS side) as pymavlink's
+        self.parser = Parser(light=(mavlink2.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS,))
         self.gcs_parser = Parser()
         self.phase = self.HITL_WAIT if self.opt.hitl else self.FREE_RUN
         self.cmd: ActuatorCommand = idle_command()
