@@ -19,7 +19,8 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from tiltsil.config import VehicleConfig
-from tiltsil.vehicle_model.actuator_map import MOTOR_CHANNELS, SERVO_CHANNELS, motor_speed_from_control, tilt_from_control
+from tiltsil.vehicle_model.actuator_map import (MOTOR_CHANNELS, SERVO_CHANNELS, motor_speed_from_control, tilt_from_control,
+                                                 tilt_max_rad)
 
 ARMED_FLAG = mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
 LOCKSTEP_FLAG = mavlink2.HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP  # SITL only; HITL reuses 'flags'
@@ -55,8 +56,17 @@ def decode_controls(cfg: VehicleConfig, controls, mode: int) -> ActuatorCommand:
         # checks below would all pass; anything else takes them for the exact fault
         if not int(mode) & ARMED_FLAG:
             return ActuatorCommand(np.zeros(4), np.zeros(4), False)
-        return ActuatorCommand(motor_speed_from_control(cfg, np.array([m0, m1, m2, m3])),
-                               tilt_from_control(cfg, np.array([s0, s1, s2, s3])), True)
+        # motor_speed_from_control / tilt_from_control in Python floats: np.clip is
+        # ``lo if x < lo else hi if x > hi else x`` (it keeps -0.0) and the product is the same
+        # IEEE multiply, so the arrays are bit for bit theirs (tests/test_bridge_session.py)
+        w = cfg.rotor.max_speed_rad_s
+        a = tilt_max_rad(cfg)
+        return ActuatorCommand(
+            np.array([(0.0 if m0 < 0.0 else 1.0 if m0 > 1.0 else m0) * w, (0.0 if m1 < 0.0 else 1.0 if m1 > 1.0 else m1) * w,
+                      (0.0 if m2 < 0.0 else 1.0 if m2 > 1.0 else m2) * w, (0.0 if m3 < 0.0 else 1.0 if m3 > 1.0 else m3) * w]),
+            np.array([(-1.0 if s0 < -1.0 else 1.0 if s0 > 1.0 else s0) * a, (-1.0 if s1 < -1.0 else 1.0 if s1 > 1.0 else s1) * a,
+                      (-1.0 if s2 < -1.0 else 1.0 if s2 > 1.0 else s2) * a, (-1.0 if s3 < -1.0 else 1.0 if s3 > 1.0 else s3) * a]),
+            True)
     for i in MOTOR_CHANNELS + SERVO_CHANNELS:
         v = c[i]
         if not isinstance(v, (int, float)) or not math.isfinite(v):

@@ -105,7 +105,16 @@ class FramePacker:
 
     def frame(self, link, *values) -> bytes:
         payload = self._st.pack(*values)
-        body = payload.rstrip(b"\0") or payload[:1]
+        return self.frame_payload(link, payload.rstrip(b"\0") or payload[:1])
+
+    def payload(self, *values) -> bytes:
+        """The (truncated) payload of ``values``: :meth:`frame_payload` frames it for any link,
+        so one set of values packed once can go out on two streams (the bridge's peer and its
+        sensor record) with each stream's own sequence numbers."""
+        payload = self._st.pack(*values)
+        return payload.rstrip(b"\0") or payload[:1]
+
+    def frame_payload(self, link, body: bytes) -> bytes:
         mav = link.mav
         seq = mav.seq
         mav.seq = (seq + 1) % 256

@@ -131,6 +131,16 @@ def _floats(v, n: int) -> list:
 
 
 def hil_state_quaternion(enc: Encoder, state, lat_deg: float, lon_deg: float, alt_m: float) -> bytes:
+    return _HIL_STATE_QUATERNION.frame_payload(enc, hil_state_quaternion_payload(state, lat_deg, lon_deg, alt_m))
+
+
+def frame_hil_state_quaternion(enc: Encoder, payload: bytes) -> bytes:
+    """A HIL_STATE_QUATERNION frame of a payload from :func:`hil_state_quaternion_payload`."""
+    return _HIL_STATE_QUATERNION.frame_payload(enc, payload)
+
+
+def hil_state_quaternion_payload(state, lat_deg: float, lon_deg: float, alt_m: float) -> bytes:
+    """HIL_STATE_QUATERNION's payload (MAVLink 2-truncated) for the true ``state``."""
     q = state.quat
     q = q.tolist() if type(q) is np.ndarray and q.shape == (4,) else [float(x) for x in np.asarray(q, dtype=float).reshape(4)]
     p, r, y = _floats(state.omega_frd, 3)
@@ -139,8 +149,8 @@ def hil_state_quaternion(enc: Encoder, state, lat_deg: float, lon_deg: float, al
     ax, ay, az = _floats(state.specific_force_frd, 3)
     speed = _ci(math.sqrt(vx * vx + vy * vy + vz * vz), 0, 65535)
     # wire order: time_usec, q[4], rates, lat, lon, alt, vx, vy, vz, ind/true airspeed, x/y/zacc
-    return _HIL_STATE_QUATERNION.frame(
-        enc, int(state.time_us), *q, p, r, y,
+    return _HIL_STATE_QUATERNION.payload(
+        int(state.time_us), *q, p, r, y,
         _ci(float(lat_deg) * 1e7, -_INT32, _INT32), _ci(float(lon_deg) * 1e7, -_INT32, _INT32), _ci(float(alt_m) * 1000.0, -_INT32, _INT32),
         _ci(vx, -_INT16, _INT16), _ci(vy, -_INT16, _INT16), _ci(vz, -_INT16, _INT16), speed, speed,
         _ci(ax / G0 * 1000.0, -_INT16, _INT16), _ci(ay / G0 * 1000.0, -_INT16, _INT16), _ci(az / G0 * 1000.0, -_INT16, _INT16))

@@ -33,8 +33,10 @@ class SensorRecord:
         self._enc = Encoder()
         self.records = 0
 
-    def write(self, time_us: int, frames: list[bytes], state, lat: float, lon: float, alt: float) -> None:
-        """The frames sent at ``time_us`` (HIL_SENSOR, HIL_GPS, ...) and the true state."""
+    def write(self, time_us: int, frames: list[bytes], state, lat: float, lon: float, alt: float,
+              state_payload: bytes | None = None) -> None:
+        """The frames sent at ``time_us`` (HIL_SENSOR, HIL_GPS, ...) and the true state
+        (``state_payload``: its HIL_STATE_QUATERNION payload when already packed for the peer)."""
         f = self._f
         if f is None:
             return
@@ -43,7 +45,9 @@ class SensorRecord:
             f.write(ts)
             f.write(fr)
         f.write(ts)
-        f.write(messages.hil_state_quaternion(self._enc, state, lat, lon, alt))
+        if state_payload is None:
+            state_payload = messages.hil_state_quaternion_payload(state, lat, lon, alt)
+        f.write(messages.frame_hil_state_quaternion(self._enc, state_payload))
         self.records += len(frames) + 1
 
     def close(self) -> Path:

@@ -241,12 +241,15 @@ class LockstepSession:
         if gps is not None:
             frames.append(messages.hil_gps(self.enc, gps))
             self.sent["HIL_GPS"] += 1
+        hqs = None  # the true state's HIL_STATE_QUATERNION payload: packed once for the peer and the record
         if self.hil_state_requested and not self.opt.hitl:
             lat, lon, alt = self._geodetic(state.position_ned)
-            frames.append(messages.hil_state_quaternion(self.enc, state, lat, lon, alt))
+            hqs = messages.hil_state_quaternion_payload(state, lat, lon, alt)
+            frames.append(messages.frame_hil_state_quaternion(self.enc, hqs))
             self.sent["HIL_STATE_QUATERNION"] += 1
         if self._sens_rec is not None:  # what went to PX4 and the truth (ekf15)
-            self._sens_rec.write(t, frames[:2] if gps is not None else frames[:1], state, *self._geodetic(state.position_ned))
+            self._sens_rec.write(t, frames[:2] if gps is not None else frames[:1], state, *self._geodetic(state.position_ned),
+                                 state_payload=hqs)
         if t >= self._next_hb_us:
             frames.append(self._heartbeat())
             self._next_hb_us = t + HEARTBEAT_PERIOD_US
