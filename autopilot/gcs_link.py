@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
+from tiltsil.bridge.mavlink_io import FramePacker
 from tiltsil.frames import quat_to_euler
 
 from . import commander as cm
@@ -166,6 +167,7 @@ class GcsLink:
         self._mission_links = {e.name: MissionLink(self.missions, sysid) for e in self.endpoints}
         self._mission_links[None] = MissionLink(self.missions, sysid)
         self.streams = gcs_streams.Streams(self)
+        self._batch: list[bytes] | None = None  # frames of the step being sent (tick)
 
     # ------------------------------------------------------------------ plumbing
     @property
@@ -181,19 +183,39 @@ class GcsLink:
         self.endpoints = []
 
     def _pack(self, msg) -> bytes:
-        buf = bytes(msg.pack(self.mav))
-        self.mav.seq = (self.mav.seq + 1) % 256
-        return buf
+        """One MAVLink 2 frame of ``msg``: the bytes pymavlink's ``msg.pack`` writes, packed by a
+        precompiled ``FramePacker`` for every message without text fields (tests/test_gcs_pack.py)."""
+        spec = _PACKERS.get(type(msg), False)
+        if spec is False:
+            spec = _PACKERS[type(msg)] = _packer_spec(type(msg))
+        if spec is None:  # text fields (STATUSTEXT, PARAM_VALUE, ...): pymavlink's own pack
+            buf = bytes(msg.pack(self.mav))
+            self.mav.seq = (self.mav.seq + 1) % 256
+            return buf
+        fp, fields = spec
+        vals = []
+        for f, n in fields:
+            if n:
+                vals += getattr(msg, f)[:n]
+            else:
+                vals.append(getattr(msg, f))
+        return fp.frame(self, *vals)
 
     def send(self, msg, only: Endpoint | None = None) -> None:
         buf = self._pack(msg)
+        if self._batch is not None and only is None:
+            self._batch.append(buf)  # tick(): the step's streams go out in one datagram
+            return
+        self._send_bytes(buf, only)
+
+    def _send_bytes(self, buf: bytes, only: Endpoint | None = None, n: int = 1) -> None:
         for e in ([only] if only else self.endpoints):
             d = e.dest()
             if d is None:
                 continue
             try:
                 e.sock.sendto(buf, d)
-                e.tx += 1
+                e.tx += n
             except OSError:  # nobody listening (ECONNREFUSED on loopback) or buffer full
                 pass
 
@@ -484,19 +506,28 @@ class GcsLink:
         if t_us < self._earliest_due and not self._param_stream:
             return
         earliest = None
-        for name, iv in self.intervals_us.items():
-            if iv <= 0:
-                continue
-            due = self._next_due.get(name)
-            if due is None or t_us >= due:
-                if self.send_message(name):
-                    due = self._next_due[name] = (t_us if due is None or t_us - due > iv else due) + iv
-                else:
-                    due = None  # nothing to send yet: try again next step
-            if due is None:
-                earliest = 0
-            elif earliest is None or due < earliest:
-                earliest = due
+        # the streams due at this step go out together: one datagram per endpoint (as PX4's
+        # mavlink module fills a datagram; MAVSDK, QGroundControl and pymavlink read every frame
+        # of a datagram), in the order they were packed
+        self._batch = batch = []
+        try:
+            for name, iv in self.intervals_us.items():
+                if iv <= 0:
+                    continue
+                due = self._next_due.get(name)
+                if due is None or t_us >= due:
+                    if self.send_message(name):
+                        due = self._next_due[name] = (t_us if due is None or t_us - due > iv else due) + iv
+                    else:
+                        due = None  # nothing to send yet: try again next step
+                if due is None:
+                    earliest = 0
+                elif earliest is None or due < earliest:
+                    earliest = due
+        finally:
+            self._batch = None
+            if batch:
+                self._send_bytes(batch[0] if len(batch) == 1 else b"".join(batch), n=len(batch))
         self._earliest_due = earliest if earliest is not None else 1 << 62
         self._drain_param_stream()
 
@@ -584,6 +615,18 @@ class GcsLink:
             act = (act + [0.0] * 32)[:32]
             return mav.actuator_output_status_encode(t, 0xFFFF, act)
         return None
+
+
+_PACKERS: dict[type, tuple | None] = {}
+
+
+def _packer_spec(cls):
+    """(FramePacker, [(field, array length or 0)] in wire order) for pymavlink message class
+    ``cls``; None for a message with text fields (pymavlink packs those)."""
+    if any(t == "char" for t in cls.fieldtypes):
+        return None
+    return FramePacker(cls), [(f, n) for f, n in zip(cls.ordered_fieldnames, cls.array_lengths
+                                                    if len(cls.array_lengths) == len(cls.ordered_fieldnames) else [0] * len(cls.ordered_fieldnames))]
 
 
 class BadParam(ValueError):

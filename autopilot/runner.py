@@ -42,7 +42,7 @@ import numpy as np
 
 from tiltsil.clock import s_to_us, us_to_s
 from tiltsil.config import VehicleConfig
-from tiltsil.vehicle_model.actuator_map import control_from_motor_speed, control_from_tilt
+from tiltsil.vehicle_model.actuator_map import control_from_motor_speed, control_from_tilt, tilt_max_rad
 
 from .commander import FAILSAFE_ESCALATE_US, Commander
 from .estimate import Estimator
@@ -134,6 +134,33 @@ _ZERO4 = np.zeros(4)
 _ZERO4.flags.writeable = False
 _ZERO16 = np.zeros(16)
 _ZERO16.flags.writeable = False
+
+
+_ZEROS8 = [0.0] * 8
+
+
+def _controls_of(cfg: VehicleConfig, omega, alpha) -> np.ndarray:
+    """The 16 HIL_ACTUATOR_CONTROLS values of rotor speeds ``omega`` and tilts ``alpha``:
+    ``control_from_motor_speed`` in 0-3, ``control_from_tilt`` in 4-7 (``vehicle_model.
+    actuator_map``), bit for bit -- the same numpy division and wrap, the clip in Python floats
+    (np.clip's ``lo if x < lo else hi if x > hi else x``) -- with one array built instead of
+    five; FloatingPointError when a value is not finite."""
+    u = (np.asarray(omega, dtype=float) / cfg.rotor.max_speed_rad_s).tolist()
+    a = np.asarray(alpha, dtype=float)
+    v = (np.arctan2(np.sin(a), np.cos(a)) / tilt_max_rad(cfg)).tolist()
+    if type(u) is not list or type(v) is not list or len(u) != 4 or len(v) != 4:  # not 4 + 4: as before
+        controls = np.zeros(16)
+        controls[0:4] = control_from_motor_speed(cfg, omega)
+        controls[4:8] = control_from_tilt(cfg, alpha)
+        if not np.all(np.isfinite(controls)):
+            raise FloatingPointError("non-finite actuator output")
+    else:
+        vals = [0.0 if x < 0.0 else 1.0 if x > 1.0 else x for x in u] + [-1.0 if x < -1.0 else 1.0 if x > 1.0 else x for x in v]
+        for x in vals:
+            if x - x != 0.0:  # NaN (inf is clipped, as np.clip does)
+                raise FloatingPointError("non-finite actuator output")
+        controls = np.array(vals + _ZEROS8)
+    return controls
 
 
 def _default_controller_factory(cfg: VehicleConfig):
@@ -290,7 +317,8 @@ class Autopilot:
             self._answer_sent_ns = time.perf_counter_ns()
             try:
                 if out is not None:
-                    outputs.thrust_n = np.asarray(getattr(out.allocation, "thrust_n", self.cfg.kf * out.motor_speed_rad_s ** 2), float)
+                    th = getattr(out.allocation, "thrust_n", None)
+                    outputs.thrust_n = np.asarray(self.cfg.kf * out.motor_speed_rad_s ** 2 if th is None else th, float)
                     outputs.tilt_rad = np.asarray(out.tilt_rad, float)
                 outputs.controls = controls
                 outputs.rate_sp = getattr(out, "rate_setpoint_frd", None)  # ATTITUDE_TARGET (gcs_streams)
@@ -405,11 +433,7 @@ class Autopilot:
             out = self.controller.update(t, est.state, PoseSetpoint(sp.position_ned, sp.quat, sp.velocity_ned,
                                                                     accel_ned=getattr(sp, "accel_ned", None)))
             stage = "allocator"
-            controls = np.zeros(16)
-            controls[0:4] = control_from_motor_speed(self.cfg, out.motor_speed_rad_s)
-            controls[4:8] = control_from_tilt(self.cfg, out.tilt_rad)
-            if not np.all(np.isfinite(controls)):
-                raise FloatingPointError("non-finite actuator output")
+            controls = _controls_of(self.cfg, out.motor_speed_rad_s, out.tilt_rad)
         except Exception as e:  # noqa: BLE001 - the controller must never end a flight
             self._stage_failure(stage, t, e, failsafe=False)  # the failsafe is the one below
             self.stats.controller_failures += 1

@@ -73,7 +73,7 @@ def _inject(h: Harness, stage: str, n: int, monkeypatch):
     elif stage == "controller":
         ap.controller.update = _flaky(ap.controller.update, n)
     elif stage == "allocator":
-        monkeypatch.setattr(runner_mod, "control_from_motor_speed", _flaky(runner_mod.control_from_motor_speed, n))
+        monkeypatch.setattr(runner_mod, "_controls_of", _flaky(runner_mod._controls_of, n))  # the actuator map of the allocation
     elif stage == "gcs_streams":
         ap.gcs.tick = _flaky(ap.gcs.tick, n)
     elif stage == "trace":
