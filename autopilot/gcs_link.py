@@ -538,6 +538,16 @@ class GcsLink:
 
     def send_message(self, name: str, ep: Endpoint | None = None) -> bool:
         """Encode and send one message now; False when there is nothing to send yet."""
+        fast = _FAST_FRAMES.get(name)
+        if fast is not None:  # the high-rate streams: straight to bytes (the frames _build + _pack give)
+            buf = fast(self)
+            if buf is None:
+                return False
+            if self._batch is not None and ep is None:
+                self._batch.append(buf)
+            else:
+                self._send_bytes(buf, ep)
+            return True
         msg = self._build(name)
         if msg is None:
             return False
@@ -545,6 +555,44 @@ class GcsLink:
             self._last_hb_wall = time.monotonic()
         self.send(msg, ep)
         return True
+
+    # the high-rate streams (150 of the ~200 messages a second of sim time at the default rates)
+    # packed from the estimate without a pymavlink message: the values _build gives, in wire order
+    def _frame_attitude_quaternion(self) -> bytes | None:
+        est = self.est
+        if not est.have_state:
+            return None
+        s = est.state
+        q = [float(x) for x in s.quat]
+        return _FP_ATTITUDE_QUATERNION.frame(self, (self.now_us // 1000) & 0xFFFFFFFF, *q, *map(float, s.omega_frd),
+                                             0.0, 0.0, 0.0, 0.0)
+
+    def _frame_local_position_ned(self) -> bytes | None:
+        est = self.est
+        if not est.have_state:
+            return None
+        s = est.state
+        return _FP_LOCAL_POSITION_NED.frame(self, (self.now_us // 1000) & 0xFFFFFFFF, *map(float, s.position_ned),
+                                            *map(float, s.velocity_ned))
+
+    def _frame_attitude(self) -> bytes | None:
+        est = self.est
+        if not est.have_state:
+            return None
+        s = est.state
+        r, p, y = quat_to_euler(s.quat)
+        return _FP_ATTITUDE.frame(self, (self.now_us // 1000) & 0xFFFFFFFF, r, p, y, *map(float, s.omega_frd))
+
+    def _frame_global_position_int(self) -> bytes | None:
+        est = self.est
+        if not est.have_state:
+            return None
+        s = est.state
+        rel_mm = int(round(-s.position_ned[2] * 1000.0))
+        v = np.clip(np.round(s.velocity_ned * 100.0), -32768, 32767).astype(int)
+        hdg = int(round(math.degrees(quat_to_euler(s.quat)[2]) * 100.0)) % 36000
+        return _FP_GLOBAL_POSITION_INT.frame(self, (self.now_us // 1000) & 0xFFFFFFFF, s.lat_e7, s.lon_e7, s.alt_mm, rel_mm,
+                                             int(v[0]), int(v[1]), int(v[2]), hdg)
 
     def _build(self, name: str):
         mav, est, cmd = self.mav, self.est, self.cmd
@@ -627,6 +675,14 @@ def _packer_spec(cls):
         return None
     return FramePacker(cls), [(f, n) for f, n in zip(cls.ordered_fieldnames, cls.array_lengths
                                                     if len(cls.array_lengths) == len(cls.ordered_fieldnames) else [0] * len(cls.ordered_fieldnames))]
+
+
+_FP_ATTITUDE_QUATERNION = FramePacker(M.MAVLink_attitude_quaternion_message)
+_FP_LOCAL_POSITION_NED = FramePacker(M.MAVLink_local_position_ned_message)
+_FP_ATTITUDE = FramePacker(M.MAVLink_attitude_message)
+_FP_GLOBAL_POSITION_INT = FramePacker(M.MAVLink_global_position_int_message)
+_FAST_FRAMES = {"ATTITUDE_QUATERNION": GcsLink._frame_attitude_quaternion, "LOCAL_POSITION_NED": GcsLink._frame_local_position_ned,
+                "ATTITUDE": GcsLink._frame_attitude, "GLOBAL_POSITION_INT": GcsLink._frame_global_position_int}
 
 
 class BadParam(ValueError):
