@@ -46,7 +46,7 @@ SMOKE_ARGS = {
     "campaign.py": ["--smoke"],
     "live_view.py": ["--smoke"],
     "replay.py": lambda mission: [str(mission), "--repeat", "1"],
-    "mission.py": lambda mission: [str(mission), "--speed-factor", "0"],
+    "mission.py": lambda mission: [str(mission), "--speed-factor", "0", "--px4", "none", "--split-steps", "600"],
     "hitl_jitter.py": ["--seconds", "2"],
     "fig1.py": ["paper_pil"],
     "gcs_flood.py": ["--rate", "2000", "--seconds", "1"],

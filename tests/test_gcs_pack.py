@@ -204,6 +204,7 @@ def test_light_parser_gives_pymavlinks_messages(damage):
         assert getattr(got[0], "id", None) == ref[0].id  # HIL_SENSOR's own field "id"
 
 
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")  # np.sin(inf), as the numpy maps warn
 def test_actuator_maps_in_floats_are_numpys():
     rng = np.random.default_rng(2)
     edge = [-0.0, 0.0, 1.0, -1.0, -1e-3, 1.001, -1.001, 5e-324, -5e-324, 0.9999999999999999, 0.5]
