@@ -311,13 +311,13 @@ class LockstepSession:
         return out
 
     def _handle(self, msg, now: float) -> Outbox:
-        out = Outbox()
         name = msg.get_type()
         self.received[name] += 1
         if self.phase == self.HITL_WAIT:
             self._board_answered(name, now)
         if name == "HIL_ACTUATOR_CONTROLS":
             return self._on_actuators(msg, now)
+        out = Outbox()
         if self.opt.hitl:
             out.to_gcs.append(bytes(msg.get_msgbuf()))
             return out

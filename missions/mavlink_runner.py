@@ -22,7 +22,8 @@ Order of a run (:func:`arun`):
    comes from AUTOPILOT_VERSION (``Info.get_version``).
 5. **Telemetry rates** by SET_MESSAGE_INTERVAL: LOCAL_POSITION_NED and ATTITUDE_QUATERNION at
    50 Hz (the executor runs once per LOCAL_POSITION_NED sample), SERVO_OUTPUT_RAW and
-   ACTUATOR_OUTPUT_STATUS at 10 Hz.
+   ACTUATOR_OUTPUT_STATUS at 10 Hz; ATTITUDE and GLOBAL_POSITION_INT, which this run does not
+   read, at 5 Hz (the autopilot packs every stream inside the lockstep step).
 6. **Health** (MAVSDK ``Telemetry.health``: armable, home and local position ok), **arm** (a
    refusal shows the autopilot's STATUSTEXT reasons), then fly:
    * ``via="offboard"``: one executor update per telemetry sample; waypoints as offboard
@@ -83,6 +84,9 @@ from .mavlink_recording import MavlinkRecording
 BACKENDS = ("px4-sitl", "tiltsil-autopilot", "serial")
 MSG_LOCAL_POSITION_NED, MSG_ATTITUDE_QUATERNION, MSG_SERVO_OUTPUT_RAW, MSG_ACTUATOR_OUTPUT_STATUS = 32, 31, 36, 375
 MSG_ATTITUDE_TARGET, MSG_POSITION_TARGET_LOCAL_NED = 83, 85  # the autopilot's own setpoints, for the plots
+#: streams this run does not read (MAVSDK's Telemetry plugin decodes them): down to 5 Hz, as a
+#: ground station asks for what it shows (each one costs the lockstep step that packs it)
+MSG_ATTITUDE, MSG_GLOBAL_POSITION_INT = 30, 33
 TAIL_S = 1.0  # as tiltsil fly: keep recording this long after the last step
 #: tiltsil fly's exit codes plus these
 EXIT_LINK_LOST = 1
@@ -156,7 +160,8 @@ async def arun(mission, *, connect: str | None = None, px4: str | None = None, i
         if why:
             raise MissionRefused(why)
         for mid, hz in ((MSG_LOCAL_POSITION_NED, 50), (MSG_ATTITUDE_QUATERNION, 50), (MSG_SERVO_OUTPUT_RAW, 10),
-                        (MSG_ACTUATOR_OUTPUT_STATUS, 10), (MSG_ATTITUDE_TARGET, 10), (MSG_POSITION_TARGET_LOCAL_NED, 10)):
+                        (MSG_ACTUATOR_OUTPUT_STATUS, 10), (MSG_ATTITUDE_TARGET, 10), (MSG_POSITION_TARGET_LOCAL_NED, 10),
+                        (MSG_ATTITUDE, 5), (MSG_GLOBAL_POSITION_INT, 5)):
             await link.set_message_interval(mid, hz)
         res = await _fly(link, mission, pre, caps, via, out, display, stop_event, link_timeout_s, record, backend,
                          ready_timeout_s, plots)
