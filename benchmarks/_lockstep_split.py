@@ -112,7 +112,8 @@ def split(cfg, steps: int = 7500, seed: int = 7, warm: int = 500) -> dict:
     suite.sample = _timed(b, "sensors", suite.sample)
     sess.parser.feed = _timed(b, "decode", sess.parser.feed)
     patched = [(session_mod, "decode_controls", "decode")]
-    patched += [(messages, n, "encode") for n in ("hil_sensor", "hil_gps", "hil_state_quaternion_payload", "frame_hil_state_quaternion")]
+    patched += [(messages, n, "encode") for n in ("hil_sensor", "hil_gps", "hil_state_quaternion", "hil_state_quaternion_payload",
+                                                  "frame_hil_state_quaternion") if hasattr(messages, n)]  # (older trees: fewer)
     saved = [(mod, n, getattr(mod, n)) for mod, n, _ in patched]
     for mod, n, key in patched:
         setattr(mod, n, _timed(b, key, getattr(mod, n)))
