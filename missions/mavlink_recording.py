@@ -54,6 +54,8 @@ class MavlinkRecording:
         self.rec_period_us = s_to_us(1.0 / mission.rates.record_hz)
         self.next_rec = 0
         self.next_margin = 0
+        self._margin_rows: list[int] = []  # rows handed to the margin batch (last_margin)
+        self._margin_last = float("nan")
         self.log = None
         self.rec = None
         from tiltsil.vehicle_model.rotor_geometry import geometry_from_config
@@ -110,6 +112,7 @@ class MavlinkRecording:
         if airborne and t >= self.next_margin:
             self.next_margin = t + 100_000  # 10 Hz, as tiltsil fly
             self.margins.add(self.data.n - 1, t, float(r[S["euler"].start]), float(r[S["euler"].start + 1]))
+            self._margin_rows.append(self.data.n - 1)
         if self.log is not None and t >= self.next_rec:
             self.next_rec = t + self.rec_period_us
             tl = np.nan_to_num(tilt)
@@ -131,9 +134,18 @@ class MavlinkRecording:
             self.rec.write("/mission/events", ev.time_us, ev.as_dict())
 
     def last_margin(self) -> float:
-        col = self.data.raw[: self.data.n, SLICES["margin"]][:, 0]
-        ok = col[~np.isnan(col)]
-        return float(ok[-1]) if ok.size else float("nan")
+        """The newest margin solved so far (NaN before the first). Only the rows handed to the
+        margin batch ever get one, in row order: the newest of them with a value, looked up from
+        the end of that list (the rows still pending), not by scanning the whole column every
+        sample as before (which grew with the flight)."""
+        rows, raw, c = self._margin_rows, self.data.raw, SLICES["margin"].start
+        for k in range(len(rows) - 1, -1, -1):
+            v = raw[rows[k], c]
+            if v == v:  # not NaN
+                self._margin_last = float(v)
+                del rows[:k]  # older rows cannot be newer than this one
+                break
+        return self._margin_last
 
     def finish(self, status: str, detail: str, summary: dict | None, t_us: int) -> Path | None:
         try:
