@@ -98,7 +98,9 @@ class Harness:
         self.ap.estimator = self.est
         self.ap.gcs.est = self.est
         self.sent: list = []
-        self.ap.gcs.send = lambda msg, only=None: self.sent.append(msg)
+        # what the GCS face sends, as a ground station reads it: every datagram's bytes (the
+        # packed frames, one datagram per step for the streams) parsed back by pymavlink
+        self.ap.gcs._send_bytes = lambda buf, only=None, n=1: self.sent.extend(M.MAVLink(None).parse_buffer(bytes(buf)) or [])
         self.answers: list[tuple[int, bool]] = []
         self.ap.sim.send_actuators = lambda t, c, armed: self.answers.append((int(t), bool(armed)))
         self.mav = M.MAVLink(None, srcSystem=255, srcComponent=190)
