@@ -167,7 +167,6 @@ class GcsLink:
         self._mission_links = {e.name: MissionLink(self.missions, sysid) for e in self.endpoints}
         self._mission_links[None] = MissionLink(self.missions, sysid)
         self.streams = gcs_streams.Streams(self)
-        self._batch: list[bytes] | None = None  # frames of the step being sent (tick)
 
     # ------------------------------------------------------------------ plumbing
     @property
@@ -202,13 +201,11 @@ class GcsLink:
         return fp.frame(self, *vals)
 
     def send(self, msg, only: Endpoint | None = None) -> None:
-        buf = self._pack(msg)
-        if self._batch is not None and only is None:
-            self._batch.append(buf)  # tick(): the step's streams go out in one datagram
-            return
-        self._send_bytes(buf, only)
+        self._send_bytes(self._pack(msg), only)
 
     def _send_bytes(self, buf: bytes, only: Endpoint | None = None, n: int = 1) -> None:
+        """One datagram per message, as before: the streams of a step sent as one datagram were
+        tried and broke MAVSDK's Mission-plugin flight (tests/test_mission_run.py), so not that."""
         for e in ([only] if only else self.endpoints):
             d = e.dest()
             if d is None:
@@ -506,28 +503,19 @@ class GcsLink:
         if t_us < self._earliest_due and not self._param_stream:
             return
         earliest = None
-        # the streams due at this step go out together: one datagram per endpoint (as PX4's
-        # mavlink module fills a datagram; MAVSDK, QGroundControl and pymavlink read every frame
-        # of a datagram), in the order they were packed
-        self._batch = batch = []
-        try:
-            for name, iv in self.intervals_us.items():
-                if iv <= 0:
-                    continue
-                due = self._next_due.get(name)
-                if due is None or t_us >= due:
-                    if self.send_message(name):
-                        due = self._next_due[name] = (t_us if due is None or t_us - due > iv else due) + iv
-                    else:
-                        due = None  # nothing to send yet: try again next step
-                if due is None:
-                    earliest = 0
-                elif earliest is None or due < earliest:
-                    earliest = due
-        finally:
-            self._batch = None
-            if batch:
-                self._send_bytes(batch[0] if len(batch) == 1 else b"".join(batch), n=len(batch))
+        for name, iv in self.intervals_us.items():
+            if iv <= 0:
+                continue
+            due = self._next_due.get(name)
+            if due is None or t_us >= due:
+                if self.send_message(name):
+                    due = self._next_due[name] = (t_us if due is None or t_us - due > iv else due) + iv
+                else:
+                    due = None  # nothing to send yet: try again next step
+            if due is None:
+                earliest = 0
+            elif earliest is None or due < earliest:
+                earliest = due
         self._earliest_due = earliest if earliest is not None else 1 << 62
         self._drain_param_stream()
 
@@ -543,10 +531,7 @@ class GcsLink:
             buf = fast(self)
             if buf is None:
                 return False
-            if self._batch is not None and ep is None:
-                self._batch.append(buf)
-            else:
-                self._send_bytes(buf, ep)
+            self._send_bytes(buf, ep)
             return True
         msg = self._build(name)
         if msg is None:

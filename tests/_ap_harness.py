@@ -99,7 +99,7 @@ class Harness:
         self.ap.gcs.est = self.est
         self.sent: list = []
         # what the GCS face sends, as a ground station reads it: every datagram's bytes (the
-        # packed frames, one datagram per step for the streams) parsed back by pymavlink
+        # packed frames) parsed back by pymavlink
         self.ap.gcs._send_bytes = lambda buf, only=None, n=1: self.sent.extend(M.MAVLink(None).parse_buffer(bytes(buf)) or [])
         self.answers: list[tuple[int, bool]] = []
         self.ap.sim.send_actuators = lambda t, c, armed: self.answers.append((int(t), bool(armed)))

@@ -6,7 +6,7 @@ for byte and value for value:
   numbers running on; pymavlink parses them back;
 * the high-rate streams packed straight from the estimate (ATTITUDE_QUATERNION, LOCAL_POSITION_NED,
   ATTITUDE, GLOBAL_POSITION_INT) are the bytes of ``_build`` + pymavlink's pack;
-* a step's streams go out as one datagram that pymavlink reads as the same messages;
+* a step's streams go out one message per datagram, as pymavlink reads them;
 * the light tuples (``bridge.mavlink_io.LightMessage``) carry pymavlink's values, and the parser's
   back-to-back fast path gives what pymavlink's stream parser gives, damage included;
 * the actuator maps in Python floats (bridge ``decode_controls``, autopilot ``_controls_of``) are
@@ -110,10 +110,11 @@ def test_fast_streams_are_the_built_frames():
         ap.gcs.close()
 
 
-def test_a_steps_streams_are_one_datagram_of_the_same_messages():
+def test_a_steps_streams_are_datagrams_pymavlink_reads():
+    """Every stream due at the first step goes out, one message per datagram (a step's streams in
+    one datagram were tried: MAVSDK's Mission-plugin flight broke), with running sequence numbers."""
     rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     rx.bind(("127.0.0.1", 0))
-    rx.settimeout(5)
     ap = Autopilot(CFG, Ports(sim_port=free_port(), mavsdk_port=rx.getsockname()[1],
                               mavsdk_local_port=free_port(socket.SOCK_DGRAM), qgc_port=0))
     try:
@@ -134,13 +135,12 @@ def test_a_steps_streams_are_one_datagram_of_the_same_messages():
         except socket.timeout:
             pass
         batches = [M.MAVLink(None).parse_buffer(g) for g in grams]
-        big = [b for b in batches if len(b) > 1]
-        assert len(big) == 1  # the streams: one datagram (the mission protocol's own go apart)
-        msgs = big[0]
+        assert all(len(b) == 1 for b in batches)
+        msgs = [b[0] for b in batches]
         names = [m.get_type() for m in msgs]
         assert {"HEARTBEAT", "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "GLOBAL_POSITION_INT", "SYS_STATUS"} <= set(names)
-        assert len(names) >= 10 and link.endpoints[0].tx == sum(len(b) for b in batches)
-        assert [m.get_seq() for m in msgs] == list(range(msgs[0].get_seq(), msgs[0].get_seq() + len(msgs)))
+        assert len(names) >= 10 and link.endpoints[0].tx == len(names)
+        assert [m.get_seq() for m in msgs] == [(msgs[0].get_seq() + k) % 256 for k in range(len(msgs))]
     finally:
         ap.gcs.close()
         rx.close()
