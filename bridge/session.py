@@ -138,7 +138,9 @@ class LockstepSession:
         self._frame = local_frame(self._home)
         self._geo_ned: list | None = None  # the last position converted, and its result
         self._geo = None
-        self.parser = Parser()
+        # the peer's HIL_ACTUATOR_CONTROLS as light tuples (mavlink_io.LightMessage): read field
+        # by field below, never forwarded; every other message (and the GCS side) as pymavlink's
+        self.parser = Parser(light=(mavlink2.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS,))
         self.gcs_parser = Parser()
         self.phase = self.HITL_WAIT if self.opt.hitl else self.FREE_RUN
         self.cmd: ActuatorCommand = idle_command()
@@ -239,12 +241,15 @@ class LockstepSession:
         if gps is not None:
             frames.append(messages.hil_gps(self.enc, gps))
             self.sent["HIL_GPS"] += 1
+        hqs = None  # the true state's HIL_STATE_QUATERNION payload: packed once for the peer and the record
         if self.hil_state_requested and not self.opt.hitl:
             lat, lon, alt = self._geodetic(state.position_ned)
-            frames.append(messages.hil_state_quaternion(self.enc, state, lat, lon, alt))
+            hqs = messages.hil_state_quaternion_payload(state, lat, lon, alt)
+            frames.append(messages.frame_hil_state_quaternion(self.enc, hqs))
             self.sent["HIL_STATE_QUATERNION"] += 1
         if self._sens_rec is not None:  # what went to PX4 and the truth (ekf15)
-            self._sens_rec.write(t, frames[:2] if gps is not None else frames[:1], state, *self._geodetic(state.position_ned))
+            self._sens_rec.write(t, frames[:2] if gps is not None else frames[:1], state, *self._geodetic(state.position_ned),
+                                 state_payload=hqs)
         if t >= self._next_hb_us:
             frames.append(self._heartbeat())
             self._next_hb_us = t + HEARTBEAT_PERIOD_US
@@ -306,13 +311,13 @@ class LockstepSession:
         return out
 
     def _handle(self, msg, now: float) -> Outbox:
-        out = Outbox()
         name = msg.get_type()
         self.received[name] += 1
         if self.phase == self.HITL_WAIT:
             self._board_answered(name, now)
         if name == "HIL_ACTUATOR_CONTROLS":
             return self._on_actuators(msg, now)
+        out = Outbox()
         if self.opt.hitl:
             out.to_gcs.append(bytes(msg.get_msgbuf()))
             return out
