@@ -39,6 +39,7 @@ kind = "land"
 SMOKE_ARGS = {
     "envelope.py": ["--smoke"],
     "physics_step.py": ["--smoke"],
+    "tick_kernel.py": ["--smoke"],
     "bridge.py": ["--smoke"],
     "startup.py": ["--smoke"],
     "sim.py": ["--smoke"],
