@@ -53,7 +53,7 @@ import math
 import numpy as np
 from numba import njit
 
-from tiltsil.frames import dcm_to_quat, quat_multiply, quat_normalize, quat_to_dcm
+from tiltsil.frames import dcm_elements, dcm_to_quat, quat_multiply, quat_normalize, quat_to_dcm
 from tiltsil.vehicle_model.sensor_sampling import (SO_ACC, SO_BARO_ALT, SO_GPS_EPH, SO_GPS_EPV, SO_GPS_POS, SO_GPS_SACC, SO_GPS_VEL,
                                                    SO_GYRO, SO_HAS_BARO, SO_HAS_GPS, SO_HAS_IMU, SO_HAS_MAG, SO_MAG)
 
@@ -205,71 +205,131 @@ def predict(xn, P, es, ep, gyro, acc, dt):
     """Propagate the nominal state and the covariance over ``dt`` [s] to this IMU sample, whose
     gyro and accelerometer values are the body rate and specific force over the interval (as
     the sensor model gives them: delta-angle/delta-velocity semantics): q (x) Exp(omega dt), the
-    specific force rotated by the mid-interval attitude."""
-    w = np.empty(3)
+    specific force rotated by the mid-interval attitude.
+
+    The arithmetic is that of the dense form ``A = Phi P`` then ``P = A Phi^T`` (upper
+    triangle, mirrored) with the zero entries of Phi skipped, written out on Phi's block
+    structure: the same non-zero terms summed in the same order from 0.0, so the same numbers
+    (a structural entry of Phi that happens to be 0.0 adds a 0.0 term, which changes no finite
+    sum), without the two 16x16 temporaries and their 2 x 16^3 loop. Rows of Phi below the
+    position block are identity rows: their rows of ``A`` are P's own, and the bias block of P
+    is only ``0.0 +``-copied."""
+    w0 = gyro[0] - xn[X_BG]
+    w1 = gyro[1] - xn[X_BG + 1]
+    w2 = gyro[2] - xn[X_BG + 2]
     a = np.empty(3)
     for k in range(3):
-        w[k] = gyro[k] - xn[X_BG + k]
         a[k] = acc[k] - xn[X_BA + k]
-    q0 = xn[X_Q:X_Q + 4].copy()
-    q = quat_normalize(quat_multiply(q0, _exp_quat(w[0] * dt, w[1] * dt, w[2] * dt)))
-    Rm = quat_to_dcm(_mid(q0, q))
-    an = Rm @ a
+    # q1 = normalize(q0 (x) Exp(w dt))  (tiltsil.frames.quat_multiply / quat_normalize, _exp_quat)
+    p0 = xn[X_Q]
+    p1 = xn[X_Q + 1]
+    p2 = xn[X_Q + 2]
+    p3 = xn[X_Q + 3]
+    r0 = w0 * dt
+    r1 = w1 * dt
+    r2 = w2 * dt
+    ang = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
+    if ang < 1e-12:
+        e0 = 1.0
+        e1 = 0.5 * r0
+        e2 = 0.5 * r1
+        e3 = 0.5 * r2
+    else:
+        sa = math.sin(0.5 * ang) / ang
+        e0 = math.cos(0.5 * ang)
+        e1 = r0 * sa
+        e2 = r1 * sa
+        e3 = r2 * sa
+    m0 = p0 * e0 - p1 * e1 - p2 * e2 - p3 * e3
+    m1 = p0 * e1 + p1 * e0 + p2 * e3 - p3 * e2
+    m2 = p0 * e2 - p1 * e3 + p2 * e0 + p3 * e1
+    m3 = p0 * e3 + p1 * e2 - p2 * e1 + p3 * e0
+    nq = math.sqrt(m0 * m0 + m1 * m1 + m2 * m2 + m3 * m3)
+    sq = 1.0 / nq if m0 >= 0.0 else -1.0 / nq
+    q0 = m0 * sq
+    q1 = m1 * sq
+    q2 = m2 * sq
+    q3 = m3 * sq
+    # mid-interval attitude (_mid)
+    m0 = p0 + q0
+    m1 = p1 + q1
+    m2 = p2 + q2
+    m3 = p3 + q3
+    nq = math.sqrt(m0 * m0 + m1 * m1 + m2 * m2 + m3 * m3)
+    sq = 1.0 / nq if m0 >= 0.0 else -1.0 / nq
+    R = np.empty((3, 3))
+    e = dcm_elements(m0 * sq, m1 * sq, m2 * sq, m3 * sq)
+    R[0, 0], R[0, 1], R[0, 2] = e[0], e[1], e[2]
+    R[1, 0], R[1, 1], R[1, 2] = e[3], e[4], e[5]
+    R[2, 0], R[2, 1], R[2, 2] = e[6], e[7], e[8]
+    an = R @ a
     an[2] += ep[EP_G]
     for k in range(3):
         xn[X_P + k] += xn[X_V + k] * dt + 0.5 * an[k] * dt * dt
         xn[X_V + k] += an[k] * dt
-    for k in range(4):
-        xn[X_Q + k] = q[k]
-    R = Rm
-    # ---- Phi = I + F dt
-    F = np.zeros((NE, NE))
-    for i in range(NE):
-        F[i, i] = 1.0
-    # dtheta: -[w]x dtheta dt - db_g dt
-    F[0, 1] = w[2] * dt
-    F[0, 2] = -w[1] * dt
-    F[1, 0] = -w[2] * dt
-    F[1, 2] = w[0] * dt
-    F[2, 0] = w[1] * dt
-    F[2, 1] = -w[0] * dt
-    for k in range(3):
-        F[E_TH + k, E_BG + k] = -dt
-        F[E_P + k, E_V + k] = dt
-    # dv: -R [a]x dtheta dt - R db_a dt
+    xn[X_Q] = q0
+    xn[X_Q + 1] = q1
+    xn[X_Q + 2] = q2
+    xn[X_Q + 3] = q3
+    # ---- Phi = I + F dt (dtheta: -[w]x dtheta dt - db_g dt; dv: -R [a]x dtheta dt - R db_a dt; dp: dv dt)
+    f01 = w2 * dt
+    f02 = -w1 * dt
+    f10 = -w2 * dt
+    f12 = w0 * dt
+    f20 = w1 * dt
+    f21 = -w0 * dt
+    ndt = -dt
+    # (R [a]x)[i, :] and -R dt, row by row: V[i, 0:3] the dtheta columns, V[i, 3:6] the db_a ones
+    V = np.empty((3, 6))
     for i in range(3):
-        # (R [a]x)[i, :] = R[i, :] x-products: column j of [a]x is a x e_j
-        c0 = R[i, 1] * a[2] - R[i, 2] * a[1]  # (R[a]x)[i,0] = R[i,:] . (a x e_0) ... expanded below
+        c0 = R[i, 1] * a[2] - R[i, 2] * a[1]
         c1 = R[i, 2] * a[0] - R[i, 0] * a[2]
         c2 = R[i, 0] * a[1] - R[i, 1] * a[0]
-        F[E_V + i, 0] = -c0 * dt
-        F[E_V + i, 1] = -c1 * dt
-        F[E_V + i, 2] = -c2 * dt
+        V[i, 0] = -c0 * dt
+        V[i, 1] = -c1 * dt
+        V[i, 2] = -c2 * dt
         for j in range(3):
-            F[E_V + i, E_BA + j] = -R[i, j] * dt
-    A = np.zeros((NE, NE))
-    for i in range(NE):
-        for k in range(NE):
-            f = F[i, k]
-            if f != 0.0:
-                for j in range(NE):
-                    A[i, j] += f * P[k, j]
-    for i in range(NE):
+            V[i, 3 + j] = -R[i, j] * dt
+    # ---- A = Phi P, rows 0..8 (rows 9..15 of Phi are identity rows: A's are P's)
+    A = np.empty((9, NE))
+    for j in range(NE):
+        A[0, j] = 0.0 + P[0, j] + f01 * P[1, j] + f02 * P[2, j] + ndt * P[9, j]
+        A[1, j] = 0.0 + f10 * P[0, j] + P[1, j] + f12 * P[2, j] + ndt * P[10, j]
+        A[2, j] = 0.0 + f20 * P[0, j] + f21 * P[1, j] + P[2, j] + ndt * P[11, j]
+        for i in range(3):
+            A[3 + i, j] = (0.0 + V[i, 0] * P[0, j] + V[i, 1] * P[1, j] + V[i, 2] * P[2, j] + P[3 + i, j] + V[i, 3] * P[12, j]
+                           + V[i, 4] * P[13, j] + V[i, 5] * P[14, j])
+            A[6 + i, j] = 0.0 + dt * P[3 + i, j] + P[6 + i, j]
+    # ---- P = A Phi^T, upper triangle mirrored; row i of A for i >= 9 is row i of P
+    for i in range(9):
         for j in range(i, NE):
-            acc_ = 0.0
-            for k in range(NE):
-                f = F[j, k]
-                if f != 0.0:
-                    acc_ += A[i, k] * f
-            P[i, j] = acc_
-            P[j, i] = acc_
+            if j == 0:
+                v = 0.0 + A[i, 0] + A[i, 1] * f01 + A[i, 2] * f02 + A[i, 9] * ndt
+            elif j == 1:
+                v = 0.0 + A[i, 0] * f10 + A[i, 1] + A[i, 2] * f12 + A[i, 10] * ndt
+            elif j == 2:
+                v = 0.0 + A[i, 0] * f20 + A[i, 1] * f21 + A[i, 2] + A[i, 11] * ndt
+            elif j < 6:
+                r = j - 3
+                v = (0.0 + A[i, 0] * V[r, 0] + A[i, 1] * V[r, 1] + A[i, 2] * V[r, 2] + A[i, j] + A[i, 12] * V[r, 3] + A[i, 13] * V[r, 4]
+                     + A[i, 14] * V[r, 5])
+            elif j < 9:
+                v = 0.0 + A[i, j - 3] * dt + A[i, j]
+            else:
+                v = 0.0 + A[i, j]
+            P[i, j] = v
+            P[j, i] = v
+    for i in range(9, NE):
+        for j in range(i, NE):
+            v = 0.0 + P[i, j]
+            P[i, j] = v
+            P[j, i] = v
     for k in range(3):
         P[E_TH + k, E_TH + k] += ep[EP_GYRO_PSD] * dt
         P[E_V + k, E_V + k] += ep[EP_ACC_PSD] * dt
         P[E_BG + k, E_BG + k] += ep[EP_GBIAS_PSD] * dt
         P[E_BA + k, E_BA + k] += ep[EP_ABIAS_PSD] * dt
     P[E_BB, E_BB] += ep[EP_BBIAS_PSD] * dt
-    return w
 
 
 @njit(cache=True)
