@@ -122,7 +122,7 @@ from tiltsil.records import fast_instance
 from tiltsil.allocator import runtime as _runtime
 from tiltsil.allocator.minmax import OUT_ACHIEVED, allocate_into
 from tiltsil.config import VehicleConfig
-from tiltsil.frames import quat_angle, quat_error_vector, quat_to_dcm
+from tiltsil.frames import quat_angle, quat_to_dcm
 from tiltsil.setpoint import PoseSetpoint  # noqa: F401  (defined in the core; re-exported here)
 
 __all__ = ["PoseSetpoint", "ControlOutput", "FullPoseController", "ControllerLimits"]
@@ -212,138 +212,190 @@ FORCE_LIMIT_CODES = {"none": FL_NONE, "envelope_box": FL_BOX, "px4": FL_PX4}
 
 
 @njit(cache=True)
-def _velocity_setpoint(p, pos, pos_sp, vel_ff):
+def _velocity_setpoint_xyz(p, pos, pos_sp, vel_ff):
     """PX4's ``_positionControl``: ``v_sp = v_ff + Kp (p_sp - p)``; horizontally limited to
     ``K_VMAX`` keeping the P part first and scaling the feed-forward into the remaining speed
-    (``ControlMath::constrainXY``), vertically clamped to [-``K_VUP``, ``K_VDN``] (NED)."""
-    vp = np.empty(3)
-    for i in range(3):
-        vp[i] = p[P_POS_KP + i] * (pos_sp[i] - pos[i])
+    (``ControlMath::constrainXY``), vertically clamped to [-``K_VUP``, ``K_VDN``] (NED).
+    Returns the three components (no array: the compiled step calls it every tick)."""
+    vp0 = p[P_POS_KP] * (pos_sp[0] - pos[0])
+    vp1 = p[P_POS_KP + 1] * (pos_sp[1] - pos[1])
+    vp2 = p[P_POS_KP + 2] * (pos_sp[2] - pos[2])
     vmax = p[K_VMAX]
-    vx = vp[0] + vel_ff[0]
-    vy = vp[1] + vel_ff[1]
+    vx = vp0 + vel_ff[0]
+    vy = vp1 + vel_ff[1]
     if vx * vx + vy * vy > vmax * vmax:
-        n0 = math.sqrt(vp[0] * vp[0] + vp[1] * vp[1])
+        n0 = math.sqrt(vp0 * vp0 + vp1 * vp1)
         if n0 >= vmax:  # the P part alone is too fast: it, scaled to the limit
-            vx = vp[0] / n0 * vmax
-            vy = vp[1] / n0 * vmax
+            vx = vp0 / n0 * vmax
+            vy = vp1 / n0 * vmax
         else:  # the largest s in [0, 1] with |v_p + s v_ff| = vmax
             a = vel_ff[0] * vel_ff[0] + vel_ff[1] * vel_ff[1]
-            b = 2.0 * (vp[0] * vel_ff[0] + vp[1] * vel_ff[1])
+            b = 2.0 * (vp0 * vel_ff[0] + vp1 * vel_ff[1])
             c = n0 * n0 - vmax * vmax
             sc = (-b + math.sqrt(b * b - 4.0 * a * c)) / (2.0 * a)
-            vx = vp[0] + sc * vel_ff[0]
-            vy = vp[1] + sc * vel_ff[1]
+            vx = vp0 + sc * vel_ff[0]
+            vy = vp1 + sc * vel_ff[1]
+    return vx, vy, min(p[K_VDN], max(-p[K_VUP], vp2 + vel_ff[2]))
+
+
+@njit(cache=True)
+def _velocity_setpoint(p, pos, pos_sp, vel_ff):
+    """:func:`_velocity_setpoint_xyz` as a (3,) array."""
     out = np.empty(3)
-    out[0] = vx
-    out[1] = vy
-    out[2] = min(p[K_VDN], max(-p[K_VUP], vp[2] + vel_ff[2]))
+    out[0], out[1], out[2] = _velocity_setpoint_xyz(p, pos, pos_sp, vel_ff)
     return out
 
 
 @njit(cache=True)
-def _px4_thrust_limit(f, t_max, t_min, xy_margin):
+def _px4_thrust_limit_xyz(f0, f1, f2, t_max, t_min, xy_margin):
     """PX4's thrust saturation (``PositionControl::_velocityControl`` with the thrust floor of
     ``_accelerationControl``) applied to the world-frame force demand ``f`` [N, NED; hover is
-    (0, 0, -m g)], in place: the upward force at least ``t_min``; the vertical part limited to
+    (0, 0, -m g)]: the upward force at least ``t_min``; the vertical part limited to
     ``sqrt(t_max^2 - min(|f_xy|, xy_margin)^2)`` (vertical first, a horizontal margin kept);
     then the horizontal part scaled *along its own direction* to ``sqrt(t_max^2 - f_z^2)``.
-    Returns True if anything was limited."""
+    Returns (f0, f1, f2, limited)."""
     limited = False
-    if f[2] > -t_min:
-        f[2] = -t_min
+    if f2 > -t_min:
+        f2 = -t_min
         limited = True
-    nxy = math.sqrt(f[0] * f[0] + f[1] * f[1])
+    nxy = math.sqrt(f0 * f0 + f1 * f1)
     held = min(nxy, xy_margin)
     fz_max = math.sqrt(max(t_max * t_max - held * held, 0.0))
-    if f[2] < -fz_max:
-        f[2] = -fz_max
+    if f2 < -fz_max:
+        f2 = -fz_max
         limited = True
-    rem = t_max * t_max - f[2] * f[2]
+    rem = t_max * t_max - f2 * f2
     fxy_max = math.sqrt(rem) if rem > 0.0 else 0.0
     if nxy > fxy_max:
         sc = fxy_max / nxy
-        f[0] *= sc
-        f[1] *= sc
+        f0 *= sc
+        f1 *= sc
         limited = True
-    return limited
+    return f0, f1, f2, limited
 
 
 @njit(cache=True)
-def _control_law(p, s, dt, pos, vel, q, omega, pos_sp, q_sp, vel_ff, omega_ff, first, acc_ff):
-    """One control step. Returns (wrench(6), rate_sp(3), vel_sp(3), a_cmd(3), e_att(3),
-    clip(4)): ``clip[0]`` 1 if the manoeuvring force was limited (envelope box or PX4
-    limiter), ``clip[1:4]`` 1 per clipped moment axis (envelope box); ``a_cmd`` is the
-    (limited) commanded acceleration. ``acc_ff`` [m/s^2, NED] is the trajectory's acceleration
-    feed-forward (PX4's ``a_ff``; zero for offboard setpoints). Updates the derivative filters
-    in ``s`` (integrators/observers: :func:`_post_update`)."""
-    J = p[P_J : P_J + 3]
+def _px4_thrust_limit(f, t_max, t_min, xy_margin):
+    """:func:`_px4_thrust_limit_xyz` on the (3,) array ``f``, in place; returns True if anything
+    was limited."""
+    f[0], f[1], f[2], limited = _px4_thrust_limit_xyz(f[0], f[1], f[2], t_max, t_min, xy_margin)
+    return limited
+
+
+# output vector of _control_step: the allocator's block (allocator.minmax.OUT_*, OUT_N = 30)
+# first, then these 3-/6-vectors
+O_WRENCH, O_RATE_SP, O_VEL_SP, O_ACMD, O_DF, O_DM = 30, 36, 39, 42, 45, 48
+N_OUT = 51
+
+
+@njit(cache=True, inline="always")
+def _clip_gamma(v, gam):
+    """(v clipped to [-gam, gam], 1.0 if it was clipped else 0.0)."""
+    if v > gam:
+        return gam, 1.0
+    if v < -gam:
+        return -gam, 1.0
+    return v, 0.0
+
+
+@njit(cache=True)
+def _control_law_into(p, s, dt, pos, vel, q, omega, pos_sp, q_sp, vel_ff, omega_ff, first, acc_ff, R, out):
+    """:func:`_control_law` writing into ``out`` (the ``O_*`` layout of :func:`_control_step`:
+    wrench at ``O_WRENCH``, rate setpoint, velocity setpoint, a_cmd) with ``R`` = R(q) given;
+    returns (e_att (3 scalars), clip (4 scalars)). No temporaries except in the envelope-box
+    limiter (the same arithmetic as the array form, term by term)."""
+    J0 = p[P_J]
+    J1 = p[P_J + 1]
+    J2 = p[P_J + 2]
     m = p[K_MASS]
     g = p[K_G]
     measured = p[K_MEASURED] > 0.5
-    # ---- attitude outer loop ----
-    e_att = quat_error_vector(q, q_sp)
-    rate_sp = np.empty(3)
+    # ---- attitude outer loop ---- (tiltsil.frames.quat_error_vector: q^* (x) q_sp)
+    a0 = q[0]
+    a1 = -q[1]
+    a2 = -q[2]
+    a3 = -q[3]
+    b0 = q_sp[0]
+    b1 = q_sp[1]
+    b2 = q_sp[2]
+    b3 = q_sp[3]
+    qe0 = a0 * b0 - a1 * b1 - a2 * b2 - a3 * b3
+    qe1 = a0 * b1 + a1 * b0 + a2 * b3 - a3 * b2
+    qe2 = a0 * b2 - a1 * b3 + a2 * b0 + a3 * b1
+    qe3 = a0 * b3 + a1 * b2 - a2 * b1 + a3 * b0
+    sg = 2.0 if qe0 >= 0.0 else -2.0
+    e0 = sg * qe1
+    e1 = sg * qe2
+    e2 = sg * qe3
     rmax = p[K_RATEMAX]
-    for i in range(3):
-        r = p[P_ATT_KP + i] * e_att[i] + omega_ff[i]
-        rate_sp[i] = min(rmax, max(-rmax, r))
+    out[O_RATE_SP] = min(rmax, max(-rmax, p[P_ATT_KP] * e0 + omega_ff[0]))
+    out[O_RATE_SP + 1] = min(rmax, max(-rmax, p[P_ATT_KP + 1] * e1 + omega_ff[1]))
+    out[O_RATE_SP + 2] = min(rmax, max(-rmax, p[P_ATT_KP + 2] * e2 + omega_ff[2]))
     # ---- position outer loop ----
-    vel_sp = _velocity_setpoint(p, pos, pos_sp, vel_ff)
+    out[O_VEL_SP], out[O_VEL_SP + 1], out[O_VEL_SP + 2] = _velocity_setpoint_xyz(p, pos, pos_sp, vel_ff)
     if first:
         for i in range(3):
             s[S_OMEGA_PREV + i] = omega[i]
             s[S_V_PREV + i] = vel[i]
-            s[S_RATE_SP_PREV + i] = rate_sp[i]
-            s[S_VSP_PREV + i] = vel_sp[i]
+            s[S_RATE_SP_PREV + i] = out[O_RATE_SP + i]
+            s[S_VSP_PREV + i] = out[O_VEL_SP + i]
     # ---- derivatives (first-order low-pass of finite differences) ----
     a_lpf = dt / (dt + 1.0 / (2.0 * math.pi * p[K_LPF_HZ]))
     for i in range(3):
+        r_sp = out[O_RATE_SP + i]
+        v_sp = out[O_VEL_SP + i]
         s[S_DOMEGA + i] += a_lpf * ((omega[i] - s[S_OMEGA_PREV + i]) / dt - s[S_DOMEGA + i])
         s[S_DV + i] += a_lpf * ((vel[i] - s[S_V_PREV + i]) / dt - s[S_DV + i])
-        s[S_DRATE_SP + i] += a_lpf * ((rate_sp[i] - s[S_RATE_SP_PREV + i]) / dt - s[S_DRATE_SP + i])
-        s[S_DVSP + i] += a_lpf * ((vel_sp[i] - s[S_VSP_PREV + i]) / dt - s[S_DVSP + i])
+        s[S_DRATE_SP + i] += a_lpf * ((r_sp - s[S_RATE_SP_PREV + i]) / dt - s[S_DRATE_SP + i])
+        s[S_DVSP + i] += a_lpf * ((v_sp - s[S_VSP_PREV + i]) / dt - s[S_DVSP + i])
         s[S_OMEGA_PREV + i] = omega[i]
         s[S_V_PREV + i] = vel[i]
-        s[S_RATE_SP_PREV + i] = rate_sp[i]
-        s[S_VSP_PREV + i] = vel_sp[i]
+        s[S_RATE_SP_PREV + i] = r_sp
+        s[S_VSP_PREV + i] = v_sp
     # ---- rate inner loop: PID on e = Omega_sp - Omega ----
-    Jw = np.array([J[0] * omega[0], J[1] * omega[1], J[2] * omega[2]])
-    gyro = np.array([Jw[1] * omega[2] - Jw[2] * omega[1], Jw[2] * omega[0] - Jw[0] * omega[2], Jw[0] * omega[1] - Jw[1] * omega[0]])
-    moment = np.empty(3)
+    w0 = omega[0]
+    w1 = omega[1]
+    w2 = omega[2]
+    jw0 = J0 * w0
+    jw1 = J1 * w1
+    jw2 = J2 * w2
     for i in range(3):
-        e = rate_sp[i] - omega[i]
+        if i == 0:
+            gy = jw1 * w2 - jw2 * w1
+            Ji = J0
+        elif i == 1:
+            gy = jw2 * w0 - jw0 * w2
+            Ji = J1
+        else:
+            gy = jw0 * w1 - jw1 * w0
+            Ji = J2
+        e = out[O_RATE_SP + i] - omega[i]
         kd = p[P_RATE_KD + i]
         kp = p[P_RATE_KP + i]
         if measured:  # de/dt from the differentiated (filtered) measurement
             m_pid = kp * e + s[S_RATE_I + i] + kd * (s[S_DRATE_SP + i] - s[S_DOMEGA + i])
         else:  # de/dt = dOmega_sp/dt - m_pid / J  (model), solved for m_pid
-            m_pid = (kp * e + s[S_RATE_I + i] + kd * s[S_DRATE_SP + i]) * J[i] / (J[i] + kd)
-        moment[i] = m_pid - gyro[i] - s[S_DM + i]
+            m_pid = (kp * e + s[S_RATE_I + i] + kd * s[S_DRATE_SP + i]) * Ji / (Ji + kd)
+        out[O_WRENCH + 3 + i] = m_pid - gy - s[S_DM + i]
     box = p[K_BOX] == FL_BOX
-    clip = np.zeros(4)
+    c0 = c1 = c2 = c3 = 0.0
     if box:  # eq. (14): |M_Bj| <= gamma
         gam = p[K_GAMMA]
-        for i in range(3):
-            if moment[i] > gam:
-                moment[i] = gam
-                clip[1 + i] = 1.0
-            elif moment[i] < -gam:
-                moment[i] = -gam
-                clip[1 + i] = 1.0
+        out[O_WRENCH + 3], c1 = _clip_gamma(out[O_WRENCH + 3], gam)
+        out[O_WRENCH + 4], c2 = _clip_gamma(out[O_WRENCH + 4], gam)
+        out[O_WRENCH + 5], c3 = _clip_gamma(out[O_WRENCH + 5], gam)
     # ---- velocity inner loop: PID on e_v = v_sp - v ----
-    a_cmd = np.empty(3)
     for i in range(3):
-        e = vel_sp[i] - vel[i]
+        e = out[O_VEL_SP + i] - vel[i]
         kd = p[P_VEL_KD + i]
         kp = p[P_VEL_KP + i]
         if measured:
             a_pid = kp * e + s[S_VEL_I + i] + kd * (s[S_DVSP + i] - s[S_DV + i])
         else:  # de_v/dt = dv_sp/dt - a_pid
             a_pid = (kp * e + s[S_VEL_I + i] + kd * s[S_DVSP + i]) / (1.0 + kd)
-        a_cmd[i] = a_pid - s[S_DF + i] / m + acc_ff[i]
-    R = quat_to_dcm(q)
+        out[O_ACMD + i] = a_pid - s[S_DF + i] / m + acc_ff[i]
     if box:  # eq. (14): |F_Bj + W_Bj| <= eps, i.e. the manoeuvring part m R^T a_cmd clipped
+        a_cmd = out[O_ACMD:O_ACMD + 3].copy()
         eps = p[K_EPS]
         dfb = R.T @ (m * a_cmd)
         clipped = False
@@ -355,30 +407,49 @@ def _control_law(p, s, dt, pos, vel, q, omega, pos_sp, q_sp, vel_ff, omega_ff, f
                 dfb[i] = -eps
                 clipped = True
         if clipped:
-            clip[0] = 1.0
+            c0 = 1.0
             a_cmd = (R @ dfb) / m
-        force = np.empty(3)
         for i in range(3):  # gravity compensation m R^T (-g e_z) = -m g R[2, :]
-            force[i] = dfb[i] - m * g * R[2, i]
+            out[O_WRENCH + i] = dfb[i] - m * g * R[2, i]
+            out[O_ACMD + i] = a_cmd[i]
     else:
-        f_world = np.array([m * a_cmd[0], m * a_cmd[1], m * (a_cmd[2] - g)])
-        if p[K_BOX] == FL_PX4 and _px4_thrust_limit(f_world, p[K_TMAX], p[K_TMIN], p[K_XYMARG]):
-            clip[0] = 1.0
-            a_cmd[0] = f_world[0] / m
-            a_cmd[1] = f_world[1] / m
-            a_cmd[2] = f_world[2] / m + g
-        force = R.T @ f_world
-    wrench = np.empty(6)
-    wrench[0:3] = force
-    wrench[3:6] = moment
-    return wrench, rate_sp, vel_sp, a_cmd, e_att, clip
+        fw0 = m * out[O_ACMD]
+        fw1 = m * out[O_ACMD + 1]
+        fw2 = m * (out[O_ACMD + 2] - g)
+        if p[K_BOX] == FL_PX4:
+            fw0, fw1, fw2, lim = _px4_thrust_limit_xyz(fw0, fw1, fw2, p[K_TMAX], p[K_TMIN], p[K_XYMARG])
+            if lim:
+                c0 = 1.0
+                out[O_ACMD] = fw0 / m
+                out[O_ACMD + 1] = fw1 / m
+                out[O_ACMD + 2] = fw2 / m + g
+        # R^T f_world (the BLAS product R.T @ f of the array form: the same sums from 0.0)
+        for i in range(3):
+            out[O_WRENCH + i] = 0.0 + R[0, i] * fw0 + R[1, i] * fw1 + R[2, i] * fw2
+    return e0, e1, e2, c0, c1, c2, c3
 
 
 @njit(cache=True)
-def _post_update(p, s, dt, vel, q, omega, rate_sp, vel_sp, achieved, saturated, hold, clip):
-    """Integrators and observers, driven by the achieved wrench (see module docstring);
-    ``clip`` from :func:`_control_law` conditions the integrators like saturation does."""
-    J = p[P_J : P_J + 3]
+def _control_law(p, s, dt, pos, vel, q, omega, pos_sp, q_sp, vel_ff, omega_ff, first, acc_ff):
+    """One control step. Returns (wrench(6), rate_sp(3), vel_sp(3), a_cmd(3), e_att(3),
+    clip(4)): ``clip[0]`` 1 if the manoeuvring force was limited (envelope box or PX4
+    limiter), ``clip[1:4]`` 1 per clipped moment axis (envelope box); ``a_cmd`` is the
+    (limited) commanded acceleration. ``acc_ff`` [m/s^2, NED] is the trajectory's acceleration
+    feed-forward (PX4's ``a_ff``; zero for offboard setpoints). Updates the derivative filters
+    in ``s`` (integrators/observers: :func:`_post_update`). (:func:`_control_law_into` with
+    arrays.)"""
+    o = np.empty(N_OUT)
+    e0, e1, e2, c0, c1, c2, c3 = _control_law_into(p, s, dt, pos, vel, q, omega, pos_sp, q_sp, vel_ff, omega_ff, first, acc_ff,
+                                                   quat_to_dcm(q), o)
+    e_att = np.array([e0, e1, e2])
+    clip = np.array([c0, c1, c2, c3])
+    return (o[O_WRENCH:O_WRENCH + 6].copy(), o[O_RATE_SP:O_RATE_SP + 3].copy(), o[O_VEL_SP:O_VEL_SP + 3].copy(),
+            o[O_ACMD:O_ACMD + 3].copy(), e_att, clip)
+
+
+@njit(cache=True)
+def _post_update_core(p, s, dt, vel, q, omega, rate_sp, vel_sp, achieved, saturated, hold, c0, c1, c2, c3, R):
+    """:func:`_post_update` with the clip flags as scalars and ``R`` = R(q) given."""
     m = p[K_MASS]
     g = p[K_G]
     tau = p[K_TAU]
@@ -388,34 +459,50 @@ def _post_update(p, s, dt, vel, q, omega, rate_sp, vel_sp, achieved, saturated, 
             s[S_VEL_I + i] = 0.0
             s[S_DM + i] = 0.0
             s[S_DF + i] = 0.0
-            s[S_ZM + i] = -J[i] * omega[i] / tau
+            s[S_ZM + i] = -p[P_J + i] * omega[i] / tau
             s[S_ZF + i] = -m * vel[i] / tau
         return
-    Jw = np.array([J[0] * omega[0], J[1] * omega[1], J[2] * omega[2]])
-    gyro = np.array([Jw[1] * omega[2] - Jw[2] * omega[1], Jw[2] * omega[0] - Jw[0] * omega[2], Jw[0] * omega[1] - Jw[1] * omega[0]])
-    R = quat_to_dcm(q)
+    w0 = omega[0]
+    w1 = omega[1]
+    w2 = omega[2]
+    jw0 = p[P_J] * w0
+    jw1 = p[P_J + 1] * w1
+    jw2 = p[P_J + 2] * w2
     f_world = R @ achieved[0:3]
     for i in range(3):
+        if i == 0:
+            gy = jw1 * w2 - jw2 * w1
+            ci = c1
+        elif i == 1:
+            gy = jw2 * w0 - jw0 * w2
+            ci = c2
+        else:
+            gy = jw0 * w1 - jw1 * w0
+            ci = c3
         # rotation observer: dz = -(M + gyro + d_hat)/tau ; d_hat = z + J omega / tau
-        s[S_ZM + i] += -dt * (achieved[3 + i] + gyro[i] + s[S_DM + i]) / tau
-        s[S_DM + i] = s[S_ZM + i] + J[i] * omega[i] / tau
+        s[S_ZM + i] += -dt * (achieved[3 + i] + gy + s[S_DM + i]) / tau
+        s[S_DM + i] = s[S_ZM + i] + p[P_J + i] * omega[i] / tau
         # translation observer (world frame): m dv/dt = F_world + m g e_z + d
         gz = m * g if i == 2 else 0.0
         s[S_ZF + i] += -dt * (f_world[i] + gz + s[S_DF + i]) / tau
         s[S_DF + i] = s[S_ZF + i] + m * vel[i] / tau
         if not saturated:
-            if clip[1 + i] < 0.5:
+            if ci < 0.5:
                 li = p[K_I_RATE_LIM]
                 s[S_RATE_I + i] = min(li, max(-li, s[S_RATE_I + i] + p[P_RATE_KI + i] * (rate_sp[i] - omega[i]) * dt))
-            if clip[0] < 0.5:
+            if c0 < 0.5:
                 lv = p[K_I_VEL_LIM]
                 s[S_VEL_I + i] = min(lv, max(-lv, s[S_VEL_I + i] + p[P_VEL_KI + i] * (vel_sp[i] - vel[i]) * dt))
 
 
-# output vector of _control_step: the allocator's block (allocator.minmax.OUT_*, OUT_N = 30)
-# first, then these 3-/6-vectors
-O_WRENCH, O_RATE_SP, O_VEL_SP, O_ACMD, O_DF, O_DM = 30, 36, 39, 42, 45, 48
-N_OUT = 51
+@njit(cache=True)
+def _post_update(p, s, dt, vel, q, omega, rate_sp, vel_sp, achieved, saturated, hold, clip):
+    """Integrators and observers, driven by the achieved wrench (see module docstring);
+    ``clip`` from :func:`_control_law` conditions the integrators like saturation does."""
+    _post_update_core(p, s, dt, vel, q, omega, rate_sp, vel_sp, achieved, saturated, hold, clip[0], clip[1], clip[2], clip[3],
+                      quat_to_dcm(q))
+
+
 
 
 
@@ -438,11 +525,13 @@ def _control_step(out, p, s, dt, pos, vel, q, omega, pos_sp, q_sp, vel_ff, omega
                   m_pinv, n_a, n_b, A, B, C, cone, fmax, m, weights, lipschitz, kf):
     """One whole control step with the default allocator, in one compiled call: exactly
     :func:`_control_law`, the ``keep`` wrench, :func:`allocator.minmax.allocate_into` and
-    :func:`_post_update` as :meth:`FullPoseController.update` calls them one by one.
+    :func:`_post_update` as :meth:`FullPoseController.update` calls them one by one (the same
+    arithmetic, on ``out`` instead of temporaries: :func:`_control_law_into`).
     Writes ``out`` (see the ``O_*`` offsets); returns (mode, demand, scale, attitude angle);
     mode -1: the wrench was not finite (integrators and observers not updated)."""
-    wrench, rate_sp, vel_sp, a_cmd, _, clip = _control_law(p, s, dt, pos, vel, q, omega, pos_sp, q_sp, vel_ff, omega_ff, first, acc_ff)
     R = quat_to_dcm(q)
+    _, _, _, c0, c1, c2, c3 = _control_law_into(p, s, dt, pos, vel, q, omega, pos_sp, q_sp, vel_ff, omega_ff, first, acc_ff, R, out)
+    wrench = out[O_WRENCH:O_WRENCH + 6]
     keep = np.empty(6)
     c = -p[K_MASS] * p[K_G]
     for i in range(3):
@@ -450,15 +539,10 @@ def _control_step(out, p, s, dt, pos, vel, q, omega, pos_sp, q_sp, vel_ff, omega
         keep[3 + i] = wrench[3 + i]
     mode, demand, scale = _allocate_policy_into(policy, out, wrench, keep, True, m_pinv, n_a, n_b, A, B, C, cone, fmax, m, weights,
                                                 lipschitz, kf)
-    for i in range(6):
-        out[O_WRENCH + i] = wrench[i]
-    for i in range(3):
-        out[O_RATE_SP + i] = rate_sp[i]
-        out[O_VEL_SP + i] = vel_sp[i]
-        out[O_ACMD + i] = a_cmd[i]
     if mode < 0:
         return mode, demand, scale, 0.0
-    _post_update(p, s, dt, vel, q, omega, rate_sp, vel_sp, out[OUT_ACHIEVED : OUT_ACHIEVED + 6], mode >= 2, hold, clip)
+    _post_update_core(p, s, dt, vel, q, omega, out[O_RATE_SP:O_RATE_SP + 3], out[O_VEL_SP:O_VEL_SP + 3],
+                      out[OUT_ACHIEVED:OUT_ACHIEVED + 6], mode >= 2, hold, c0, c1, c2, c3, R)
     for i in range(3):
         out[O_DF + i] = s[S_DF + i]
         out[O_DM + i] = s[S_DM + i]
