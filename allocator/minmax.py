@@ -411,14 +411,20 @@ def solve_le(P, Q, A, B, C, cone, fmax):
       than that margin through rounding, ~1e6 times its size).
 
     Otherwise it finishes as solve_one does and compares its result."""
-    lo, hi, ok = _b_interval(P, Q, A, B, C, cone)
-    if not ok:
-        return False
     n = P.shape[0]
     cc = np.empty(n)
     a2 = np.empty(n)
     rho = np.empty(n)
     cand = np.empty(2 * (n + n * (n - 1) + 2))  # candidates, then their owner rotors
+    return _solve_le_s(P, Q, A, B, C, cone, fmax, cc, a2, rho, cand)
+
+
+@njit(cache=True)
+def _solve_le_s(P, Q, A, B, C, cone, fmax, cc, a2, rho, cand):
+    """:func:`solve_le` with caller-owned scratch arrays (those of :func:`_inner`)."""
+    lo, hi, ok = _b_interval(P, Q, A, B, C, cone)
+    if not ok:
+        return False
     lim = fmax * (1.0 + _LB_MARGIN)
     lim2 = lim * lim
     x1 = hi - _INVPHI * (hi - lo)
@@ -472,13 +478,38 @@ def _t_le(wrench, m_pinv, A, B, C, cone, fmax):
 
 
 @njit(cache=True)
+def _t_le_s(wrench, m_pinv, A, B, C, cone, fmax, f0, P, Q, cc, a2, rho, cand):
+    """:func:`_t_le` on caller-owned scratch (``f0`` (8,), ``P``, ``Q`` (4,), :func:`_inner`'s):
+    the same BLAS product M^+ w (``np.dot`` into ``f0``), the same search."""
+    np.dot(m_pinv, wrench, f0)
+    for i in range(P.shape[0]):
+        P[i] = f0[2 * i]
+        Q[i] = f0[2 * i + 1]
+    return _solve_le_s(P, Q, A, B, C, cone, fmax, cc, a2, rho, cand)
+
+
+@njit(cache=True)
 def _largest_scale(base, target, m_pinv, A, B, C, cone, fmax):
     """Largest s in [0, 1] with base + s (target - base) feasible (base assumed feasible).
-    T* is convex along the segment, so its sub-level set is an interval: bisection is exact."""
+    T* is convex along the segment, so its sub-level set is an interval: bisection is exact.
+    (The 40 feasibility tests share one set of scratch arrays.)"""
+    nw = base.shape[0]
+    nf = m_pinv.shape[0]
+    n = nf // 2
+    w = np.empty(nw)
+    f0 = np.empty(nf)
+    P = np.empty(n)
+    Q = np.empty(n)
+    cc = np.empty(n)
+    a2 = np.empty(n)
+    rho = np.empty(n)
+    cand = np.empty(2 * (n + n * (n - 1) + 2))
     lo, hi = 0.0, 1.0
     for _ in range(40):
         mid = 0.5 * (lo + hi)
-        if _t_le(base + mid * (target - base), m_pinv, A, B, C, cone, fmax):
+        for i in range(nw):  # base + mid * (target - base), element by element
+            w[i] = base[i] + mid * (target[i] - base[i])
+        if _t_le_s(w, m_pinv, A, B, C, cone, fmax, f0, P, Q, cc, a2, rho, cand):
             lo = mid
         else:
             hi = mid
@@ -556,13 +587,15 @@ def allocate_kernel(wrench, keep, m_pinv, n_a, n_b, A, B, C, cone, fmax, m, weig
     null space (min-max thrust direction) to meet the limits, 2 = saturated (the wrench was
     reduced towards ``keep`` by ``scale``), 3 = saturated and no scaled wrench is feasible
     (weighted least squares); demand = T*(wrench) / F_max."""
-    f0, P, Q = _pq(wrench, m_pinv)
+    f0 = m_pinv @ wrench
     if _f_ok(f0, fmax, cone):
         # demand only matters when saturated; report the min-norm peak ratio here
         peak = 0.0
         for i in range(4):
             peak = max(peak, math.hypot(f0[2 * i], f0[2 * i + 1]))
         return f0, 0, peak / fmax, 1.0
+    P = f0[0::2].copy()
+    Q = f0[1::2].copy()
     t, a, b, _ = solve_one(P, Q, A, B, C, cone)
     demand = t / fmax
     scale = 1.0
@@ -630,9 +663,12 @@ def allocate_into(out, wrench, keep, has_keep, m_pinv, n_a, n_b, A, B, C, cone, 
     for i in range(6):
         if not math.isfinite(wrench[i]):
             return -1, 0.0, 0.0
-    kp = np.empty(6)
-    for i in range(6):
-        kp[i] = keep[i] if has_keep else (wrench[i] if i >= 3 else 0.0)
+    if has_keep:
+        kp = keep
+    else:
+        kp = np.empty(6)
+        for i in range(6):
+            kp[i] = wrench[i] if i >= 3 else 0.0
     f, mode, demand, scale = allocate_kernel(wrench, kp, m_pinv, n_a, n_b, A, B, C, cone, fmax, m, weights, lipschitz)
     write_outputs(out, f, m, fmax, kf)
     return mode, demand, scale
