@@ -326,9 +326,10 @@ def simulate(x, u, p, dt, n, ground, grounded):
     out = np.zeros(5)
     td = -1.0
     weight = p[K_MASS] * p[K_G]
-    ws = np.empty((5, NX))
-    xn = np.empty(NX)
-    lo = np.empty(6)
+    work = np.empty((7, NX))  # one allocation per call: RK4 scratch (5 rows), next state, loads
+    ws = work[0:5]
+    xn = work[5]
+    lo = work[6]
     for _ in range(n):
         if ground and grounded:
             _loads_core(x, u, p, lo)
@@ -349,11 +350,22 @@ def simulate(x, u, p, dt, n, ground, grounded):
             grounded = True
         for j in range(NX):
             x[j] = xn[j]
-    sf = specific_force(x, u, p, grounded)
+    # specific_force(x, u, p, grounded), the same arithmetic without its temporaries
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = dcm_elements(x[I_QUAT], x[I_QUAT + 1], x[I_QUAT + 2], x[I_QUAT + 3])
+    if grounded:  # R^T (-G)
+        v0 = 0.0
+        v1 = 0.0
+        v2 = -p[K_G]
+        out[1] = r00 * v0 + r10 * v1 + r20 * v2
+        out[2] = r01 * v0 + r11 * v1 + r21 * v2
+        out[3] = r02 * v0 + r12 * v1 + r22 * v2
+    else:  # R^T f_ned / m
+        _loads_core(x, u, p, lo)
+        m = p[K_MASS]
+        out[1] = (r00 * lo[0] + r10 * lo[1] + r20 * lo[2]) / m
+        out[2] = (r01 * lo[0] + r11 * lo[1] + r21 * lo[2]) / m
+        out[3] = (r02 * lo[0] + r12 * lo[1] + r22 * lo[2]) / m
     out[0] = 1.0 if grounded else 0.0
-    out[1] = sf[0]
-    out[2] = sf[1]
-    out[3] = sf[2]
     out[4] = td
     return out
 
