@@ -222,7 +222,7 @@ def _one_tick(a: dict) -> tuple[dict, dict] | None:
 def main(mission_name: str, at_s: float, sat_at_s: float, repeat: int, smoke: bool) -> None:
     print(machine_line())
     mission = load_mission(mission_name)
-    n = 200 if smoke else 20_000
+    n = 200 if smoke else 4000
     rounds = 2 if smoke else repeat
     at = min(at_s, 2.0) if smoke else at_s
     runner.fly(mission, None, plots=False, record=False, stop_after_s=1.0)  # warm-up (numba cache)
@@ -356,7 +356,7 @@ def main(mission_name: str, at_s: float, sat_at_s: float, repeat: int, smoke: bo
     for est in ("ekf", "truth"):
         m = dataclasses.replace(mission, estimator=est)
         best = None
-        for _ in range(1 if smoke else max(1, repeat // 2)):
+        for _ in range(1 if smoke else min(3, repeat)):
             with _Capture() as cap:
                 w0 = time.perf_counter()
                 r = runner.fly(m, None, plots=False, record=False, stop_after_s=limit)
@@ -374,7 +374,7 @@ if __name__ == "__main__":
     ap.add_argument("mission", nargs="?", default="pil_beta61", help="mission (path or shipped name)")
     ap.add_argument("--at", type=float, default=28.0, help="sim time [s] whose tick gives the inputs")
     ap.add_argument("--sat-at", type=float, default=16.0, help="sim time [s] of a second tick for the controller (saturated there)")
-    ap.add_argument("--repeat", type=int, default=7, help="rounds per figure (best is kept)")
+    ap.add_argument("--repeat", type=int, default=25, help="rounds per figure (best is kept; many short rounds resist a shared machine)")
     ap.add_argument("--smoke", action="store_true", help="tiny sizes: check that the script runs (CI)")
     a = ap.parse_args()
     main(a.mission, a.at, a.sat_at, a.repeat, a.smoke)

@@ -31,7 +31,7 @@ import math
 import numpy as np
 from numba import njit
 
-from tiltsil.frames import quat_to_dcm
+from tiltsil.frames import dcm_elements
 
 from .geodesy import ecef_to_geodetic
 
@@ -96,12 +96,9 @@ def _mean_body_rate(t, q, omega, sb):
     """The body rate [rad/s FRD] over the IMU interval ending at ``t``: Log(q_prev^-1 q)/dt (what
     a delta-angle gyro integrates; the ground contact's instant levelling shows as the rotation
     it is); the instantaneous ``omega`` at the first sample. Reads the previous attitude before
-    :func:`_mean_specific_force` stores this one."""
-    w = np.empty(3)
+    :func:`_mean_specific_force` stores this one. Returns the three components."""
     if sb[SB_T_PREV] < 0.0 or t <= sb[SB_T_PREV]:
-        for k in range(3):
-            w[k] = omega[k]
-        return w
+        return omega[0], omega[1], omega[2]
     dt = (t - sb[SB_T_PREV]) * 1e-6
     a0, a1, a2, a3 = sb[SB_Q_PREV], -sb[SB_Q_PREV + 1], -sb[SB_Q_PREV + 2], -sb[SB_Q_PREV + 3]  # conj(q_prev)
     b0, b1, b2, b3 = q[0], q[1], q[2], q[3]
@@ -114,10 +111,7 @@ def _mean_body_rate(t, q, omega, sb):
     sn = math.sqrt(r1 * r1 + r2 * r2 + r3 * r3)
     ang = 2.0 * math.atan2(sn, r0)
     c = ang / (sn * dt) if sn > 1e-15 else 2.0 / dt
-    w[0] = c * r1
-    w[1] = c * r2
-    w[2] = c * r3
-    return w
+    return c * r1, c * r2, c * r3
 
 
 @njit(cache=True)
@@ -125,37 +119,41 @@ def _mean_specific_force(t, vel, q, sf, sp, sb):
     """The specific force [m/s^2 FRD] over the IMU interval ending at ``t``: R_mid^T (dv/dt - g e_D)
     from the velocity change since the previous sample, R_mid the mid-interval attitude (what a
     delta-velocity IMU integrates; a touchdown that stops the vehicle within one physics step
-    shows as the impulse it is); the instantaneous ``sf`` at the first sample."""
-    f = np.empty(3)
+    shows as the impulse it is); the instantaneous ``sf`` at the first sample. Returns the
+    three components (no temporaries: R_mid as scalars, :func:`tiltsil.frames.dcm_elements`)."""
     if sb[SB_T_PREV] < 0.0 or t <= sb[SB_T_PREV]:
-        for k in range(3):
-            f[k] = sf[k]
+        f0 = sf[0]
+        f1 = sf[1]
+        f2 = sf[2]
     else:
         dt = (t - sb[SB_T_PREV]) * 1e-6
-        qm = np.empty(4)
         dot = 0.0
         for k in range(4):
             dot += q[k] * sb[SB_Q_PREV + k]
         sgn = 1.0 if dot >= 0.0 else -1.0
+        m0 = q[0] + sgn * sb[SB_Q_PREV]
+        m1 = q[1] + sgn * sb[SB_Q_PREV + 1]
+        m2 = q[2] + sgn * sb[SB_Q_PREV + 2]
+        m3 = q[3] + sgn * sb[SB_Q_PREV + 3]
         nq = 0.0
-        for k in range(4):
-            qm[k] = q[k] + sgn * sb[SB_Q_PREV + k]
-            nq += qm[k] * qm[k]
+        nq += m0 * m0
+        nq += m1 * m1
+        nq += m2 * m2
+        nq += m3 * m3
         nq = math.sqrt(nq)
-        for k in range(4):
-            qm[k] /= nq
-        R = quat_to_dcm(qm)
+        r00, r01, r02, r10, r11, r12, r20, r21, r22 = dcm_elements(m0 / nq, m1 / nq, m2 / nq, m3 / nq)
         a0 = (vel[0] - sb[SB_V_PREV]) / dt
         a1 = (vel[1] - sb[SB_V_PREV + 1]) / dt
         a2 = (vel[2] - sb[SB_V_PREV + 2]) / dt - sp[SP_G]
-        for k in range(3):
-            f[k] = R[0, k] * a0 + R[1, k] * a1 + R[2, k] * a2
+        f0 = r00 * a0 + r10 * a1 + r20 * a2
+        f1 = r01 * a0 + r11 * a1 + r21 * a2
+        f2 = r02 * a0 + r12 * a1 + r22 * a2
     for k in range(3):
         sb[SB_V_PREV + k] = vel[k]
     for k in range(4):
         sb[SB_Q_PREV + k] = q[k]
     sb[SB_T_PREV] = t
-    return f
+    return f0, f1, f2
 
 
 @njit(cache=True)
@@ -189,18 +187,23 @@ def sample_into(out, t, pos, vel, q, omega, sf, sp, si, sb, hist, rng):
                 sb[k] = sp[SP_GPHI] * sb[k] + sp[SP_GKICK] * rng.standard_normal()
             for k in range(3):
                 sb[3 + k] = sp[SP_APHI] * sb[3 + k] + sp[SP_AKICK] * rng.standard_normal()
-        w = _mean_body_rate(t, q, omega, sb)
-        for k in range(3):
-            out[SO_GYRO + k] = w[k] + sb[k] + sp[SP_GYRO_SIG] * rng.standard_normal()
-        f = _mean_specific_force(t, vel, q, sf, sp, sb)
-        for k in range(3):
-            out[SO_ACC + k] = f[k] + sb[3 + k] + sp[SP_ACC_SIG] * rng.standard_normal()
+        w0, w1, w2 = _mean_body_rate(t, q, omega, sb)
+        out[SO_GYRO] = w0 + sb[0] + sp[SP_GYRO_SIG] * rng.standard_normal()
+        out[SO_GYRO + 1] = w1 + sb[1] + sp[SP_GYRO_SIG] * rng.standard_normal()
+        out[SO_GYRO + 2] = w2 + sb[2] + sp[SP_GYRO_SIG] * rng.standard_normal()
+        f0, f1, f2 = _mean_specific_force(t, vel, q, sf, sp, sb)
+        out[SO_ACC] = f0 + sb[3] + sp[SP_ACC_SIG] * rng.standard_normal()
+        out[SO_ACC + 1] = f1 + sb[4] + sp[SP_ACC_SIG] * rng.standard_normal()
+        out[SO_ACC + 2] = f2 + sb[5] + sp[SP_ACC_SIG] * rng.standard_normal()
         out[SO_HAS_IMU] = 1.0
     if _due(si, 1, t):
-        R = quat_to_dcm(q)
-        for k in range(3):
-            b = R[0, k] * sp[SP_MAG_NED] + R[1, k] * sp[SP_MAG_NED + 1] + R[2, k] * sp[SP_MAG_NED + 2]
-            out[SO_MAG + k] = b + sp[SP_MAG_SIG] * rng.standard_normal()
+        r00, r01, r02, r10, r11, r12, r20, r21, r22 = dcm_elements(q[0], q[1], q[2], q[3])
+        mn0 = sp[SP_MAG_NED]
+        mn1 = sp[SP_MAG_NED + 1]
+        mn2 = sp[SP_MAG_NED + 2]
+        out[SO_MAG] = r00 * mn0 + r10 * mn1 + r20 * mn2 + sp[SP_MAG_SIG] * rng.standard_normal()
+        out[SO_MAG + 1] = r01 * mn0 + r11 * mn1 + r21 * mn2 + sp[SP_MAG_SIG] * rng.standard_normal()
+        out[SO_MAG + 2] = r02 * mn0 + r12 * mn1 + r22 * mn2 + sp[SP_MAG_SIG] * rng.standard_normal()
         out[SO_HAS_MAG] = 1.0
     if _due(si, 2, t):
         alt = true_altitude_m(sp, pos)
