@@ -53,7 +53,7 @@ import math
 import numpy as np
 from numba import njit
 
-from tiltsil.frames import dcm_elements, dcm_to_quat, quat_multiply, quat_normalize, quat_to_dcm
+from tiltsil.frames import dcm_elements, dcm_to_quat, quat_normalize, quat_to_dcm
 from tiltsil.vehicle_model.sensor_sampling import (SO_ACC, SO_BARO_ALT, SO_GPS_EPH, SO_GPS_EPV, SO_GPS_POS, SO_GPS_SACC, SO_GPS_VEL,
                                                    SO_GYRO, SO_HAS_BARO, SO_HAS_GPS, SO_HAS_IMU, SO_HAS_MAG, SO_MAG)
 
@@ -134,11 +134,38 @@ def triad(f_body, m_body, m_ned):
 
 @njit(cache=True)
 def _inject(xn, eh, es, dx):
-    """Add the error ``dx`` (NE) to the nominal state (and the p, v history)."""
-    dq = _exp_quat(dx[0], dx[1], dx[2])
-    q = quat_normalize(quat_multiply(xn[X_Q:X_Q + 4], dq))
-    for k in range(4):
-        xn[X_Q + k] = q[k]
+    """Add the error ``dx`` (NE) to the nominal state (and the p, v history): q (x) Exp(dtheta),
+    renormalised (:func:`_exp_quat`, ``quat_multiply``, ``quat_normalize`` term by term), the
+    rest additively."""
+    r0 = dx[0]
+    r1 = dx[1]
+    r2 = dx[2]
+    ang = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
+    if ang < 1e-12:
+        e0 = 1.0
+        e1 = 0.5 * r0
+        e2 = 0.5 * r1
+        e3 = 0.5 * r2
+    else:
+        sa = math.sin(0.5 * ang) / ang
+        e0 = math.cos(0.5 * ang)
+        e1 = r0 * sa
+        e2 = r1 * sa
+        e3 = r2 * sa
+    p0 = xn[X_Q]
+    p1 = xn[X_Q + 1]
+    p2 = xn[X_Q + 2]
+    p3 = xn[X_Q + 3]
+    m0 = p0 * e0 - p1 * e1 - p2 * e2 - p3 * e3
+    m1 = p0 * e1 + p1 * e0 + p2 * e3 - p3 * e2
+    m2 = p0 * e2 - p1 * e3 + p2 * e0 + p3 * e1
+    m3 = p0 * e3 + p1 * e2 - p2 * e1 + p3 * e0
+    nq = math.sqrt(m0 * m0 + m1 * m1 + m2 * m2 + m3 * m3)
+    sq = 1.0 / nq if m0 >= 0.0 else -1.0 / nq
+    xn[X_Q] = m0 * sq
+    xn[X_Q + 1] = m1 * sq
+    xn[X_Q + 2] = m2 * sq
+    xn[X_Q + 3] = m3 * sq
     for k in range(3):
         xn[X_V + k] += dx[E_V + k]
         xn[X_P + k] += dx[E_P + k]
@@ -168,7 +195,10 @@ def innovation_variance(P, H, r):
 @njit(cache=True)
 def fuse_scalar(xn, P, eh, es, H, innov, r):
     """Kalman update with one scalar measurement (row ``H``, innovation, noise variance ``r``)."""
-    PHt = np.zeros(NE)
+    w = np.empty((3, NE))  # P H^T, the gain K and the correction K innov: one allocation
+    PHt = w[0]
+    K = w[1]
+    dx = w[2]
     for i in range(NE):
         acc = 0.0
         for j in range(NE):
@@ -178,7 +208,9 @@ def fuse_scalar(xn, P, eh, es, H, innov, r):
     S = r
     for j in range(NE):
         S += H[j] * PHt[j]
-    K = PHt / S
+    for i in range(NE):
+        K[i] = PHt[i] / S
+        dx[i] = K[i] * innov
     for i in range(NE):
         for j in range(NE):
             P[i, j] -= K[i] * PHt[j]
@@ -189,7 +221,7 @@ def fuse_scalar(xn, P, eh, es, H, innov, r):
             P[j, i] = m
         if P[i, i] < 1e-15:
             P[i, i] = 1e-15
-    _inject(xn, eh, es, K * innov)
+    _inject(xn, eh, es, dx)
 
 
 @njit(cache=True)
