@@ -614,9 +614,12 @@ def allocate_kernel(wrench, keep, m_pinv, n_a, n_b, A, B, C, cone, fmax, m, weig
     fmm = f0 + a * n_a + b * n_b
     # move from the min-norm solution towards the min-max one only as far as needed
     lo, hi = 0.0, 1.0
+    fc = np.empty(f0.shape[0])  # f0 + mid (fmm - f0), element by element, in one buffer
     for _ in range(40):
         mid = 0.5 * (lo + hi)
-        if _f_ok(f0 + mid * (fmm - f0), fmax, cone):
+        for i in range(fc.shape[0]):
+            fc[i] = f0[i] + mid * (fmm[i] - f0[i])
+        if _f_ok(fc, fmax, cone):
             hi = mid
         else:
             lo = mid

@@ -122,7 +122,7 @@ from tiltsil.records import fast_instance
 from tiltsil.allocator import runtime as _runtime
 from tiltsil.allocator.minmax import OUT_ACHIEVED, allocate_into
 from tiltsil.config import VehicleConfig
-from tiltsil.frames import quat_angle, quat_to_dcm
+from tiltsil.frames import dcm_elements, quat_angle, quat_to_dcm
 from tiltsil.setpoint import PoseSetpoint  # noqa: F401  (defined in the core; re-exported here)
 
 __all__ = ["PoseSetpoint", "ControlOutput", "FullPoseController", "ControllerLimits"]
@@ -448,8 +448,9 @@ def _control_law(p, s, dt, pos, vel, q, omega, pos_sp, q_sp, vel_ff, omega_ff, f
 
 
 @njit(cache=True)
-def _post_update_core(p, s, dt, vel, q, omega, rate_sp, vel_sp, achieved, saturated, hold, c0, c1, c2, c3, R):
-    """:func:`_post_update` with the clip flags as scalars and ``R`` = R(q) given."""
+def _post_update_core(p, s, dt, vel, q, omega, rate_sp, vel_sp, achieved, saturated, hold, c0, c1, c2, c3, R, f_world):
+    """:func:`_post_update` with the clip flags as scalars, ``R`` = R(q) given and ``f_world``
+    (3,) the buffer of R f_achieved (``np.dot`` into it: the BLAS product of ``R @ f``)."""
     m = p[K_MASS]
     g = p[K_G]
     tau = p[K_TAU]
@@ -468,7 +469,7 @@ def _post_update_core(p, s, dt, vel, q, omega, rate_sp, vel_sp, achieved, satura
     jw0 = p[P_J] * w0
     jw1 = p[P_J + 1] * w1
     jw2 = p[P_J + 2] * w2
-    f_world = R @ achieved[0:3]
+    np.dot(R, achieved[0:3], f_world)
     for i in range(3):
         if i == 0:
             gy = jw1 * w2 - jw2 * w1
@@ -500,7 +501,7 @@ def _post_update(p, s, dt, vel, q, omega, rate_sp, vel_sp, achieved, saturated, 
     """Integrators and observers, driven by the achieved wrench (see module docstring);
     ``clip`` from :func:`_control_law` conditions the integrators like saturation does."""
     _post_update_core(p, s, dt, vel, q, omega, rate_sp, vel_sp, achieved, saturated, hold, clip[0], clip[1], clip[2], clip[3],
-                      quat_to_dcm(q))
+                      quat_to_dcm(q), np.empty(3))
 
 
 
@@ -529,10 +530,16 @@ def _control_step(out, p, s, dt, pos, vel, q, omega, pos_sp, q_sp, vel_ff, omega
     arithmetic, on ``out`` instead of temporaries: :func:`_control_law_into`).
     Writes ``out`` (see the ``O_*`` offsets); returns (mode, demand, scale, attitude angle);
     mode -1: the wrench was not finite (integrators and observers not updated)."""
-    R = quat_to_dcm(q)
+    work = np.empty(18)  # R(q), the keep wrench and R f_achieved: one allocation per step
+    R = work[0:9].reshape((3, 3))
+    keep = work[9:15]
+    f_world = work[15:18]
+    e = dcm_elements(q[0], q[1], q[2], q[3])  # tiltsil.frames.quat_to_dcm
+    R[0, 0], R[0, 1], R[0, 2] = e[0], e[1], e[2]
+    R[1, 0], R[1, 1], R[1, 2] = e[3], e[4], e[5]
+    R[2, 0], R[2, 1], R[2, 2] = e[6], e[7], e[8]
     _, _, _, c0, c1, c2, c3 = _control_law_into(p, s, dt, pos, vel, q, omega, pos_sp, q_sp, vel_ff, omega_ff, first, acc_ff, R, out)
     wrench = out[O_WRENCH:O_WRENCH + 6]
-    keep = np.empty(6)
     c = -p[K_MASS] * p[K_G]
     for i in range(3):
         keep[i] = c * R[2, i]
@@ -542,7 +549,7 @@ def _control_step(out, p, s, dt, pos, vel, q, omega, pos_sp, q_sp, vel_ff, omega
     if mode < 0:
         return mode, demand, scale, 0.0
     _post_update_core(p, s, dt, vel, q, omega, out[O_RATE_SP:O_RATE_SP + 3], out[O_VEL_SP:O_VEL_SP + 3],
-                      out[OUT_ACHIEVED:OUT_ACHIEVED + 6], mode >= 2, hold, c0, c1, c2, c3, R)
+                      out[OUT_ACHIEVED:OUT_ACHIEVED + 6], mode >= 2, hold, c0, c1, c2, c3, R, f_world)
     for i in range(3):
         out[O_DF + i] = s[S_DF + i]
         out[O_DM + i] = s[S_DM + i]

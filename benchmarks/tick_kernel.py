@@ -21,6 +21,10 @@ restore alone is timed too and subtracted), so no Python call overhead is counte
 whole :func:`run_ticks` per tick in a full flight with recording off (time inside run_ticks /
 ticks it ran, and the flight's wall time per tick), with ``estimator`` ekf and truth.
 
+Times are CPU time of the benchmark's thread (``time.thread_time``; the least of many short
+rounds), which other processes on a shared machine inflate far less than wall time; the whole
+flight's figures are wall time.
+
 ``--smoke`` (CI): a short flight and few calls -- the script runs, its figures mean nothing.
 """
 
@@ -154,11 +158,13 @@ def _loop_predict(n, xn, xn0, P, P0, es, ep, gyro, acc_, dt, work):
 
 
 def _best(fn, rounds: int) -> float:
+    """Least CPU time of this thread [s] over ``rounds`` calls of ``fn`` (CPU time, not wall
+    time: on a shared machine the other processes' share of the cores does not count)."""
     best = math.inf
     for _ in range(rounds):
-        t0 = time.perf_counter()
+        t0 = time.thread_time()
         fn()
-        best = min(best, time.perf_counter() - t0)
+        best = min(best, time.thread_time() - t0)
     return best
 
 
@@ -190,9 +196,9 @@ class _Capture:
         for at in self.at_us:
             if at not in self.snapshots and a["t0"] + a["n"] * a["rp"][fl.RP_CTRL_US] > at >= a["t0"]:
                 self.snapshots[at] = copy.deepcopy(a)
-        t0 = time.perf_counter()
+        t0 = time.thread_time()
         r = self._orig(*args)
-        self.seconds += time.perf_counter() - t0
+        self.seconds += time.thread_time() - t0
         self.ticks += int(a["res"][fl.R_TICKS])
         return r
 
