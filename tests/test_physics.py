@@ -379,3 +379,23 @@ def test_same_seed_same_trajectory(cfg):
     a, b, c = run(7), run(7), run(8)
     assert np.array_equal(a, b)
     assert not np.array_equal(a, c)
+
+
+def test_simulate_into_equals_simulate_bit_for_bit(cfg):
+    """The buffer form a compiled loop may call every tick gives simulate's numbers, on the
+    ground (lift-off), in the air and through a touchdown."""
+    sim = Simulator(cfg)
+    x0, u, prm, dt, *_ = sim.loop_handle()
+    w = math.sqrt(cfg.weight_n / (4 * cfg.kf))
+    for speed, steps, grounded in ((1.05 * w, 300, True), (0.98 * w, 40, False), (0.2 * w, 2000, False)):
+        u[0:4] = speed
+        u[4:8] = [0.1, -0.1, 0.05, 0.0]
+        xa = x0.copy()
+        if not grounded:
+            xa[2] = -0.5  # 0.5 m up, falling or hovering
+        xb = xa.copy()
+        oa = dyn.simulate(xa, u, prm, dt, steps, True, grounded)
+        out, work = np.full(5, np.nan), np.full((7, len(xa)), np.nan)
+        ob = dyn.simulate_into(xb, u, prm, dt, steps, True, grounded, out, work)
+        assert ob is out or np.shares_memory(ob, out)
+        assert xa.tobytes() == xb.tobytes() and oa.tobytes() == ob.tobytes()

@@ -323,11 +323,17 @@ def simulate(x, u, p, dt, n, ground, grounded):
 
     Returns out (5,): [grounded (0/1), specific force FRD (3), largest touchdown speed [m/s] in
     this call (-1 if none)]."""
-    out = np.zeros(5)
+    return simulate_into(x, u, p, dt, n, ground, grounded, np.zeros(5), np.empty((7, NX)))
+
+
+@njit(cache=True)
+def simulate_into(x, u, p, dt, n, ground, grounded, out, work):
+    """:func:`simulate` with caller-owned buffers: ``out`` (5,) receives (and is returned as) the
+    result, ``work`` (7, NX) is scratch; a compiled loop that calls it every tick allocates
+    nothing. The same arithmetic as :func:`simulate`."""
     td = -1.0
     weight = p[K_MASS] * p[K_G]
-    work = np.empty((7, NX))  # one allocation per call: RK4 scratch (5 rows), next state, loads
-    ws = work[0:5]
+    ws = work[0:5]  # RK4 scratch (5 rows), next state, loads
     xn = work[5]
     lo = work[6]
     for _ in range(n):
