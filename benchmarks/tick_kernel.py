@@ -258,7 +258,7 @@ def main(mission_name: str, at_s: float, sat_at_s: float, repeat: int, smoke: bo
     for b, af in ticks:
         key = ("imu" if due(af, SO_HAS_IMU) else "") + ("+mag" if due(af, SO_HAS_MAG) else "") + ("+baro" if due(af, SO_HAS_BARO) else "") + \
               ("+gps" if due(af, SO_HAS_GPS) else "")
-        kinds.setdefault(key or "none", (b, af))
+        kinds[key or "none"] = (b, af)  # the last tick of each kind (the first follows the capture)
     b, af = ticks[0]
     ctrl_us = int(b["rp"][fl.RP_CTRL_US])
     spt = int(b["rp"][fl.RP_STEPS_PER_TICK])
