@@ -61,13 +61,13 @@ NAMES = list(inspect.signature(fl.run_ticks.py_func).parameters)
 
 
 # ---------------------------------------------------------------- compiled timing loops
-@njit(cache=True)
+@njit  # not cached: a cached loop keeps the compiled parts it was built with (numba checks only this file)
 def _copy(dst, src):
     for i in range(src.size):
         dst.flat[i] = src.flat[i]
 
 
-@njit(cache=True)
+@njit  # not cached: a cached loop keeps the compiled parts it was built with (numba checks only this file)
 def _loop_physics(n, x, x0, u, prm, dt, m, ground, grounded, work):
     acc = 0.0
     for _ in range(n):
@@ -78,7 +78,7 @@ def _loop_physics(n, x, x0, u, prm, dt, m, ground, grounded, work):
     return acc
 
 
-@njit(cache=True)
+@njit  # not cached: a cached loop keeps the compiled parts it was built with (numba checks only this file)
 def _loop_control(n, out, cp, cs, cs0, dt, pos, vel, q, om, pos_sp, q_sp, vff, wff, hold, aff, policy, m_pinv, n_a, n_b, A, B, C, cone,
                   afmax, M, weights, lipschitz, kf, work):
     acc = 0.0
@@ -91,7 +91,7 @@ def _loop_control(n, out, cp, cs, cs0, dt, pos, vel, q, om, pos_sp, q_sp, vff, w
     return acc
 
 
-@njit(cache=True)
+@njit  # not cached: a cached loop keeps the compiled parts it was built with (numba checks only this file)
 def _loop_auto(n, traj, traj0, lim, target, pos, t, shaped, work):
     acc = 0.0
     for _ in range(n):
@@ -102,7 +102,7 @@ def _loop_auto(n, traj, traj0, lim, target, pos, t, shaped, work):
     return acc
 
 
-@njit(cache=True)
+@njit  # not cached: a cached loop keeps the compiled parts it was built with (numba checks only this file)
 def _loop_fill(n, r, o, t_s, pos, pos_sp, vel, q, q_sp, eul_ref, speed, kf, thr, fmax, tilt, tilt_cmd, wrench, ach, d_f, d_m, sat_level,
                demand):
     acc = 0.0
@@ -113,7 +113,7 @@ def _loop_fill(n, r, o, t_s, pos, pos_sp, vel, q, q_sp, eul_ref, speed, kf, thr,
     return acc
 
 
-@njit(cache=True)
+@njit  # not cached: a cached loop keeps the compiled parts it was built with (numba checks only this file)
 def _loop_sense(n, t, x, sf, sp, si, si0, sb, sb0, hist, hist0, rng, so, use_ekf, xn, xn0, P, P0, es, es0, ep, eh, eh0, xe, er, eacc,
                 eacc0, work):
     acc = 0.0
@@ -132,7 +132,7 @@ def _loop_sense(n, t, x, sf, sp, si, si0, sb, sb0, hist, hist0, rng, so, use_ekf
     return acc
 
 
-@njit(cache=True)
+@njit  # not cached: a cached loop keeps the compiled parts it was built with (numba checks only this file)
 def _loop_sample(n, t, x, sf, sp, si, si0, sb, sb0, hist, hist0, rng, so, work):
     acc = 0.0
     for _ in range(n):
@@ -145,7 +145,7 @@ def _loop_sample(n, t, x, sf, sp, si, si0, sb, sb0, hist, hist0, rng, so, work):
     return acc
 
 
-@njit(cache=True)
+@njit  # not cached: a cached loop keeps the compiled parts it was built with (numba checks only this file)
 def _loop_predict(n, xn, xn0, P, P0, es, ep, gyro, acc_, dt, work):
     acc = 0.0
     for _ in range(n):
