@@ -36,7 +36,10 @@ Allocation policies (``[controller] allocation`` of the vehicle config, :data:`P
 
 Cost (``benchmarks/envelope.py`` prints the figures with its machine line): ~5 us per call
 unsaturated or redistributed near hover (one numba kernel call plus the result record), ~20 us
-when the null space is needed, ~60-120 us saturated (the scaling bisection).
+when the null space is needed, ~60-120 us saturated (the scaling bisection). The saturation
+bisection's feasibility tests share one set of scratch arrays (allocator.minmax._largest_scale);
+in a flight at the thrust limit (pil_beta61) it is still the costliest part of a tick
+(``benchmarks/tick_kernel.py``).
 """
 
 from __future__ import annotations

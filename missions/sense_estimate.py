@@ -13,7 +13,8 @@
 
 :mod:`missions.runner` calls it after each control tick's physics (for the next tick), and at
 the start; :func:`missions.fast_loop.run_ticks` calls it in the same place, so both paths
-draw the same noise in the same order (bit-identical flights).
+draw the same noise in the same order (bit-identical flights). (numba's cache of this kernel
+is checked against this file only: after editing the kernels it calls, clear the cache.)
 """
 
 from __future__ import annotations
