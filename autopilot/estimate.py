@@ -92,7 +92,8 @@ class Estimator:
         self.mode = mode
         self.cfg = cfg
         self.ekf = None  # autopilot.ekf_setup.Ekf, made at the first 3-D fix
-        self.truth: StateEstimate | None = None  # HIL_STATE_QUATERNION in "ekf" mode
+        self._truth: StateEstimate | None = None  # HIL_STATE_QUATERNION in "ekf" mode (see :attr:`truth`)
+        self._truth_raw: tuple | None = None  # its last valid fields, converted when read
         self._gps_pending: tuple | None = None
         self.state = StateEstimate()
         self.origin: tuple[float, float, float] | None = None  # lat deg, lon deg, alt m
@@ -232,7 +233,11 @@ class Estimator:
         self._state_from(msg, armed)
 
     def _truth_from(self, msg) -> None:
-        """HIL_STATE_QUATERNION as the simulator's truth (``truth``; NED about the EKF's origin)."""
+        """HIL_STATE_QUATERNION as the simulator's truth (``truth``; NED about the EKF's origin).
+
+        Checked at once (a bad message is counted as rejected), converted only when
+        :attr:`truth` is read: the flight loop never reads it, ``estimate check`` does.
+        """
         q = msg.attitude_quaternion
         if (not all(math.isfinite(x) for x in q) or not 0.5 < math.sqrt(sum(x * x for x in q)) < 2.0
                 or abs(msg.lat) > 900_000_000 or abs(msg.lon) > 1_800_000_000):
@@ -240,13 +245,22 @@ class Estimator:
             return
         if self._ned is None:  # no origin yet: nothing to express the truth in
             return
-        n, e, d = self._ned.to_ned(msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3)
-        tr = self.truth or StateEstimate()
-        tr.time_us = int(msg.time_usec)
-        tr.position_ned = np.array((n, e, d))
-        tr.velocity_ned = np.array((msg.vx * 0.01, msg.vy * 0.01, msg.vz * 0.01))
-        tr.quat = quat_normalize(np.array(q, dtype=float))
-        self.truth = tr
+        self._truth_raw = (int(msg.time_usec), msg.lat, msg.lon, msg.alt, msg.vx, msg.vy, msg.vz, tuple(q))
+
+    @property
+    def truth(self) -> StateEstimate | None:
+        """The simulator's truth in ``ekf`` mode (NED about the EKF's origin [m], m/s, quaternion), or None."""
+        raw, self._truth_raw = self._truth_raw, None
+        if raw is not None:
+            t_us, lat, lon, alt, vx, vy, vz, q = raw
+            n, e, d = self._ned.to_ned(lat * 1e-7, lon * 1e-7, alt * 1e-3)
+            tr = self._truth or StateEstimate()
+            tr.time_us = t_us
+            tr.position_ned = np.array((n, e, d))
+            tr.velocity_ned = np.array((vx * 0.01, vy * 0.01, vz * 0.01))
+            tr.quat = quat_normalize(np.array(q, dtype=float))
+            self._truth = tr
+        return self._truth
 
     def _state_from(self, msg, armed: bool) -> None:
         q = msg.attitude_quaternion
