@@ -20,7 +20,7 @@ import numpy as np
 
 from tiltsil.config import VehicleConfig
 
-from .minmax import solve_batch, solve_max_batch, solve_max_batch_serial
+from .minmax import solve_batch, solve_max_batch, solve_max_seq_serial
 from .model import AllocationModel, model_for
 from .wrench_set import attitude_wrenches, wrench_labels
 
@@ -102,8 +102,9 @@ def required_chi(
     serial: bool = False,
 ) -> np.ndarray:
     """chi for every attitude (any broadcastable shapes, radians). ``serial``: solve on the
-    calling thread only (:func:`allocator.minmax.solve_max_batch_serial`, which releases the
-    GIL: for a worker thread beside a flight); the same values."""
+    calling thread only (:func:`allocator.minmax.solve_max_seq_serial`, which releases the
+    GIL and seeds each attitude with the previous one's hardest wrench: for a worker thread
+    beside a flight, attitudes in flight order); the same values."""
     u = attitude_wrenches(cfg, phi, theta, eps, gamma, vertices)
     if method == "fast":
         return max_thrust_over_wrenches(model_for(cfg), u, serial=serial) / cfg.weight_n
@@ -124,7 +125,7 @@ def max_thrust_over_wrenches(model: AllocationModel, wrenches: np.ndarray, coars
     f0 = u.reshape(-1, k, 6) @ model.M_pinv.T
     P = np.ascontiguousarray(f0[..., 0::2])
     Q = np.ascontiguousarray(f0[..., 1::2])
-    solve = solve_max_batch_serial if serial else solve_max_batch
+    solve = solve_max_seq_serial if serial else solve_max_batch
     t, _, _, _, _ = solve(P, Q, model.coeff_A, model.coeff_B, model.coeff_C, model.tilt_cone, coarse_iters)
     return t.reshape(shape)
 

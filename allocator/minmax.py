@@ -277,12 +277,18 @@ def _convex_lower_bound(lo, flo, x1, f1, x2, f2, hi, fhi):
 
 
 @njit(cache=True)
-def _golden_max(P, Q, A, B, C, cone, coarse_iters):
+def _golden_max(P, Q, A, B, C, cone, coarse_iters, seed=-1):
     """max over K wrenches of T*(u_k) for one attitude, pruning wrenches that cannot be the max.
 
     All K wrenches are bracketed for ``coarse_iters`` golden steps; convexity of G(b) gives a
     lower and an upper bound of each T*^2. Wrenches whose upper bound is below the largest
     lower bound cannot attain the maximum and are dropped; the rest are solved exactly.
+
+    ``seed`` >= 0: wrench ``seed`` (a likely hardest one, e.g. the previous attitude's) is solved
+    exactly first, and its T*^2 (less 1e-9 of it, far above the solver's rounding) is a floor
+    from the start: a wrench is dropped as soon as one of its samples of G lies below it (G's
+    minimum is no larger than any sample), mostly after its first four samples. That only drops
+    wrenches that cannot be the hardest, so T_max is the same number as without a seed.
     Returns (T_max, index of the hardest wrench, a*, b*, binding rotor)."""
     k = P.shape[0]
     n = P.shape[1]
@@ -292,7 +298,23 @@ def _golden_max(P, Q, A, B, C, cone, coarse_iters):
     cand = np.empty(2 * (n + n * (n - 1) + 2))  # candidates, then their owner rotors
     lb = np.empty(k)
     ub = np.empty(k)
+    floor0 = -np.inf
+    best_t = -1.0
+    best_m = 0
+    best_a = 0.0
+    best_b = 0.0
+    best_i = 0
+    if seed >= 0:
+        t, a, b, i = solve_one(P[seed], Q[seed], A, B, C, cone)
+        if t == np.inf:
+            return np.inf, seed, 0.0, 0.0, -1
+        best_t, best_m, best_a, best_b, best_i = t, seed, a, b, i
+        floor0 = t * t * (1.0 - 1e-9)
     for m in range(k):
+        if m == seed:
+            ub[m] = -np.inf  # solved already
+            lb[m] = -np.inf
+            continue
         lo, hi, ok = _b_interval(P[m], Q[m], A, B, C, cone)
         if not ok:
             return np.inf, m, 0.0, 0.0, -1
@@ -302,27 +324,31 @@ def _golden_max(P, Q, A, B, C, cone, coarse_iters):
         x2 = lo + _INVPHI * (hi - lo)
         f1, _, _ = _inner(x1, P[m], Q[m], A, B, C, cone, cc, a2, rho, cand)
         f2, _, _ = _inner(x2, P[m], Q[m], A, B, C, cone, cc, a2, rho, cand)
+        u = min(min(flo, fhi), min(f1, f2))
+        if u < floor0:  # seeded: cannot be the hardest
+            ub[m] = u
+            lb[m] = -np.inf
+            continue
         for _ in range(coarse_iters):
             if f1 <= f2:
                 hi, fhi = x2, f2
                 x2, f2 = x1, f1
                 x1 = hi - _INVPHI * (hi - lo)
                 f1, _, _ = _inner(x1, P[m], Q[m], A, B, C, cone, cc, a2, rho, cand)
+                if f1 < floor0:
+                    break
             else:
                 lo, flo = x1, f1
                 x1, f1 = x2, f2
                 x2 = lo + _INVPHI * (hi - lo)
                 f2, _, _ = _inner(x2, P[m], Q[m], A, B, C, cone, cc, a2, rho, cand)
+                if f2 < floor0:
+                    break
         ub[m] = min(min(flo, fhi), min(f1, f2))
-        lb[m] = _convex_lower_bound(lo, flo, x1, f1, x2, f2, hi, fhi)
-    floor = lb.max()
-    best_t = -1.0
-    best_m = 0
-    best_a = 0.0
-    best_b = 0.0
-    best_i = 0
+        lb[m] = _convex_lower_bound(lo, flo, x1, f1, x2, f2, hi, fhi) if ub[m] >= floor0 else -np.inf
+    floor = max(lb.max(), floor0)
     for m in range(k):
-        if ub[m] < floor:
+        if m == seed or ub[m] < floor:
             continue
         t, a, b, i = solve_one(P[m], Q[m], A, B, C, cone)
         if t > best_t:
@@ -357,6 +383,24 @@ def solve_max_batch_serial(P, Q, A, B, C, cone, coarse_iters=10):
     bind = np.empty(s, dtype=np.int64)
     for m in range(s):
         t[m], km[m], a[m], b[m], bind[m] = _golden_max(P[m], Q[m], A, B, C, cone, coarse_iters)
+    return t, km, a, b, bind
+
+
+@njit(cache=True, nogil=True)
+def solve_max_seq_serial(P, Q, A, B, C, cone, coarse_iters=10):
+    """:func:`solve_max_batch_serial` for a *sequence* of nearby attitudes (a flight's samples):
+    each attitude is seeded with the previous one's hardest wrench (:func:`_golden_max`'s
+    ``seed``), which prunes most wrenches after four samples each. The same T_max values."""
+    s = P.shape[0]
+    t = np.empty(s)
+    km = np.empty(s, dtype=np.int64)
+    a = np.empty(s)
+    b = np.empty(s)
+    bind = np.empty(s, dtype=np.int64)
+    seed = -1
+    for m in range(s):
+        t[m], km[m], a[m], b[m], bind[m] = _golden_max(P[m], Q[m], A, B, C, cone, coarse_iters, seed)
+        seed = km[m] if t[m] < np.inf else -1
     return t, km, a, b, bind
 
 

@@ -196,7 +196,7 @@ def _event_possible(t, x, grounded, sf, si):
     return False
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)  # the envelope-margin and recording workers run meanwhile
 def run_ticks(n, t0, x, u, prm, dt_phys, grounded, sf_out, wind_tab, rp, cp, cs, last_us, policy, m_pinv, n_a, n_b, A, B, C, cone, afmax, M, weights,
               lipschitz, kf, wmax, amax, sf, si, rows, row0, off, fmax, sat_level, aux, res, sens_p, sens_i, sens_b, sens_h, rng, so, use_ekf,
               xn, P, es, ep, eh, xe, er, eacc, srows, erows):

@@ -203,18 +203,20 @@ class _MarginBatch:
     ``/envelope``.
 
     A batch is solved in a worker thread while the flight goes on (the kernel,
-    :func:`allocator.minmax.solve_max_batch_serial`, releases the GIL; the same values as
+    :func:`allocator.minmax.solve_max_seq_serial`, releases the GIL; the same values as
     :func:`allocator.feasibility.required_chi`, which the flight would otherwise wait ~4 ms
-    for every 2 s of flight); its results are written by the flight's thread when the next
-    batch is submitted and at :meth:`flush` -- fixed points of the tick sequence, so the log
-    and the rows do not depend on thread timing."""
+    for every 2 s of flight); its results are written by the flight's thread when the batch
+    after next is submitted (``pipeline`` = 2 batches in flight: a compiled stretch of 4 s yields
+    two batches at once, and the second must not wait for the first; a MAVLink flight, which
+    reads the newest margin live, uses 1) and at :meth:`flush` -- fixed points of the tick
+    sequence, so the log and the rows do not depend on thread timing."""
 
-    def __init__(self, cfg, data: FlightData, rec, batch: int = 20):
+    def __init__(self, cfg, data: FlightData, rec, batch: int = 20, pipeline: int = 1):
         self.cfg = cfg
         self.limit = cfg.rotor.max_thrust_to_weight
-        self.data, self.rec, self.batch = data, rec, batch
+        self.data, self.rec, self.batch, self.pipeline = data, rec, batch, max(1, int(pipeline))
         self._pending: list[tuple[int, int, float, float]] = []  # (row, time_us, roll, pitch)
-        self._job: tuple | None = None  # (thread, samples, result dict)
+        self._jobs: list[tuple] = []  # (future, samples, result dict), oldest first
 
     def add(self, row: int, time_us: int, roll: float, pitch: float) -> None:
         self._pending.append((row, time_us, roll, pitch))
@@ -233,17 +235,18 @@ class _MarginBatch:
             res["error"] = e
 
     def _submit(self) -> None:
-        self._finish()
+        while len(self._jobs) >= self.pipeline:
+            self._finish()
         samples, self._pending = self._pending, []
         res: dict = {}
         th = worker("envelope-margin").submit(self._chi, samples, res)
-        self._job = (th, samples, res)
+        self._jobs.append((th, samples, res))
 
     def _finish(self) -> None:
-        if self._job is None:
+        """Wait for the oldest batch and write its results (rows and ``/envelope``)."""
+        if not self._jobs:
             return
-        th, samples, res = self._job
-        self._job = None
+        th, samples, res = self._jobs.pop(0)
         th.result()
         if "error" in res:
             raise res["error"]
@@ -260,7 +263,8 @@ class _MarginBatch:
     def flush(self) -> None:
         if self._pending:
             self._submit()
-        self._finish()
+        while self._jobs:
+            self._finish()
 
 
 def _wind_model(mission):
@@ -334,7 +338,7 @@ class _Flight:
         if record and out_dir is not None:
             self.rec = FlightLog(Path(out_dir) / f"{mission.name}.mcap", mission, self.geom, epoch_us=self.sensors.utc_epoch_us,
                                  control_period_us=self.ctrl_us, record_every=self.rec_every)
-        self.margins = _MarginBatch(cfg, self.data, self.rec)
+        self.margins = _MarginBatch(cfg, self.data, self.rec, pipeline=2)
         self.saturation = _SaturationWatch()
         self.fast = bool(fast) and self.ctrl.compiled and self.sim.wind_position_free
         self.phase = "pre"  # pre -> air (after the first take-off completes) -> landing

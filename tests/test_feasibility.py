@@ -181,3 +181,26 @@ def test_wrench_set_sizes(pil, hw):
     assert attitude_wrenches(pil, 0.1, 0.2).shape == (32, 6)
     assert attitude_wrenches(hw, 0.1, 0.2).shape == (64, 6)
     assert attitude_wrenches(pil, 0.1, 0.2, vertices="tight").shape == (64, 6)
+
+
+@pytest.mark.parametrize("which", ["pil", "hw"])
+def test_seeded_sequence_solver_gives_the_same_numbers(which, request):
+    """The flight's margin solver (each attitude seeded with the previous one's hardest wrench,
+    ``solve_max_seq_serial``) against the unseeded one and against the plain maximum of every
+    wrench solved exactly (``solve_batch``): the same floats, on a ramp, a random walk (the
+    flight's kind of sequence), a random scatter and attitudes beyond the envelope."""
+    from tiltsil.allocator.minmax import solve_batch, solve_max_batch_serial, solve_max_seq_serial
+
+    cfg = request.getfixturevalue(which)
+    rng = np.random.default_rng(7)
+    phi = np.concatenate([np.radians(np.linspace(0, 80, 120)), 0.7 + np.cumsum(rng.normal(0, 0.01, 120)), rng.uniform(-math.pi, math.pi, 80)])
+    theta = np.concatenate([np.radians(np.linspace(0, 80, 120)), 0.8 + np.cumsum(rng.normal(0, 0.01, 120)), rng.uniform(-1.5, 1.5, 80)])
+    mod = model_for(cfg)
+    f0 = attitude_wrenches(cfg, phi, theta) @ mod.M_pinv.T
+    P, Q = np.ascontiguousarray(f0[..., 0::2]), np.ascontiguousarray(f0[..., 1::2])
+    coeffs = (mod.coeff_A, mod.coeff_B, mod.coeff_C, mod.tilt_cone)
+    seq = solve_max_seq_serial(P, Q, *coeffs)[0]
+    assert np.array_equal(seq, solve_max_batch_serial(P, Q, *coeffs)[0])
+    every = np.array([solve_batch(P[s], Q[s], *coeffs)[0].max() for s in range(len(P))])
+    assert np.array_equal(seq, every)
+    assert np.isinf(seq).any() == (which == "hw")  # the upward-only vehicle has infeasible attitudes here
