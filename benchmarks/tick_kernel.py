@@ -19,7 +19,11 @@ prints, after the machine line, the best-of-rounds cost per call [us] of
 each timed inside a compiled loop that restores the part's state before every call (the
 restore alone is timed too and subtracted), so no Python call overhead is counted. Finally the
 whole :func:`run_ticks` per tick in a full flight with recording off (time inside run_ticks /
-ticks it ran, and the flight's wall time per tick), with ``estimator`` ekf and truth.
+ticks it ran, and the flight's wall time per tick), with ``estimator`` ekf and truth, and the
+same flight one compiled tick per call (``runner.STRETCH_TICKS = 1``; each call's cost less
+that of an empty call on the same arguments), split into the ticks whose allocation saturated
+(the ``saturated`` column: :func:`allocator.minmax._saturate`'s 40-step bisection of
+feasibility tests) and the rest: where the compiled loop's time goes.
 
 Times are CPU time of the benchmark's thread (``time.thread_time``; the least of many short
 rounds), which other processes on a shared machine inflate far less than wall time; the whole
@@ -210,6 +214,54 @@ class _Capture:
         fl.run_ticks = self._orig
 
 
+class _PerTick:
+    """Wraps fast_loop.run_ticks for a flight run one tick per call: the thread CPU time of each
+    call less that of an empty call (``n = 0``) on the same arguments, by the call's ``t0``."""
+
+    def __init__(self):
+        self.cost = {}
+        self._orig = fl.run_ticks
+
+    def __call__(self, *args):
+        t = time.thread_time()
+        self._orig(0, *args[1:])  # dispatch only (the result vector is overwritten next)
+        d0 = time.thread_time() - t
+        t = time.thread_time()
+        r = self._orig(*args)
+        self.cost[int(args[1])] = time.thread_time() - t - d0
+        return r
+
+    def __enter__(self):
+        fl.run_ticks = self
+        return self
+
+    def __exit__(self, *exc):
+        fl.run_ticks = self._orig
+
+
+def _by_saturation(mission, smoke: bool) -> None:
+    """The compiled loop's cost per tick, saturated ticks apart (see the module docstring)."""
+    keep = runner.STRETCH_TICKS
+    runner.STRETCH_TICKS = 1
+    try:
+        with _PerTick() as pt:
+            r = runner.fly(mission, None, plots=False, record=False, stop_after_s=3.0 if smoke else None)
+    finally:
+        runner.STRETCH_TICKS = keep
+    d = r.data
+    t_us = np.rint(d["t"] * 1e6).astype(np.int64)
+    sat = d["saturated"] > 0.5
+    cost = np.array([pt.cost.get(int(t), np.nan) for t in t_us]) * 1e6
+    ok = np.isfinite(cost)
+    total = cost[ok].sum()
+    print("  the compiled loop tick by tick (recording off; cost of each call less an empty call's):")
+    for name, sel in (("ticks with a saturated allocation", ok & sat), ("all other ticks", ok & ~sat)):
+        n = int(sel.sum())
+        if n:
+            print(f"    {name:<34}: {n:5d} ticks, {np.median(cost[sel]):7.1f} us median, {cost[sel].mean():7.1f} us mean, "
+                  f"{100 * cost[sel].sum() / total:5.1f} % of the loop's time")
+
+
 def _one_tick(a: dict) -> tuple[dict, dict] | None:
     """Run one tick of the state ``a`` (a deep copy); returns (state before, state after) or None
     if the tick was an event (not run)."""
@@ -373,6 +425,7 @@ def main(mission_name: str, at_s: float, sat_at_s: float, repeat: int, smoke: bo
         per, nt, wall, rtf, rows = best
         print(f"  run_ticks, estimator {est:<5}: {per:6.2f} us per tick ({nt} compiled ticks); whole flight (record off) "
               f"{wall / max(rows, 1) * 1e6:6.2f} us per tick, {rtf:.0f}x real time")
+    _by_saturation(mission, smoke)
 
 
 if __name__ == "__main__":

@@ -196,7 +196,7 @@ def _finite(V, a, b):
     return True
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def stretch_values(K, k0, t0, dt_us, epoch_ns, rec_every, sens_every, use_ekf, n_rec0, rows, aux, srows, erows, rc, telcols, fmax, sat_level,
                    resend_rad, hubs, axes, ip, tst, tsent, chs, V, IV, m_tid, m_ch, m_tns, m_key):
     """The messages of ticks ``k0 .. k0 + K - 1`` (tick ``j`` at sim time ``t0 + j dt_us``

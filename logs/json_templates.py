@@ -137,7 +137,7 @@ def _copy(out, w, src, a, n):
     return w + n
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)  # the chunk and margin workers run meanwhile
 def assemble(out, m_tid, m_ch, m_tns, n_msg, values, ftext, tok, ints, seq, text, pstart, pend, kinds, runs, first_piece, nph, offsets):
     """MCAP Message records of ``n_msg`` messages into ``out`` (uint8, large enough: see
     :func:`bound`); returns the bytes written.
