@@ -269,7 +269,11 @@ def recording_before_after(rev: str, mission_path: str, seconds: float | None, r
     out = {}
     old = _missions_at(rev)
     o_run = importlib.import_module(old.__name__ + ".runner")
-    o_rec = importlib.import_module(old.__name__ + ".recorder")
+    try:
+        o_rec = importlib.import_module(old.__name__ + ".recorder")
+    except ModuleNotFoundError:
+        raise SystemExit(f"sim.py: --before {rev}: that revision has no missions/recorder.py; --before compares with the per-message "
+                         "recorder of the revisions before logs/flight_log.py (e.g. git log -- missions/recorder.py)") from None
     from tiltsil.logs import flight_log, recorder
     from tiltsil.missions import runner, schema
 
