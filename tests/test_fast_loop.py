@@ -181,3 +181,15 @@ def test_diverging_physics_ends_as_verdict_with_a_finished_log(tmp_path):
     assert msgs["/summary"]["verdict"] == "diverged"
     slow = fly(m, None, plots=False, record=False, fast=False)  # the per-tick path agrees
     assert slow.summary.verdict == "diverged" and slow.summary.verdict_reasons == s.verdict_reasons
+
+
+def test_compiled_stretch_and_log_kernels_release_the_gil():
+    """The envelope-margin and recording workers run beside a compiled stretch only if the
+    stretch (and the log's batch kernels, and the margin solver) do not hold the GIL."""
+    from tiltsil.allocator.minmax import solve_max_seq_serial
+    from tiltsil.logs.flight_messages import stretch_values
+    from tiltsil.logs.json_templates import assemble
+    from tiltsil.missions.fast_loop import run_ticks
+
+    for k in (run_ticks, stretch_values, assemble, solve_max_seq_serial):
+        assert k.targetoptions.get("nogil") is True, k.__name__
