@@ -109,7 +109,9 @@ async def test_two_sitl_instances_fly_side_by_side(tmp_path, ports01):
         s = r.summary
         assert s["backend"] == "px4-sitl" and not s["full_pose"] and "PX4 v1.15" in s["autopilot_version"]
         assert s["status"] == "finished" and s["verdict"] == "tracked", (s["verdict_reasons"], s["statustexts"])
-        assert s["steps_completed"] == 4 and s["max_thrust_ratio"] < 1.0
+        # PX4's own take-off transient peaks at 0.86-0.99 of F_max here and, with two PX4s
+        # sharing two cores, can touch 1.0 for a sample: a rotor may reach its limit, briefly
+        assert s["steps_completed"] == 4 and s["max_thrust_ratio"] <= 1.0 and s["saturated_s"] < 0.5, (s["max_thrust_ratio"], s["saturated_s"])
     for i, (p, out) in enumerate(zip(procs, outs)):
         assert p.returncode == 130
         st = json.loads(out)
