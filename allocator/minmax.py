@@ -371,26 +371,9 @@ def solve_max_batch(P, Q, A, B, C, cone, coarse_iters=10):
 
 
 @njit(cache=True, nogil=True)
-def solve_max_batch_serial(P, Q, A, B, C, cone, coarse_iters=10):
-    """:func:`solve_max_batch` on the calling thread only and without the GIL (for a worker
-    thread next to a running flight): the same :func:`_golden_max` per attitude, so the same
-    values."""
-    s = P.shape[0]
-    t = np.empty(s)
-    km = np.empty(s, dtype=np.int64)
-    a = np.empty(s)
-    b = np.empty(s)
-    bind = np.empty(s, dtype=np.int64)
-    for m in range(s):
-        t[m], km[m], a[m], b[m], bind[m] = _golden_max(P[m], Q[m], A, B, C, cone, coarse_iters)
-    return t, km, a, b, bind
-
-
-@njit(cache=True, nogil=True)
-def solve_max_seq_serial(P, Q, A, B, C, cone, coarse_iters=10):
-    """:func:`solve_max_batch_serial` for a *sequence* of nearby attitudes (a flight's samples):
-    each attitude is seeded with the previous one's hardest wrench (:func:`_golden_max`'s
-    ``seed``), which prunes most wrenches after four samples each. The same T_max values."""
+def _max_serial(P, Q, A, B, C, cone, coarse_iters, seeded):
+    """:func:`_golden_max` per attitude on the calling thread (no GIL); ``seeded``: each
+    attitude seeded with the previous one's hardest wrench."""
     s = P.shape[0]
     t = np.empty(s)
     km = np.empty(s, dtype=np.int64)
@@ -400,8 +383,25 @@ def solve_max_seq_serial(P, Q, A, B, C, cone, coarse_iters=10):
     seed = -1
     for m in range(s):
         t[m], km[m], a[m], b[m], bind[m] = _golden_max(P[m], Q[m], A, B, C, cone, coarse_iters, seed)
-        seed = km[m] if t[m] < np.inf else -1
+        if seeded:
+            seed = km[m] if t[m] < np.inf else -1
     return t, km, a, b, bind
+
+
+@njit(cache=True, nogil=True)
+def solve_max_batch_serial(P, Q, A, B, C, cone, coarse_iters=10):
+    """:func:`solve_max_batch` on the calling thread only and without the GIL (for a worker
+    thread next to a running flight): the same :func:`_golden_max` per attitude, so the same
+    values."""
+    return _max_serial(P, Q, A, B, C, cone, coarse_iters, False)
+
+
+@njit(cache=True, nogil=True)
+def solve_max_seq_serial(P, Q, A, B, C, cone, coarse_iters=10):
+    """:func:`solve_max_batch_serial` for a *sequence* of nearby attitudes (a flight's samples):
+    each attitude is seeded with the previous one's hardest wrench (:func:`_golden_max`'s
+    ``seed``), which prunes most wrenches after four samples each. The same T_max values."""
+    return _max_serial(P, Q, A, B, C, cone, coarse_iters, True)
 
 
 @njit(cache=True)

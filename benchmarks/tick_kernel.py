@@ -184,7 +184,21 @@ def _per_call(loop, args_before, n: int, rounds: int) -> float:
 
 
 # ---------------------------------------------------------------- the flight and its snapshot
-class _Capture:
+class _RunTicksPatch:
+    """Stands in for fast_loop.run_ticks inside a ``with`` block (subclasses define the call)."""
+
+    _orig = None
+
+    def __enter__(self):
+        self._orig = fl.run_ticks
+        fl.run_ticks = self
+        return self
+
+    def __exit__(self, *exc):
+        fl.run_ticks = self._orig
+
+
+class _Capture(_RunTicksPatch):
     """Wraps fast_loop.run_ticks: times it, and keeps a deep copy of the arguments of the call
     that covers sim time ``at_us``."""
 
@@ -193,7 +207,6 @@ class _Capture:
         self.snapshots = {}
         self.seconds = 0.0
         self.ticks = 0
-        self._orig = fl.run_ticks
 
     def __call__(self, *args):
         a = dict(zip(NAMES, args))
@@ -206,21 +219,13 @@ class _Capture:
         self.ticks += int(a["res"][fl.R_TICKS])
         return r
 
-    def __enter__(self):
-        fl.run_ticks = self
-        return self
 
-    def __exit__(self, *exc):
-        fl.run_ticks = self._orig
-
-
-class _PerTick:
+class _PerTick(_RunTicksPatch):
     """Wraps fast_loop.run_ticks for a flight run one tick per call: the thread CPU time of each
     call less that of an empty call (``n = 0``) on the same arguments, by the call's ``t0``."""
 
     def __init__(self):
         self.cost = {}
-        self._orig = fl.run_ticks
 
     def __call__(self, *args):
         t = time.thread_time()
@@ -230,13 +235,6 @@ class _PerTick:
         r = self._orig(*args)
         self.cost[int(args[1])] = time.thread_time() - t - d0
         return r
-
-    def __enter__(self):
-        fl.run_ticks = self
-        return self
-
-    def __exit__(self, *exc):
-        fl.run_ticks = self._orig
 
 
 def _by_saturation(mission, smoke: bool) -> None:
