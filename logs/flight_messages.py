@@ -196,6 +196,27 @@ def _finite(V, a, b):
     return True
 
 
+@njit(cache=True)
+def _stamp(IV, ni, sec, nsec):
+    """A message's header stamp (sec, nsec) into ``IV[ni:ni + 2]``; returns the next ``ni``."""
+    IV[ni] = sec
+    IV[ni + 1] = nsec
+    return ni + 2
+
+
+@njit(cache=True)
+def _pose(V, nv, p, ip, q, iq):
+    """A pose into ``V[nv:nv + 7]``: position ``p[ip:ip + 3]``, then the quaternion ``q[iq:iq + 4]``
+    (w, x, y, z: tiltsil's order) as x, y, z, w (Foxglove's); returns the next ``nv``."""
+    for i in range(3):
+        V[nv + i] = p[ip + i]
+    V[nv + 3] = q[iq + 1]
+    V[nv + 4] = q[iq + 2]
+    V[nv + 5] = q[iq + 3]
+    V[nv + 6] = q[iq]
+    return nv + 7
+
+
 @njit(cache=True, nogil=True)
 def stretch_values(K, k0, t0, dt_us, epoch_ns, rec_every, sens_every, use_ekf, n_rec0, rows, aux, srows, erows, rc, telcols, fmax, sat_level,
                    resend_rad, hubs, axes, ip, tst, tsent, chs, V, IV, m_tid, m_ch, m_tns, m_key):
@@ -228,26 +249,20 @@ def stretch_values(K, k0, t0, dt_us, epoch_ns, rec_every, sens_every, use_ekf, n
         key = 10 * j
         # ---- sensors (FlightLog.sensors: imu, mag, baro)
         if k % sens_every == 0 and so[so_imu] != 0.0:
-            IV[ni] = sec
-            IV[ni + 1] = nsec
-            ni += 2
+            ni = _stamp(IV, ni, sec, nsec)
             for i in range(3):
                 V[nv + i] = so[so_acc + i]
                 V[nv + 3 + i] = so[so_gyro + i]
             nv += 6
             nm = _msg(m_tid, m_ch, m_tns, m_key, nm, 0, chs, tns, key + 2)
         if so[so_mag] != 0.0:
-            IV[ni] = sec
-            IV[ni + 1] = nsec
-            ni += 2
+            ni = _stamp(IV, ni, sec, nsec)
             for i in range(3):
                 V[nv + i] = so[so_m + i]
             nv += 3
             nm = _msg(m_tid, m_ch, m_tns, m_key, nm, 1, chs, tns, key + 2)
         if so[so_baro] != 0.0:
-            IV[ni] = sec
-            IV[ni + 1] = nsec
-            ni += 2
+            ni = _stamp(IV, ni, sec, nsec)
             for i in range(3):
                 V[nv + i] = so[so_hpa + i]
             nv += 3
@@ -260,24 +275,14 @@ def stretch_values(K, k0, t0, dt_us, epoch_ns, rec_every, sens_every, use_ekf, n
         if use_ekf:
             er = erows[j]
             v0, i0 = nv, ni
-            IV[ni] = sec
-            IV[ni + 1] = nsec
-            ni += 2
-            for i in range(3):
-                V[nv + i] = er[e_xn + 7 + i]
-            V[nv + 3] = er[e_xn + 1]
-            V[nv + 4] = er[e_xn + 2]
-            V[nv + 5] = er[e_xn + 3]
-            V[nv + 6] = er[e_xn]
-            nv += 7
+            ni = _stamp(IV, ni, sec, nsec)
+            nv = _pose(V, nv, er, e_xn + 7, er, e_xn)
             if _finite(V, v0, nv):
                 nm = _msg(m_tid, m_ch, m_tns, m_key, nm, 3, chs, tns, key + 4)
             else:
                 nv, ni = v0, i0
                 dropped += 1
-            IV[ni] = sec
-            IV[ni + 1] = nsec
-            ni += 2
+            ni = _stamp(IV, ni, sec, nsec)
             for i in range(4):
                 V[nv + i] = er[e_xn + i]
             eul = quat_to_euler(er[e_xn:e_xn + 4])
@@ -305,9 +310,7 @@ def stretch_values(K, k0, t0, dt_us, epoch_ns, rec_every, sens_every, use_ekf, n
             IV[ni + 1] = 1 if er[e_mode] != 0.0 else 0
             ni += 2
             nm = _msg(m_tid, m_ch, m_tns, m_key, nm, 4, chs, tns, key + 4)
-            IV[ni] = sec
-            IV[ni + 1] = nsec
-            ni += 2
+            ni = _stamp(IV, ni, sec, nsec)
             for i in range(8):
                 V[nv + i] = er[e_inn + i]
                 V[nv + 8 + i] = er[e_rat + i]
@@ -326,24 +329,14 @@ def stretch_values(K, k0, t0, dt_us, epoch_ns, rec_every, sens_every, use_ekf, n
                     dmax = di
             resend = dmax > resend_rad
         v0, i0 = nv, ni
-        IV[ni] = sec
-        IV[ni + 1] = nsec
-        ni += 2
-        for i in range(3):
-            V[nv + i] = r[rc[RC_POS] + i]
-        V[nv + 3] = a[a_q + 1]
-        V[nv + 4] = a[a_q + 2]
-        V[nv + 5] = a[a_q + 3]
-        V[nv + 6] = a[a_q]
-        nv += 7
+        ni = _stamp(IV, ni, sec, nsec)
+        nv = _pose(V, nv, r, rc[RC_POS], a, a_q)
         if resend:
             tst[0] = 1
             tst[1] = t
             for i in range(4):
                 tsent[i] = a[a_tilt + i]
-                IV[ni] = sec
-                IV[ni + 1] = nsec
-                ni += 2
+                ni = _stamp(IV, ni, sec, nsec)
                 al = a[a_tilt + i]
                 s = math.sin(0.5 * al)
                 for c in range(3):
@@ -360,25 +353,15 @@ def stretch_values(K, k0, t0, dt_us, epoch_ns, rec_every, sens_every, use_ekf, n
         p0 = r[rc[RC_POS_SP]]
         if p0 == p0:
             v0, i0 = nv, ni
-            IV[ni] = sec
-            IV[ni + 1] = nsec
-            ni += 2
-            for i in range(3):
-                V[nv + i] = r[rc[RC_POS_SP] + i]
-            V[nv + 3] = a[a_qsp + 1]
-            V[nv + 4] = a[a_qsp + 2]
-            V[nv + 5] = a[a_qsp + 3]
-            V[nv + 6] = a[a_qsp]
-            nv += 7
+            ni = _stamp(IV, ni, sec, nsec)
+            nv = _pose(V, nv, r, rc[RC_POS_SP], a, a_qsp)
             if _finite(V, v0, nv):
                 nm = _msg(m_tid, m_ch, m_tns, m_key, nm, 8, chs, tns, key + 6)
             else:
                 nv, ni = v0, i0
                 dropped += 1
         # ---- /rotors
-        IV[ni] = sec
-        IV[ni + 1] = nsec
-        ni += 2
+        ni = _stamp(IV, ni, sec, nsec)
         for i in range(4):
             thr = r[rc[RC_THR] + i]
             cmd = r[rc[RC_CMD] + i]
@@ -394,9 +377,7 @@ def stretch_values(K, k0, t0, dt_us, epoch_ns, rec_every, sens_every, use_ekf, n
         nv += 33
         nm = _msg(m_tid, m_ch, m_tns, m_key, nm, 9, chs, tns, key + 6)
         # ---- /wrench
-        IV[ni] = sec
-        IV[ni + 1] = nsec
-        ni += 2
+        ni = _stamp(IV, ni, sec, nsec)
         for i in range(6):
             V[nv + i] = r[rc[RC_WRENCH] + i]
             V[nv + 6 + i] = r[rc[RC_ACH] + i]
@@ -406,9 +387,7 @@ def stretch_values(K, k0, t0, dt_us, epoch_ns, rec_every, sens_every, use_ekf, n
         nv += 18
         nm = _msg(m_tid, m_ch, m_tns, m_key, nm, 10, chs, tns, key + 6)
         # ---- /attitude
-        IV[ni] = sec
-        IV[ni + 1] = nsec
-        ni += 2
+        ni = _stamp(IV, ni, sec, nsec)
         for i in range(3):
             V[nv + i] = r[rc[RC_EUL] + i] * d
         q1 = a[a_q + 1]
@@ -423,9 +402,7 @@ def stretch_values(K, k0, t0, dt_us, epoch_ns, rec_every, sens_every, use_ekf, n
         nv += 8
         nm = _msg(m_tid, m_ch, m_tns, m_key, nm, 11, chs, tns, key + 6)
         # ---- /velocity
-        IV[ni] = sec
-        IV[ni + 1] = nsec
-        ni += 2
+        ni = _stamp(IV, ni, sec, nsec)
         for i in range(3):
             V[nv + i] = r[rc[RC_VEL] + i]
         nv += 3
