@@ -133,13 +133,9 @@ def triad(f_body, m_body, m_ned):
 
 
 @njit(cache=True)
-def _inject(xn, eh, es, dx):
-    """Add the error ``dx`` (NE) to the nominal state (and the p, v history): q (x) Exp(dtheta),
-    renormalised (:func:`_exp_quat`, ``quat_multiply``, ``quat_normalize`` term by term), the
-    rest additively."""
-    r0 = dx[0]
-    r1 = dx[1]
-    r2 = dx[2]
+def _rotate_quat(p0, p1, p2, p3, r0, r1, r2):
+    """normalize(p (x) Exp(r)) as scalars: the quaternion p (w, x, y, z) turned by the rotation
+    vector r [rad] (``_exp_quat``, ``quat_multiply``, ``quat_normalize`` term by term, w >= 0)."""
     ang = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
     if ang < 1e-12:
         e0 = 1.0
@@ -152,20 +148,21 @@ def _inject(xn, eh, es, dx):
         e1 = r0 * sa
         e2 = r1 * sa
         e3 = r2 * sa
-    p0 = xn[X_Q]
-    p1 = xn[X_Q + 1]
-    p2 = xn[X_Q + 2]
-    p3 = xn[X_Q + 3]
     m0 = p0 * e0 - p1 * e1 - p2 * e2 - p3 * e3
     m1 = p0 * e1 + p1 * e0 + p2 * e3 - p3 * e2
     m2 = p0 * e2 - p1 * e3 + p2 * e0 + p3 * e1
     m3 = p0 * e3 + p1 * e2 - p2 * e1 + p3 * e0
     nq = math.sqrt(m0 * m0 + m1 * m1 + m2 * m2 + m3 * m3)
     sq = 1.0 / nq if m0 >= 0.0 else -1.0 / nq
-    xn[X_Q] = m0 * sq
-    xn[X_Q + 1] = m1 * sq
-    xn[X_Q + 2] = m2 * sq
-    xn[X_Q + 3] = m3 * sq
+    return m0 * sq, m1 * sq, m2 * sq, m3 * sq
+
+
+@njit(cache=True)
+def _inject(xn, eh, es, dx):
+    """Add the error ``dx`` (NE) to the nominal state (and the p, v history): q (x) Exp(dtheta),
+    renormalised (:func:`_exp_quat`, ``quat_multiply``, ``quat_normalize`` term by term), the
+    rest additively."""
+    xn[X_Q], xn[X_Q + 1], xn[X_Q + 2], xn[X_Q + 3] = _rotate_quat(xn[X_Q], xn[X_Q + 1], xn[X_Q + 2], xn[X_Q + 3], dx[0], dx[1], dx[2])
     for k in range(3):
         xn[X_V + k] += dx[E_V + k]
         xn[X_P + k] += dx[E_P + k]
@@ -257,31 +254,7 @@ def predict(xn, P, es, ep, gyro, acc, dt):
     p1 = xn[X_Q + 1]
     p2 = xn[X_Q + 2]
     p3 = xn[X_Q + 3]
-    r0 = w0 * dt
-    r1 = w1 * dt
-    r2 = w2 * dt
-    ang = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
-    if ang < 1e-12:
-        e0 = 1.0
-        e1 = 0.5 * r0
-        e2 = 0.5 * r1
-        e3 = 0.5 * r2
-    else:
-        sa = math.sin(0.5 * ang) / ang
-        e0 = math.cos(0.5 * ang)
-        e1 = r0 * sa
-        e2 = r1 * sa
-        e3 = r2 * sa
-    m0 = p0 * e0 - p1 * e1 - p2 * e2 - p3 * e3
-    m1 = p0 * e1 + p1 * e0 + p2 * e3 - p3 * e2
-    m2 = p0 * e2 - p1 * e3 + p2 * e0 + p3 * e1
-    m3 = p0 * e3 + p1 * e2 - p2 * e1 + p3 * e0
-    nq = math.sqrt(m0 * m0 + m1 * m1 + m2 * m2 + m3 * m3)
-    sq = 1.0 / nq if m0 >= 0.0 else -1.0 / nq
-    q0 = m0 * sq
-    q1 = m1 * sq
-    q2 = m2 * sq
-    q3 = m3 * sq
+    q0, q1, q2, q3 = _rotate_quat(p0, p1, p2, p3, w0 * dt, w1 * dt, w2 * dt)
     # mid-interval attitude (_mid)
     m0 = p0 + q0
     m1 = p1 + q1
